@@ -1,0 +1,69 @@
+"""``robomutual <verb> [--flag=value ...]``: one entry point, one dataclass config per verb.
+
+Flags are parsed by draccus (the parser LeRobot uses), so nested fields take dotted flags such as
+``--gap.collapse=delete --gap.delete_k=40`` and ``--config_path=file.yaml`` loads a saved config.
+``robomutual <verb> --help`` lists every flag of a verb with its default.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import draccus
+
+from robomutual.errors import RobomutualError
+
+
+@dataclass(frozen=True)
+class Verb:
+    config_class: type
+    run: Callable[[object], object]
+    summary: str
+
+
+def _verbs() -> dict[str, Verb]:
+    # Imported here so that `robomutual --help` stays fast and a verb's heavy imports load only when used.
+    from robomutual.gap import cli as gap_cli
+
+    return {
+        "gap fit": Verb(gap_cli.GapFitConfig, gap_cli.gap_fit, "fit per-modality gap statistics on an embedding file"),
+        "gap report": Verb(gap_cli.GapReportConfig, gap_cli.gap_report,
+                           "retrieval, cosine statistics, heatmaps and t-SNE of an embedding file"),
+    }
+
+
+def _usage(verbs: dict[str, Verb]) -> str:
+    width = max(len(v) for v in verbs)
+    lines = ["usage: robomutual <verb> [--flag=value ...]   (robomutual <verb> --help for its flags)", "", "verbs:"]
+    lines += [f"  {name.ljust(width)}  {verb.summary}" for name, verb in verbs.items()]
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    verbs = _verbs()
+    # the longest run of leading words that names a verb ("gap fit" before "gap")
+    for n in (2, 1):
+        name = " ".join(argv[:n])
+        if len(argv) >= n and name in verbs:
+            verb, rest = verbs[name], argv[n:]
+            break
+    else:
+        if not argv or argv[0] in ("-h", "--help", "help"):
+            print(_usage(verbs))
+            return 0
+        print(f"robomutual: unknown verb {' '.join(argv[:2])!r}\n\n{_usage(verbs)}", file=sys.stderr)
+        return 2
+    cfg = draccus.parse(verb.config_class, args=rest, prog=f"robomutual {name}")
+    try:
+        verb.run(cfg)
+    except (RobomutualError, FileNotFoundError) as exc:
+        print(f"robomutual {name}: error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,69 @@
+"""Configs and entry points of ``robomutual gap fit`` and ``robomutual gap report``."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from robomutual.data.embeddings import EmbeddingSet
+from robomutual.errors import InputError
+from robomutual.gap.figures import mean_difference_plot
+from robomutual.gap.reducer import GapConfig
+from robomutual.gap.report import fit_stats, write_report
+from robomutual.gap.stats import GapStats
+from robomutual.runs import RunConfig, make_run_dir
+from robomutual.runtime import configure_threads
+
+
+@dataclass
+class GapFitConfig(RunConfig):
+    # Embedding file written by `robomutual embed` (safetensors).
+    embeddings: Path | None = None
+    gap: GapConfig = field(default_factory=GapConfig)
+
+
+@dataclass
+class GapReportConfig(RunConfig):
+    # Embedding file written by `robomutual embed` (safetensors).
+    embeddings: Path | None = None
+    # Gap statistics from `robomutual gap fit`; default: fit them on the embedding file itself.
+    stats: Path | None = None
+    gap: GapConfig = field(default_factory=GapConfig)
+    # t-SNE is the slowest figure (seconds per thousand points); switch it off for quick looks.
+    tsne: bool = True
+
+
+def _require_embeddings(path: Path | None) -> EmbeddingSet:
+    if path is None:
+        raise InputError("--embeddings is required: the path of an embedding file from `robomutual embed`")
+    return EmbeddingSet.load(path)
+
+
+def gap_fit(cfg: GapFitConfig) -> Path:
+    configure_threads(cfg.threads)
+    embeddings = _require_embeddings(cfg.embeddings)
+    stats = fit_stats(embeddings)
+    run_dir = make_run_dir("gap fit", cfg)
+    stats.save(run_dir / "gap_stats.safetensors")
+    mean_difference_plot(stats, run_dir / "mean_difference.png", highlight_k=min(cfg.gap.delete_k, stats.dim - 1))
+    summary = {**stats.to_metadata(), "gap_norm": float(stats.gap.norm()),
+               "top_gap_dims": stats.top_gap_dims(min(cfg.gap.delete_k, stats.dim - 1)).tolist()}
+    (run_dir / "gap_stats.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"gap statistics of {embeddings.dim}-d embeddings -> {run_dir / 'gap_stats.safetensors'}")
+    return run_dir
+
+
+def gap_report(cfg: GapReportConfig) -> Path:
+    configure_threads(cfg.threads)
+    embeddings = _require_embeddings(cfg.embeddings)
+    stats = GapStats.load(cfg.stats, expected_encoder=embeddings.encoder) if cfg.stats else fit_stats(embeddings)
+    run_dir = make_run_dir("gap report", cfg)
+    report = write_report(embeddings, stats, cfg.gap, run_dir, tsne=cfg.tsne, seed=cfg.seed)
+    print(f"{'collapse':<11} {'V->T top1':>9} {'T->V top1':>9} {'matched cos':>11} {'margin':>7}")
+    for collapse, m in report["by_collapse"].items():
+        r, c = m["retrieval"], m["matched_cosine"]
+        print(f"{collapse:<11} {r['visual_to_text']['top1']:>9.3f} {r['text_to_visual']['top1']:>9.3f} "
+              f"{c['matched_mean']:>11.3f} {c.get('margin', float('nan')):>7.3f}")
+    print(f"report -> {run_dir / 'report.json'}")
+    return run_dir

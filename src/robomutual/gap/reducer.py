@@ -1,0 +1,131 @@
+"""``GapReducer``: the whole goal-embedding path between the cache and the policy's FiLM layers.
+
+cached embedding -> collapse (per modality) -> L2-normalise -> corrupt (training mode only) -> unit vector.
+
+It is an ``nn.Module`` so that its statistics travel as buffers inside whatever model owns it, and it can
+also be saved on its own as a directory (``gap_config.json`` + ``gap_stats.safetensors``).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+import torch
+from torch import nn
+
+from robomutual.encoders.identity import EncoderIdentity
+from robomutual.errors import InputError
+from robomutual.gap.checks import check_alpha, check_embeddings, check_std
+from robomutual.gap.ops import cosine_noise, gaussian_noise, l2_normalize
+from robomutual.gap.stats import GapStats
+
+Collapse = Literal["none", "centralize", "delete", "both"]
+Corrupt = Literal["none", "cosine", "gaussian"]
+Modality = Literal["visual", "text"]
+COLLAPSES = ("none", "centralize", "delete", "both")
+CORRUPTS = ("none", "cosine", "gaussian")
+MODALITIES = ("visual", "text")
+
+
+@dataclass
+class GapConfig:
+    """How to close the modality gap.
+
+    collapse: none | centralize (subtract each modality's mean) | delete (drop the ``delete_k`` dimensions
+        with the largest mean difference) | both (centralize, then delete).
+    corrupt: none | cosine (cosine-similarity noise, ``alpha``) | gaussian (``gaussian_std``); training only.
+    """
+
+    collapse: str = "centralize"
+    delete_k: int = 80
+    corrupt: str = "cosine"
+    alpha: float = 0.2
+    gaussian_std: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.collapse not in COLLAPSES:
+            raise InputError(f"collapse={self.collapse!r} is not one of {COLLAPSES}")
+        if self.corrupt not in CORRUPTS:
+            raise InputError(f"corrupt={self.corrupt!r} is not one of {CORRUPTS}")
+        if self.collapse in ("delete", "both") and (isinstance(self.delete_k, bool) or int(self.delete_k) < 1):
+            raise InputError(f"delete_k={self.delete_k!r} must be >= 1 when collapse={self.collapse!r}")
+        check_alpha(self.alpha)
+        check_std(self.gaussian_std)
+
+    @property
+    def centralizes(self) -> bool:
+        return self.collapse in ("centralize", "both")
+
+    @property
+    def deletes(self) -> bool:
+        return self.collapse in ("delete", "both")
+
+
+class GapReducer(nn.Module):
+    """Collapse, corrupt and normalise goal embeddings of either modality."""
+
+    def __init__(self, config: GapConfig, stats: GapStats) -> None:
+        super().__init__()
+        self.config = config
+        self.stats = stats
+        dim = stats.dim
+        deleted = stats.top_gap_dims(int(config.delete_k)) if config.deletes else torch.zeros(0, dtype=torch.long)
+        keep = torch.ones(dim, dtype=torch.bool)
+        keep[deleted] = False
+        # Buffers, so the statistics move with .to(device) and live in the owner's state_dict.
+        self.register_buffer("visual_mean", stats.visual_mean.detach().clone().float())
+        self.register_buffer("text_mean", stats.text_mean.detach().clone().float())
+        self.register_buffer("keep_mask", keep)
+
+    @property
+    def input_dim(self) -> int:
+        return self.stats.dim
+
+    @property
+    def output_dim(self) -> int:
+        return int(self.keep_mask.sum())
+
+    @property
+    def encoder(self) -> EncoderIdentity | None:
+        return self.stats.encoder
+
+    def collapse(self, x: torch.Tensor, modality: Modality) -> torch.Tensor:
+        """Collapse only (no normalisation, no noise): centralize and/or delete per the config."""
+        if modality not in MODALITIES:
+            raise InputError(f"modality={modality!r} must be one of {MODALITIES}")
+        check_embeddings(x, f"{modality} embeddings", dim=self.input_dim)
+        if self.config.centralizes:
+            mean = self.visual_mean if modality == "visual" else self.text_mean
+            x = x - mean.to(dtype=x.dtype)
+        if self.config.deletes:
+            x = x[:, self.keep_mask]
+        return x
+
+    def forward(self, x: torch.Tensor, modality: Modality, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Unit-norm goal vectors of shape (N, output_dim); noise only when ``self.training``."""
+        z = l2_normalize(self.collapse(x, modality))
+        if self.training and self.config.corrupt == "cosine":
+            z = cosine_noise(z, self.config.alpha, generator=generator)
+        elif self.training and self.config.corrupt == "gaussian":
+            z = gaussian_noise(z, self.config.gaussian_std, generator=generator)
+        return z
+
+    def save(self, directory: str | Path) -> Path:
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        (directory / "gap_config.json").write_text(json.dumps(asdict(self.config), indent=2, sort_keys=True) + "\n")
+        self.stats.save(directory / "gap_stats.safetensors")
+        return directory
+
+    @classmethod
+    def load(cls, directory: str | Path, expected_encoder: EncoderIdentity | None = None) -> GapReducer:
+        directory = Path(directory)
+        config_path = directory / "gap_config.json"
+        if not config_path.is_file():
+            raise FileNotFoundError(f"{config_path} does not exist; save the reducer with GapReducer.save({directory})")
+        config = GapConfig(**json.loads(config_path.read_text()))
+        stats = GapStats.load(directory / "gap_stats.safetensors", expected_encoder=expected_encoder)
+        return cls(config, stats)
