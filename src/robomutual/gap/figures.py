@@ -8,13 +8,13 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")  # headless: figures go to files
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
 
-from robomutual.gap.diagnostics import class_prototypes  # noqa: E402
-from robomutual.gap.ops import l2_normalize  # noqa: E402
-from robomutual.gap.stats import GapStats  # noqa: E402
+from robomutual.gap.diagnostics import class_prototypes
+from robomutual.gap.ops import l2_normalize
+from robomutual.gap.stats import GapStats
 
 
 def _save(fig: plt.Figure, path: str | Path) -> Path:

@@ -1,0 +1,164 @@
+"""A gymnasium environment per Meta-World task, with two camera views and a language instruction.
+
+Observation (what a policy sees): ``agentview`` (corner4 camera, rotated upright) and ``wrist``
+(gripperPOV) uint8 images of ``image_size`` pixels, and ``state`` = hand position (3) + gripper opening (1).
+The goal coordinates are never part of it; the full 39-d Meta-World vector that the scripted experts need
+is in ``info["expert_obs"]``. ``info["is_success"]`` is Meta-World's success flag at that step.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import metaworld
+import mujoco
+import numpy as np
+from gymnasium import spaces
+from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+from robomutual.envs.rendering import FastRenderer, check_image_size, hide_sites
+from robomutual.envs.tasks import TaskSpec, get_task
+
+AGENT_CAMERA = "corner4"
+WRIST_CAMERA = "gripperPOV"
+UPSIDE_DOWN_CAMERAS = ("corner", "corner2", "corner3", "corner4", "topview")  # Meta-World renders these flipped
+DEFAULT_MAX_STEPS = 300
+_ = metaworld  # imported for its side effect of registering assets
+
+
+def upright(image: np.ndarray, camera: str) -> np.ndarray:
+    return np.ascontiguousarray(image[::-1, ::-1]) if camera in UPSIDE_DOWN_CAMERAS else image
+
+
+class MetaWorldTaskEnv(gym.Env):
+    """One task of a built-in suite (see ``robomutual.envs.tasks``)."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 80}
+
+    def __init__(self, task: TaskSpec | str, suite: str = "ambiguous", image_size: int = 96,
+                 agent_camera: str = AGENT_CAMERA, wrist_camera: str | None = WRIST_CAMERA,
+                 max_steps: int = DEFAULT_MAX_STEPS, render_images: bool = True) -> None:
+        self.spec_task = task if isinstance(task, TaskSpec) else get_task(suite, task)
+        self.image_size = check_image_size(image_size)
+        if not 1 <= max_steps <= 500:
+            raise ValueError(f"max_steps={max_steps} must be in [1, 500] (Meta-World's episode limit is 500)")
+        self.max_steps = max_steps
+        self._env = ALL_V3_ENVIRONMENTS[self.spec_task.env_name]()
+        # Randomised resets through Meta-World's own seeded sampler, so that its rejection loops (which
+        # redraw until, say, the puck is far enough from the goal) keep working.
+        self._env._partially_observable = False  # experts read the goal from obs[36:39]
+        self._env.__dict__.pop("sawyer_observation_space", None)  # cached with the goal zeroed: recompute
+        self._env._set_task_called = True
+        self._env._freeze_rand_vec = False
+        self._env.seeded_rand_vec = True
+        space = self._env._random_reset_space
+        if self.spec_task.reset_low is not None:
+            low = np.array(self.spec_task.reset_low, dtype=np.float64)
+            high = np.array(self.spec_task.reset_high, dtype=np.float64)
+            if low.shape != space.low.shape or high.shape != space.low.shape:
+                raise ValueError(f"{self.spec_task.key}: the reset range has {low.size} values, "
+                                 f"Meta-World's {self.spec_task.env_name} needs {space.low.size}")
+            self._env._random_reset_space = spaces.Box(low, high, dtype=np.float64)
+        cams = [self._env.model.camera(i).name for i in range(self._env.model.ncam)]
+        for cam in (agent_camera, wrist_camera):
+            if cam is not None and cam not in cams:
+                raise ValueError(f"camera {cam!r} does not exist; Meta-World cameras are {cams}")
+        self.agent_camera, self.wrist_camera = agent_camera, wrist_camera
+        hide_sites(self._env.model, self.spec_task.visible_sites)
+        self.render_images = render_images
+        self._renderer = FastRenderer(self._env.model, image_size) if render_images else None
+        self.task_description = self.spec_task.instruction
+        img = spaces.Box(0, 255, (image_size, image_size, 3), dtype=np.uint8)
+        obs_spaces: dict[str, spaces.Space] = {"state": spaces.Box(-np.inf, np.inf, (4,), dtype=np.float32)}
+        if render_images:
+            obs_spaces["agentview"] = img
+            if wrist_camera is not None:
+                obs_spaces["wrist"] = img
+        self.observation_space = spaces.Dict(obs_spaces)
+        self.action_space = spaces.Box(-1.0, 1.0, (4,), dtype=np.float32)
+        self._steps = 0
+        self._seeded = False
+        self._expert_obs: np.ndarray | None = None
+
+    # --- gymnasium API -------------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        env = self._env
+        if seed is not None or not self._seeded:
+            # Meta-World draws the reset vector from its own generator: derive its seed from ours.
+            env.seed(int(self.np_random.integers(2**31 - 1)))
+            self._seeded = True
+        if self.spec_task.hand_init_pos is not None:
+            env.hand_init_pos = np.array(self.spec_task.hand_init_pos, dtype=np.float64)
+        env.reset()
+        # Some Meta-World resets move bodies without recomputing positions (faucet-open), so the first
+        # observation would show last episode's object: always recompute after the (optional) joint override.
+        obs = self._refresh(self.spec_task.qpos)
+        self._steps = 0
+        self._expert_obs = obs
+        return self._observe(), {"is_success": False, "expert_obs": obs.copy(), "task": self.spec_task.name}
+
+    def step(self, action: np.ndarray):
+        action = np.asarray(action, dtype=np.float32)
+        if action.shape != (4,):
+            raise ValueError(f"action must have shape (4,) = (dx, dy, dz, gripper), got {action.shape}")
+        obs, reward, terminated, truncated, info = self._env.step(np.clip(action, -1.0, 1.0))
+        self._steps += 1
+        self._expert_obs = obs
+        info = dict(info)
+        info["is_success"] = bool(info.get("success", 0.0))
+        info["expert_obs"] = obs.copy()
+        truncated = bool(truncated) or self._steps >= self.max_steps
+        return self._observe(), float(reward), bool(terminated), truncated, info
+
+    def render(self) -> np.ndarray:
+        return self.render_camera(self.agent_camera)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        self._env.close()
+
+    # --- helpers -------------------------------------------------------------------------------------
+    def render_camera(self, camera: str) -> np.ndarray:
+        if self._renderer is None:
+            self._renderer = FastRenderer(self._env.model, self.image_size)
+        return upright(self._renderer.render(self._env.data, camera), camera)
+
+    @property
+    def expert_obs(self) -> np.ndarray:
+        if self._expert_obs is None:
+            raise RuntimeError("call reset() before reading expert_obs")
+        return self._expert_obs
+
+    @property
+    def physics_state(self) -> np.ndarray:
+        """Full MuJoCo state (qpos, qvel) for the episode file's ``states``."""
+        return np.concatenate([self._env.data.qpos.ravel(), self._env.data.qvel.ravel()]).astype(np.float64)
+
+    def _refresh(self, qpos_override: dict[int, float]) -> np.ndarray:
+        """Apply joint overrides, recompute kinematics, and return a consistent 39-d observation."""
+        env = self._env
+        if qpos_override:
+            qpos, qvel = env.data.qpos.copy(), env.data.qvel.copy()
+            for index, value in qpos_override.items():
+                qpos[index] = value
+                qvel[min(index, qvel.size - 1)] = 0.0
+            env.set_state(qpos, qvel)  # set_state runs mj_forward
+        else:
+            mujoco.mj_forward(env.model, env.data)
+        obs = env._get_obs()
+        env._prev_obs = obs[:18].copy()
+        obs[18:36] = obs[:18]  # Meta-World's frame-stack half starts as a copy of the current frame
+        return obs.astype(np.float64)
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        obs = self.expert_obs
+        out = {"state": obs[:4].astype(np.float32)}
+        if self.render_images:
+            out["agentview"] = self.render_camera(self.agent_camera)
+            if self.wrist_camera is not None:
+                out["wrist"] = self.render_camera(self.wrist_camera)
+        return out

@@ -1,0 +1,102 @@
+"""Tasks and suites of the built-in benchmark, read from the data files beside this module.
+
+A ``TaskSpec`` says everything needed to build one task's environment and prompt it: the Meta-World
+environment, the canonical instruction and its paraphrases, and how its initial state is drawn.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from functools import cache
+from importlib import resources
+
+from robomutual.errors import InputError
+
+SUITES = ("ambiguous", "mt10", "mt50")
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """One task of one suite."""
+
+    name: str  # Meta-World name without the version suffix, e.g. "faucet-open"
+    suite: str
+    instruction: str
+    paraphrases: tuple[str, ...]
+    family: str | None = None  # tasks of one family share a scene and an initial-state distribution
+    reset_low: tuple[float, ...] | None = None  # None: the task's own Meta-World reset space
+    reset_high: tuple[float, ...] | None = None
+    hand_init_pos: tuple[float, ...] | None = None
+    qpos: dict[int, float] = field(default_factory=dict)
+    visible_sites: tuple[str, ...] = ()
+
+    @property
+    def env_name(self) -> str:
+        return f"{self.name}-v3"
+
+    @property
+    def key(self) -> str:
+        return f"{self.suite}/{self.name}"
+
+
+def _load(name: str) -> dict:
+    return json.loads(resources.files("robomutual.envs").joinpath("data", name).read_text())
+
+
+@cache
+def instructions() -> dict[str, tuple[str, ...]]:
+    """Task name -> (canonical instruction, paraphrase, ...)."""
+    data = _load("instructions.json")
+    data.pop("_about", None)
+    return {k: tuple(v) for k, v in data.items()}
+
+
+def all_task_names() -> list[str]:
+    return sorted(instructions())
+
+
+def _spec(name: str, suite: str, **kwargs: object) -> TaskSpec:
+    texts = instructions()
+    if name not in texts:
+        raise InputError(f"no instructions for task {name!r}; known tasks: {', '.join(sorted(texts))}")
+    return TaskSpec(name=name, suite=suite, instruction=texts[name][0], paraphrases=texts[name][1:], **kwargs)
+
+
+@cache
+def suite_tasks(suite: str) -> tuple[TaskSpec, ...]:
+    """The tasks of ``suite`` in a fixed order."""
+    data = _load("suites.json")
+    markers = set(data["goal_marker_tasks"])
+    if suite == "ambiguous":
+        specs = []
+        for family, fam in data["ambiguous"].items():
+            for name in fam["tasks"]:
+                specs.append(_spec(
+                    name, suite, family=family, reset_low=tuple(fam["reset_low"]), reset_high=tuple(fam["reset_high"]),
+                    hand_init_pos=tuple(fam["hand_init_pos"]), qpos={int(k): float(v) for k, v in fam["qpos"].items()},
+                    visible_sites=tuple(fam["visible_sites"])))
+        return tuple(specs)
+    if suite == "mt10":
+        names = data["mt10"]
+    elif suite == "mt50":
+        names = all_task_names()
+    else:
+        raise InputError(f"unknown suite {suite!r}; choose one of {SUITES}")
+    return tuple(_spec(n, suite, visible_sites=("goal",) if n in markers else ()) for n in names)
+
+
+def get_task(suite: str, name: str) -> TaskSpec:
+    for spec in suite_tasks(suite):
+        if spec.name == name:
+            return spec
+    names = ", ".join(s.name for s in suite_tasks(suite))
+    raise InputError(f"unknown task {name!r} in suite {suite!r}; its tasks are: {names}")
+
+
+def families(suite: str) -> dict[str, list[TaskSpec]]:
+    """Family name -> its tasks (suites without families give one family per task)."""
+    out: dict[str, list[TaskSpec]] = {}
+    for spec in suite_tasks(suite):
+        out.setdefault(spec.family or spec.name, []).append(spec)
+    return out
