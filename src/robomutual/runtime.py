@@ -52,5 +52,5 @@ def configure_threads(threads: int | None = None) -> int:
 def seed_everything(seed: int) -> None:
     """Seed Python, NumPy and torch generators for a reproducible run."""
     random.seed(seed)
-    np.random.seed(seed % 2**32)
+    np.random.seed(seed % 2**32)  # noqa: NPY002 (seeds the legacy global generator third-party code uses)
     torch.manual_seed(seed)

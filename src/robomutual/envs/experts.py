@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import metaworld.policies as mw_policies
 
 from robomutual.errors import InputError
@@ -20,4 +22,7 @@ def make_expert(task: str) -> mw_policies.policy.Policy:
     cls = getattr(mw_policies, name, None)
     if cls is None:
         raise InputError(f"Meta-World has no scripted expert {name} for task {task!r}")
+    # The experts' gains are tuned with actions clipped to [-1, 1]; Meta-World warns about it on every
+    # construction, which buries the progress bar. The clip is deliberate (we clip too), so silence it.
+    warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high", category=UserWarning)
     return cls()

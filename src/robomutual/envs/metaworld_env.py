@@ -8,7 +8,7 @@ is in ``info["expert_obs"]``. ``info["is_success"]`` is Meta-World's success fla
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import metaworld
@@ -34,7 +34,7 @@ def upright(image: np.ndarray, camera: str) -> np.ndarray:
 class MetaWorldTaskEnv(gym.Env):
     """One task of a built-in suite (see ``robomutual.envs.tasks``)."""
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 80}
+    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 80}
 
     def __init__(self, task: TaskSpec | str, suite: str = "ambiguous", image_size: int = 96,
                  agent_camera: str = AGENT_CAMERA, wrist_camera: str | None = WRIST_CAMERA,
