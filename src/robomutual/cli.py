@@ -25,10 +25,13 @@ class Verb:
 
 def _verbs() -> dict[str, Verb]:
     # Imported here so that `robomutual --help` stays fast and a verb's heavy imports load only when used.
+    from robomutual import quickstart
     from robomutual.envs import cli as envs_cli
     from robomutual.gap import cli as gap_cli
 
     return {
+        "quickstart": Verb(quickstart.QuickstartConfig, quickstart.quickstart,
+                           "the whole pipeline that exists, end to end, on the built-in benchmark"),
         "demos": Verb(envs_cli.DemosConfig, envs_cli.demos, "scripted-expert demos of a built-in suite as HDF5 files"),
         "gap fit": Verb(gap_cli.GapFitConfig, gap_cli.gap_fit, "fit per-modality gap statistics on an embedding file"),
         "gap report": Verb(gap_cli.GapReportConfig, gap_cli.gap_report,

@@ -25,7 +25,7 @@ def test_reset_step_render_every_scene(suite):
             assert obs["state"].shape == (4,) and info["expert_obs"].shape == (39,)
             assert env.observation_space.contains(obs)
             assert obs["agentview"].std() > 5, f"{spec.key}: blank agent view"
-            obs2, _, _, truncated, info = env.step(env.action_space.sample())
+            _, _, _, truncated, info = env.step(env.action_space.sample())
             assert not truncated and isinstance(info["is_success"], bool)
             assert env.task_description == spec.instruction
         finally:
@@ -94,6 +94,6 @@ def test_unknown_camera_and_action_shape_fail():
 def test_unknown_gl_backend_names_the_fix(monkeypatch):
     env = MetaWorldTaskEnv("faucet-open", image_size=SIZE, render_images=False)
     monkeypatch.setenv("MUJOCO_GL", "directx")
-    with pytest.raises(InputError, match="MUJOCO_GL='directx'.*set MUJOCO_GL=egl"):
+    with pytest.raises(InputError, match=r"MUJOCO_GL='directx'.*set MUJOCO_GL=egl"):
         FastRenderer(env._env.model, SIZE)
     env.close()

@@ -11,7 +11,7 @@ from robomutual.errors import InputError
 
 def test_suites_have_the_promised_sizes():
     assert len(suite_tasks("mt10")) == 10
-    assert len(suite_tasks("mt50")) == 50
+    assert len(suite_tasks("mt50")) == 48  # soccer and stick-pull excluded: experts below 90%
     ambiguous = suite_tasks("ambiguous")
     assert len(ambiguous) >= 8
     assert all(len(tasks) >= 2 for tasks in families("ambiguous").values())

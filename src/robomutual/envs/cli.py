@@ -19,7 +19,8 @@ class DemosConfig(RunConfig):
     tasks: list[str] | None = None
     num_demos: int = 50
     image_size: int = 96
-    max_steps: int = 300
+    # Episode step budget; default: each task's own (300, or more for slow experts).
+    max_steps: int | None = None
     # Parallel worker processes (each renders with one thread); 0 or 1 runs in this process.
     workers: int = 2
     # Give up on a task after num_demos * this many episodes.

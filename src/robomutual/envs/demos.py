@@ -150,8 +150,9 @@ def generate_task(job: TaskJob) -> TaskResult:
                       time.perf_counter() - start, episode_lengths=lengths)
 
 
-def make_jobs(suite: str, out_dir: Path, num_demos: int, seed: int, image_size: int, max_steps: int,
+def make_jobs(suite: str, out_dir: Path, num_demos: int, seed: int, image_size: int, max_steps: int | None,
               max_attempts_factor: float, tasks: list[str] | None = None, corpus: bool = False) -> list[TaskJob]:
+    """One job per task; ``max_steps=None`` uses each task's own episode budget."""
     if suite not in SUITES:
         raise InputError(f"unknown suite {suite!r}; choose one of {SUITES}")
     check_image_size(image_size)
@@ -159,8 +160,8 @@ def make_jobs(suite: str, out_dir: Path, num_demos: int, seed: int, image_size: 
         raise InputError(f"num_demos={num_demos} must be >= 1")
     specs = [get_task(suite, t) for t in tasks] if tasks else list(suite_tasks(suite))
     max_attempts = max(num_demos + 1, int(np.ceil(num_demos * max_attempts_factor)))
-    return [TaskJob(s, Path(out_dir) / f"{s.name}_demo.hdf5", num_demos, seed, image_size, max_steps, max_attempts,
-                    corpus=corpus) for s in specs]
+    return [TaskJob(s, Path(out_dir) / f"{s.name}_demo.hdf5", num_demos, seed, image_size, max_steps or s.max_steps,
+                    max_attempts, corpus=corpus) for s in specs]
 
 
 def run_jobs(jobs: list[TaskJob], workers: int, show_progress: bool = True) -> list[TaskResult]:

@@ -23,7 +23,6 @@ from robomutual.envs.tasks import TaskSpec, get_task
 AGENT_CAMERA = "corner4"
 WRIST_CAMERA = "gripperPOV"
 UPSIDE_DOWN_CAMERAS = ("corner", "corner2", "corner3", "corner4", "topview")  # Meta-World renders these flipped
-DEFAULT_MAX_STEPS = 300
 _ = metaworld  # imported for its side effect of registering assets
 
 
@@ -38,8 +37,9 @@ class MetaWorldTaskEnv(gym.Env):
 
     def __init__(self, task: TaskSpec | str, suite: str = "ambiguous", image_size: int = 96,
                  agent_camera: str = AGENT_CAMERA, wrist_camera: str | None = WRIST_CAMERA,
-                 max_steps: int = DEFAULT_MAX_STEPS, render_images: bool = True) -> None:
+                 max_steps: int | None = None, render_images: bool = True) -> None:
         self.spec_task = task if isinstance(task, TaskSpec) else get_task(suite, task)
+        max_steps = self.spec_task.max_steps if max_steps is None else max_steps
         self.image_size = check_image_size(image_size)
         if not 1 <= max_steps <= 500:
             raise ValueError(f"max_steps={max_steps} must be in [1, 500] (Meta-World's episode limit is 500)")

@@ -30,6 +30,7 @@ class TaskSpec:
     hand_init_pos: tuple[float, ...] | None = None
     qpos: dict[int, float] = field(default_factory=dict)
     visible_sites: tuple[str, ...] = ()
+    max_steps: int = 300  # episode budget: enough for the scripted expert with margin
 
     @property
     def env_name(self) -> str:
@@ -60,7 +61,9 @@ def _spec(name: str, suite: str, **kwargs: object) -> TaskSpec:
     texts = instructions()
     if name not in texts:
         raise InputError(f"no instructions for task {name!r}; known tasks: {', '.join(sorted(texts))}")
-    return TaskSpec(name=name, suite=suite, instruction=texts[name][0], paraphrases=texts[name][1:], **kwargs)
+    budgets = _load("suites.json")["max_steps"]
+    return TaskSpec(name=name, suite=suite, instruction=texts[name][0], paraphrases=texts[name][1:],
+                    max_steps=int(budgets.get(name, budgets["_default"])), **kwargs)
 
 
 @cache
@@ -80,7 +83,8 @@ def suite_tasks(suite: str) -> tuple[TaskSpec, ...]:
     if suite == "mt10":
         names = data["mt10"]
     elif suite == "mt50":
-        names = all_task_names()
+        # Meta-World's 50 tasks less those whose scripted expert stays under 90% success (see suites.json).
+        names = [n for n in all_task_names() if n not in data["excluded_from_mt50"]]
     else:
         raise InputError(f"unknown suite {suite!r}; choose one of {SUITES}")
     return tuple(_spec(n, suite, visible_sites=("goal",) if n in markers else ()) for n in names)
