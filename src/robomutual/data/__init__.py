@@ -1,0 +1,1 @@
+"""Episode stores, dataset readers and the embedding cache."""

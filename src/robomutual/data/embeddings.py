@@ -1,0 +1,108 @@
+"""The embedding file: every prompt of a dataset, embedded once, with the encoder that embedded it.
+
+One safetensors file holds the visual-goal embeddings (phi_V(last) - phi_V(first) of each demo) and the text
+embeddings (each instruction and paraphrase), their task labels, and in its JSON header the task names,
+the instruction strings, the demo of each visual goal and the encoder identity. Policy training and the
+gap tools read this file instead of running the encoder.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
+
+from robomutual.encoders.identity import EncoderIdentity
+from robomutual.errors import InputError
+from robomutual.gap.checks import check_embeddings
+
+FORMAT_KEY = "robomutual.embeddings"
+FORMAT_VERSION = 1
+TENSOR_KEYS = ("visual", "visual_task", "text", "text_task")
+
+
+@dataclass
+class EmbeddingSet:
+    """Visual-goal and text embeddings of one dataset, labelled by task index into ``task_names``."""
+
+    visual: torch.Tensor
+    visual_task: torch.Tensor
+    text: torch.Tensor
+    text_task: torch.Tensor
+    task_names: list[str]
+    instructions: list[str]
+    encoder: EncoderIdentity
+    visual_episode: list[str] = field(default_factory=list)
+    text_is_canonical: list[bool] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        check_embeddings(self.visual, "visual")
+        check_embeddings(self.text, "text", dim=self.visual.shape[1])
+        if self.encoder.dim != self.dim:
+            raise InputError(f"embeddings have dimension {self.dim} but the encoder identity says {self.encoder.dim}")
+        self.visual_task = torch.as_tensor(self.visual_task, dtype=torch.long)
+        self.text_task = torch.as_tensor(self.text_task, dtype=torch.long)
+        for name, labels, rows in (("visual_task", self.visual_task, self.visual), ("text_task", self.text_task, self.text)):
+            if labels.shape != (rows.shape[0],):
+                raise InputError(f"{name} must have shape ({rows.shape[0]},), got {tuple(labels.shape)}")
+            if labels.numel() and (int(labels.min()) < 0 or int(labels.max()) >= len(self.task_names)):
+                raise InputError(f"{name} holds indices outside [0, {len(self.task_names)}) of task_names")
+        if len(self.instructions) != self.text.shape[0]:
+            raise InputError(f"{len(self.instructions)} instructions for {self.text.shape[0]} text embeddings")
+        if self.visual_episode and len(self.visual_episode) != self.visual.shape[0]:
+            raise InputError(f"{len(self.visual_episode)} episode names for {self.visual.shape[0]} visual embeddings")
+        if self.text_is_canonical and len(self.text_is_canonical) != self.text.shape[0]:
+            raise InputError(f"{len(self.text_is_canonical)} canonical flags for {self.text.shape[0]} text embeddings")
+
+    @property
+    def dim(self) -> int:
+        return int(self.visual.shape[1])
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tensors = {k: getattr(self, k).detach().cpu().contiguous() for k in TENSOR_KEYS}
+        meta = {
+            "format_version": FORMAT_VERSION,
+            "task_names": self.task_names,
+            "instructions": self.instructions,
+            "visual_episode": self.visual_episode,
+            "text_is_canonical": self.text_is_canonical,
+            "encoder": self.encoder.to_dict(),
+        }
+        tmp = path.with_name(path.name + ".tmp")
+        save_file(tensors, str(tmp), metadata={FORMAT_KEY: json.dumps(meta)})
+        tmp.replace(path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> EmbeddingSet:
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"embedding file {path} does not exist; create it with `robomutual embed`")
+        try:
+            with safe_open(str(path), framework="pt") as f:
+                header = f.metadata() or {}
+                tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118
+        except Exception as exc:
+            raise InputError(f"{path} is not a readable safetensors file ({exc})") from exc
+        if FORMAT_KEY not in header:
+            raise InputError(f"{path} has no '{FORMAT_KEY}' metadata: it is not a robomutual embedding file")
+        meta = json.loads(header[FORMAT_KEY])
+        if meta.get("format_version") != FORMAT_VERSION:
+            raise InputError(f"{path} has embedding format version {meta.get('format_version')}, expected {FORMAT_VERSION}")
+        missing = set(TENSOR_KEYS) - set(tensors)
+        if missing:
+            raise InputError(f"{path} lacks the tensors {sorted(missing)}")
+        return cls(
+            visual=tensors["visual"], visual_task=tensors["visual_task"],
+            text=tensors["text"], text_task=tensors["text_task"],
+            task_names=list(meta["task_names"]), instructions=list(meta["instructions"]),
+            encoder=EncoderIdentity.from_dict(meta["encoder"]),
+            visual_episode=list(meta.get("visual_episode", [])),
+            text_is_canonical=[bool(b) for b in meta.get("text_is_canonical", [])],
+        )
