@@ -42,3 +42,41 @@ def make_gapped_embeddings(num_tasks: int = 6, per_task: int = 8, paraphrases: i
 @pytest.fixture
 def gapped() -> EmbeddingSet:
     return make_gapped_embeddings()
+
+
+SQUARE_TASKS = {"slide-left": ("move the square to the left", -1), "slide-right": ("move the square to the right", 1),
+                "slide-up": ("push the square upward", -2), "slide-down": ("pull the square down", 2)}
+
+
+def write_square_episodes(folder, num_tasks: int = 2, demos: int = 4, length: int = 8, size: int = 32,
+                          seed: int = 0, wrist: bool = True):
+    """Episode files in our LIBERO layout where a bright square slides one way per task (a tiny, learnable corpus)."""
+    import numpy as np
+
+    from robomutual.envs.episode_file import Episode, EpisodeFileWriter
+
+    rng = np.random.default_rng(seed)
+    paths = []
+    for name, (text, direction) in list(SQUARE_TASKS.items())[:num_tasks]:
+        writer = EpisodeFileWriter(folder / f"{name}_demo.hdf5", f"{name}-v0", text, {"task": name})
+        for d in range(demos):
+            ep = Episode(seed=d)
+            cy, cx = rng.integers(size // 3, 2 * size // 3, size=2)
+            for t in range(length):
+                img = np.full((size, size, 3), 40, dtype=np.uint8)
+                shift = int(round(t * (size // 4) / max(1, length - 1)))
+                y = cy + (shift if abs(direction) == 2 else 0) * np.sign(direction)
+                x = cx + (shift if abs(direction) == 1 else 0) * np.sign(direction)
+                img[max(0, y - 3):y + 3, max(0, x - 3):x + 3] = (250, 220, 40)
+                ep.frames.setdefault("agentview", []).append(img)
+                if wrist:
+                    ep.frames.setdefault("wrist", []).append(img[::-1].copy())
+                ep.actions.append(np.array([direction, 0, 0, 0], dtype=np.float32) * 0.1)
+                ep.rewards.append(0.0)
+                ep.states.append(np.zeros(4))
+                ep.robot_states.append(np.array([x, y, 0, 0], dtype=np.float32) / size)
+                ep.joint_states.append(np.zeros(7))
+            ep.success = True
+            writer.add(ep)
+        paths.append(writer.close())
+    return paths

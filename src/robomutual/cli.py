@@ -26,13 +26,17 @@ class Verb:
 def _verbs() -> dict[str, Verb]:
     # Imported here so that `robomutual --help` stays fast and a verb's heavy imports load only when used.
     from robomutual import quickstart
+    from robomutual.embed import EmbedConfig, embed
     from robomutual.envs import cli as envs_cli
     from robomutual.gap import cli as gap_cli
+    from robomutual.pretrain.train import PretrainConfig, pretrain
 
     return {
         "quickstart": Verb(quickstart.QuickstartConfig, quickstart.quickstart,
                            "the whole pipeline that exists, end to end, on the built-in benchmark"),
         "demos": Verb(envs_cli.DemosConfig, envs_cli.demos, "scripted-expert demos of a built-in suite as HDF5 files"),
+        "pretrain": Verb(PretrainConfig, pretrain, "DecisionNCE pretraining of the visual tower (torchrun for DDP)"),
+        "embed": Verb(EmbedConfig, embed, "embedding cache: visual goal of every demo, every instruction and paraphrase"),
         "gap fit": Verb(gap_cli.GapFitConfig, gap_cli.gap_fit, "fit per-modality gap statistics on an embedding file"),
         "gap report": Verb(gap_cli.GapReportConfig, gap_cli.gap_report,
                            "retrieval, cosine statistics, heatmaps and t-SNE of an embedding file"),

@@ -87,7 +87,7 @@ class EmbeddingSet:
         try:
             with safe_open(str(path), framework="pt") as f:
                 header = f.metadata() or {}
-                tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118
+                tensors = {k: f.get_tensor(k) for k in f.keys()}
         except Exception as exc:
             raise InputError(f"{path} is not a readable safetensors file ({exc})") from exc
         if FORMAT_KEY not in header:

@@ -1,0 +1,62 @@
+"""torchrun helpers: process group set-up, rank flags, and a gather that keeps gradients.
+
+    torchrun --nproc_per_node=2 -m robomutual.cli pretrain ...   # gloo on CPU, NCCL on GPUs
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+import torch
+import torch.distributed as dist
+
+
+@dataclass(frozen=True)
+class DistInfo:
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def enabled(self) -> bool:
+        return self.world > 1
+
+
+def init_distributed() -> DistInfo:
+    """Join the torchrun process group if WORLD_SIZE > 1 (gloo on CPU, NCCL with CUDA)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return DistInfo(device=torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu"))
+    rank, local_rank = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
+    if torch.cuda.is_available():
+        torch.cuda.set_device(local_rank)
+        device, backend = torch.device("cuda", local_rank), "nccl"
+    else:
+        device, backend = torch.device("cpu"), "gloo"
+    if not dist.is_initialized():
+        dist.init_process_group(backend=backend)
+    return DistInfo(rank, world, local_rank, device)
+
+
+def gather_with_grad(x: torch.Tensor, info: DistInfo) -> torch.Tensor:
+    """Concatenate ``x`` from every rank in rank order; gradients flow back to each rank's own slice.
+
+    With the loss computed on the gathered batch on every rank and DDP averaging gradients, the update equals
+    that of one process holding the whole global batch.
+    """
+    if not info.enabled:
+        return x
+    import torch.distributed.nn.functional as dist_fn
+
+    return torch.cat(dist_fn.all_gather(x), dim=0)
+
+
+def print0(*args: object, info: DistInfo | None = None, **kwargs: object) -> None:
+    if info is None or info.is_main:
+        print(*args, **kwargs, flush=True)

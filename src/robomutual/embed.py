@@ -1,0 +1,87 @@
+"""``robomutual embed``: the embedding cache of a dataset, computed once.
+
+For every demo: the visual goal ``phi_V(last agent-view frame) - phi_V(first)``. For every task: its
+instruction and, for built-in tasks, its paraphrases. One safetensors file (``EmbeddingSet``) with the
+encoder's identity; policy training and the gap tools read it instead of running the encoder every step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from robomutual.data.embeddings import EmbeddingSet
+from robomutual.data.episodes import FrameReader, index_episodes
+from robomutual.encoders.multimodal import EncoderConfig, MultimodalEncoder
+from robomutual.envs.tasks import instructions
+from robomutual.runs import RunConfig, make_run_dir
+from robomutual.runtime import configure_threads
+
+
+@dataclass
+class EmbedConfig(RunConfig):
+    name: str = "embed"
+    # Folder (or files) of episode HDF5 files.
+    dataset: str | None = None
+    # Saved encoder folder (from `robomutual pretrain`); without it, a fresh encoder from `encoder` (untrained).
+    encoder_dir: str | None = None
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    # Add the built-in paraphrases of known tasks to the texts.
+    paraphrases: bool = True
+    batch_size: int = 64
+    # Output file; default <run folder>/embeddings.safetensors.
+    out: str | None = None
+
+
+def load_or_build_encoder(encoder_dir: str | None, config: EncoderConfig) -> MultimodalEncoder:
+    return MultimodalEncoder.load(encoder_dir) if encoder_dir else MultimodalEncoder(config)
+
+
+@torch.no_grad()
+def embed_dataset(encoder: MultimodalEncoder, dataset: str | Path, paraphrases: bool = True,
+                  batch_size: int = 64) -> EmbeddingSet:
+    encoder.eval()
+    refs = index_episodes(dataset)
+    task_names = sorted({r.task for r in refs})
+    task_index = {t: i for i, t in enumerate(task_names)}
+    reader = FrameReader()
+    goals = []
+    for start in range(0, len(refs), batch_size):
+        chunk = refs[start:start + batch_size]
+        firsts = torch.from_numpy(np.stack([reader.read(r, [0])[0] for r in chunk]))
+        lasts = torch.from_numpy(np.stack([reader.read(r, [r.length - 1])[0] for r in chunk]))
+        goals.append(encoder.encode_visual_goal(firsts, lasts))
+    reader.close()
+    builtin = instructions()
+    texts, text_task, canonical = [], [], []
+    for task in task_names:
+        own = next(r.file_instruction for r in refs if r.task == task)
+        options = [own] + ([p for p in builtin.get(task, ())[1:] if p != own] if paraphrases else [])
+        texts += options
+        text_task += [task_index[task]] * len(options)
+        canonical += [True] + [False] * (len(options) - 1)
+    text_emb = torch.cat([encoder.encode_text(texts[i:i + 256]) for i in range(0, len(texts), 256)])
+    return EmbeddingSet(
+        visual=torch.cat(goals).float().cpu(), visual_task=torch.tensor([task_index[r.task] for r in refs]),
+        text=text_emb.float().cpu(), text_task=torch.tensor(text_task), task_names=task_names, instructions=texts,
+        encoder=encoder.identity, visual_episode=[f"{Path(r.path).name}:{r.demo}" for r in refs],
+        text_is_canonical=canonical)
+
+
+def embed(cfg: EmbedConfig) -> Path:
+    from robomutual.errors import InputError
+
+    if not cfg.dataset:
+        raise InputError("--dataset is required: a folder of episode HDF5 files (from `robomutual demos`)")
+    configure_threads(cfg.threads)
+    encoder = load_or_build_encoder(cfg.encoder_dir, cfg.encoder)
+    embeddings = embed_dataset(encoder, cfg.dataset, cfg.paraphrases, cfg.batch_size)
+    run_dir = make_run_dir("embed", cfg)
+    out = Path(cfg.out) if cfg.out else run_dir / "embeddings.safetensors"
+    embeddings.save(out)
+    print(f"{embeddings.visual.shape[0]} visual goals, {embeddings.text.shape[0]} texts of "
+          f"{len(embeddings.task_names)} tasks -> {out}")
+    return out

@@ -1,0 +1,101 @@
+"""Frame pairs for DecisionNCE: two distinct frames of one clip, sorted, with shared crop and per-frame jitter.
+
+Sample ``k`` of the dataset is drawn by a generator seeded with (seed, k), so a run's data depend only on the
+seed and the step: resuming at step s reproduces the batches an uninterrupted run would have seen.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+import torchvision.transforms.v2.functional as TF
+
+from robomutual.data.episodes import EpisodeRef, FrameReader
+from robomutual.errors import InputError
+
+
+def sample_pair_indices(length: int, rng: np.random.Generator) -> tuple[int, int]:
+    """Two distinct frame indices drawn uniformly from [0, length), sorted."""
+    if length < 2:
+        raise InputError(f"an episode needs at least 2 frames for a frame pair, this one has {length}")
+    i, j = rng.choice(length, size=2, replace=False)
+    return (int(i), int(j)) if i < j else (int(j), int(i))
+
+
+def crop_box(height: int, width: int, scale: tuple[float, float], rng: np.random.Generator,
+             ratio: tuple[float, float] = (3 / 4, 4 / 3)) -> tuple[int, int, int, int]:
+    """(top, left, h, w) of a RandomResizedCrop box (torchvision's rule, drawn from ``rng``)."""
+    area = height * width
+    log_ratio = (math.log(ratio[0]), math.log(ratio[1]))
+    for _ in range(10):
+        target = area * rng.uniform(*scale)
+        aspect = math.exp(rng.uniform(*log_ratio))
+        w, h = round(math.sqrt(target * aspect)), round(math.sqrt(target / aspect))
+        if 0 < w <= width and 0 < h <= height:
+            return int(rng.integers(0, height - h + 1)), int(rng.integers(0, width - w + 1)), h, w
+    side = min(height, width)  # fallback: central square
+    return (height - side) // 2, (width - side) // 2, side, side
+
+
+class FramePairDataset(torch.utils.data.Dataset):
+    """Mixture of episode sources, each with a weight; item k -> {"frames": (2, 3, S, S) float, "text": str}."""
+
+    def __init__(self, sources: Sequence[Sequence[EpisodeRef]], weights: Sequence[float] | None, image_size: int,
+                 crop_scale: tuple[float, float] = (0.2, 1.0), brightness: float = 0.5, seed: int = 0,
+                 augment: bool = True) -> None:
+        if not sources or any(len(s) == 0 for s in sources):
+            raise InputError("every pretraining source needs at least one episode")
+        weights = [1.0] * len(sources) if weights is None else list(weights)
+        if len(weights) != len(sources) or any(w < 0 for w in weights) or sum(weights) <= 0:
+            raise InputError(f"weights {weights} must be {len(sources)} non-negative numbers with a positive sum")
+        for source in sources:
+            short = [f"{r.path}:{r.demo}" for r in source if r.length < 2]
+            if short:
+                raise InputError(f"episodes shorter than 2 frames cannot give frame pairs: {short[:3]}")
+        if not 0 <= brightness < 1:
+            raise InputError(f"brightness={brightness} must be in [0, 1)")
+        self.sources = [list(s) for s in sources]
+        self.probs = np.asarray(weights, dtype=np.float64) / sum(weights)
+        self.image_size, self.crop_scale, self.brightness = image_size, crop_scale, brightness
+        self.seed, self.augment = seed, augment
+        self.reader = FrameReader()
+
+    def __len__(self) -> int:
+        return 2**62  # items are drawn, not enumerated; the sampler decides which k are used
+
+    def __getitem__(self, k: int) -> dict[str, object]:
+        rng = np.random.default_rng([self.seed, int(k)])
+        source = self.sources[int(rng.choice(len(self.sources), p=self.probs))]
+        ref = source[int(rng.integers(len(source)))]
+        i, j = sample_pair_indices(ref.length, rng)
+        frames = torch.from_numpy(self.reader.read(ref, [i, j])).permute(0, 3, 1, 2)  # (2, 3, H, W) uint8
+        size = (self.image_size, self.image_size)
+        if self.augment:
+            top, left, h, w = crop_box(frames.shape[-2], frames.shape[-1], self.crop_scale, rng)
+            frames = TF.resized_crop(frames, top, left, h, w, list(size), antialias=True)  # one crop for both
+            frames = frames.float() / 255.0
+            factors = rng.uniform(1 - self.brightness, 1 + self.brightness, size=2)
+            frames = torch.stack([TF.adjust_brightness(f, float(b)) for f, b in zip(frames, factors, strict=True)])
+        else:
+            frames = TF.resize(frames, list(size), antialias=True).float() / 255.0
+        return {"frames": frames, "text": ref.instruction}
+
+
+class StepBatchSampler(torch.utils.data.Sampler[list[int]]):
+    """Yields this rank's item indices for steps start..end-1: step s, rank r -> [s*B + r*b, s*B + (r+1)*b)."""
+
+    def __init__(self, start_step: int, end_step: int, global_batch: int, rank: int, world: int) -> None:
+        if global_batch % world:
+            raise InputError(f"batch_size={global_batch} must be divisible by the number of processes ({world})")
+        self.start, self.end, self.batch, self.rank, self.local = start_step, end_step, global_batch, rank, global_batch // world
+
+    def __iter__(self):
+        for step in range(self.start, self.end):
+            base = step * self.batch + self.rank * self.local
+            yield list(range(base, base + self.local))
+
+    def __len__(self) -> int:
+        return max(0, self.end - self.start)

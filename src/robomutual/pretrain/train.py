@@ -1,0 +1,215 @@
+"""``robomutual pretrain``: DecisionNCE on episode files; only the visual tower trains.
+
+    robomutual pretrain --datasets='[data/corpus_mt50_96px]' --steps=1500 --batch_size=64
+    torchrun --nproc_per_node=2 -m robomutual.cli pretrain ...     # DDP: gloo on CPU, NCCL on GPUs
+
+Per step: every rank embeds its share of frame pairs, the pairs and instruction embeddings of all ranks are
+gathered (with gradients), and each rank computes the loss over the global batch, so B per rank x world
+processes behaves like one batch of B x world. Instruction embeddings come from the frozen text tower once,
+at start-up, for every distinct instruction of the data.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+
+from robomutual.checkpointing import load_training_state, resolve_checkpoint, rng_state, save_checkpoint
+from robomutual.data.episodes import index_episodes
+from robomutual.distributed import DistInfo, gather_with_grad, init_distributed, print0
+from robomutual.encoders.multimodal import EncoderConfig, MultimodalEncoder
+from robomutual.errors import InputError
+from robomutual.pretrain.losses import decisionnce_p_loss, decisionnce_t_loss
+from robomutual.pretrain.pairs import FramePairDataset, StepBatchSampler
+from robomutual.runs import RunConfig, make_run_dir
+from robomutual.runtime import configure_threads, seed_everything
+
+
+@dataclass
+class PretrainConfig(RunConfig):
+    name: str = "pretrain"
+    # Folders (or files) of episode HDF5 files, ours or LIBERO's; mixed with `weights` (default: equal).
+    datasets: list[str] = field(default_factory=lambda: ["data/corpus_mt50_96px"])
+    weights: list[float] | None = None
+    encoder: EncoderConfig = field(default_factory=lambda: EncoderConfig(visual="resnet18", image_size=64))
+    # t: DecisionNCE-T (embedding difference vs instruction) | p: DecisionNCE-P (difference of cosines)
+    loss: str = "t"
+    logit_scale: float = 100.0
+    # Global batch (frame pairs per step over all processes).
+    batch_size: int = 64
+    steps: int = 1500
+    lr: float = 3e-4
+    weight_decay: float = 1e-4
+    warmup_steps: int = 100
+    min_lr_ratio: float = 0.01
+    crop_scale_min: float = 0.2
+    brightness: float = 0.5
+    bf16: bool = False
+    num_workers: int = 1
+    save_every: int = 500
+    log_every: int = 20
+    # Checkpoint folder, or a run folder whose checkpoints/last is used: continue exactly from there.
+    resume: str | None = None
+    tensorboard: bool = False
+    wandb: bool = False
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.loss not in ("t", "p"):
+            raise InputError(f"loss={self.loss!r} must be 't' (DecisionNCE-T) or 'p' (DecisionNCE-P)")
+        if self.steps < 1 or self.batch_size < 2:
+            raise InputError(f"steps={self.steps} must be >= 1 and batch_size={self.batch_size} >= 2 (negatives)")
+
+
+def lr_at(step: int, cfg: PretrainConfig) -> float:
+    """Linear warm-up from 10% then cosine decay to ``min_lr_ratio`` (as a multiplier of ``lr``)."""
+    if step < cfg.warmup_steps:
+        return 0.1 + 0.9 * step / max(1, cfg.warmup_steps)
+    progress = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
+    return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+
+class Loggers:
+    """Optional TensorBoard / wandb (offline works) on the main process."""
+
+    def __init__(self, cfg: PretrainConfig, run_dir: Path, info: DistInfo) -> None:
+        self.tb = self.wandb = None
+        if not info.is_main:
+            return
+        if cfg.tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError as exc:
+                raise InputError("--tensorboard=true needs the tensorboard package: pip install -e '.[logging]'") from exc
+            self.tb = SummaryWriter(str(run_dir / "tensorboard"))
+        if cfg.wandb:
+            try:
+                import wandb
+            except ImportError as exc:
+                raise InputError("--wandb=true needs wandb: pip install -e '.[logging]' (WANDB_MODE=offline works)") from exc
+            self.wandb = wandb.init(project="robomutual", name=cfg.name, dir=str(run_dir), config=asdict(cfg))
+
+    def log(self, values: dict[str, float], step: int) -> None:
+        if self.tb is not None:
+            for k, v in values.items():
+                self.tb.add_scalar(k, v, step)
+        if self.wandb is not None:
+            self.wandb.log(values, step=step)
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+        if self.wandb is not None:
+            self.wandb.finish()
+
+
+def build_dataset(cfg: PretrainConfig) -> FramePairDataset:
+    sources = [index_episodes(d) for d in cfg.datasets]
+    return FramePairDataset(sources, cfg.weights, cfg.encoder.image_size, (cfg.crop_scale_min, 1.0),
+                            cfg.brightness, seed=cfg.seed)
+
+
+def contrastive_loss(model: torch.nn.Module, encoder: MultimodalEncoder, frames: torch.Tensor, text: torch.Tensor,
+                     info: DistInfo, kind: str = "t", logit_scale: float = 100.0, bf16: bool = False) -> torch.Tensor:
+    """DecisionNCE loss of this rank's frame pairs (b, 2, 3, S, S) against the pairs of every rank."""
+    b = frames.shape[0]
+    with torch.autocast(info.device.type, dtype=torch.bfloat16, enabled=bf16):
+        emb = model(encoder.preprocess(frames.flatten(0, 1))).float().view(b, 2, -1)
+    first, last = gather_with_grad(emb[:, 0], info), gather_with_grad(emb[:, 1], info)
+    text_all = gather_with_grad(text, info)
+    if kind == "t":
+        return decisionnce_t_loss(last - first, text_all, logit_scale)
+    return decisionnce_p_loss(first, last, text_all, logit_scale)
+
+
+def pretrain(cfg: PretrainConfig) -> Path:
+    info = init_distributed()
+    configure_threads(cfg.threads)
+    seed_everything(cfg.seed)
+    run_dir = make_run_dir("pretrain", cfg) if info.is_main else None
+    if info.enabled:  # every rank writes checkpoints into rank 0's folder
+        holder = [str(run_dir) if run_dir else None]
+        torch.distributed.broadcast_object_list(holder, src=0)
+        run_dir = Path(holder[0])
+
+    dataset = build_dataset(cfg)
+    start_step = 0
+    if cfg.resume:
+        ckpt = resolve_checkpoint(cfg.resume)
+        encoder = MultimodalEncoder.load(ckpt / "encoder")
+        state = load_training_state(ckpt)
+        start_step = int(state["step"])
+    else:
+        encoder = MultimodalEncoder(cfg.encoder)
+    encoder.to(info.device)
+    texts = sorted({r.instruction for source in dataset.sources for r in source})
+    with torch.no_grad():
+        text_table = torch.cat([encoder.encode_text(texts[i:i + 256]) for i in range(0, len(texts), 256)])
+    text_index = {t: i for i, t in enumerate(texts)}
+
+    visual = encoder.visual_tower
+    model = torch.nn.parallel.DistributedDataParallel(visual) if info.enabled else visual
+    decay = [p for n, p in visual.named_parameters() if p.ndim > 1]
+    no_decay = [p for n, p in visual.named_parameters() if p.ndim <= 1]
+    optimizer = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
+                                   {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr,
+                                  fused=info.device.type == "cpu" or None)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_at(s, cfg))
+    if cfg.resume:
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        torch.set_rng_state(state["rng"]["torch"])
+
+    sampler = StepBatchSampler(start_step, cfg.steps, cfg.batch_size, info.rank, info.world)
+    loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, num_workers=cfg.num_workers,
+                                         persistent_workers=cfg.num_workers > 0)
+    loggers = Loggers(cfg, run_dir, info)
+    from tqdm import tqdm
+
+    bar = tqdm(total=cfg.steps, initial=start_step, desc="pretrain", disable=not (cfg.progress and info.is_main))
+    history: list[dict[str, float]] = []
+    step, tick, seen = start_step, time.perf_counter(), 0
+
+    def write_checkpoint(folder: Path) -> None:
+        encoder.save(folder / "encoder")
+        torch.save({"step": step, "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                    "rng": rng_state(), "config": json.dumps(asdict(cfg), default=str)}, folder / "training_state.pt")
+
+    model.train()
+    for batch in loader:
+        frames = batch["frames"].to(info.device)  # (b, 2, 3, S, S)
+        text = text_table[torch.tensor([text_index[t] for t in batch["text"]], device=text_table.device)]
+        loss = contrastive_loss(model, encoder, frames, text, info, cfg.loss, cfg.logit_scale, cfg.bf16)
+        b = frames.shape[0]
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        scheduler.step()
+        step += 1
+        seen += b * info.world
+        bar.update(1)
+        if step % cfg.log_every == 0 or step == cfg.steps:
+            rate = seen / (time.perf_counter() - tick)
+            record = {"step": step, "loss": loss.item(), "lr": scheduler.get_last_lr()[0], "samples_per_s": rate}
+            history.append(record)
+            bar.set_postfix(loss=f"{record['loss']:.3f}", sps=f"{rate:.0f}")
+            loggers.log({k: v for k, v in record.items() if k != "step"}, step)
+            tick, seen = time.perf_counter(), 0
+        if info.is_main and (step % cfg.save_every == 0 or step == cfg.steps):
+            save_checkpoint(run_dir, step, write_checkpoint)
+    bar.close()
+    loggers.close()
+    if info.is_main:
+        encoder.save(run_dir / "encoder")
+        with (run_dir / "history.jsonl").open("a") as f:
+            for record in history:
+                f.write(json.dumps(record) + "\n")
+        print0(f"encoder -> {run_dir / 'encoder'} (identity {encoder.identity.checksum})")
+    if info.enabled:
+        torch.distributed.barrier()
+    return run_dir
