@@ -23,7 +23,7 @@ class QuickstartConfig(RunConfig):
     # Toy sizes (2 tasks, 2 demos, 32 px) to check the whole path in well under a minute.
     tiny: bool = False
     num_demos: int = 50
-    corpus_demos: int = 10
+    corpus_demos: int = 20
     image_size: int = 96
     workers: int = 2
     # Datasets are kept here between runs, so a second quickstart resumes instead of regenerating.

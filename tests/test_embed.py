@@ -1,0 +1,45 @@
+"""`robomutual embed`: visual goals of every demo and every instruction, checked against direct computation."""
+
+from __future__ import annotations
+
+import h5py
+import torch
+
+from robomutual.cli import main
+from robomutual.data.embeddings import EmbeddingSet
+from robomutual.embed import embed_dataset
+from robomutual.encoders import EncoderConfig, MultimodalEncoder
+from robomutual.envs.demos import make_jobs, run_jobs
+from robomutual.envs.tasks import get_task
+from tests.conftest import write_square_episodes
+
+
+def test_embed_matches_direct_encoding_and_adds_paraphrases(tmp_path):
+    write_square_episodes(tmp_path / "d", num_tasks=2, demos=3)
+    run_jobs(make_jobs("ambiguous", tmp_path / "d", 1, 0, 32, None, 2.0, tasks=["drawer-open"]), 1, False)
+    torch.manual_seed(0)
+    encoder = MultimodalEncoder(EncoderConfig(visual="small-cnn", image_size=32, small_cnn_width=8)).eval()
+    emb = embed_dataset(encoder, tmp_path / "d", batch_size=2)
+    assert emb.task_names == ["drawer-open", "slide-left", "slide-right"]
+    assert emb.visual.shape == (7, 384) and emb.encoder == encoder.identity
+    with h5py.File(tmp_path / "d" / "slide-right_demo.hdf5", "r") as f:
+        frames = torch.from_numpy(f["data/demo_2/obs/agentview_rgb"][:])
+    row = emb.visual_episode.index("slide-right_demo.hdf5:demo_2")
+    expected = encoder.encode_visual_goal(frames[:1], frames[-1:])[0]
+    torch.testing.assert_close(emb.visual[row], expected, atol=1e-5, rtol=1e-5)
+    drawer = get_task("ambiguous", "drawer-open")
+    drawer_texts = [t for t, k in zip(emb.instructions, emb.text_task.tolist(), strict=True) if k == 0]
+    assert drawer_texts == [drawer.instruction, *drawer.paraphrases]
+    assert [t for t, k in zip(emb.instructions, emb.text_task.tolist(), strict=True) if k == 1] == ["move the square to the left"]
+    assert sum(emb.text_is_canonical) == 3
+
+
+def test_embed_cli_then_gap_report(tmp_path):
+    write_square_episodes(tmp_path / "d", num_tasks=4, demos=3)
+    out = tmp_path / "emb.safetensors"
+    assert main(["embed", f"--dataset={tmp_path / 'd'}", f"--out={out}", f"--output_dir={tmp_path / 'run'}",
+                 "--encoder.visual=small-cnn", "--encoder.image_size=32", "--threads=1"]) == 0
+    assert EmbeddingSet.load(out).visual.shape[0] == 12
+    assert main(["gap", "report", f"--embeddings={out}", f"--output_dir={tmp_path / 'rep'}", "--gap.delete_k=10",
+                 "--tsne=false"]) == 0
+    assert (tmp_path / "rep" / "report.json").is_file()
