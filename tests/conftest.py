@@ -64,7 +64,7 @@ def write_square_episodes(folder, num_tasks: int = 2, demos: int = 4, length: in
             cy, cx = rng.integers(size // 3, 2 * size // 3, size=2)
             for t in range(length):
                 img = np.full((size, size, 3), 40, dtype=np.uint8)
-                shift = int(round(t * (size // 4) / max(1, length - 1)))
+                shift = round(t * (size // 4) / max(1, length - 1))
                 y = cy + (shift if abs(direction) == 2 else 0) * np.sign(direction)
                 x = cx + (shift if abs(direction) == 1 else 0) * np.sign(direction)
                 img[max(0, y - 3):y + 3, max(0, x - 3):x + 3] = (250, 220, 40)

@@ -65,7 +65,7 @@ def _write(layout: str, clip: nn.Module, path):
 def test_every_layout_loads_both_towers_exactly(tmp_path, clip, layout):
     suffix = ".safetensors" if layout == "open_clip_safetensors" else ".pt"
     path = _write(layout, clip, tmp_path / f"ckpt{suffix}")
-    state, seen_layout = read_clip_state_dict(path)
+    _, seen_layout = read_clip_state_dict(path)
     assert seen_layout == {"openai_torchscript": "openai_torchscript", "decisionnce": "decisionnce"}.get(layout, "open_clip")
     reference = clip.state_dict()
     text = CLIPTextTower(TINY, path)

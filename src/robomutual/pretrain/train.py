@@ -50,6 +50,8 @@ class PretrainConfig(RunConfig):
     crop_scale_min: float = 0.2
     brightness: float = 0.5
     bf16: bool = False
+    # channels_last memory format for the visual tower (faster convolutions on CPU with bf16)
+    channels_last: bool = False
     num_workers: int = 1
     save_every: int = 500
     log_every: int = 20
@@ -115,11 +117,15 @@ def build_dataset(cfg: PretrainConfig) -> FramePairDataset:
 
 
 def contrastive_loss(model: torch.nn.Module, encoder: MultimodalEncoder, frames: torch.Tensor, text: torch.Tensor,
-                     info: DistInfo, kind: str = "t", logit_scale: float = 100.0, bf16: bool = False) -> torch.Tensor:
+                     info: DistInfo, kind: str = "t", logit_scale: float = 100.0, bf16: bool = False,
+                     channels_last: bool = False) -> torch.Tensor:
     """DecisionNCE loss of this rank's frame pairs (b, 2, 3, S, S) against the pairs of every rank."""
     b = frames.shape[0]
+    x = encoder.preprocess(frames.flatten(0, 1))
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last)
     with torch.autocast(info.device.type, dtype=torch.bfloat16, enabled=bf16):
-        emb = model(encoder.preprocess(frames.flatten(0, 1))).float().view(b, 2, -1)
+        emb = model(x).float().view(b, 2, -1)
     first, last = gather_with_grad(emb[:, 0], info), gather_with_grad(emb[:, 1], info)
     text_all = gather_with_grad(text, info)
     if kind == "t":
@@ -147,6 +153,8 @@ def pretrain(cfg: PretrainConfig) -> Path:
     else:
         encoder = MultimodalEncoder(cfg.encoder)
     encoder.to(info.device)
+    if cfg.channels_last:
+        encoder.visual_tower.to(memory_format=torch.channels_last)
     texts = sorted({r.instruction for source in dataset.sources for r in source})
     with torch.no_grad():
         text_table = torch.cat([encoder.encode_text(texts[i:i + 256]) for i in range(0, len(texts), 256)])
@@ -184,7 +192,8 @@ def pretrain(cfg: PretrainConfig) -> Path:
     for batch in loader:
         frames = batch["frames"].to(info.device)  # (b, 2, 3, S, S)
         text = text_table[torch.tensor([text_index[t] for t in batch["text"]], device=text_table.device)]
-        loss = contrastive_loss(model, encoder, frames, text, info, cfg.loss, cfg.logit_scale, cfg.bf16)
+        loss = contrastive_loss(model, encoder, frames, text, info, cfg.loss, cfg.logit_scale, cfg.bf16,
+                                cfg.channels_last)
         b = frames.shape[0]
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
