@@ -1,6 +1,6 @@
 """Training checkpoints as directories, written atomically, with a ``last`` link (LeRobot's layout).
 
-    <run>/checkpoints/<step:06d>/   whatever the trainer saves (model folder, training_state.pt)
+    <run>/checkpoints/<step:06d>/   the model files + training_state/state.pt (optimizer, scheduler, RNG, step)
     <run>/checkpoints/last -> <step:06d>
 """
 
@@ -35,9 +35,17 @@ def resolve_checkpoint(path: str | Path) -> Path:
     """A checkpoint folder from itself, a checkpoints/ folder, or a run folder (following ``last``)."""
     path = Path(path)
     for candidate in (path, path / "last", path / "checkpoints" / "last"):
-        if (candidate / "training_state.pt").is_file():
+        if (candidate / TRAINING_STATE).is_file():
             return candidate.resolve()
-    raise FileNotFoundError(f"no checkpoint (training_state.pt) at {path}, {path / 'last'} or {path / 'checkpoints/last'}")
+    raise FileNotFoundError(f"no checkpoint ({TRAINING_STATE}) at {path}, {path / 'last'} or {path / 'checkpoints/last'}")
+
+
+TRAINING_STATE = "training_state/state.pt"
+
+
+def save_training_state(folder: Path, state: dict) -> None:
+    (Path(folder) / "training_state").mkdir(parents=True, exist_ok=True)
+    torch.save(state, Path(folder) / TRAINING_STATE)
 
 
 def rng_state() -> dict[str, torch.Tensor]:
@@ -46,4 +54,4 @@ def rng_state() -> dict[str, torch.Tensor]:
 
 def load_training_state(folder: Path) -> dict:
     # weights_only: a checkpoint is data, never code
-    return torch.load(Path(folder) / "training_state.pt", map_location="cpu", weights_only=True)
+    return torch.load(Path(folder) / TRAINING_STATE, map_location="cpu", weights_only=True)

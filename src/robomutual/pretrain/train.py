@@ -12,14 +12,19 @@ at start-up, for every distinct instruction of the data.
 from __future__ import annotations
 
 import json
-import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
 
-from robomutual.checkpointing import load_training_state, resolve_checkpoint, rng_state, save_checkpoint
+from robomutual.checkpointing import (
+    load_training_state,
+    resolve_checkpoint,
+    rng_state,
+    save_checkpoint,
+    save_training_state,
+)
 from robomutual.data.episodes import index_episodes
 from robomutual.distributed import DistInfo, gather_with_grad, init_distributed, print0
 from robomutual.encoders.multimodal import EncoderConfig, MultimodalEncoder
@@ -28,6 +33,7 @@ from robomutual.pretrain.losses import decisionnce_p_loss, decisionnce_t_loss
 from robomutual.pretrain.pairs import FramePairDataset, StepBatchSampler
 from robomutual.runs import RunConfig, make_run_dir
 from robomutual.runtime import configure_threads, seed_everything
+from robomutual.training import Loggers, warmup_cosine
 
 
 @dataclass
@@ -69,45 +75,7 @@ class PretrainConfig(RunConfig):
 
 
 def lr_at(step: int, cfg: PretrainConfig) -> float:
-    """Linear warm-up from 10% then cosine decay to ``min_lr_ratio`` (as a multiplier of ``lr``)."""
-    if step < cfg.warmup_steps:
-        return 0.1 + 0.9 * step / max(1, cfg.warmup_steps)
-    progress = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
-    return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
-
-
-class Loggers:
-    """Optional TensorBoard / wandb (offline works) on the main process."""
-
-    def __init__(self, cfg: PretrainConfig, run_dir: Path, info: DistInfo) -> None:
-        self.tb = self.wandb = None
-        if not info.is_main:
-            return
-        if cfg.tensorboard:
-            try:
-                from torch.utils.tensorboard import SummaryWriter
-            except ImportError as exc:
-                raise InputError("--tensorboard=true needs the tensorboard package: pip install -e '.[logging]'") from exc
-            self.tb = SummaryWriter(str(run_dir / "tensorboard"))
-        if cfg.wandb:
-            try:
-                import wandb
-            except ImportError as exc:
-                raise InputError("--wandb=true needs wandb: pip install -e '.[logging]' (WANDB_MODE=offline works)") from exc
-            self.wandb = wandb.init(project="robomutual", name=cfg.name, dir=str(run_dir), config=asdict(cfg))
-
-    def log(self, values: dict[str, float], step: int) -> None:
-        if self.tb is not None:
-            for k, v in values.items():
-                self.tb.add_scalar(k, v, step)
-        if self.wandb is not None:
-            self.wandb.log(values, step=step)
-
-    def close(self) -> None:
-        if self.tb is not None:
-            self.tb.close()
-        if self.wandb is not None:
-            self.wandb.finish()
+    return warmup_cosine(step, cfg.steps, cfg.warmup_steps, cfg.min_lr_ratio)
 
 
 def build_dataset(cfg: PretrainConfig) -> FramePairDataset:
@@ -176,7 +144,7 @@ def pretrain(cfg: PretrainConfig) -> Path:
     sampler = StepBatchSampler(start_step, cfg.steps, cfg.batch_size, info.rank, info.world)
     loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, num_workers=cfg.num_workers,
                                          persistent_workers=cfg.num_workers > 0)
-    loggers = Loggers(cfg, run_dir, info)
+    loggers = Loggers(run_dir, cfg.name, asdict(cfg), cfg.tensorboard, cfg.wandb, info.is_main)
     from tqdm import tqdm
 
     bar = tqdm(total=cfg.steps, initial=start_step, desc="pretrain", disable=not (cfg.progress and info.is_main))
@@ -185,8 +153,8 @@ def pretrain(cfg: PretrainConfig) -> Path:
 
     def write_checkpoint(folder: Path) -> None:
         encoder.save(folder / "encoder")
-        torch.save({"step": step, "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-                    "rng": rng_state(), "config": json.dumps(asdict(cfg), default=str)}, folder / "training_state.pt")
+        save_training_state(folder, {"step": step, "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                                     "rng": rng_state(), "config": json.dumps(asdict(cfg), default=str)})
 
     model.train()
     for batch in loader:

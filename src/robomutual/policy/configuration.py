@@ -1,0 +1,92 @@
+"""Configuration of the Robo-MUTUAL policy, with the official recipe (``paper``) and a CPU profile (``cpu``).
+
+``paper`` matches the released recipe (ResNet34 on two 128 px views, FiLM on every residual block, residual
+MLP 3x256, DDPM with T=25 VP steps, chunk 6, Adam 3e-4, 2000 warm-up steps then cosine, batch 64).
+``cpu`` keeps the architecture and the diffusion but uses ResNet18 on 64 px views, bf16 autocast and
+channels_last, and fewer steps, so that it trains in reasonable time on a 2-core machine.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+
+from robomutual.errors import InputError
+from robomutual.gap.reducer import GapConfig
+
+BACKBONES = ("resnet18", "resnet34")
+MODALITIES = ("visual", "text", "both")
+
+
+@dataclass
+class PolicyConfig:
+    # paper | cpu | custom: a named profile overrides the fields it lists (see PROFILES)
+    profile: str = "cpu"
+    backbone: str = "resnet18"
+    image_size: int = 64
+    feature_dim: int = 512  # per view, after average pooling (ResNet18/34 width)
+    film_hidden_mult: int = 4  # FiLM MLP: cond -> mult*C -> 2C
+    state_dim: int = 4
+    action_dim: int = 4
+    chunk: int = 6
+    mlp_width: int = 256
+    mlp_blocks: int = 3
+    mlp_expansion: int = 4
+    dropout: float = 0.1
+    time_fourier_dim: int = 32
+    time_fourier_std: float = 0.2
+    time_dim: int = 256
+    diffusion_steps: int = 25
+    beta_min: float = 0.1
+    beta_max: float = 10.0
+    # ddpm (ancestral, all T steps) | ddim (with `ddim_steps`)
+    sampler: str = "ddpm"
+    ddim_steps: int = 10
+    # goal conditioning: which prompt modality the policy trains on, and how the gap is closed
+    train_modality: str = "visual"
+    gap: GapConfig = field(default_factory=GapConfig)
+    # image augmentation at training: rrc (RandomResizedCrop 0.75-1 + ColorJitter, the paper's) | shift | none
+    augment: str = "shift"
+    bf16: bool = True
+    channels_last: bool = True
+
+    def __post_init__(self) -> None:
+        if self.profile not in PROFILES:
+            raise InputError(f"profile={self.profile!r} is not one of {tuple(PROFILES)}")
+        for key, value in PROFILES[self.profile].items():
+            setattr(self, key, value)
+        if self.backbone not in BACKBONES:
+            raise InputError(f"backbone={self.backbone!r} is not one of {BACKBONES}")
+        if self.train_modality not in MODALITIES:
+            raise InputError(f"train_modality={self.train_modality!r} is not one of {MODALITIES}")
+        if self.sampler not in ("ddpm", "ddim"):
+            raise InputError(f"sampler={self.sampler!r} must be 'ddpm' or 'ddim'")
+        if self.augment not in ("rrc", "shift", "none"):
+            raise InputError(f"augment={self.augment!r} must be 'rrc', 'shift' or 'none'")
+        if not 1 <= self.ddim_steps <= self.diffusion_steps:
+            raise InputError(f"ddim_steps={self.ddim_steps} must be in [1, diffusion_steps={self.diffusion_steps}]")
+        for name in ("chunk", "diffusion_steps", "mlp_blocks", "image_size"):
+            if int(getattr(self, name)) < 1:
+                raise InputError(f"{name}={getattr(self, name)} must be >= 1")
+
+    def to_dict(self) -> dict:
+        out = {f.name: getattr(self, f.name) for f in fields(self)}
+        out["gap"] = dict(vars(self.gap))
+        out["profile"] = "custom"  # the resolved values are saved: loading must not re-apply a profile
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict) -> PolicyConfig:
+        data = dict(data)
+        gap = GapConfig(**data.pop("gap"))
+        unknown = set(data) - {f.name for f in fields(cls)}
+        if unknown:
+            raise InputError(f"unknown policy config keys {sorted(unknown)}")
+        return cls(**data, gap=gap)
+
+
+PROFILES: dict[str, dict] = {
+    "custom": {},
+    "cpu": {"backbone": "resnet18", "image_size": 64, "augment": "shift", "bf16": True, "channels_last": True},
+    "paper": {"backbone": "resnet34", "image_size": 128, "augment": "rrc", "bf16": False, "channels_last": False,
+              "chunk": 6, "mlp_width": 256, "mlp_blocks": 3, "diffusion_steps": 25, "sampler": "ddpm"},
+}

@@ -1,0 +1,105 @@
+"""Training samples for the policy: (agent view, wrist view, state) at step t, the action chunk t..t+H-1
+(padded by repeating the episode's last action), and the goal embedding of the demo from the cache.
+
+The whole dataset is loaded into memory once, resized to the policy's image size (the default benchmark is
+about 0.6 GB at 64 px), so a batch is a gather, not a decode; batches are drawn with a generator seeded by
+(seed, step), which makes a resumed run see exactly the batches an uninterrupted one would have.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from robomutual.data.embeddings import EmbeddingSet
+from robomutual.data.episodes import index_episodes
+from robomutual.errors import IncompatibleError, InputError
+
+
+def _resize_uint8(frames: np.ndarray, size: int) -> np.ndarray:
+    if frames.shape[1:3] == (size, size):
+        return frames
+    out = []
+    for start in range(0, len(frames), 256):
+        x = torch.from_numpy(frames[start:start + 256]).permute(0, 3, 1, 2).float()
+        x = F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
+        out.append(x.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).numpy())
+    return np.concatenate(out)
+
+
+@dataclass
+class ChunkDataset:
+    agent: np.ndarray  # (N, S, S, 3) uint8, every frame of every demo
+    wrist: np.ndarray
+    state: torch.Tensor  # (N, state_dim)
+    actions: torch.Tensor  # (N, action_dim)
+    chunk_index: torch.Tensor  # (N, H): frame rows of the chunk starting at each frame (padded at the end)
+    frame_demo: torch.Tensor  # (N,) demo number of each frame
+    demo_goal_row: torch.Tensor  # (num_demos,) row of the demo's visual goal in the embedding file
+    demo_text_row: torch.Tensor  # (num_demos,) row of the demo's canonical instruction in the embedding file
+    demo_task: list[str]
+    embeddings: EmbeddingSet
+
+    @classmethod
+    def load(cls, dataset: str | Path, embeddings: EmbeddingSet, chunk: int, image_size: int) -> ChunkDataset:
+        refs = index_episodes(dataset)
+        row_of = {name: i for i, name in enumerate(embeddings.visual_episode)}
+        canonical = {}
+        for i, (task, is_canonical) in enumerate(zip(embeddings.text_task.tolist(), embeddings.text_is_canonical,
+                                                     strict=True)):
+            if is_canonical:
+                canonical.setdefault(embeddings.task_names[task], i)
+        agent, wrist, state, actions, chunk_rows, frame_demo, goal_rows, text_rows, tasks = ([] for _ in range(9))
+        offset = 0
+        for d, ref in enumerate(refs):
+            key = f"{Path(ref.path).name}:{ref.demo}"
+            if key not in row_of:
+                raise IncompatibleError(f"demo {key} has no visual goal in the embedding file; run `robomutual embed "
+                                        f"--dataset={dataset}` with the policy's encoder")
+            if ref.task not in canonical:
+                raise IncompatibleError(f"task {ref.task!r} has no canonical instruction in the embedding file")
+            with h5py.File(ref.path, "r") as f:
+                demo = f[f"data/{ref.demo}"]
+                for key_needed in ("obs/agentview_rgb", "obs/eye_in_hand_rgb", "robot_states", "actions"):
+                    if key_needed not in demo:
+                        raise InputError(f"{ref.path}: data/{ref.demo}/{key_needed} is missing")
+                agent.append(_resize_uint8(demo["obs/agentview_rgb"][:], image_size))
+                wrist.append(_resize_uint8(demo["obs/eye_in_hand_rgb"][:], image_size))
+                state.append(demo["robot_states"][:].astype(np.float32))
+                actions.append(demo["actions"][:].astype(np.float32))
+            n = len(actions[-1])
+            steps = np.minimum(np.arange(n)[:, None] + np.arange(chunk)[None], n - 1)
+            chunk_rows.append(offset + steps)
+            frame_demo.append(np.full(n, d))
+            goal_rows.append(row_of[key])
+            text_rows.append(canonical[ref.task])
+            tasks.append(ref.task)
+            offset += n
+        return cls(np.concatenate(agent), np.concatenate(wrist), torch.from_numpy(np.concatenate(state)),
+                   torch.from_numpy(np.concatenate(actions)), torch.from_numpy(np.concatenate(chunk_rows)),
+                   torch.from_numpy(np.concatenate(frame_demo)), torch.tensor(goal_rows), torch.tensor(text_rows),
+                   tasks, embeddings)
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+    def batch(self, indices: torch.Tensor, modality: str, generator: torch.Generator | None = None) -> dict:
+        """The samples at frame rows ``indices``; ``modality`` picks the goal: visual | text | both (half each)."""
+        demos = self.frame_demo[indices]
+        if modality == "visual":
+            is_text = torch.zeros(len(indices), dtype=torch.bool)
+        elif modality == "text":
+            is_text = torch.ones(len(indices), dtype=torch.bool)
+        else:
+            is_text = torch.rand(len(indices), generator=generator) < 0.5
+        goal = torch.where(is_text[:, None], self.embeddings.text[self.demo_text_row[demos]],
+                           self.embeddings.visual[self.demo_goal_row[demos]])
+        idx = indices.numpy()
+        return {"agent": torch.from_numpy(self.agent[idx]), "wrist": torch.from_numpy(self.wrist[idx]),
+                "state": self.state[indices], "actions": self.actions[self.chunk_index[indices]],
+                "goal": goal, "goal_is_text": is_text}

@@ -1,0 +1,91 @@
+"""The policy's networks: a FiLM-conditioned ResNet per camera view and an IDQL-style residual MLP denoiser."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torchvision
+from torch import nn
+from torchvision.models.resnet import BasicBlock
+
+from robomutual.policy.configuration import PolicyConfig
+
+
+class FiLM(nn.Module):
+    """cond -> (gamma, beta) per channel; the last layer starts at zero so FiLM begins as the identity."""
+
+    def __init__(self, cond_dim: int, channels: int, hidden_mult: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(cond_dim, hidden_mult * channels), nn.Mish(),
+                                 nn.Linear(hidden_mult * channels, 2 * channels))
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
+
+    def forward(self, h: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        gamma, beta = self.net(cond).to(h.dtype).chunk(2, dim=-1)
+        return h * (1 + gamma[:, :, None, None]) + beta[:, :, None, None]
+
+
+class FiLMResNet(nn.Module):
+    """torchvision ResNet18/34 with FiLM after every residual block (8 blocks in ResNet18, 16 in ResNet34).
+
+    The goal enters only through FiLM, as in the official implementation. Output: (N, 512) average-pooled features.
+    """
+
+    def __init__(self, arch: str, cond_dim: int, hidden_mult: int = 4) -> None:
+        super().__init__()
+        net = getattr(torchvision.models, arch)(weights=None)
+        self.stem = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool)
+        self.blocks = nn.ModuleList(b for layer in (net.layer1, net.layer2, net.layer3, net.layer4) for b in layer)
+        self.films = nn.ModuleList(FiLM(cond_dim, b.conv2.out_channels if isinstance(b, BasicBlock)
+                                        else b.conv3.out_channels, hidden_mult) for b in self.blocks)
+        self.pool = nn.AdaptiveAvgPool2d(1)
+        self.out_dim = 512
+
+    def forward(self, image: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        h = self.stem(image)
+        for block, film in zip(self.blocks, self.films, strict=True):
+            h = film(block(h), cond)
+        return self.pool(h).flatten(1)
+
+
+class FourierTimeEmbedding(nn.Module):
+    """Random Fourier features of the diffusion step, then an MLP (IDQL)."""
+
+    def __init__(self, fourier_dim: int, std: float, out_dim: int) -> None:
+        super().__init__()
+        self.register_buffer("freqs", torch.randn(fourier_dim // 2) * std)
+        self.mlp = nn.Sequential(nn.Linear(fourier_dim, out_dim), nn.Mish(), nn.Linear(out_dim, out_dim))
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        angles = 2 * math.pi * t.float()[:, None] * self.freqs[None]
+        return self.mlp(torch.cat([angles.cos(), angles.sin()], dim=-1))
+
+
+class ResidualBlock(nn.Module):
+    def __init__(self, width: int, expansion: int, dropout: float) -> None:
+        super().__init__()
+        self.net = nn.Sequential(nn.Dropout(dropout), nn.LayerNorm(width), nn.Linear(width, expansion * width), nn.Mish(),
+                                 nn.Linear(expansion * width, width))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.net(x)
+
+
+class ResidualMLPDenoiser(nn.Module):
+    """eps(features, time, noisy chunk, state): residual MLP (IDQL's LN-ResNet)."""
+
+    def __init__(self, cfg: PolicyConfig, feature_dim: int) -> None:
+        super().__init__()
+        self.time = FourierTimeEmbedding(cfg.time_fourier_dim, cfg.time_fourier_std, cfg.time_dim)
+        in_dim = feature_dim + cfg.time_dim + cfg.chunk * cfg.action_dim + cfg.state_dim
+        self.inp = nn.Linear(in_dim, cfg.mlp_width)
+        self.blocks = nn.Sequential(*[ResidualBlock(cfg.mlp_width, cfg.mlp_expansion, cfg.dropout)
+                                      for _ in range(cfg.mlp_blocks)])
+        self.out = nn.Sequential(nn.Mish(), nn.Linear(cfg.mlp_width, cfg.chunk * cfg.action_dim))
+        self.chunk, self.action_dim = cfg.chunk, cfg.action_dim
+
+    def forward(self, features: torch.Tensor, t: torch.Tensor, noisy: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([features, self.time(t), noisy.flatten(1), state], dim=-1)
+        return self.out(self.blocks(self.inp(x))).view(-1, self.chunk, self.action_dim)
