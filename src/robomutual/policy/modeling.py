@@ -75,6 +75,9 @@ class RoboMutualPolicy(nn.Module):
         eps = self.denoiser(feats, t, noisy, self.state_norm.normalize(batch["state"]))
         return F.mse_loss(eps, noise)
 
+    def forward(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
+        return self.compute_loss(batch, generator)
+
     # --- inference -----------------------------------------------------------------------------------
     @torch.no_grad()
     def sample_chunk(self, agent: torch.Tensor, wrist: torch.Tensor, state: torch.Tensor, goal: torch.Tensor,

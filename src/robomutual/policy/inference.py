@@ -1,0 +1,125 @@
+"""Commanding a trained policy with a prompt of either modality.
+
+    policy = Policy.from_pretrained("outputs/train/.../checkpoints/last")
+    policy.reset()
+    action = policy.select_action(obs, TextPrompt("open the drawer"))         # or
+    action = policy.select_action(obs, VisualPrompt(first_frame, last_frame)) # a demo's first and last frame
+
+``select_action`` returns one action per call. With ``execution="ensemble"`` (default, ACT's temporal
+ensembling) a new chunk is predicted at every step and the action for this step averages every chunk that
+covers it, the oldest weighted most (weights exp(-0.25 i), i = 0 for the oldest). With ``"receding"`` a chunk is
+predicted when the queue is empty and its actions are executed in order before the next prediction.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from robomutual.encoders.multimodal import MultimodalEncoder
+from robomutual.errors import InputError
+from robomutual.policy.checkpoint import load_policy
+from robomutual.policy.modeling import RoboMutualPolicy
+
+
+@dataclass(frozen=True)
+class TextPrompt:
+    text: str
+
+
+@dataclass(frozen=True)
+class VisualPrompt:
+    """First and last agent-view frame of a demonstration of the task, uint8 (H, W, 3)."""
+
+    first_frame: np.ndarray
+    last_frame: np.ndarray
+
+
+Prompt = TextPrompt | VisualPrompt
+
+
+class Policy:
+    def __init__(self, model: RoboMutualPolicy, encoder: MultimodalEncoder, execution: str = "ensemble",
+                 ensemble_decay: float = 0.25, sampler: str | None = None, seed: int = 0) -> None:
+        if execution not in ("ensemble", "receding"):
+            raise InputError(f"execution={execution!r} must be 'ensemble' or 'receding'")
+        model.reducer.stats.check_compatible(encoder.dim, encoder.identity)
+        self.model, self.encoder = model.eval(), encoder.eval()
+        self.execution, self.decay, self.sampler = execution, ensemble_decay, sampler
+        self.generator = torch.Generator().manual_seed(seed)
+        self.seed = seed
+        self.reset()
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path, encoder_dir: str | Path | None = None, **kwargs: object) -> Policy:
+        """Load a checkpoint and the encoder it records (or ``encoder_dir``); a different encoder is refused."""
+        model, meta = load_policy(path)
+        encoder_dir = encoder_dir or meta.get("encoder_dir")
+        if not encoder_dir:
+            raise InputError(f"{path} records no encoder folder; pass encoder_dir= (the encoder of its embeddings)")
+        encoder = MultimodalEncoder.load(encoder_dir)
+        recorded = model.reducer.encoder
+        if recorded is not None and encoder.identity != recorded:
+            raise InputError(f"encoder {encoder_dir} has identity {encoder.identity.to_dict()}, but the policy was "
+                             f"trained on {recorded.to_dict()}")
+        return cls(model, encoder, **kwargs)
+
+    def reset(self) -> None:
+        """Call at the start of every episode: clears the chunk history and the prompt cache."""
+        self._history: deque[tuple[int, torch.Tensor]] = deque()
+        self._queue: deque[np.ndarray] = deque()
+        self._t = 0
+        self._prompt: Prompt | None = None
+        self._goal: torch.Tensor | None = None
+        self.generator.manual_seed(self.seed)
+
+    @torch.no_grad()
+    def goal_vector(self, prompt: Prompt) -> torch.Tensor:
+        """The reduced goal vector (1, D') of a prompt: encoder -> collapse -> normalise (no noise)."""
+        if isinstance(prompt, TextPrompt):
+            if not prompt.text.strip():
+                raise InputError("TextPrompt.text is empty")
+            return self.model.goal_vectors(self.encoder.encode_text([prompt.text]), "text")
+        if isinstance(prompt, VisualPrompt):
+            first, last = (torch.as_tensor(np.asarray(f))[None] for f in (prompt.first_frame, prompt.last_frame))
+            return self.model.goal_vectors(self.encoder.encode_visual_goal(first, last), "visual")
+        raise InputError(f"prompt must be a TextPrompt or a VisualPrompt, got {type(prompt).__name__}")
+
+    def blind_goal(self) -> torch.Tensor:
+        """A zero goal vector (the 'blind' control: no task information at all)."""
+        return torch.zeros(1, self.model.reducer.output_dim)
+
+    @torch.no_grad()
+    def select_action(self, observation: dict[str, np.ndarray], prompt: Prompt | torch.Tensor) -> np.ndarray:
+        """One action for this step; ``prompt`` may also be a precomputed goal vector (1, D')."""
+        if isinstance(prompt, torch.Tensor):
+            goal = prompt
+        else:
+            if prompt is not self._prompt:
+                self._prompt, self._goal = prompt, self.goal_vector(prompt)
+            goal = self._goal
+        for key in ("agentview", "wrist", "state"):
+            if key not in observation:
+                raise InputError(f"observation lacks {key!r}; it has {sorted(observation)}")
+        if self.execution == "receding" and self._queue:
+            self._t += 1
+            return self._queue.popleft()
+        chunk = self.model.sample_chunk(torch.as_tensor(observation["agentview"])[None],
+                                        torch.as_tensor(observation["wrist"])[None],
+                                        torch.as_tensor(observation["state"], dtype=torch.float32)[None], goal,
+                                        sampler=self.sampler, generator=self.generator)[0]
+        if self.execution == "receding":
+            self._queue.extend(chunk.numpy())
+            self._t += 1
+            return self._queue.popleft()
+        self._history.append((self._t, chunk))
+        while self._history and self._history[0][0] + len(chunk) <= self._t:
+            self._history.popleft()  # chunks that no longer cover this step
+        preds = torch.stack([c[self._t - start] for start, c in self._history])  # oldest first
+        weights = torch.exp(-self.decay * torch.arange(len(preds), dtype=torch.float32))
+        self._t += 1
+        return ((weights[:, None] * preds).sum(0) / weights.sum()).numpy()

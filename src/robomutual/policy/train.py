@@ -1,0 +1,188 @@
+"""``robomutual train``: the goal-conditioned diffusion policy on cached goal embeddings of ONE modality.
+
+    robomutual train --dataset=data/ambiguous_96px --embeddings=<embed run>/embeddings.safetensors \\
+        --encoder_dir=<pretrain run>/encoder --policy.train_modality=visual --steps=20000
+    torchrun --nproc_per_node=2 -m robomutual.cli train ...      # DDP (gloo on CPU, NCCL on GPUs)
+
+The gap statistics are fitted on the embedding file (every demo's visual goal, every instruction) and saved
+with the policy. Each step draws its batch from a generator seeded by (seed, step, rank).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+
+from robomutual.checkpointing import (
+    load_training_state,
+    resolve_checkpoint,
+    rng_state,
+    save_checkpoint,
+    save_training_state,
+)
+from robomutual.data.embeddings import EmbeddingSet
+from robomutual.distributed import init_distributed, print0
+from robomutual.encoders.multimodal import MultimodalEncoder
+from robomutual.errors import InputError
+from robomutual.gap.reducer import GapReducer
+from robomutual.gap.stats import GapStats
+from robomutual.policy.augment import augment
+from robomutual.policy.checkpoint import load_policy, save_policy
+from robomutual.policy.configuration import PolicyConfig
+from robomutual.policy.data import ChunkDataset
+from robomutual.policy.modeling import RoboMutualPolicy
+from robomutual.policy.normalization import MinMax
+from robomutual.runs import RunConfig, make_run_dir
+from robomutual.runtime import configure_threads, seed_everything
+from robomutual.training import Loggers, warmup_cosine
+
+
+@dataclass
+class TrainConfig(RunConfig):
+    name: str = "policy"
+    # Folder of episode HDF5 files, and its embedding file from `robomutual embed`.
+    dataset: str | None = None
+    embeddings: str | None = None
+    # The encoder that produced the embeddings (recorded for inference; its identity must match).
+    encoder_dir: str | None = None
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    steps: int = 20000
+    batch_size: int = 64
+    lr: float = 3e-4
+    weight_decay: float = 0.0
+    warmup_steps: int = 500
+    min_lr: float = 1e-6
+    # Exponential moving average of the weights (0 = off); the EMA weights are what the checkpoint serves.
+    ema: float = 0.0
+    save_every: int = 5000
+    log_every: int = 50
+    resume: str | None = None
+    tensorboard: bool = False
+    wandb: bool = False
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.steps < 1 or self.batch_size < 1:
+            raise InputError(f"steps={self.steps} and batch_size={self.batch_size} must be >= 1")
+        if not 0.0 <= self.ema < 1.0:
+            raise InputError(f"ema={self.ema} must be in [0, 1)")
+
+
+def build_policy(cfg: TrainConfig, data: ChunkDataset) -> RoboMutualPolicy:
+    emb = data.embeddings
+    stats = GapStats.fit(emb.visual, emb.text, encoder=emb.encoder)
+    action_norm = MinMax.fit(data.actions, "action")
+    state_norm = MinMax.fit(data.state, "state")
+    pcfg = cfg.policy
+    pcfg.action_dim, pcfg.state_dim = data.actions.shape[1], data.state.shape[1]
+    return RoboMutualPolicy(pcfg, GapReducer(pcfg.gap, stats), action_norm, state_norm)
+
+
+def train(cfg: TrainConfig) -> Path:
+    info = init_distributed()
+    configure_threads(cfg.threads)
+    seed_everything(cfg.seed)
+    if not cfg.dataset or not cfg.embeddings:
+        raise InputError("--dataset and --embeddings are required (episode folder and its `robomutual embed` file)")
+    embeddings = EmbeddingSet.load(cfg.embeddings)
+    if cfg.encoder_dir:
+        encoder = MultimodalEncoder.load(cfg.encoder_dir)
+        embeddings.encoder.require_same(encoder.identity, f"the encoder in {cfg.encoder_dir}")
+    run_dir = make_run_dir("train", cfg) if info.is_main else None
+    if info.enabled:
+        holder = [str(run_dir) if run_dir else None]
+        torch.distributed.broadcast_object_list(holder, src=0)
+        run_dir = Path(holder[0])
+
+    start_step, state = 0, None
+    if cfg.resume:
+        ckpt = resolve_checkpoint(cfg.resume)
+        model, _ = load_policy(ckpt, expected_encoder=embeddings.encoder)
+        state = load_training_state(ckpt)
+        start_step = int(state["step"])
+        cfg.policy = model.cfg
+    data = ChunkDataset.load(cfg.dataset, embeddings, cfg.policy.chunk, cfg.policy.image_size)
+    if state is None:
+        model = build_policy(cfg, data)
+    elif state.get("raw_model") is not None:
+        model.load_state_dict(state["raw_model"])
+    model.to(info.device).train()
+    if cfg.policy.channels_last:
+        model.to(memory_format=torch.channels_last)
+    ema = copy.deepcopy(model).eval() if cfg.ema > 0 else None
+    if ema is not None and state is not None:
+        ema.load_state_dict(load_policy(resolve_checkpoint(cfg.resume))[0].state_dict())
+    net = torch.nn.parallel.DistributedDataParallel(model) if info.enabled else model
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay,
+                                  fused=info.device.type == "cpu" or None)
+    min_ratio = cfg.min_lr / cfg.lr
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda s: warmup_cosine(s, cfg.steps, cfg.warmup_steps, min_ratio))
+    if state is not None:
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        torch.set_rng_state(state["rng"]["torch"])
+
+    loggers = Loggers(run_dir, cfg.name, asdict(cfg), cfg.tensorboard, cfg.wandb, info.is_main)
+    from tqdm import tqdm
+
+    bar = tqdm(total=cfg.steps, initial=start_step, desc="train", disable=not (cfg.progress and info.is_main))
+    local_batch = cfg.batch_size // info.world
+    if cfg.batch_size % info.world:
+        raise InputError(f"batch_size={cfg.batch_size} must be divisible by the number of processes ({info.world})")
+    history, tick, seen = [], time.perf_counter(), 0
+    step = start_step
+
+    def write(folder: Path) -> None:
+        serve = ema if ema is not None else model
+        save_policy(folder, serve, serve.state_dict(), embeddings.encoder, cfg.encoder_dir,
+                    {"dataset": cfg.dataset, "embeddings": cfg.embeddings, "step": step})
+        save_training_state(folder, {"step": step, "optimizer": optimizer.state_dict(),
+                                     "scheduler": scheduler.state_dict(), "rng": rng_state(),
+                                     "raw_model": model.state_dict() if ema is not None else None})
+
+    while step < cfg.steps:
+        g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step * 131 + info.rank)
+        indices = torch.randint(0, len(data), (local_batch,), generator=g)
+        batch = data.batch(indices, cfg.policy.train_modality, generator=g)
+        batch["agent"] = augment(batch["agent"], cfg.policy.augment, g)
+        batch["wrist"] = augment(batch["wrist"], cfg.policy.augment, g)
+        batch = {k: v.to(info.device) for k, v in batch.items()}
+        loss = net(batch, g)  # forward() is compute_loss: DDP's gradient hooks need the call to go through it
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        scheduler.step()
+        if ema is not None:
+            with torch.no_grad():
+                for e, p in zip(ema.parameters(), model.parameters(), strict=True):
+                    e.lerp_(p, 1 - cfg.ema)
+        step += 1
+        seen += local_batch * info.world
+        bar.update(1)
+        if step % cfg.log_every == 0 or step == cfg.steps:
+            rate = seen / (time.perf_counter() - tick)
+            record = {"step": step, "loss": loss.item(), "lr": scheduler.get_last_lr()[0], "samples_per_s": rate}
+            history.append(record)
+            bar.set_postfix(loss=f"{record['loss']:.4f}", sps=f"{rate:.0f}")
+            loggers.log({k: v for k, v in record.items() if k != "step"}, step)
+            tick, seen = time.perf_counter(), 0
+        if info.is_main and (step % cfg.save_every == 0 or step == cfg.steps):
+            save_checkpoint(run_dir, step, write)
+    bar.close()
+    loggers.close()
+    if info.is_main:
+        with (run_dir / "history.jsonl").open("a") as f:
+            for record in history:
+                f.write(json.dumps(record) + "\n")
+        print0(f"policy -> {run_dir / 'checkpoints' / 'last'}")
+    if info.enabled:
+        torch.distributed.barrier()
+    return run_dir
+

@@ -1,0 +1,160 @@
+"""Policy: FiLM starts goal-blind, overfitting works, save/load/resume are exact, DDP runs, errors are clear."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+import robomutual.policy.train as train_module
+from robomutual.data.embeddings import EmbeddingSet
+from robomutual.errors import IncompatibleError, InputError
+from robomutual.policy import Policy, TextPrompt, VisualPrompt
+from robomutual.policy.checkpoint import load_policy
+from robomutual.policy.data import ChunkDataset
+from robomutual.policy.diffusion import vp_betas
+from robomutual.policy.train import TrainConfig, build_policy, train
+from tests.policy.conftest import tiny_policy_config
+
+
+def _train_cfg(tiny_data, out, **kw):
+    args = dict(dataset=str(tiny_data["episodes"]), embeddings=str(tiny_data["embeddings"]),
+                encoder_dir=str(tiny_data["encoder"]), policy=tiny_policy_config(), steps=4, batch_size=8,
+                warmup_steps=1, log_every=1, save_every=2, output_dir=out, progress=False, threads=1)
+    args.update(kw)
+    return TrainConfig(**args)
+
+
+def _data(tiny_data, chunk=4):
+    return ChunkDataset.load(tiny_data["episodes"], EmbeddingSet.load(tiny_data["embeddings"]), chunk, 32)
+
+
+def test_vp_schedule_matches_formula():
+    betas = vp_betas(25, 0.1, 10.0)
+    t = 25
+    assert betas[-1] == pytest.approx(1 - np.exp(-0.1 / 25 - 0.5 * 9.9 * (2 * t - 1) / 25**2))
+    assert np.all(np.diff(betas) > 0) and 0 < betas[0] < betas[-1] < 1
+
+
+def test_chunks_pad_with_the_last_action(tiny_data):
+    data = _data(tiny_data, chunk=6)
+    with h5py.File(tiny_data["episodes"] / "slide-left_demo.hdf5", "r") as f:
+        actions = torch.from_numpy(f["data/demo_0/actions"][:])
+    last_row = 7  # demo_0 of the first file has 8 steps
+    chunk = data.actions[data.chunk_index[last_row - 1]]
+    torch.testing.assert_close(chunk, actions[[6, 7, 7, 7, 7, 7]])
+
+
+def test_film_at_initialisation_ignores_the_goal(tiny_data):
+    torch.manual_seed(0)
+    data = _data(tiny_data)
+    model = build_policy(_train_cfg(tiny_data, None), data).eval()
+    batch = data.batch(torch.arange(4), "visual")
+    agent, wrist = model.prepare_images(batch["agent"]), model.prepare_images(batch["wrist"])
+    g1, g2 = torch.nn.functional.normalize(torch.randn(2, 4, model.reducer.output_dim), dim=-1)
+    assert torch.equal(model.features(agent, wrist, g1), model.features(agent, wrist, g2))
+    with torch.no_grad():  # once FiLM has weights, the goal changes the features
+        model.agent_encoder.films[0].net[-1].weight.normal_()
+    assert not torch.equal(model.features(agent, wrist, g1), model.features(agent, wrist, g2))
+
+
+def test_overfitting_one_batch_drops_the_loss_tenfold(tiny_data):
+    torch.manual_seed(0)
+    data = _data(tiny_data)
+    model = build_policy(_train_cfg(tiny_data, None, policy=tiny_policy_config(dropout=0.0)), data).train()
+    batch = data.batch(torch.arange(0, 48, 6), "visual")
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(150):
+        loss = model.compute_loss(batch, generator=torch.Generator().manual_seed(0))  # same noise and t each time
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert min(losses[-10:]) < losses[0] / 10, (losses[0], losses[-10:])
+
+
+def test_train_save_load_gives_identical_actions(tiny_data, tmp_path):
+    run = train(_train_cfg(tiny_data, tmp_path / "run"))
+    ckpt = run / "checkpoints" / "last"
+    assert {"config.json", "model.safetensors", "gap_stats.safetensors", "gap_config.json",
+            "normalization.safetensors", "training_state"} <= {p.name for p in ckpt.iterdir()}
+    obs = {"agentview": np.full((32, 32, 3), 90, np.uint8), "wrist": np.full((32, 32, 3), 30, np.uint8),
+           "state": np.zeros(4, np.float32)}
+    first, last = np.zeros((32, 32, 3), np.uint8), np.full((32, 32, 3), 255, np.uint8)
+    for prompt in (TextPrompt("move the square to the left"), VisualPrompt(first, last)):
+        a, b = Policy.from_pretrained(ckpt, seed=3), Policy.from_pretrained(ckpt, seed=3)
+        acts_a = [a.select_action(obs, prompt) for _ in range(3)]
+        acts_b = [b.select_action(obs, prompt) for _ in range(3)]
+        np.testing.assert_array_equal(np.stack(acts_a), np.stack(acts_b))
+        assert acts_a[0].shape == (4,)
+    history = [json.loads(x) for x in (run / "history.jsonl").read_text().splitlines()]
+    assert [h["step"] for h in history] == [1, 2, 3, 4]
+
+
+def test_resume_matches_an_uninterrupted_run(tiny_data, tmp_path, monkeypatch):
+    straight = train(_train_cfg(tiny_data, tmp_path / "straight"))
+    real_save = train_module.save_checkpoint
+
+    def save_then_die(run_dir, step, write):
+        path = real_save(run_dir, step, write)
+        if step == 2:
+            raise KeyboardInterrupt
+        return path
+
+    monkeypatch.setattr(train_module, "save_checkpoint", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        train(_train_cfg(tiny_data, tmp_path / "killed"))
+    monkeypatch.setattr(train_module, "save_checkpoint", real_save)
+    resumed = train(_train_cfg(tiny_data, tmp_path / "resumed", resume=str(tmp_path / "killed")))
+    a = load_policy(straight / "checkpoints" / "last")[0].state_dict()
+    b = load_policy(resumed / "checkpoints" / "last")[0].state_dict()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+
+
+def _ddp_train(rank: int, world: int, port: int, cfg: TrainConfig) -> None:
+    os.environ.update({"RANK": str(rank), "WORLD_SIZE": str(world), "LOCAL_RANK": str(rank),
+                       "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)})
+    train(cfg)
+    torch.distributed.destroy_process_group()
+
+
+def test_two_process_gloo_training_runs(tiny_data, tmp_path):
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cfg = _train_cfg(tiny_data, tmp_path / "ddp", steps=2, save_every=2)
+    torch.multiprocessing.spawn(_ddp_train, args=(2, port, cfg), nprocs=2)
+    model, meta = load_policy(tmp_path / "ddp" / "checkpoints" / "last")
+    assert meta["step"] == 2
+
+
+def test_errors_are_clear(tiny_data, tmp_path):
+    run = train(_train_cfg(tiny_data, tmp_path / "run", steps=1, save_every=1))
+    ckpt = run / "checkpoints" / "last"
+    policy = Policy.from_pretrained(ckpt)
+    with pytest.raises(InputError, match="observation lacks 'wrist'"):
+        policy.select_action({"agentview": np.zeros((32, 32, 3), np.uint8), "state": np.zeros(4)}, TextPrompt("go"))
+    with pytest.raises(InputError, match=r"uint8 \(B, H, W, 3\)"):
+        policy.select_action({"agentview": np.zeros((32, 32), np.uint8), "wrist": np.zeros((32, 32, 3), np.uint8),
+                              "state": np.zeros(4)}, TextPrompt("go"))
+    with pytest.raises(InputError, match="TextPrompt or a VisualPrompt"):
+        policy.select_action({"agentview": np.zeros((32, 32, 3), np.uint8), "wrist": np.zeros((32, 32, 3), np.uint8),
+                              "state": np.zeros(4)}, "open the drawer")
+    meta = json.loads((ckpt / "config.json").read_text())
+    meta["encoder"]["checksum"] = "0123456789abcdef"
+    (ckpt / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(IncompatibleError):
+        load_policy(ckpt)
+    (ckpt / "gap_stats.safetensors").unlink()
+    with pytest.raises(FileNotFoundError, match="gap_stats.safetensors is missing"):
+        load_policy(ckpt)
+    with pytest.raises(InputError, match="--dataset and --embeddings are required"):
+        train(TrainConfig(output_dir=tmp_path / "x"))
