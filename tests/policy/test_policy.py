@@ -132,7 +132,7 @@ def test_two_process_gloo_training_runs(tiny_data, tmp_path):
         port = s.getsockname()[1]
     cfg = _train_cfg(tiny_data, tmp_path / "ddp", steps=2, save_every=2)
     torch.multiprocessing.spawn(_ddp_train, args=(2, port, cfg), nprocs=2)
-    model, meta = load_policy(tmp_path / "ddp" / "checkpoints" / "last")
+    _, meta = load_policy(tmp_path / "ddp" / "checkpoints" / "last")
     assert meta["step"] == 2
 
 
@@ -154,7 +154,7 @@ def test_errors_are_clear(tiny_data, tmp_path):
     with pytest.raises(IncompatibleError):
         load_policy(ckpt)
     (ckpt / "gap_stats.safetensors").unlink()
-    with pytest.raises(FileNotFoundError, match="gap_stats.safetensors is missing"):
+    with pytest.raises(FileNotFoundError, match=r"gap_stats\.safetensors is missing"):
         load_policy(ckpt)
     with pytest.raises(InputError, match="--dataset and --embeddings are required"):
         train(TrainConfig(output_dir=tmp_path / "x"))
