@@ -47,6 +47,8 @@ class PolicyConfig:
     # image augmentation at training: rrc (RandomResizedCrop 0.75-1 + ColorJitter, the paper's) | shift | none
     augment: str = "shift"
     bf16: bool = True
+    # bf16 also when acting (off: at batch 1 on a CPU, bf16 convolutions are slower than fp32)
+    bf16_inference: bool = False
     channels_last: bool = True
 
     def __post_init__(self) -> None:

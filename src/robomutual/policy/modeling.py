@@ -61,7 +61,9 @@ class RoboMutualPolicy(nn.Module):
         return out
 
     def features(self, agent: torch.Tensor, wrist: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        with torch.autocast(agent.device.type, dtype=torch.bfloat16, enabled=self.cfg.bf16):
+        # bf16 autocast speeds training up 2x on AMX CPUs, but at batch 1 (acting) it is 2.6x slower than fp32
+        bf16 = self.cfg.bf16 and (self.training or self.cfg.bf16_inference)
+        with torch.autocast(agent.device.type, dtype=torch.bfloat16, enabled=bf16):
             feats = torch.cat([self.agent_encoder(agent, goal), self.wrist_encoder(wrist, goal)], dim=-1)
         return feats.float()
 
