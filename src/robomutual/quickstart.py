@@ -95,6 +95,7 @@ def quickstart(cfg: QuickstartConfig) -> Path:
     start = time.perf_counter()
     pretrain_dir = pretrain(PretrainConfig(datasets=[str(corpus_dir)], encoder=cfg.encoder, steps=cfg.pretrain_steps,
                                            batch_size=cfg.pretrain_batch, output_dir=run_dir / "pretrain",
+                                           bf16=not cfg.tiny, channels_last=not cfg.tiny,
                                            threads=threads, seed=cfg.seed, num_workers=0 if cfg.tiny else 1))
     report["pretrain"] = {"steps": cfg.pretrain_steps, "wall_seconds": time.perf_counter() - start,
                           "encoder": str(pretrain_dir / "encoder")}

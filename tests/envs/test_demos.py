@@ -110,3 +110,14 @@ def test_cli_rejects_unwritable_folder_and_unknown_task(tmp_path, capsys):
     assert "unknown task 'fly'" in capsys.readouterr().err
     assert main(["demos", "--image_size=8", f"--out={tmp_path / 'd'}", f"--output_dir={tmp_path / 'run'}"]) == 1
     assert "image_size=8" in capsys.readouterr().err
+
+
+def test_existing_files_are_never_silently_overwritten(tmp_path):
+    run_jobs(_jobs(tmp_path, tasks=TASKS[:1], num_demos=2), workers=1, show_progress=False)
+    path = tmp_path / "drawer-open_demo.hdf5"
+    mtime = path.stat().st_mtime_ns
+    fewer = run_jobs(_jobs(tmp_path, tasks=TASKS[:1], num_demos=1), workers=1, show_progress=False)
+    assert fewer[0].skipped and fewer[0].demos == 2 and path.stat().st_mtime_ns == mtime  # a superset is kept
+    with pytest.raises(ValueError, match="finished file with 2 demos, fewer than the 3 asked for"):
+        run_jobs(_jobs(tmp_path, tasks=TASKS[:1], num_demos=3), workers=1, show_progress=False)
+    assert path.stat().st_mtime_ns == mtime

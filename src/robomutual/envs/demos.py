@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from robomutual.envs.episode_file import Episode, EpisodeFileWriter, is_complete
+from robomutual.envs.episode_file import Episode, EpisodeFileWriter, complete_demo_count
 from robomutual.envs.experts import make_expert
 from robomutual.envs.metaworld_env import AGENT_CAMERA, WRIST_CAMERA, MetaWorldTaskEnv
 from robomutual.envs.rendering import check_image_size
@@ -104,10 +104,16 @@ def generate_task(job: TaskJob) -> TaskResult:
     """Write one task file (or skip it if already complete)."""
     start = time.perf_counter()
     name = job.spec.key
-    if is_complete(job.path, job.num_demos):
+    existing = complete_demo_count(job.path)
+    if existing is not None and existing >= job.num_demos:
+        # a finished file with at least as many demos: its first num_demos demos are the ones asked for
+        # (episode seeds depend only on the attempt number), so keep it
         if _progress is not None:
             _progress.put(job.num_demos)
-        return TaskResult(name, str(job.path), job.num_demos, 0, 0, 0, 0.0, skipped=True)
+        return TaskResult(name, str(job.path), existing, 0, 0, 0, 0.0, skipped=True)
+    if existing is not None:
+        raise InputError(f"{job.path} is a finished file with {existing} demos, fewer than the {job.num_demos} asked "
+                         "for; delete it to regenerate, or write to another --out folder")
     rng = np.random.default_rng(episode_seed(job.seed, name, -1))
     env = MetaWorldTaskEnv(job.spec, image_size=job.image_size, agent_camera=AGENT_CAMERA,
                            wrist_camera=None if job.corpus else WRIST_CAMERA, max_steps=job.max_steps)

@@ -108,6 +108,18 @@ class EpisodeFileWriter:
         self.tmp_path.unlink(missing_ok=True)
 
 
+def complete_demo_count(path: Path) -> int | None:
+    """Number of demos of a finished episode file; None if ``path`` is missing or unfinished."""
+    if not Path(path).is_file():
+        return None
+    try:
+        with h5py.File(path, "r") as f:
+            data = f["data"]
+            return int(data.attrs.get("num_demos", -1)) if bool(data.attrs.get("complete", False)) else None
+    except (OSError, KeyError):
+        return None
+
+
 def is_complete(path: Path, num_demos: int | None = None) -> bool:
     """True when ``path`` is a finished episode file (with ``num_demos`` demos, when given)."""
     if not Path(path).is_file():
