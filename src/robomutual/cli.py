@@ -28,6 +28,7 @@ def _verbs() -> dict[str, Verb]:
     from robomutual import quickstart
     from robomutual.embed import EmbedConfig, embed
     from robomutual.envs import cli as envs_cli
+    from robomutual.eval.run import EvalConfig, evaluate
     from robomutual.gap import cli as gap_cli
     from robomutual.policy.train import TrainConfig, train
     from robomutual.pretrain.train import PretrainConfig, pretrain
@@ -39,6 +40,7 @@ def _verbs() -> dict[str, Verb]:
         "pretrain": Verb(PretrainConfig, pretrain, "DecisionNCE pretraining of the visual tower (torchrun for DDP)"),
         "embed": Verb(EmbedConfig, embed, "embedding cache: visual goal of every demo, every instruction and paraphrase"),
         "train": Verb(TrainConfig, train, "the diffusion policy on cached goal embeddings of one prompt modality"),
+        "eval": Verb(EvalConfig, evaluate, "rollouts of a policy prompted with text or visual goals, with controls"),
         "gap fit": Verb(gap_cli.GapFitConfig, gap_cli.gap_fit, "fit per-modality gap statistics on an embedding file"),
         "gap report": Verb(gap_cli.GapReportConfig, gap_cli.gap_report,
                            "retrieval, cosine statistics, heatmaps and t-SNE of an embedding file"),

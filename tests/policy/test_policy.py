@@ -18,7 +18,7 @@ from robomutual.policy.checkpoint import load_policy
 from robomutual.policy.data import ChunkDataset
 from robomutual.policy.diffusion import vp_betas
 from robomutual.policy.train import TrainConfig, build_policy, train
-from tests.policy.conftest import tiny_policy_config
+from tests.conftest import tiny_policy_config
 
 
 def _train_cfg(tiny_data, out, **kw):

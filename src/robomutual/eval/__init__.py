@@ -1,0 +1,1 @@
+"""Evaluation of a trained policy in simulation with prompts of either modality."""

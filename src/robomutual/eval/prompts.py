@@ -1,0 +1,119 @@
+"""Which prompt each evaluated episode gets.
+
+- text: the task's canonical instruction, a paraphrase the policy never saw in training (chosen per episode),
+  or a user's JSON file mapping task names to lists of instructions.
+- visual: the first and last agent-view frame of a HELD-OUT demo of the task (a demo from a separate prompt
+  dataset, generated with another seed, so never the evaluated episode's own initial state).
+- controls: ``wrong`` gives each episode the prompt of another task of the same family; ``blind`` a zero goal.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from robomutual.data.episodes import FrameReader, index_episodes
+from robomutual.envs.tasks import TaskSpec
+from robomutual.errors import InputError
+
+PROMPT_KINDS = ("visual", "text", "paraphrase", "custom_text")
+CONTROLS = ("matched", "wrong", "blind")
+
+
+@dataclass(frozen=True)
+class PromptSpec:
+    """A prompt, described so that a worker process can rebuild it: kind + text or (file, demo)."""
+
+    kind: str  # visual | text | blind
+    text: str | None = None
+    demo_path: str | None = None
+    demo: str | None = None
+    demo_seed: int | None = None
+    source_task: str | None = None  # the task the prompt describes (differs from the episode's for `wrong`)
+
+    def describe(self) -> str:
+        if self.kind == "text":
+            return self.text or ""
+        if self.kind == "visual":
+            return f"{Path(self.demo_path).name}:{self.demo}"
+        return "zero goal"
+
+
+def load_custom_texts(path: str | Path) -> dict[str, list[str]]:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"instruction file {path} does not exist")
+    data = json.loads(path.read_text())
+    if not isinstance(data, dict) or not all(isinstance(v, list) and v and all(isinstance(t, str) for t in v)
+                                             for v in data.values()):
+        raise InputError(f"{path} must map task names to non-empty lists of instructions, e.g. "
+                         '{"drawer-open": ["pull the drawer out"]}')
+    return data
+
+
+class PromptBank:
+    """Prompts of every task of a suite for one prompt kind."""
+
+    def __init__(self, tasks: list[TaskSpec], kind: str, prompt_dataset: str | Path | None = None,
+                 custom_texts: dict[str, list[str]] | None = None) -> None:
+        if kind not in PROMPT_KINDS:
+            raise InputError(f"prompt={kind!r} is not one of {PROMPT_KINDS}")
+        self.kind, self.tasks = kind, {t.name: t for t in tasks}
+        self.visual: dict[str, list] = {}
+        if kind == "visual":
+            if prompt_dataset is None:
+                raise InputError("visual prompts need --prompt_dataset: held-out demos of the suite "
+                                 "(`robomutual demos --seed=<other seed> --out=...`)")
+            for ref in index_episodes(prompt_dataset):
+                self.visual.setdefault(ref.task, []).append(ref)
+            missing = sorted(set(self.tasks) - set(self.visual))
+            if missing:
+                raise InputError(f"{prompt_dataset} has no demos of the tasks {missing}")
+        if kind == "custom_text":
+            if custom_texts is None:
+                raise InputError("prompt=custom_text needs --instructions=<json file>")
+            missing = sorted(set(self.tasks) - set(custom_texts))
+            if missing:
+                raise InputError(f"the instruction file has no entries for the tasks {missing}")
+        self.custom = custom_texts or {}
+
+    def prompt(self, task: str, episode: int, rng: np.random.Generator) -> PromptSpec:
+        spec = self.tasks[task]
+        if self.kind == "text":
+            return PromptSpec("text", text=spec.instruction, source_task=task)
+        if self.kind == "paraphrase":
+            return PromptSpec("text", text=spec.paraphrases[episode % len(spec.paraphrases)], source_task=task)
+        if self.kind == "custom_text":
+            options = self.custom[task]
+            return PromptSpec("text", text=options[episode % len(options)], source_task=task)
+        refs = self.visual[task]
+        ref = refs[int(rng.integers(len(refs)))]
+        return PromptSpec("visual", demo_path=ref.path, demo=ref.demo, source_task=task,
+                          demo_seed=_demo_seed(ref.path, ref.demo))
+
+
+def _demo_seed(path: str, demo: str) -> int | None:
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        seed = f[f"data/{demo}"].attrs.get("seed")
+    return None if seed is None else int(seed)
+
+
+def other_task_in_family(task: TaskSpec, tasks: list[TaskSpec], episode: int) -> str:
+    """A different task of the same family (the `wrong` control); families of one task have no wrong prompt."""
+    others = [t.name for t in tasks if t.family == task.family and t.name != task.name]
+    if not others:
+        raise InputError(f"task {task.name!r} has no other task in its family {task.family!r}: no `wrong` prompt")
+    return others[episode % len(others)]
+
+
+def visual_prompt_frames(prompt: PromptSpec, reader: FrameReader | None = None) -> tuple[np.ndarray, np.ndarray]:
+    reader = reader or FrameReader()
+    refs = [r for r in index_episodes(prompt.demo_path) if r.demo == prompt.demo]
+    ref = refs[0]
+    frames = reader.read(ref, [0, ref.length - 1])
+    return frames[0], frames[1]

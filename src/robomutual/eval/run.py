@@ -1,0 +1,135 @@
+"""``robomutual eval``: success of a trained policy on a suite, prompted with text or visual goals.
+
+    robomutual eval --policy=<train run>/checkpoints/last --suite=ambiguous --prompt=visual \\
+        --prompt_dataset=data/ambiguous_prompts_96px --episodes=10
+    robomutual eval ... --prompt=text                       # canonical instructions
+    robomutual eval ... --prompt=paraphrase                 # paraphrases never used in training
+    robomutual eval ... --prompt=custom_text --instructions=my_prompts.json
+    robomutual eval ... --control=wrong                     # another task of the same family's prompt
+    robomutual eval ... --control=blind                     # zero goal vector
+
+Writes eval_info.json (per episode; per task and overall pc_success with 95% Wilson intervals, for both
+protocols), videos of the first episodes of each task, and success.png.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from robomutual.envs.demos import episode_seed
+from robomutual.envs.tasks import get_task, suite_tasks
+from robomutual.errors import InputError
+from robomutual.eval.metrics import summarize
+from robomutual.eval.plots import plot_success
+from robomutual.eval.prompts import CONTROLS, PromptBank, PromptSpec, load_custom_texts, other_task_in_family
+from robomutual.eval.rollout import EpisodeJob, EpisodeResult, WorkerSettings, run_episodes, write_video
+from robomutual.runs import RunConfig, make_run_dir
+
+
+@dataclass
+class EvalConfig(RunConfig):
+    name: str = "eval"
+    # Policy checkpoint folder (a `checkpoints/<step>` or `checkpoints/last` of `robomutual train`).
+    policy: str | None = None
+    # Encoder folder; default: the one the policy records.
+    encoder_dir: str | None = None
+    suite: str = "ambiguous"
+    tasks: list[str] | None = None
+    # visual | text | paraphrase | custom_text
+    prompt: str = "visual"
+    # matched | wrong (another task of the same family) | blind (zero goal vector)
+    control: str = "matched"
+    # Held-out demos for visual prompts (generated with another seed than the training demos).
+    prompt_dataset: str | None = None
+    # JSON file {task: [instructions...]} for prompt=custom_text.
+    instructions: str | None = None
+    episodes: int = 10
+    # Steps per episode; default: each task's budget.
+    max_steps: int | None = None
+    early_stop: bool = False
+    image_size: int = 96
+    sampler: str | None = None
+    execution: str = "ensemble"
+    workers: int = 2
+    videos_per_task: int = 1
+    video_format: str = "mp4"
+
+    def __post_init__(self) -> None:
+        if self.control not in CONTROLS:
+            raise InputError(f"control={self.control!r} is not one of {CONTROLS}")
+        if self.episodes < 1:
+            raise InputError(f"episodes={self.episodes} must be >= 1")
+        if self.video_format not in ("mp4", "gif"):
+            raise InputError(f"video_format={self.video_format!r} must be mp4 or gif")
+
+
+def eval_seed(seed: int, task_key: str, episode: int) -> int:
+    """Evaluation episodes draw from their own seed namespace, disjoint from demo generation's."""
+    return episode_seed(seed, f"eval:{task_key}", episode)
+
+
+def make_jobs(cfg: EvalConfig) -> list[EpisodeJob]:
+    tasks = [get_task(cfg.suite, t) for t in cfg.tasks] if cfg.tasks else list(suite_tasks(cfg.suite))
+    custom = load_custom_texts(cfg.instructions) if cfg.instructions else None
+    bank = PromptBank(tasks, cfg.prompt, cfg.prompt_dataset, custom) if cfg.control != "blind" else None
+    rng = np.random.default_rng(cfg.seed)
+    jobs = []
+    for spec in tasks:
+        for ep in range(cfg.episodes):
+            seed = eval_seed(cfg.seed, spec.key, ep)
+            if cfg.control == "blind":
+                prompt = PromptSpec("blind")
+            else:
+                source = other_task_in_family(spec, tasks, ep) if cfg.control == "wrong" else spec.name
+                prompt = bank.prompt(source, ep, rng)
+                for _ in range(10):  # a visual prompt must never come from the evaluated episode itself
+                    if prompt.demo_seed != seed:
+                        break
+                    prompt = bank.prompt(source, ep, rng)
+                else:
+                    raise InputError(f"every held-out demo of {source} has the evaluated episode's seed {seed}")
+            jobs.append(EpisodeJob(spec.name, cfg.suite, ep, seed, prompt, cfg.control,
+                                   record_video=ep < cfg.videos_per_task))
+    return jobs
+
+
+def eval_info(results: list[EpisodeResult], cfg: EvalConfig) -> dict:
+    per_task = {}
+    for task in sorted({r.task for r in results}):
+        rows = [r for r in results if r.task == task]
+        per_task[task] = {"success_any": summarize(r.success_any for r in rows)}
+        if not cfg.early_stop:
+            per_task[task]["success_last"] = summarize(bool(r.success_last) for r in rows)
+    aggregated = {"success_any": summarize(r.success_any for r in results)}
+    if not cfg.early_stop:
+        aggregated["success_last"] = summarize(bool(r.success_last) for r in results)
+    # the suite mean of per-task rates (equal weight per task), as the paper reports
+    aggregated["pc_success"] = float(np.mean([v["success_any"]["pc_success"] for v in per_task.values()]))
+    return {"per_episode": [r.to_dict() for r in results], "per_task": per_task, "aggregated": aggregated,
+            "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}}
+
+
+def evaluate(cfg: EvalConfig) -> Path:
+    if not cfg.policy:
+        raise InputError("--policy is required: a checkpoint folder of `robomutual train`")
+    jobs = make_jobs(cfg)
+    run_dir = make_run_dir("eval", cfg)
+    settings = WorkerSettings(cfg.policy, cfg.encoder_dir, cfg.image_size, cfg.max_steps, cfg.early_stop,
+                              cfg.sampler, cfg.execution)
+    results = run_episodes(jobs, settings, cfg.workers)
+    for r in results:
+        if r.frames:
+            write_video(r.frames, run_dir / "videos" / f"{r.task}_ep{r.episode}.{cfg.video_format}")
+    info = eval_info(results, cfg)
+    (run_dir / "eval_info.json").write_text(json.dumps(info, indent=2) + "\n")
+    label = f"{cfg.prompt}" + ("" if cfg.control == "matched" else f" ({cfg.control})")
+    plot_success({label: info}, run_dir / "success.png")
+    agg = info["aggregated"]
+    last = f", last step {agg['success_last']['pc_success']:.1f}%" if "success_last" in agg else ""
+    print(f"{cfg.suite} / prompt={cfg.prompt} control={cfg.control}: success at any step "
+          f"{agg['success_any']['pc_success']:.1f}%{last} over {len(results)} episodes -> {run_dir / 'eval_info.json'}")
+    return run_dir

@@ -1,0 +1,86 @@
+"""Evaluation: Wilson intervals, held-out visual prompts, controls, and the loop on a real Meta-World env."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from robomutual.cli import main
+from robomutual.envs.demos import make_jobs as make_demo_jobs
+from robomutual.envs.demos import run_jobs
+from robomutual.errors import InputError
+from robomutual.eval.metrics import summarize, wilson_interval
+from robomutual.eval.run import EvalConfig, make_jobs
+from robomutual.policy.train import TrainConfig, train
+from tests.conftest import tiny_policy_config
+
+TASKS = ["drawer-open", "drawer-close"]
+
+
+@pytest.mark.parametrize(("k", "n", "low", "high"), [(0, 10, 0.0, 0.2775), (10, 10, 0.7225, 1.0),
+                                                     (5, 10, 0.2366, 0.7634), (1, 20, 0.0089, 0.2361)])
+def test_wilson_interval_known_values(k, n, low, high):
+    lo, hi = wilson_interval(k, n)
+    assert lo == pytest.approx(low, abs=1e-4) and hi == pytest.approx(high, abs=1e-4)
+    s = summarize([True] * k + [False] * (n - k))
+    assert s["pc_success"] == pytest.approx(100 * k / n) and s["ci95_low"] <= s["pc_success"] <= s["ci95_high"]
+
+
+@pytest.fixture(scope="module")
+def prompt_dataset(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("prompts")
+    run_jobs(make_demo_jobs("ambiguous", folder, 3, 7, 32, None, 2.0, tasks=TASKS), 1, False)
+    return folder
+
+
+def test_visual_prompts_are_held_out_demos_of_the_task(prompt_dataset):
+    import h5py
+
+    demo_seeds = set()
+    for name in TASKS:
+        with h5py.File(prompt_dataset / f"{name}_demo.hdf5", "r") as f:
+            demo_seeds |= {int(d.attrs["seed"]) for d in f["data"].values()}
+    jobs = make_jobs(EvalConfig(policy="-", tasks=TASKS, prompt="visual", prompt_dataset=str(prompt_dataset),
+                                episodes=4))
+    assert len(jobs) == 8
+    for job in jobs:
+        assert job.prompt.source_task == job.task and job.prompt.demo_path.startswith(str(prompt_dataset))
+        assert job.prompt.demo_path.endswith(f"{job.task}_demo.hdf5")
+        assert job.prompt.demo_seed != job.seed and job.seed not in demo_seeds
+    wrong = make_jobs(EvalConfig(policy="-", tasks=TASKS, prompt="text", control="wrong", episodes=2))
+    assert all(j.prompt.source_task != j.task and j.prompt.source_task in TASKS for j in wrong)
+    blind = make_jobs(EvalConfig(policy="-", tasks=TASKS, control="blind", episodes=1))
+    assert all(j.prompt.kind == "blind" for j in blind)
+    para = make_jobs(EvalConfig(policy="-", tasks=TASKS, prompt="paraphrase", episodes=2))
+    assert para[0].prompt.text != para[1].prompt.text
+
+
+def test_prompt_errors():
+    with pytest.raises(InputError, match="--prompt_dataset"):
+        make_jobs(EvalConfig(policy="-", tasks=TASKS, prompt="visual"))
+    with pytest.raises(InputError, match="control='other'"):
+        EvalConfig(control="other")
+    with pytest.raises(InputError, match="prompt='audio'"):
+        make_jobs(EvalConfig(policy="-", tasks=TASKS, prompt="audio"))
+
+
+def test_eval_loop_on_meta_world(tiny_data, prompt_dataset, tmp_path):
+    run = train(TrainConfig(dataset=str(tiny_data["episodes"]), embeddings=str(tiny_data["embeddings"]),
+                            encoder_dir=str(tiny_data["encoder"]), policy=tiny_policy_config(), steps=1, batch_size=4,
+                            output_dir=tmp_path / "train", progress=False, threads=1))
+    out = tmp_path / "eval"
+    assert main(["eval", f"--policy={run / 'checkpoints' / 'last'}", "--tasks=[drawer-open,drawer-close]",
+                 "--prompt=visual", f"--prompt_dataset={prompt_dataset}", "--episodes=2", "--max_steps=3",
+                 "--image_size=32", "--workers=1", f"--output_dir={out}", "--video_format=gif"]) == 0
+    info = json.loads((out / "eval_info.json").read_text())
+    assert len(info["per_episode"]) == 4
+    episode = info["per_episode"][0]
+    assert {"task", "seed", "success_any", "success_last", "steps", "prompt", "prompt_demo_seed"} <= set(episode)
+    assert episode["steps"] == 3
+    assert set(info["per_task"]) == set(TASKS)
+    for stats in info["per_task"].values():
+        assert set(stats) == {"success_any", "success_last"}
+        assert {"n", "pc_success", "ci95_low", "ci95_high"} <= set(stats["success_any"])
+    assert (out / "videos" / "drawer-open_ep0.gif").stat().st_size > 0
+    assert (out / "success.png").stat().st_size > 2000
