@@ -122,3 +122,32 @@ class FrameReader:
 
     def __getstate__(self) -> dict:
         return {"image_key": self.image_key, "_files": {}, "_pid": -1}
+
+
+class InMemoryFrames:
+    """All frames of the indexed demos, read once into memory; the same ``read`` as ``FrameReader``.
+
+    For corpora that fit in RAM (the built-in one is about 2 GB at 96 px) this removes HDF5 decoding from the
+    training step, which on a 2-core machine otherwise competes with the model for the CPU.
+    """
+
+    def __init__(self, refs: Sequence[EpisodeRef], image_key: str = "agentview_rgb") -> None:
+        self.image_key = image_key
+        self._frames: dict[tuple[str, str], np.ndarray] = {}
+        by_file: dict[str, list[EpisodeRef]] = {}
+        for ref in refs:
+            by_file.setdefault(ref.path, []).append(ref)
+        for path, file_refs in by_file.items():
+            with h5py.File(path, "r") as f:
+                for ref in file_refs:
+                    self._frames[(ref.path, ref.demo)] = f[f"data/{ref.demo}/obs/{image_key}"][:]
+
+    @property
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in self._frames.values())
+
+    def read(self, ref: EpisodeRef, indices: Iterable[int]) -> np.ndarray:
+        return self._frames[(ref.path, ref.demo)][list(indices)]
+
+    def close(self) -> None:
+        self._frames = {}

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 import torchvision.transforms.v2.functional as TF
 
-from robomutual.data.episodes import EpisodeRef, FrameReader
+from robomutual.data.episodes import EpisodeRef, FrameReader, InMemoryFrames
 from robomutual.errors import InputError
 
 
@@ -45,7 +45,7 @@ class FramePairDataset(torch.utils.data.Dataset):
 
     def __init__(self, sources: Sequence[Sequence[EpisodeRef]], weights: Sequence[float] | None, image_size: int,
                  crop_scale: tuple[float, float] = (0.2, 1.0), brightness: float = 0.5, seed: int = 0,
-                 augment: bool = True) -> None:
+                 augment: bool = True, preload: bool = False) -> None:
         if not sources or any(len(s) == 0 for s in sources):
             raise InputError("every pretraining source needs at least one episode")
         weights = [1.0] * len(sources) if weights is None else list(weights)
@@ -61,7 +61,8 @@ class FramePairDataset(torch.utils.data.Dataset):
         self.probs = np.asarray(weights, dtype=np.float64) / sum(weights)
         self.image_size, self.crop_scale, self.brightness = image_size, crop_scale, brightness
         self.seed, self.augment = seed, augment
-        self.reader = FrameReader()
+        # preload: every frame in memory (fast steps, use with num_workers=0); else lazy HDF5 reads
+        self.reader = InMemoryFrames([r for s in self.sources for r in s]) if preload else FrameReader()
 
     def __len__(self) -> int:
         return 2**62  # items are drawn, not enumerated; the sampler decides which k are used

@@ -58,6 +58,9 @@ class PretrainConfig(RunConfig):
     bf16: bool = False
     # channels_last memory format for the visual tower (faster convolutions on CPU with bf16)
     channels_last: bool = False
+    # Read every corpus frame into memory first (about 2 GB for the built-in corpus at 96 px); then
+    # num_workers=0 is fastest, since loader processes compete with the model for the CPU.
+    preload: bool = False
     num_workers: int = 1
     save_every: int = 500
     log_every: int = 20
@@ -81,7 +84,7 @@ def lr_at(step: int, cfg: PretrainConfig) -> float:
 def build_dataset(cfg: PretrainConfig) -> FramePairDataset:
     sources = [index_episodes(d) for d in cfg.datasets]
     return FramePairDataset(sources, cfg.weights, cfg.encoder.image_size, (cfg.crop_scale_min, 1.0),
-                            cfg.brightness, seed=cfg.seed)
+                            cfg.brightness, seed=cfg.seed, preload=cfg.preload)
 
 
 def contrastive_loss(model: torch.nn.Module, encoder: MultimodalEncoder, frames: torch.Tensor, text: torch.Tensor,

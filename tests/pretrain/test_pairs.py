@@ -1,0 +1,58 @@
+"""Frame-pair sampling: distinct sorted frames, crops in bounds, determinism, preload equals lazy reads."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+
+from robomutual.data.episodes import index_episodes
+from robomutual.errors import InputError
+from robomutual.pretrain.pairs import FramePairDataset, StepBatchSampler, crop_box, sample_pair_indices
+from tests.conftest import write_square_episodes
+
+
+@given(length=st.integers(2, 500), seed=st.integers(0, 2**32 - 1))
+def test_pair_indices_are_distinct_sorted_and_in_range(length, seed):
+    i, j = sample_pair_indices(length, np.random.default_rng(seed))
+    assert 0 <= i < j < length
+
+
+def test_pair_indices_are_uniform():
+    rng = np.random.default_rng(0)
+    counts = np.zeros(5)
+    for _ in range(5000):
+        i, j = sample_pair_indices(5, rng)
+        counts[i] += 1
+        counts[j] += 1
+    assert np.allclose(counts / counts.sum(), 0.2, atol=0.02)
+    with pytest.raises(InputError, match="at least 2 frames"):
+        sample_pair_indices(1, rng)
+
+
+@given(h=st.integers(8, 200), w=st.integers(8, 200), seed=st.integers(0, 1000))
+def test_crop_box_stays_inside(h, w, seed):
+    top, left, ch, cw = crop_box(h, w, (0.2, 1.0), np.random.default_rng(seed))
+    assert 0 <= top and 0 <= left and top + ch <= h and left + cw <= w and ch > 0 and cw > 0
+
+
+def test_samples_reproduce_and_preload_matches_lazy(tmp_path):
+    write_square_episodes(tmp_path, num_tasks=2, demos=2)
+    refs = index_episodes(tmp_path)
+    lazy = FramePairDataset([refs], None, 24, seed=3)
+    eager = FramePairDataset([refs], None, 24, seed=3, preload=True)
+    for k in (0, 5, 17):
+        a, b = lazy[k], eager[k]
+        assert torch.equal(a["frames"], b["frames"]) and a["text"] == b["text"]
+        assert a["frames"].shape == (2, 3, 24, 24)
+    assert not torch.equal(lazy[0]["frames"], lazy[1]["frames"])
+
+
+def test_step_sampler_splits_the_global_batch_across_ranks():
+    ranks = [list(StepBatchSampler(2, 4, 8, r, 2)) for r in range(2)]
+    assert ranks[0] == [list(range(16, 20)), list(range(24, 28))]
+    assert ranks[1] == [list(range(20, 24)), list(range(28, 32))]
+    with pytest.raises(InputError, match="divisible"):
+        StepBatchSampler(0, 1, 7, 0, 2)
