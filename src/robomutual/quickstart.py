@@ -117,7 +117,7 @@ def quickstart(cfg: QuickstartConfig) -> Path:
     pretrain_dir = pretrain(PretrainConfig(datasets=[str(corpus_dir)], encoder=cfg.encoder, steps=cfg.pretrain_steps,
                                            batch_size=cfg.pretrain_batch, output_dir=run_dir / "pretrain",
                                            bf16=not cfg.tiny, channels_last=not cfg.tiny, threads=threads,
-                                           seed=cfg.seed, num_workers=0 if cfg.tiny else 1))
+                                           seed=cfg.seed, preload=True, num_workers=0))
     seconds["pretrain"] = time.perf_counter() - t
 
     t = _stage(4, "embedding cache, gap statistics, retrieval and figures")
