@@ -53,6 +53,10 @@ class QuickstartConfig(RunConfig):
     encoder: EncoderConfig = field(default_factory=lambda: EncoderConfig(visual="resnet18", image_size=64))
     pretrain_steps: int = 600
     pretrain_batch: int = 64
+    # Milder augmentation than DecisionNCE's (brightness 0.5, crop scale 0.2-1): from random init on this
+    # machine, those settings left held-in retrieval at 37% top-1 after 300 steps, these at 74%.
+    pretrain_brightness: float = 0.0
+    pretrain_crop_scale_min: float = 0.8
     gap: GapConfig = field(default_factory=GapConfig)
     policy: PolicyConfig = field(default_factory=lambda: PolicyConfig(profile="cpu"))
     policy_steps: int = 1000
@@ -117,7 +121,9 @@ def quickstart(cfg: QuickstartConfig) -> Path:
     pretrain_dir = pretrain(PretrainConfig(datasets=[str(corpus_dir)], encoder=cfg.encoder, steps=cfg.pretrain_steps,
                                            batch_size=cfg.pretrain_batch, output_dir=run_dir / "pretrain",
                                            bf16=not cfg.tiny, channels_last=not cfg.tiny, threads=threads,
-                                           seed=cfg.seed, preload=True, num_workers=0))
+                                           seed=cfg.seed, preload=True, num_workers=0,
+                                           brightness=cfg.pretrain_brightness,
+                                           crop_scale_min=cfg.pretrain_crop_scale_min))
     seconds["pretrain"] = time.perf_counter() - t
 
     t = _stage(4, "embedding cache, gap statistics, retrieval and figures")
