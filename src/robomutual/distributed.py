@@ -6,7 +6,9 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import torch
 import torch.distributed as dist
@@ -74,6 +76,16 @@ def gather_with_grad(x: torch.Tensor, info: DistInfo) -> torch.Tensor:
     if not info.enabled:
         return x
     return _GatherWithGrad.apply(x)
+
+
+def shared_run_dir(make: Callable[[], Path], info: DistInfo) -> Path:
+    """Rank 0 creates the run folder; every rank gets its path (checkpoints all go to rank 0's folder)."""
+    run_dir = make() if info.is_main else None
+    if info.enabled:
+        holder = [str(run_dir) if run_dir else None]
+        dist.broadcast_object_list(holder, src=0)
+        run_dir = Path(holder[0])
+    return run_dir
 
 
 def print0(*args: object, info: DistInfo | None = None, **kwargs: object) -> None:

@@ -65,7 +65,7 @@ def test_load_errors_name_the_file(tmp_path):
         GapStats.load(tmp_path / "missing.safetensors")
     foreign = tmp_path / "foreign.safetensors"
     save_file({"visual_mean": torch.zeros(3), "text_mean": torch.zeros(3)}, str(foreign))
-    with pytest.raises(InputError, match=r"not written by GapStats\.save"):
+    with pytest.raises(InputError, match="not a gap statistics file written by robomutual"):
         GapStats.load(foreign)
     garbage = tmp_path / "garbage.safetensors"
     garbage.write_bytes(b"not a safetensors file")

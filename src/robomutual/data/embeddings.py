@@ -8,17 +8,15 @@ gap tools read this file instead of running the encoder.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from safetensors import safe_open
-from safetensors.torch import save_file
 
 from robomutual.encoders.identity import EncoderIdentity
 from robomutual.errors import InputError
 from robomutual.gap.checks import check_embeddings
+from robomutual.tagged_file import read_tagged, write_tagged
 
 FORMAT_KEY = "robomutual.embeddings"
 FORMAT_VERSION = 1
@@ -63,9 +61,6 @@ class EmbeddingSet:
         return int(self.visual.shape[1])
 
     def save(self, path: str | Path) -> Path:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tensors = {k: getattr(self, k).detach().cpu().contiguous() for k in TENSOR_KEYS}
         meta = {
             "format_version": FORMAT_VERSION,
             "task_names": self.task_names,
@@ -74,30 +69,12 @@ class EmbeddingSet:
             "text_is_canonical": self.text_is_canonical,
             "encoder": self.encoder.to_dict(),
         }
-        tmp = path.with_name(path.name + ".tmp")
-        save_file(tensors, str(tmp), metadata={FORMAT_KEY: json.dumps(meta)})
-        tmp.replace(path)
-        return path
+        return write_tagged(path, {k: getattr(self, k) for k in TENSOR_KEYS}, FORMAT_KEY, meta)
 
     @classmethod
     def load(cls, path: str | Path) -> EmbeddingSet:
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"embedding file {path} does not exist; create it with `robomutual embed`")
-        try:
-            with safe_open(str(path), framework="pt") as f:
-                header = f.metadata() or {}
-                tensors = {k: f.get_tensor(k) for k in f.keys()}
-        except Exception as exc:
-            raise InputError(f"{path} is not a readable safetensors file ({exc})") from exc
-        if FORMAT_KEY not in header:
-            raise InputError(f"{path} has no '{FORMAT_KEY}' metadata: it is not a robomutual embedding file")
-        meta = json.loads(header[FORMAT_KEY])
-        if meta.get("format_version") != FORMAT_VERSION:
-            raise InputError(f"{path} has embedding format version {meta.get('format_version')}, expected {FORMAT_VERSION}")
-        missing = set(TENSOR_KEYS) - set(tensors)
-        if missing:
-            raise InputError(f"{path} lacks the tensors {sorted(missing)}")
+        tensors, meta = read_tagged(path, FORMAT_KEY, FORMAT_VERSION, TENSOR_KEYS, "embedding file",
+                                    "`robomutual embed`")
         return cls(
             visual=tensors["visual"], visual_task=tensors["visual_task"],
             text=tensors["text"], text_task=tensors["text_task"],

@@ -7,17 +7,15 @@ A statistics file records the encoder identity so that it can never be applied t
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from safetensors import safe_open
-from safetensors.torch import save_file
 
 from robomutual.encoders.identity import EncoderIdentity
 from robomutual.errors import IncompatibleError, InputError
 from robomutual.gap.checks import check_embeddings
+from robomutual.tagged_file import read_tagged, write_tagged
 
 FORMAT_KEY = "robomutual.gap_stats"
 FORMAT_VERSION = 1
@@ -96,37 +94,15 @@ class GapStats:
 
     def save(self, path: str | Path) -> Path:
         """Write a safetensors file; the JSON metadata (dim, counts, encoder identity) is in its header."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tensors = {"visual_mean": self.visual_mean.detach().cpu().contiguous(),
-                   "text_mean": self.text_mean.detach().cpu().contiguous()}
-        tmp = path.with_name(path.name + ".tmp")
-        save_file(tensors, str(tmp), metadata={FORMAT_KEY: json.dumps(self.to_metadata(), sort_keys=True)})
-        tmp.replace(path)  # atomic: a reader never sees a half-written file
-        return path
+        return write_tagged(path, {"visual_mean": self.visual_mean, "text_mean": self.text_mean}, FORMAT_KEY,
+                            self.to_metadata())
 
     @classmethod
     def load(cls, path: str | Path, expected_encoder: EncoderIdentity | None = None) -> GapStats:
         """Read a file written by ``save``; with ``expected_encoder``, refuse statistics of another encoder."""
         path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(
-                f"gap statistics file {path} does not exist; create it with `robomutual gap fit --embeddings=...`"
-            )
-        try:
-            with safe_open(str(path), framework="pt") as f:
-                header = f.metadata() or {}
-                tensors = {k: f.get_tensor(k) for k in f.keys()}
-        except Exception as exc:
-            raise InputError(f"{path} is not a readable safetensors file ({exc})") from exc
-        if FORMAT_KEY not in header:
-            raise InputError(f"{path} has no '{FORMAT_KEY}' metadata: it was not written by GapStats.save")
-        meta = json.loads(header[FORMAT_KEY])
-        if meta.get("format_version") != FORMAT_VERSION:
-            raise InputError(f"{path} has gap-stats format version {meta.get('format_version')}, expected {FORMAT_VERSION}")
-        missing = {"visual_mean", "text_mean"} - set(tensors)
-        if missing:
-            raise InputError(f"{path} lacks the tensors {sorted(missing)}")
+        tensors, meta = read_tagged(path, FORMAT_KEY, FORMAT_VERSION, ("visual_mean", "text_mean"),
+                                    "gap statistics file", "`robomutual gap fit --embeddings=...`")
         encoder = EncoderIdentity.from_dict(meta["encoder"]) if meta.get("encoder") else None
         stats = cls(tensors["visual_mean"], tensors["text_mean"], int(meta["count_visual"]), int(meta["count_text"]), encoder)
         if stats.dim != int(meta["dim"]):

@@ -26,7 +26,7 @@ from robomutual.checkpointing import (
     save_training_state,
 )
 from robomutual.data.embeddings import EmbeddingSet
-from robomutual.distributed import init_distributed, print0
+from robomutual.distributed import init_distributed, print0, shared_run_dir
 from robomutual.encoders.multimodal import MultimodalEncoder
 from robomutual.errors import InputError
 from robomutual.gap.reducer import GapReducer
@@ -93,11 +93,7 @@ def train(cfg: TrainConfig) -> Path:
     if cfg.encoder_dir:
         encoder = MultimodalEncoder.load(cfg.encoder_dir)
         embeddings.encoder.require_same(encoder.identity, f"the encoder in {cfg.encoder_dir}")
-    run_dir = make_run_dir("train", cfg) if info.is_main else None
-    if info.enabled:
-        holder = [str(run_dir) if run_dir else None]
-        torch.distributed.broadcast_object_list(holder, src=0)
-        run_dir = Path(holder[0])
+    run_dir = shared_run_dir(lambda: make_run_dir("train", cfg), info)
 
     start_step, state = 0, None
     if cfg.resume:

@@ -26,7 +26,7 @@ from robomutual.checkpointing import (
     save_training_state,
 )
 from robomutual.data.episodes import index_episodes
-from robomutual.distributed import DistInfo, gather_with_grad, init_distributed, print0
+from robomutual.distributed import DistInfo, gather_with_grad, init_distributed, print0, shared_run_dir
 from robomutual.encoders.multimodal import EncoderConfig, MultimodalEncoder
 from robomutual.errors import InputError
 from robomutual.pretrain.losses import decisionnce_p_loss, decisionnce_t_loss
@@ -108,11 +108,7 @@ def pretrain(cfg: PretrainConfig) -> Path:
     info = init_distributed()
     configure_threads(cfg.threads)
     seed_everything(cfg.seed)
-    run_dir = make_run_dir("pretrain", cfg) if info.is_main else None
-    if info.enabled:  # every rank writes checkpoints into rank 0's folder
-        holder = [str(run_dir) if run_dir else None]
-        torch.distributed.broadcast_object_list(holder, src=0)
-        run_dir = Path(holder[0])
+    run_dir = shared_run_dir(lambda: make_run_dir("pretrain", cfg), info)
 
     dataset = build_dataset(cfg)
     start_step = 0
