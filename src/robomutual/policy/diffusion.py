@@ -30,6 +30,9 @@ def make_scheduler(kind: str, steps: int, beta_min: float, beta_max: float):
 def add_noise(scheduler: DDPMScheduler, x0: torch.Tensor, generator: torch.Generator | None = None
               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(noisy x_t, the noise, t) with t uniform over the training steps, per sample."""
-    t = torch.randint(0, scheduler.config.num_train_timesteps, (x0.shape[0],), generator=generator, device=x0.device)
-    noise = torch.randn(x0.shape, generator=generator, device=x0.device, dtype=x0.dtype)
+    # draw where the generator lives (a CPU generator keeps runs reproducible on any device), then move
+    where = generator.device if generator is not None else x0.device
+    t = torch.randint(0, scheduler.config.num_train_timesteps, (x0.shape[0],), generator=generator, device=where)
+    noise = torch.randn(x0.shape, generator=generator, device=where, dtype=x0.dtype)
+    t, noise = t.to(x0.device), noise.to(x0.device)
     return scheduler.add_noise(x0, noise, t), noise, t

@@ -90,9 +90,13 @@ class RoboMutualPolicy(nn.Module):
         scheduler.set_timesteps(self.cfg.ddim_steps if sampler == "ddim" else self.cfg.diffusion_steps)
         feats = self.features(self.prepare_images(agent), self.prepare_images(wrist), goal)
         state = self.state_norm.normalize(state)
-        x = torch.randn(agent.shape[0], self.cfg.chunk, self.cfg.action_dim, generator=generator, device=agent.device)
+        where = generator.device if generator is not None else agent.device
+        x = torch.randn(agent.shape[0], self.cfg.chunk, self.cfg.action_dim, generator=generator,
+                        device=where).to(agent.device)
         for t in scheduler.timesteps:
             steps = torch.full((x.shape[0],), int(t), device=x.device)
             eps = self.denoiser(feats, steps, x, state)  # fp32: bf16 makes the small MLP slower on CPU
+            # DDPM draws its step noise from `generator` (diffusers moves CPU draws to the sample's device);
+            # DDIM with eta=0 draws none
             x = scheduler.step(eps, int(t), x, generator=generator).prev_sample
         return self.action_norm.unnormalize(x.clamp(-1, 1))
