@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import math
+import time
 from pathlib import Path
+
+import torch
 
 from robomutual.errors import InputError
 
@@ -48,3 +52,36 @@ class Loggers:
             self.tb.close()
         if self.run is not None:
             self.run.finish()
+
+
+class TrainingProgress:
+    """Progress bar, periodic loss / lr / samples-per-second records, loggers, and history.jsonl at the end."""
+
+    def __init__(self, desc: str, total: int, initial: int, log_every: int, loggers: Loggers, show: bool) -> None:
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=total, initial=initial, desc=desc, disable=not show)
+        self.total, self.log_every, self.loggers = total, log_every, loggers
+        self.history: list[dict[str, float]] = []
+        self.tick, self.seen = time.perf_counter(), 0
+
+    def update(self, step: int, samples: int, loss: torch.Tensor, lr: float) -> None:
+        self.seen += samples
+        self.bar.update(1)
+        if step % self.log_every and step != self.total:
+            return
+        rate = self.seen / (time.perf_counter() - self.tick)
+        record = {"step": step, "loss": loss.item(), "lr": lr, "samples_per_s": rate}
+        self.history.append(record)
+        self.bar.set_postfix(loss=f"{record['loss']:.4f}", sps=f"{rate:.0f}")
+        self.loggers.log({k: v for k, v in record.items() if k != "step"}, step)
+        self.tick, self.seen = time.perf_counter(), 0
+
+    def close(self, run_dir: Path | None) -> None:
+        """Close the bar and loggers; append the records to ``run_dir/history.jsonl`` (main process only)."""
+        self.bar.close()
+        self.loggers.close()
+        if run_dir is not None:
+            with (Path(run_dir) / "history.jsonl").open("a") as f:
+                for record in self.history:
+                    f.write(json.dumps(record) + "\n")

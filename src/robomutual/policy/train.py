@@ -11,8 +11,6 @@ with the policy. Each step draws its batch from a generator seeded by (seed, ste
 from __future__ import annotations
 
 import copy
-import json
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -39,7 +37,7 @@ from robomutual.policy.modeling import RoboMutualPolicy
 from robomutual.policy.normalization import MinMax
 from robomutual.runs import RunConfig, make_run_dir
 from robomutual.runtime import configure_threads, seed_everything
-from robomutual.training import Loggers, warmup_cosine
+from robomutual.training import Loggers, TrainingProgress, warmup_cosine
 
 
 @dataclass
@@ -126,13 +124,10 @@ def train(cfg: TrainConfig) -> Path:
         torch.set_rng_state(state["rng"]["torch"])
 
     loggers = Loggers(run_dir, cfg.name, asdict(cfg), cfg.tensorboard, cfg.wandb, info.is_main)
-    from tqdm import tqdm
-
-    bar = tqdm(total=cfg.steps, initial=start_step, desc="train", disable=not (cfg.progress and info.is_main))
-    local_batch = cfg.batch_size // info.world
+    progress = TrainingProgress("train", cfg.steps, start_step, cfg.log_every, loggers, cfg.progress and info.is_main)
     if cfg.batch_size % info.world:
         raise InputError(f"batch_size={cfg.batch_size} must be divisible by the number of processes ({info.world})")
-    history, tick, seen = [], time.perf_counter(), 0
+    local_batch = cfg.batch_size // info.world
     step = start_step
 
     def write(folder: Path) -> None:
@@ -160,23 +155,11 @@ def train(cfg: TrainConfig) -> Path:
                 for e, p in zip(ema.parameters(), model.parameters(), strict=True):
                     e.lerp_(p, 1 - cfg.ema)
         step += 1
-        seen += local_batch * info.world
-        bar.update(1)
-        if step % cfg.log_every == 0 or step == cfg.steps:
-            rate = seen / (time.perf_counter() - tick)
-            record = {"step": step, "loss": loss.item(), "lr": scheduler.get_last_lr()[0], "samples_per_s": rate}
-            history.append(record)
-            bar.set_postfix(loss=f"{record['loss']:.4f}", sps=f"{rate:.0f}")
-            loggers.log({k: v for k, v in record.items() if k != "step"}, step)
-            tick, seen = time.perf_counter(), 0
+        progress.update(step, local_batch * info.world, loss, scheduler.get_last_lr()[0])
         if info.is_main and (step % cfg.save_every == 0 or step == cfg.steps):
             save_checkpoint(run_dir, step, write)
-    bar.close()
-    loggers.close()
+    progress.close(run_dir if info.is_main else None)
     if info.is_main:
-        with (run_dir / "history.jsonl").open("a") as f:
-            for record in history:
-                f.write(json.dumps(record) + "\n")
         print0(f"policy -> {run_dir / 'checkpoints' / 'last'}")
     if info.enabled:
         torch.distributed.barrier()

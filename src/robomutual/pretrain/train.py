@@ -12,7 +12,6 @@ at start-up, for every distinct instruction of the data.
 from __future__ import annotations
 
 import json
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -33,7 +32,7 @@ from robomutual.pretrain.losses import decisionnce_p_loss, decisionnce_t_loss
 from robomutual.pretrain.pairs import FramePairDataset, StepBatchSampler
 from robomutual.runs import RunConfig, make_run_dir
 from robomutual.runtime import configure_threads, seed_everything
-from robomutual.training import Loggers, warmup_cosine
+from robomutual.training import Loggers, TrainingProgress, warmup_cosine
 
 
 @dataclass
@@ -144,11 +143,8 @@ def pretrain(cfg: PretrainConfig) -> Path:
     loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, num_workers=cfg.num_workers,
                                          persistent_workers=cfg.num_workers > 0)
     loggers = Loggers(run_dir, cfg.name, asdict(cfg), cfg.tensorboard, cfg.wandb, info.is_main)
-    from tqdm import tqdm
-
-    bar = tqdm(total=cfg.steps, initial=start_step, desc="pretrain", disable=not (cfg.progress and info.is_main))
-    history: list[dict[str, float]] = []
-    step, tick, seen = start_step, time.perf_counter(), 0
+    progress = TrainingProgress("pretrain", cfg.steps, start_step, cfg.log_every, loggers, cfg.progress and info.is_main)
+    step = start_step
 
     def write_checkpoint(folder: Path) -> None:
         encoder.save(folder / "encoder")
@@ -167,24 +163,12 @@ def pretrain(cfg: PretrainConfig) -> Path:
         optimizer.step()
         scheduler.step()
         step += 1
-        seen += b * info.world
-        bar.update(1)
-        if step % cfg.log_every == 0 or step == cfg.steps:
-            rate = seen / (time.perf_counter() - tick)
-            record = {"step": step, "loss": loss.item(), "lr": scheduler.get_last_lr()[0], "samples_per_s": rate}
-            history.append(record)
-            bar.set_postfix(loss=f"{record['loss']:.3f}", sps=f"{rate:.0f}")
-            loggers.log({k: v for k, v in record.items() if k != "step"}, step)
-            tick, seen = time.perf_counter(), 0
+        progress.update(step, b * info.world, loss, scheduler.get_last_lr()[0])
         if info.is_main and (step % cfg.save_every == 0 or step == cfg.steps):
             save_checkpoint(run_dir, step, write_checkpoint)
-    bar.close()
-    loggers.close()
+    progress.close(run_dir if info.is_main else None)
     if info.is_main:
         encoder.save(run_dir / "encoder")
-        with (run_dir / "history.jsonl").open("a") as f:
-            for record in history:
-                f.write(json.dumps(record) + "\n")
         print0(f"encoder -> {run_dir / 'encoder'} (identity {encoder.identity.checksum})")
     if info.enabled:
         torch.distributed.barrier()
