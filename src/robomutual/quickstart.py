@@ -47,7 +47,7 @@ class QuickstartConfig(RunConfig):
     tiny: bool = False
     num_demos: int = 50
     prompt_demos: int = 5
-    corpus_demos: int = 10
+    corpus_demos: int = 8
     image_size: int = 96
     workers: int = 2
     encoder: EncoderConfig = field(default_factory=lambda: EncoderConfig(visual="resnet18", image_size=64))
@@ -61,7 +61,7 @@ class QuickstartConfig(RunConfig):
     policy: PolicyConfig = field(default_factory=lambda: PolicyConfig(profile="cpu"))
     policy_steps: int = 1000
     policy_batch: int = 64
-    eval_episodes: int = 5
+    eval_episodes: int = 4
     eval_max_steps: int = 150
     # receding horizon acts on a whole chunk per prediction: 6x fewer policy calls than temporal ensembling
     eval_execution: str = "receding"
