@@ -17,6 +17,7 @@ from robomutual.data.embeddings import EmbeddingSet
 from robomutual.data.episodes import FrameReader, index_episodes
 from robomutual.encoders.multimodal import EncoderConfig, MultimodalEncoder
 from robomutual.envs.tasks import instructions
+from robomutual.errors import InputError
 from robomutual.runs import RunConfig, make_run_dir
 from robomutual.runtime import configure_threads
 
@@ -72,8 +73,6 @@ def embed_dataset(encoder: MultimodalEncoder, dataset: str | Path, paraphrases: 
 
 
 def embed(cfg: EmbedConfig) -> Path:
-    from robomutual.errors import InputError
-
     if not cfg.dataset:
         raise InputError("--dataset is required: a folder of episode HDF5 files (from `robomutual demos`)")
     configure_threads(cfg.threads)

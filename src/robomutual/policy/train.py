@@ -101,16 +101,18 @@ def train(cfg: TrainConfig) -> Path:
         start_step = int(state["step"])
         cfg.policy = model.cfg
     data = ChunkDataset.load(cfg.dataset, embeddings, cfg.policy.chunk, cfg.policy.image_size)
+    served = None  # the checkpoint's served weights: the EMA's, when it trained with EMA
     if state is None:
         model = build_policy(cfg, data)
     elif state.get("raw_model") is not None:
+        served = {k: v.clone() for k, v in model.state_dict().items()}
         model.load_state_dict(state["raw_model"])
     model.to(info.device).train()
     if cfg.policy.channels_last:
         model.to(memory_format=torch.channels_last)
     ema = copy.deepcopy(model).eval() if cfg.ema > 0 else None
-    if ema is not None and state is not None:
-        ema.load_state_dict(load_policy(resolve_checkpoint(cfg.resume))[0].state_dict())
+    if ema is not None and served is not None:
+        ema.load_state_dict(served)
     net = torch.nn.parallel.DistributedDataParallel(model) if info.enabled else model
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay,
