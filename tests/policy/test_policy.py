@@ -158,3 +158,13 @@ def test_errors_are_clear(tiny_data, tmp_path):
         load_policy(ckpt)
     with pytest.raises(InputError, match="--dataset and --embeddings are required"):
         train(TrainConfig(output_dir=tmp_path / "x"))
+
+
+def test_ema_checkpoint_serves_averaged_weights_and_live_batchnorm_stats(tiny_data, tmp_path):
+    run = train(_train_cfg(tiny_data, tmp_path / "ema", steps=3, save_every=3, ema=0.5))
+    served = load_policy(run / "checkpoints" / "last")[0].state_dict()
+    raw = torch.load(run / "checkpoints" / "last" / "training_state" / "state.pt", weights_only=True)["raw_model"]
+    bn = "agent_encoder.stem.1.running_mean"
+    assert torch.equal(served[bn], raw[bn])  # running statistics follow the trained model
+    weight = "agent_encoder.stem.0.weight"
+    assert not torch.equal(served[weight], raw[weight])  # parameters are averaged

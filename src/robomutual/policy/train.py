@@ -156,6 +156,9 @@ def train(cfg: TrainConfig) -> Path:
             with torch.no_grad():
                 for e, p in zip(ema.parameters(), model.parameters(), strict=True):
                     e.lerp_(p, 1 - cfg.ema)
+                # buffers (BatchNorm running statistics) are not averaged: the EMA model uses the live ones
+                for e, b in zip(ema.buffers(), model.buffers(), strict=True):
+                    e.copy_(b)
         step += 1
         progress.update(step, local_batch * info.world, loss, scheduler.get_last_lr()[0])
         if info.is_main and (step % cfg.save_every == 0 or step == cfg.steps):
