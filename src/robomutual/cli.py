@@ -21,6 +21,8 @@ class Verb:
     config_class: type
     run: Callable[[object], object]
     summary: str
+    # the flag a leading positional argument fills (`robomutual experiment grid.toml`)
+    positional: str | None = None
 
 
 def _verbs() -> dict[str, Verb]:
@@ -29,6 +31,8 @@ def _verbs() -> dict[str, Verb]:
     from robomutual.embed import EmbedConfig, embed
     from robomutual.envs import cli as envs_cli
     from robomutual.eval.run import EvalConfig, evaluate
+    from robomutual.experiments.report import ReportConfig, report
+    from robomutual.experiments.runner import ExperimentConfig, run_experiment
     from robomutual.gap import cli as gap_cli
     from robomutual.policy.train import TrainConfig, train
     from robomutual.pretrain.train import PretrainConfig, pretrain
@@ -41,6 +45,11 @@ def _verbs() -> dict[str, Verb]:
         "embed": Verb(EmbedConfig, embed, "embedding cache: visual goal of every demo, every instruction and paraphrase"),
         "train": Verb(TrainConfig, train, "the diffusion policy on cached goal embeddings of one prompt modality"),
         "eval": Verb(EvalConfig, evaluate, "rollouts of a policy prompted with text or visual goals, with controls"),
+        "experiment": Verb(ExperimentConfig, run_experiment,
+                           "train and evaluate every cell of a grid file (the paper's figures); re-run to resume",
+                           positional="grid"),
+        "report": Verb(ReportConfig, report, "markdown + figures of a grid folder's finished cells",
+                       positional="grid_dir"),
         "gap fit": Verb(gap_cli.GapFitConfig, gap_cli.gap_fit, "fit per-modality gap statistics on an embedding file"),
         "gap report": Verb(gap_cli.GapReportConfig, gap_cli.gap_report,
                            "retrieval, cosine statistics, heatmaps and t-SNE of an embedding file"),
@@ -69,6 +78,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 0
         print(f"robomutual: unknown verb {' '.join(argv[:2])!r}\n\n{_usage(verbs)}", file=sys.stderr)
         return 2
+    if verb.positional and rest and not rest[0].startswith("-"):
+        rest = [f"--{verb.positional}={rest[0]}", *rest[1:]]
     cfg = draccus.parse(verb.config_class, args=rest, prog=f"robomutual {name}")
     try:
         verb.run(cfg)

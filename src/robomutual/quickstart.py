@@ -1,12 +1,12 @@
 """``robomutual quickstart``: the whole method end to end on the built-in benchmark, offline.
 
-1. scripted-expert demos of the ``ambiguous`` suite (training data) and a held-out set for visual prompts;
-2. the out-of-domain encoder corpus (MT50 tasks, other cameras, paraphrased instructions);
-3. DecisionNCE-T pretraining of the visual tower on the corpus;
-4. the embedding cache of the training demos and their instructions, the gap statistics and their figures;
-5. the policy, trained on VISUAL goals only;
-6. evaluation with visual prompts, text prompts, unseen paraphrases, and the wrong / blind controls;
-7. report.md with the results table and the figures.
+1. scripted-expert demos of the ``ambiguous`` suite (training data), a held-out set for visual prompts and
+   the out-of-domain encoder corpus (MT50 tasks, other cameras, paraphrased instructions);
+2. DecisionNCE-T pretraining of the visual tower on the corpus;
+3. the embedding cache of the training demos and their instructions, the gap statistics and their figures;
+4. the policy, trained on VISUAL goals only;
+5. evaluation with visual prompts, text prompts, unseen paraphrases, and the wrong / blind controls;
+6. report.md with the results table and the figures.
 
 ``--tiny=true`` runs the same path at toy size (2 tasks, a few steps) in well under a minute.
 """
@@ -20,7 +20,7 @@ from pathlib import Path
 
 from robomutual.embed import embed_dataset
 from robomutual.encoders.multimodal import EncoderConfig, MultimodalEncoder
-from robomutual.envs.demos import make_jobs, run_jobs, write_summary
+from robomutual.envs.benchmark_data import BenchmarkData, prepare
 from robomutual.eval.plots import plot_success
 from robomutual.eval.run import EvalConfig, evaluate
 from robomutual.gap.reducer import GapConfig
@@ -80,16 +80,8 @@ class QuickstartConfig(RunConfig):
             self.eval_episodes, self.eval_max_steps = 1, 3
 
 
-def _generate(jobs, workers: int, path: Path) -> dict[str, object]:
-    start = time.perf_counter()
-    summary = write_summary(run_jobs(jobs, workers), path, time.perf_counter() - start)
-    return {"folder": str(jobs[0].path.parent), "demos": summary["total_demos"],
-            "megabytes": round(summary["total_bytes"] / 1e6, 1), "wall_seconds": round(summary["wall_seconds"], 1),
-            "expert_success": {k: v["expert_success"] for k, v in summary["tasks"].items()}}
-
-
 def _stage(number: int, text: str) -> float:
-    print(f"[quickstart {number}/7] {text}", flush=True)
+    print(f"[quickstart {number}/6] {text}", flush=True)
     return time.perf_counter()
 
 
@@ -98,26 +90,20 @@ def quickstart(cfg: QuickstartConfig) -> Path:
     run_dir = make_run_dir("quickstart", cfg)
     started = time.perf_counter()
     tasks = ["drawer-open", "drawer-close"] if cfg.tiny else None
-    root, size = cfg.data_root, cfg.image_size
-    demos_dir, prompts_dir = root / f"ambiguous_{size}px", root / f"ambiguous_prompts_{size}px"
-    corpus_dir = root / f"corpus_mt50_{size}px"
+    size = cfg.image_size
+    data = BenchmarkData.at(cfg.data_root, "ambiguous", size)
+    demos_dir, prompts_dir, corpus_dir = data.demos, data.prompts, data.corpus
     report: dict[str, object] = {"seconds": {}}
     seconds = report["seconds"]
 
-    t = _stage(1, f"demos of the ambiguous suite -> {demos_dir}, held-out prompt demos -> {prompts_dir}")
-    report["demos"] = _generate(make_jobs("ambiguous", demos_dir, cfg.num_demos, cfg.seed, size, None, 2.0, tasks=tasks),
-                                cfg.workers, run_dir / "generation_demos.json")
-    # another seed: the prompt demos never share an initial state with training demos or evaluated episodes
-    report["prompt_demos"] = _generate(make_jobs("ambiguous", prompts_dir, cfg.prompt_demos, cfg.seed + 1000, size,
-                                                 None, 2.0, tasks=tasks), cfg.workers, run_dir / "generation_prompts.json")
-    seconds["demos"] = time.perf_counter() - t
-    t = _stage(2, f"out-of-domain encoder corpus -> {corpus_dir}")
-    corpus_tasks = ["drawer-open", "reach"] if cfg.tiny else None
-    report["corpus"] = _generate(make_jobs("mt50", corpus_dir, cfg.corpus_demos, cfg.seed, size, None, 2.0,
-                                           tasks=corpus_tasks, corpus=True), cfg.workers, run_dir / "generation_corpus.json")
-    seconds["corpus"] = time.perf_counter() - t
+    t = _stage(1, f"demos of the ambiguous suite -> {data.demos}, held-out prompt demos -> {data.prompts}, "
+                  f"out-of-domain encoder corpus -> {data.corpus}")
+    report.update(prepare(data, "ambiguous", cfg.num_demos, cfg.prompt_demos, cfg.corpus_demos, cfg.image_size,
+                          cfg.seed, cfg.workers, run_dir, tasks=tasks,
+                          corpus_tasks=["drawer-open", "reach"] if cfg.tiny else None))
+    seconds["data"] = time.perf_counter() - t
 
-    t = _stage(3, f"DecisionNCE pretraining, {cfg.pretrain_steps} steps")
+    t = _stage(2, f"DecisionNCE pretraining, {cfg.pretrain_steps} steps")
     pretrain_dir = pretrain(PretrainConfig(datasets=[str(corpus_dir)], encoder=cfg.encoder, steps=cfg.pretrain_steps,
                                            batch_size=cfg.pretrain_batch, output_dir=run_dir / "pretrain",
                                            bf16=not cfg.tiny, channels_last=not cfg.tiny, threads=threads,
@@ -126,7 +112,7 @@ def quickstart(cfg: QuickstartConfig) -> Path:
                                            crop_scale_min=cfg.pretrain_crop_scale_min))
     seconds["pretrain"] = time.perf_counter() - t
 
-    t = _stage(4, "embedding cache, gap statistics, retrieval and figures")
+    t = _stage(3, "embedding cache, gap statistics, retrieval and figures")
     encoder_dir = pretrain_dir / "encoder"
     embeddings = embed_dataset(MultimodalEncoder.load(encoder_dir), demos_dir)
     embeddings_path = embeddings.save(run_dir / "embeddings.safetensors")
@@ -134,7 +120,7 @@ def quickstart(cfg: QuickstartConfig) -> Path:
     report["retrieval"] = {c: m["retrieval"] for c, m in gap["by_collapse"].items()}
     seconds["embed_gap"] = time.perf_counter() - t
 
-    t = _stage(5, f"policy on VISUAL goals only, {cfg.policy_steps} steps")
+    t = _stage(4, f"policy on VISUAL goals only, {cfg.policy_steps} steps")
     cfg.policy.train_modality, cfg.policy.gap = "visual", cfg.gap
     train_dir = train(TrainConfig(dataset=str(demos_dir), embeddings=str(embeddings_path), encoder_dir=str(encoder_dir),
                                   policy=cfg.policy, steps=cfg.policy_steps, batch_size=cfg.policy_batch,
@@ -142,7 +128,7 @@ def quickstart(cfg: QuickstartConfig) -> Path:
                                   output_dir=run_dir / "train", threads=threads, seed=cfg.seed))
     seconds["train"] = time.perf_counter() - t
 
-    t = _stage(6, "evaluation: " + ", ".join(CONDITIONS))
+    t = _stage(5, "evaluation: " + ", ".join(CONDITIONS))
     results = {}
     for label, (prompt, control, folder_name) in CONDITIONS.items():
         folder = evaluate(EvalConfig(policy=str(train_dir / "checkpoints" / "last"), tasks=tasks, prompt=prompt,
@@ -160,7 +146,7 @@ def quickstart(cfg: QuickstartConfig) -> Path:
                       for label, info in results.items()}
     seconds["eval"] = time.perf_counter() - t
     seconds["total"] = time.perf_counter() - started
-    _stage(7, "report")
+    _stage(6, "report")
     (run_dir / "report.json").write_text(json.dumps(report, indent=2) + "\n")
     (run_dir / "report.md").write_text(_markdown(cfg, report, gap))
     print(f"[quickstart] done in {seconds['total'] / 60:.1f} min: {run_dir / 'report.md'}")

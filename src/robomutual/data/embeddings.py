@@ -36,6 +36,9 @@ class EmbeddingSet:
     encoder: EncoderIdentity
     visual_episode: list[str] = field(default_factory=list)
     text_is_canonical: list[bool] = field(default_factory=list)
+    # Row in ``text`` of each visual goal's own instruction, where demos of one task carry different texts
+    # (synthetic captions); empty: every demo's instruction is its task's canonical one.
+    visual_text_row: list[int] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         check_embeddings(self.visual, "visual")
@@ -55,6 +58,12 @@ class EmbeddingSet:
             raise InputError(f"{len(self.visual_episode)} episode names for {self.visual.shape[0]} visual embeddings")
         if self.text_is_canonical and len(self.text_is_canonical) != self.text.shape[0]:
             raise InputError(f"{len(self.text_is_canonical)} canonical flags for {self.text.shape[0]} text embeddings")
+        if self.visual_text_row:
+            if len(self.visual_text_row) != self.visual.shape[0]:
+                raise InputError(f"{len(self.visual_text_row)} instruction rows for {self.visual.shape[0]} visual goals")
+            bad = [r for r in self.visual_text_row if not 0 <= r < self.text.shape[0]]
+            if bad:
+                raise InputError(f"visual_text_row holds rows {bad[:5]} outside [0, {self.text.shape[0]}) of text")
 
     @property
     def dim(self) -> int:
@@ -67,6 +76,7 @@ class EmbeddingSet:
             "instructions": self.instructions,
             "visual_episode": self.visual_episode,
             "text_is_canonical": self.text_is_canonical,
+            "visual_text_row": self.visual_text_row,
             "encoder": self.encoder.to_dict(),
         }
         return write_tagged(path, {k: getattr(self, k) for k in TENSOR_KEYS}, FORMAT_KEY, meta)
@@ -82,4 +92,5 @@ class EmbeddingSet:
             encoder=EncoderIdentity.from_dict(meta["encoder"]),
             visual_episode=list(meta.get("visual_episode", [])),
             text_is_canonical=[bool(b) for b in meta.get("text_is_canonical", [])],
+            visual_text_row=[int(r) for r in meta.get("visual_text_row", [])],
         )

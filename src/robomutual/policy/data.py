@@ -41,7 +41,7 @@ class ChunkDataset:
     chunk_index: torch.Tensor  # (N, H): frame rows of the chunk starting at each frame (padded at the end)
     frame_demo: torch.Tensor  # (N,) demo number of each frame
     demo_goal_row: torch.Tensor  # (num_demos,) row of the demo's visual goal in the embedding file
-    demo_text_row: torch.Tensor  # (num_demos,) row of the demo's canonical instruction in the embedding file
+    demo_text_row: torch.Tensor  # (num_demos,) row of the demo's instruction in the embedding file
     demo_task: list[str]
     embeddings: EmbeddingSet
 
@@ -61,7 +61,7 @@ class ChunkDataset:
             if key not in row_of:
                 raise IncompatibleError(f"demo {key} has no visual goal in the embedding file; run `robomutual embed "
                                         f"--dataset={dataset}` with the policy's encoder")
-            if ref.task not in canonical:
+            if not embeddings.visual_text_row and ref.task not in canonical:
                 raise IncompatibleError(f"task {ref.task!r} has no canonical instruction in the embedding file")
             with h5py.File(ref.path, "r") as f:
                 demo = f[f"data/{ref.demo}"]
@@ -77,7 +77,9 @@ class ChunkDataset:
             chunk_rows.append(offset + steps)
             frame_demo.append(np.full(n, d))
             goal_rows.append(row_of[key])
-            text_rows.append(canonical[ref.task])
+            # a demo's own instruction (synthetic captions) where the file has one, else its task's canonical one
+            text_rows.append(embeddings.visual_text_row[row_of[key]] if embeddings.visual_text_row
+                             else canonical[ref.task])
             tasks.append(ref.task)
             offset += n
         return cls(np.concatenate(agent), np.concatenate(wrist), torch.from_numpy(np.concatenate(state)),

@@ -1,0 +1,56 @@
+"""The three datasets every built-in experiment uses, generated once and kept between runs.
+
+- ``<root>/<suite>_<size>px``: training demos of the suite (policy camera views, canonical instructions);
+- ``<root>/<suite>_prompts_<size>px``: held-out demos for visual prompts, generated with seed + 1000 so that
+  a prompt never shares an initial state with a training demo;
+- ``<root>/corpus_mt50_<size>px``: the out-of-domain encoder corpus (other cameras, paraphrased instructions).
+
+Generation skips task files that are already complete, so a second run costs nothing.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from robomutual.envs.demos import make_jobs, run_jobs, write_summary
+
+PROMPT_SEED_OFFSET = 1000
+
+
+@dataclass(frozen=True)
+class BenchmarkData:
+    demos: Path
+    prompts: Path
+    corpus: Path
+
+    @classmethod
+    def at(cls, root: str | Path, suite: str, image_size: int) -> BenchmarkData:
+        root = Path(root)
+        return cls(root / f"{suite}_{image_size}px", root / f"{suite}_prompts_{image_size}px",
+                   root / f"corpus_mt50_{image_size}px")
+
+
+def generate(jobs, workers: int, summary_path: Path) -> dict[str, object]:
+    """Run demo-generation jobs and return the short summary reports keep (the full one goes to summary_path)."""
+    start = time.perf_counter()
+    summary = write_summary(run_jobs(jobs, workers), summary_path, time.perf_counter() - start)
+    return {"folder": str(jobs[0].path.parent), "demos": summary["total_demos"],
+            "megabytes": round(summary["total_bytes"] / 1e6, 1), "wall_seconds": round(summary["wall_seconds"], 1),
+            "expert_success": {k: v["expert_success"] for k, v in summary["tasks"].items()}}
+
+
+def prepare(data: BenchmarkData, suite: str, num_demos: int, prompt_demos: int, corpus_demos: int, image_size: int,
+            seed: int, workers: int, summary_dir: Path, tasks: list[str] | None = None,
+            corpus_tasks: list[str] | None = None) -> dict[str, dict]:
+    """Generate (or find complete) the training demos, the prompt demos and the corpus; summaries per dataset."""
+    summary_dir.mkdir(parents=True, exist_ok=True)
+    return {
+        "demos": generate(make_jobs(suite, data.demos, num_demos, seed, image_size, None, 2.0, tasks=tasks),
+                          workers, summary_dir / "generation_demos.json"),
+        "prompt_demos": generate(make_jobs(suite, data.prompts, prompt_demos, seed + PROMPT_SEED_OFFSET, image_size,
+                                           None, 2.0, tasks=tasks), workers, summary_dir / "generation_prompts.json"),
+        "corpus": generate(make_jobs("mt50", data.corpus, corpus_demos, seed, image_size, None, 2.0,
+                                     tasks=corpus_tasks, corpus=True), workers, summary_dir / "generation_corpus.json"),
+    }

@@ -1,0 +1,241 @@
+"""Grid files: the cells of an experiment (suite x train modality x eval modality x method x seed) as data.
+
+A grid file is TOML or YAML::
+
+    name = "builtin"
+    suites = ["ambiguous"]
+    seeds = [0, 1, 2]
+    data_root = "data"
+
+    [data]      # demos per task, held-out prompt demos, encoder corpus demos, image size, generation processes
+    [encoder]   # EncoderConfig fields + pretraining (steps, batch_size, brightness, ...) + narrow_tasks
+    [policy]    # steps, batch_size, warmup_steps + PolicyConfig fields (profile, image_size, ...)
+    [eval]      # episodes, max_steps, execution, workers
+    [captions]  # captioner = "retrieval" (offline) | "openai" (base_url, model, api_key_env)
+    [methods.my_method]   # extra methods: GapConfig fields, encoder, captions
+
+    [[cells]]   # every combination of the lists in one block is a cell
+    train = ["visual"]
+    eval = ["text", "visual"]
+    method = ["robomutual", "no_collapse"]
+
+Unknown keys are errors that name the key, so a typo never silently falls back to a default.
+"""
+
+from __future__ import annotations
+
+import itertools
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+from robomutual.encoders.multimodal import EncoderConfig
+from robomutual.envs.tasks import SUITES, get_task
+from robomutual.errors import InputError
+from robomutual.experiments.methods import BUILTIN_METHODS, Method, method_from_dict
+from robomutual.policy.configuration import PolicyConfig
+
+TRAIN_MODALITIES = ("visual", "text")
+EVAL_MODALITIES = ("visual", "text", "paraphrase")
+# 8 corpus tasks in neither the `ambiguous` nor the `mt10` suite: the narrow encoder's whole corpus
+NARROW_TASKS = ("button-press", "coffee-button", "dial-turn", "hammer", "lever-pull", "plate-slide", "sweep",
+                "shelf-place")
+PRETRAIN_KEYS = ("steps", "batch_size", "brightness", "crop_scale_min", "bf16", "channels_last", "logit_scale",
+                 "lr", "loss")
+
+
+@dataclass(frozen=True)
+class Cell:
+    suite: str
+    train: str
+    eval: str
+    method: str
+    seed: int
+
+    @property
+    def id(self) -> str:
+        return f"{self.suite}/{self.method}/train-{self.train}/eval-{self.eval}/seed-{self.seed}"
+
+    @property
+    def training_id(self) -> str:
+        """Cells that differ only in their eval modality share one trained policy."""
+        return f"{self.suite}/{self.method}/train-{self.train}/seed-{self.seed}"
+
+
+@dataclass
+class DataSpec:
+    num_demos: int = 50
+    prompt_demos: int = 5
+    corpus_demos: int = 8
+    image_size: int = 96
+    workers: int = 2
+    # a subset of the suite's tasks (default: all), and of the corpus tasks (default: all of mt50)
+    tasks: list[str] | None = None
+    corpus_tasks: list[str] | None = None
+
+
+@dataclass
+class EncoderSpec:
+    config: EncoderConfig = field(default_factory=lambda: EncoderConfig(visual="resnet18", image_size=64))
+    pretrain: dict = field(default_factory=lambda: {"steps": 600, "batch_size": 64, "brightness": 0.0,
+                                                    "crop_scale_min": 0.8, "bf16": True, "channels_last": True})
+    narrow_tasks: list[str] = field(default_factory=lambda: list(NARROW_TASKS))
+
+
+@dataclass
+class PolicySpec:
+    config: dict = field(default_factory=lambda: {"profile": "cpu"})
+    steps: int = 1000
+    batch_size: int = 64
+    warmup_steps: int | None = None
+
+    def policy_config(self) -> PolicyConfig:
+        return PolicyConfig(**self.config)  # validated here, at load time
+
+
+@dataclass
+class EvalSpec:
+    episodes: int = 4
+    max_steps: int = 150
+    # receding horizon: one policy call per chunk, 6x fewer than temporal ensembling
+    execution: str = "receding"
+    workers: int = 2
+
+
+@dataclass
+class CaptionSpec:
+    # retrieval: nearest text of a vocabulary without the suite's instructions (offline) | openai: a VLM endpoint
+    captioner: str = "retrieval"
+    base_url: str | None = None
+    model: str | None = None
+    api_key_env: str = "OPENAI_API_KEY"
+
+
+@dataclass
+class Grid:
+    name: str
+    cells: list[Cell]
+    methods: dict[str, Method]
+    suites: list[str] = field(default_factory=lambda: ["ambiguous"])
+    seeds: list[int] = field(default_factory=lambda: [0])
+    data_root: Path = Path("data")
+    data: DataSpec = field(default_factory=DataSpec)
+    encoder: EncoderSpec = field(default_factory=EncoderSpec)
+    policy: PolicySpec = field(default_factory=PolicySpec)
+    eval: EvalSpec = field(default_factory=EvalSpec)
+    captions: CaptionSpec = field(default_factory=CaptionSpec)
+    source: Path | None = None
+
+    def encoders_needed(self) -> set[str]:
+        return {self.methods[c.method].encoder for c in self.cells} | (
+            {"broad"} if any(self.methods[c.method].captions for c in self.cells) else set())
+
+
+def _dataclass_from(cls, data: dict, where: str):
+    names = {f.name for f in fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise InputError(f"{where}: unknown keys {unknown}; allowed: {sorted(names)}")
+    return cls(**data)
+
+
+def _as_list(value: object, key: str, where: str) -> list:
+    values = value if isinstance(value, list) else [value]
+    if not values:
+        raise InputError(f"{where}: {key} must not be empty")
+    return values
+
+
+def read_grid_file(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"grid file {path} does not exist")
+    if path.suffix == ".toml":
+        return tomllib.loads(path.read_text())
+    if path.suffix in (".yaml", ".yml"):
+        import yaml
+
+        data = yaml.safe_load(path.read_text())
+        if not isinstance(data, dict):
+            raise InputError(f"{path}: a grid file must be a mapping at the top level")
+        return data
+    raise InputError(f"grid file {path} must end in .toml, .yaml or .yml")
+
+
+def parse_grid(data: dict, source: Path | None = None) -> Grid:
+    where = str(source or "grid")
+    data = dict(data)
+    allowed = {"name", "suites", "seeds", "data_root", "data", "encoder", "policy", "eval", "captions", "methods",
+               "cells"}
+    unknown = sorted(set(data) - allowed)
+    if unknown:
+        raise InputError(f"{where}: unknown top-level keys {unknown}; allowed: {sorted(allowed)}")
+    if "name" not in data or "cells" not in data:
+        raise InputError(f"{where}: a grid needs `name` and at least one [[cells]] block")
+    suites = [str(s) for s in _as_list(data.get("suites", ["ambiguous"]), "suites", where)]
+    for suite in suites:
+        if suite not in SUITES:
+            raise InputError(f"{where}: suite {suite!r} is not one of {SUITES}")
+    seeds = [int(s) for s in _as_list(data.get("seeds", [0]), "seeds", where)]
+
+    data_spec = _dataclass_from(DataSpec, data.get("data", {}), f"{where} [data]")
+    for suite in suites:
+        for task in data_spec.tasks or []:
+            get_task(suite, task)  # raises with the suite's task list
+
+    enc = dict(data.get("encoder", {}))
+    narrow = [str(t) for t in enc.pop("narrow_tasks", NARROW_TASKS)]
+    pretrain = {**EncoderSpec().pretrain, **{k: enc.pop(k) for k in list(enc) if k in PRETRAIN_KEYS}}
+    encoder = EncoderSpec(_dataclass_from(EncoderConfig, {"visual": "resnet18", "image_size": 64, **enc},
+                                          f"{where} [encoder]"), pretrain, narrow)
+
+    pol = dict(data.get("policy", {}))
+    policy = PolicySpec({k: v for k, v in pol.items() if k not in ("steps", "batch_size", "warmup_steps")},
+                        int(pol.get("steps", 1000)), int(pol.get("batch_size", 64)), pol.get("warmup_steps"))
+    if "profile" not in policy.config:
+        policy.config["profile"] = "cpu"
+    try:
+        policy.policy_config()
+    except TypeError as exc:
+        raise InputError(f"{where} [policy]: {exc}") from exc
+    eval_spec = _dataclass_from(EvalSpec, data.get("eval", {}), f"{where} [eval]")
+    captions = _dataclass_from(CaptionSpec, data.get("captions", {}), f"{where} [captions]")
+    if captions.captioner not in ("retrieval", "openai"):
+        raise InputError(f"{where} [captions]: captioner={captions.captioner!r} must be 'retrieval' or 'openai'")
+    if captions.captioner == "openai" and not (captions.base_url and captions.model):
+        raise InputError(f"{where} [captions]: captioner='openai' needs base_url and model")
+
+    methods = dict(BUILTIN_METHODS)
+    for name, spec in data.get("methods", {}).items():
+        methods[name] = method_from_dict(name, spec)
+
+    blocks = data["cells"]
+    if not isinstance(blocks, list) or not blocks:
+        raise InputError(f"{where}: `cells` must be a list of blocks with train, eval and method")
+    cells: list[Cell] = []
+    for i, block in enumerate(blocks):
+        bw = f"{where} cells[{i}]"
+        unknown = sorted(set(block) - {"train", "eval", "method"})
+        if unknown:
+            raise InputError(f"{bw}: unknown keys {unknown}; a block has train, eval and method")
+        trains = _as_list(block.get("train", TRAIN_MODALITIES[0]), "train", bw)
+        evals = _as_list(block.get("eval", []), "eval", bw)
+        names = _as_list(block.get("method", "robomutual"), "method", bw)
+        for train, ev, name in itertools.product(trains, evals, names):
+            if train not in TRAIN_MODALITIES:
+                raise InputError(f"{bw}: train={train!r} is not one of {TRAIN_MODALITIES}")
+            if ev not in EVAL_MODALITIES:
+                raise InputError(f"{bw}: eval={ev!r} is not one of {EVAL_MODALITIES}")
+            if name not in methods:
+                raise InputError(f"{bw}: unknown method {name!r}; known: {sorted(methods)} "
+                                 "(or define it under [methods.<name>])")
+            if methods[name].captions and train != "text":
+                raise InputError(f"{bw}: method {name!r} trains on synthetic captions, so its train must be 'text'")
+            cells += [Cell(suite, train, ev, name, seed) for suite in suites for seed in seeds]
+    unique = list(dict.fromkeys(cells))
+    return Grid(str(data["name"]), unique, methods, suites, seeds, Path(data.get("data_root", "data")), data_spec,
+                encoder, policy, eval_spec, captions, source)
+
+
+def load_grid(path: str | Path) -> Grid:
+    return parse_grid(read_grid_file(path), Path(path))

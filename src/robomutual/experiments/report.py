@@ -1,0 +1,183 @@
+"""``robomutual report <grid folder>``: markdown and PNG figures of a grid's finished cells.
+
+Figures follow the paper's layout: ``main.png`` (figure 5: Robo-MUTUAL against its baselines per suite and per
+train -> eval modality) and ``ablations.png`` (figure 7: collapse methods, noise types, corruption strength,
+unseen paraphrases). Error bars are the standard deviation over seeds.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from robomutual.errors import InputError
+from robomutual.experiments.aggregate import Aggregate, aggregate, check_orderings
+from robomutual.runs import RunConfig
+
+CONDITIONS = ("visual->text", "visual->visual", "visual->paraphrase", "text->visual", "text->text",
+              "text->paraphrase")
+MAIN_METHODS = ("robomutual", "narrow", "synthetic", "no_collapse")
+
+
+@dataclass
+class ReportConfig(RunConfig):
+    name: str = "report"
+    # A grid folder of `robomutual experiment` (also accepted as the first positional argument).
+    grid_dir: str | None = None
+
+
+def load_results(root: Path) -> list[dict]:
+    cells = root / "cells"
+    if not cells.is_dir():
+        raise InputError(f"{root} is not a grid folder of `robomutual experiment` (no cells/ in it)")
+    return [json.loads(p.read_text()) for p in sorted(cells.rglob("result.json"))]
+
+
+def _panel(ax, aggs: dict, suite: str, methods: list[tuple[str, str]], title: str) -> bool:
+    """Bars of ``methods`` ((name, label) pairs) per condition they were measured in; False if none was."""
+    present = [(m, label) for m, label in methods if any(k[0] == suite and k[1] == m for k in aggs)]
+    conditions = [c for c in CONDITIONS if any((suite, m, *c.split("->")) in aggs for m, _ in present)]
+    if not present or not conditions:
+        ax.set_visible(False)
+        return False
+    width = 0.8 / len(present)
+    x = np.arange(len(conditions))
+    for i, (m, label) in enumerate(present):
+        cells = [aggs.get((suite, m, *c.split("->"))) for c in conditions]
+        ax.bar(x + (i - (len(present) - 1) / 2) * width, [a.mean if a else np.nan for a in cells], width,
+               yerr=[a.std if a else 0 for a in cells], capsize=3, label=label)
+    ax.set_xticks(x, [c.replace("->", " -> ") for c in conditions], fontsize=8)
+    ax.set_ylim(0, 105)
+    ax.set_ylabel("success % (mean over seeds)")
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=7)
+    return True
+
+
+def _ablation_panels(methods: set[str]) -> list[tuple[str, list[tuple[str, str]]]]:
+    def by_prefix(prefix: str) -> list[str]:
+        return sorted((m for m in methods if m.startswith(prefix)), key=lambda m: float(m[len(prefix):]))
+
+    alphas = [("alpha_0.0", "alpha 0.0"), ("robomutual", "alpha 0.2 (default)")] + [
+        (m, m.replace("_", " ")) for m in by_prefix("alpha_") if m != "alpha_0.0"]
+    return [
+        ("(a) collapse", [("robomutual", "centralize"), ("delete", "delete"), ("centralize_delete", "centralize+delete"),
+                          ("no_collapse", "none (raw)")]),
+        ("(b) noise", [("robomutual", "cosine, alpha 0.2"), ("no_noise", "no noise")]
+         + [(m, "Gaussian std " + m.split("_", 1)[1]) for m in by_prefix("gaussian_")]),
+        ("(c) corruption strength", alphas),
+    ]
+
+
+def write_figures(aggs: dict[tuple[str, str, str, str], Aggregate], out: Path) -> dict[str, str]:
+    suites = sorted({k[0] for k in aggs})
+    methods = {k[1] for k in aggs}
+    figures = {}
+    fig, axes = plt.subplots(1, len(suites), figsize=(7 * len(suites), 4.2), squeeze=False)
+    for ax, suite in zip(axes[0], suites, strict=True):
+        _panel(ax, aggs, suite, [(m, m) for m in MAIN_METHODS], f"{suite}: Robo-MUTUAL vs baselines")
+    fig.tight_layout()
+    fig.savefig(out / "main.png", dpi=120)
+    plt.close(fig)
+    figures["main"] = "main.png"
+
+    panels = _ablation_panels(methods)
+    fig, axes = plt.subplots(len(suites), len(panels) + 1, figsize=(5.2 * (len(panels) + 1), 4.2 * len(suites)),
+                             squeeze=False)
+    for row, suite in zip(axes, suites, strict=True):
+        for ax, (title, members) in zip(row, panels, strict=False):
+            _panel(ax, aggs, suite, members, f"{suite} {title}")
+        # (d) unseen paraphrases: the same policy prompted with its instructions vs paraphrases
+        ax = row[-1]
+        trains = [t for t in ("visual", "text") if (suite, "robomutual", t, "paraphrase") in aggs]
+        if trains:
+            x, width = np.arange(len(trains)), 0.38
+            for i, ev in enumerate(("text", "paraphrase")):
+                cells = [aggs.get((suite, "robomutual", t, ev)) for t in trains]
+                ax.bar(x + (i - 0.5) * width, [a.mean if a else np.nan for a in cells], width,
+                       yerr=[a.std if a else 0 for a in cells], capsize=3, label=f"eval {ev}")
+            ax.set_xticks(x, [f"trained {t}" for t in trains], fontsize=8)
+            ax.set_ylim(0, 105)
+            ax.set_title(f"{suite} (d) unseen paraphrases", fontsize=10)
+            ax.legend(fontsize=7)
+        else:
+            ax.set_visible(False)
+    fig.tight_layout()
+    fig.savefig(out / "ablations.png", dpi=120)
+    plt.close(fig)
+    figures["ablations"] = "ablations.png"
+    return figures
+
+
+def _fmt(a: Aggregate | None) -> str:
+    return "" if a is None else f"{a.mean:.1f} ± {a.std:.1f} (n={a.n})"
+
+
+def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str]) -> str:
+    sources = sorted((root / "grid_source").glob("*")) if (root / "grid_source").is_dir() else []
+    timing_path = root / "timing.json"
+    sessions = json.loads(timing_path.read_text())["sessions"] if timing_path.is_file() else []
+    wall = sum(s["seconds"] for s in sessions)
+    descriptions = {r["method"]: r["method_spec"]["description"] for r in results}
+    grid_info = json.loads((root / "grid.json").read_text()) if (root / "grid.json").is_file() else {}
+    total = grid_info.get("cells", "?")
+    lines = [f"# Experiment `{grid_info.get('name', root.name)}`", "",
+             f"{len(results)} of {total} cells finished; grid file: {', '.join(f'`{s.name}`' for s in sources) or 'unknown'}; "
+             f"wall time over {len(sessions)} run(s) of the grid: {wall / 60:.1f} min.", "",
+             "Success: mean over tasks of the success rate at any step, then mean ± standard deviation over seeds "
+             "(n = seeds).", ""]
+    for suite in sorted({k[0] for k in aggs}):
+        conditions = [c for c in CONDITIONS if any(k[0] == suite and f"{k[2]}->{k[3]}" == c for k in aggs)]
+        lines += [f"## {suite}", "", "| method | " + " | ".join(c.replace("->", " -> ") for c in conditions) + " |",
+                  "|---|" + "---|" * len(conditions)]
+        for method in sorted({k[1] for k in aggs if k[0] == suite}, key=lambda m: (m not in MAIN_METHODS, m)):
+            row = [_fmt(aggs.get((suite, method, *c.split("->")))) for c in conditions]
+            lines.append(f"| `{method}`: {descriptions.get(method, '')} | " + " | ".join(row) + " |")
+        lines.append("")
+    lines += [f"![{k}]({v})" for k, v in figures.items()]
+    checks = check_orderings(aggs)
+    lines += ["", "## The paper's orderings in cross-modal evaluation", ""]
+    if checks:
+        lines += ["| suite | should be higher | should be lower | difference | holds | beyond the seeds' spread |",
+                  "|---|---|---|---|---|---|"]
+        for c in checks:
+            lines.append(f"| {c['suite']} | {c['better']} {c['better_mean']:.1f} | {c['worse']} {c['worse_mean']:.1f} "
+                         f"| {c['difference']:+.1f} | {'yes' if c['holds'] else '**no**'} | "
+                         f"{'yes' if c['clear'] else 'no'} |")
+    else:
+        lines.append("No ordering of the paper has both of its sides in this grid.")
+    lines += ["", "## Cells", "", "| cell | success % | train s | eval s | reproduce |", "|---|---|---|---|---|"]
+    for r in sorted(results, key=lambda r: r["id"]):
+        lines.append(f"| {r['id']} | {r['pc_success']:.1f} | {r['train_seconds']:.0f} | {r['eval_seconds']:.0f} | "
+                     f"`{r['command']}` |")
+    return "\n".join(lines) + "\n"
+
+
+def write_report(root: str | Path) -> Path:
+    root = Path(root)
+    results = load_results(root)
+    if not results:
+        raise InputError(f"{root} has no finished cells yet (no cells/**/result.json)")
+    aggs = aggregate(results)
+    figures = write_figures(aggs, root)
+    (root / "results.json").write_text(json.dumps({"aggregates": [a.to_dict() for a in aggs.values()],
+                                                   "orderings": check_orderings(aggs), "cells": results},
+                                                  indent=2) + "\n")
+    path = root / "report.md"
+    path.write_text(markdown(root, results, aggs, figures))
+    return path
+
+
+def report(cfg: ReportConfig) -> Path:
+    if not cfg.grid_dir:
+        raise InputError("a grid folder is required: `robomutual report outputs/experiment/<grid name>`")
+    path = write_report(cfg.grid_dir)
+    print(f"report -> {path}")
+    return path

@@ -1,0 +1,294 @@
+"""``robomutual experiment <grid file>``: train and evaluate every cell of a grid, sharing what cells share.
+
+    robomutual experiment grids/builtin.toml                       # the whole grid; re-run to resume
+    robomutual experiment grids/builtin.toml --only='ambiguous/robomutual/*'   # a subset (shell-style patterns)
+    robomutual report outputs/experiment/builtin                   # the report again, from finished cells
+
+Shared once per grid, under <grid folder>/shared: the datasets (kept under data_root, so the quickstart's are
+reused), the broad and the narrow encoder, each suite's embedding cache, the synthetic captions. Per training
+(method x train modality x seed): one policy, shared by its eval modalities. Per cell: one evaluation and its
+``result.json``. Every stage writes a marker when it finishes; a re-run skips finished stages and cells, and a
+policy killed mid-training resumes from its last checkpoint, so killing the grid at any point loses at most
+one checkpoint interval.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import json
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from robomutual.data.embeddings import EmbeddingSet
+from robomutual.embed import embed_dataset
+from robomutual.encoders.multimodal import MultimodalEncoder
+from robomutual.envs.benchmark_data import BenchmarkData, prepare
+from robomutual.errors import InputError
+from robomutual.eval.run import EvalConfig, evaluate
+from robomutual.experiments.captions import (
+    OpenAICaptioner,
+    caption_vocabulary,
+    captioned_embeddings,
+    excluded_texts,
+    retrieval_captions,
+)
+from robomutual.experiments.grid import Cell, Grid, load_grid
+from robomutual.policy.train import TrainConfig, train
+from robomutual.pretrain.train import PretrainConfig, pretrain
+from robomutual.runs import RunConfig
+from robomutual.runtime import configure_threads
+
+PROMPT_OF_EVAL = {"visual": "visual", "text": "text", "paraphrase": "paraphrase"}
+
+
+@dataclass
+class ExperimentConfig(RunConfig):
+    name: str = "experiment"
+    # The grid file (TOML or YAML); also accepted as the first positional argument.
+    grid: str | None = None
+    # Run only the cells whose id matches one of these comma-separated shell-style patterns
+    # (ids: suite/method/train-x/eval-y/seed-n).
+    only: str | None = None
+    progress: bool = True
+    # (--output_dir: the grid folder; default outputs/experiment/<grid name>, fixed so that a re-run resumes)
+
+
+def _write_json(path: Path, data: object) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
+    tmp.replace(path)  # atomic: a killed run never leaves a half-written marker
+
+
+def once(marker: Path, work: Callable[[], dict]) -> dict:
+    """Run ``work`` unless ``marker`` says it finished; the marker holds what it returned plus its seconds."""
+    if marker.is_file():
+        return json.loads(marker.read_text())
+    start = time.perf_counter()
+    out = dict(work())
+    out["seconds"] = time.perf_counter() - start
+    _write_json(marker, out)
+    return out
+
+
+class GridRunner:
+    def __init__(self, grid: Grid, root: Path, threads: int | None = None, show_progress: bool = True) -> None:
+        self.grid, self.root, self.threads, self.show_progress = grid, root, threads, show_progress
+        self.shared = root / "shared"
+
+    # --- shared stages --------------------------------------------------------------------------------
+    def data(self, suite: str) -> BenchmarkData:
+        g = self.grid
+        data = BenchmarkData.at(g.data_root, suite, g.data.image_size)
+        once(self.shared / suite / "data.done.json", lambda: prepare(
+            data, suite, g.data.num_demos, g.data.prompt_demos, g.data.corpus_demos, g.data.image_size,
+            0, g.data.workers, self.shared / suite, tasks=g.data.tasks, corpus_tasks=g.data.corpus_tasks))
+        return data
+
+    def encoder_dir(self, kind: str) -> Path:
+        g = self.grid
+        out = self.shared / "encoders" / kind
+        corpus = BenchmarkData.at(g.data_root, g.suites[0], g.data.image_size).corpus
+        if kind == "narrow":
+            files = [corpus / f"{t}_demo.hdf5" for t in g.encoder.narrow_tasks]
+            missing = [str(f) for f in files if not f.is_file()]
+            if missing:
+                raise InputError(f"the narrow encoder's corpus files are missing: {missing}; its tasks "
+                                 f"(encoder.narrow_tasks) must be among the corpus tasks (data.corpus_tasks)")
+            datasets = [str(f) for f in files]
+        else:
+            datasets = [str(corpus)]
+
+        def work() -> dict:
+            resume = str(out) if (out / "checkpoints" / "last").exists() else None
+            p = g.encoder.pretrain
+            pretrain(PretrainConfig(datasets=datasets, encoder=g.encoder.config, output_dir=out, threads=self.threads,
+                                    seed=0, preload=True, num_workers=0, resume=resume, progress=self.show_progress,
+                                    save_every=max(1, int(p["steps"]) // 4), **p))
+            return {"encoder": str(out / "encoder"), "datasets": datasets}
+
+        once(out / "done.json", work)
+        return out / "encoder"
+
+    def embeddings(self, suite: str, kind: str) -> Path:
+        path = self.shared / suite / f"embeddings_{kind}.safetensors"
+        if kind == "captioned":
+            return self._captions(suite, path)
+        demos = self.data(suite).demos
+        encoder_dir = self.encoder_dir(kind)
+
+        def work() -> dict:
+            embed_dataset(MultimodalEncoder.load(encoder_dir), demos).save(path)
+            return {"embeddings": str(path)}
+
+        once(path.with_suffix(".done.json"), work)
+        return path
+
+    def _captions(self, suite: str, path: Path) -> Path:
+        broad = self.embeddings(suite, "broad")
+        encoder_dir = self.encoder_dir("broad")
+
+        def work() -> dict:
+            encoder = MultimodalEncoder.load(encoder_dir)
+            emb = EmbeddingSet.load(broad)
+            if self.grid.captions.captioner == "openai":
+                captions = self._vlm_captions(suite)
+                vocabulary = None
+            else:
+                vocabulary = caption_vocabulary(suite)
+                captions = retrieval_captions(emb, encoder, vocabulary)
+            captioned_embeddings(emb, captions, encoder).save(path)
+            banned = excluded_texts(suite)
+            true_hits = sum(" ".join(c.lower().replace(".", " ").split()) in banned for c in captions)
+            per_demo = dict(zip(emb.visual_episode, captions, strict=True))
+            return {"embeddings": str(path), "captioner": self.grid.captions.captioner, "captions": per_demo,
+                    "vocabulary": vocabulary, "captions_equal_to_a_suite_instruction": true_hits}
+
+        once(path.with_suffix(".done.json"), work)
+        return path
+
+    def _vlm_captions(self, suite: str) -> list[str]:
+        from robomutual.data.episodes import FrameReader, index_episodes
+
+        c = self.grid.captions
+        captioner = OpenAICaptioner(c.base_url, c.model, c.api_key_env)
+        reader, out = FrameReader(), []
+        for ref in index_episodes(self.data(suite).demos):  # the same order embed_dataset uses
+            first, last = reader.read(ref, [0, ref.length - 1])
+            out.append(captioner.caption(first, last))
+        reader.close()
+        return out
+
+    # --- cells ----------------------------------------------------------------------------------------
+    def training_dir(self, cell: Cell) -> Path:
+        return self.root / "cells" / cell.training_id
+
+    def cell_dir(self, cell: Cell) -> Path:
+        return self.root / "cells" / cell.id
+
+    def trained_policy(self, cell: Cell) -> Path:
+        g, method = self.grid, self.grid.methods[cell.method]
+        out = self.training_dir(cell) / "train"
+        kind = "captioned" if method.captions else method.encoder
+        embeddings = self.embeddings(cell.suite, kind)
+        encoder_dir = self.encoder_dir(method.encoder if not method.captions else "broad")
+        dataset = self.data(cell.suite).demos
+
+        def work() -> dict:
+            policy = g.policy.policy_config()
+            policy.train_modality, policy.gap = cell.train, method.gap
+            resume = str(out) if (out / "checkpoints" / "last").exists() else None
+            steps = g.policy.steps
+            warmup = g.policy.warmup_steps if g.policy.warmup_steps is not None else min(500, steps // 10)
+            train(TrainConfig(dataset=str(dataset), embeddings=str(embeddings), encoder_dir=str(encoder_dir),
+                              policy=policy, steps=steps, batch_size=g.policy.batch_size, warmup_steps=warmup,
+                              save_every=max(1, steps // 4), output_dir=out, threads=self.threads, seed=cell.seed,
+                              resume=resume, progress=self.show_progress, name=cell.training_id))
+            return {"checkpoint": str(out / "checkpoints" / "last")}
+
+        once(self.training_dir(cell) / "train.done.json", work)
+        return out / "checkpoints" / "last"
+
+    def run_cell(self, cell: Cell) -> dict:
+        g = self.grid
+        marker = self.cell_dir(cell) / "result.json"
+        if marker.is_file():
+            return json.loads(marker.read_text())
+        start = time.perf_counter()
+        checkpoint = self.trained_policy(cell)
+        train_seconds = json.loads((self.training_dir(cell) / "train.done.json").read_text())["seconds"]
+        data = self.data(cell.suite)
+        eval_dir = self.cell_dir(cell) / "eval"
+        if eval_dir.exists():  # a half-finished evaluation of a killed run: redo it whole
+            shutil.rmtree(eval_dir)
+        t = time.perf_counter()
+        evaluate(EvalConfig(policy=str(checkpoint), suite=cell.suite, tasks=g.data.tasks,
+                            prompt=PROMPT_OF_EVAL[cell.eval], prompt_dataset=str(data.prompts),
+                            episodes=g.eval.episodes, max_steps=g.eval.max_steps, image_size=g.data.image_size,
+                            execution=g.eval.execution, workers=g.eval.workers, seed=cell.seed, videos_per_task=0,
+                            output_dir=eval_dir, threads=self.threads))
+        info = json.loads((eval_dir / "eval_info.json").read_text())
+        agg = info["aggregated"]
+        result = {**asdict(cell), "id": cell.id, "pc_success": agg["pc_success"],
+                  "success_any": agg["success_any"], "success_last": agg.get("success_last"),
+                  "per_task": {k: v["success_any"]["pc_success"] for k, v in info["per_task"].items()},
+                  "method": cell.method, "method_spec": g.methods[cell.method].to_dict(),
+                  "train_seconds": train_seconds, "eval_seconds": time.perf_counter() - t,
+                  "cell_seconds": time.perf_counter() - start, "checkpoint": str(checkpoint),
+                  "eval_info": str(eval_dir / "eval_info.json"),
+                  "command": reproduce_command(g, cell)}
+        _write_json(marker, result)
+        return result
+
+    def run(self, cells: list[Cell]) -> list[dict]:
+        from tqdm import tqdm
+
+        done = [c for c in cells if (self.cell_dir(c) / "result.json").is_file()]
+        todo = [c for c in cells if c not in done]
+        print(f"[experiment {self.grid.name}] {len(cells)} cells: {len(done)} finished, {len(todo)} to run "
+              f"-> {self.root}", flush=True)
+        results = [self.run_cell(c) for c in done]
+        # cells of one training run next to each other, so its policy is trained once, then evaluated
+        todo.sort(key=lambda c: (c.training_id, c.eval))
+        bar = tqdm(total=len(cells), initial=len(done), unit="cell", desc=f"grid {self.grid.name}",
+                   disable=not self.show_progress)
+        for cell in todo:
+            bar.set_postfix_str(cell.id)
+            result = self.run_cell(cell)
+            results.append(result)
+            bar.update(1)
+            print(f"[experiment] {cell.id}: {result['pc_success']:.1f}% ({result['cell_seconds']:.0f} s)", flush=True)
+        bar.close()
+        return results
+
+
+def reproduce_command(grid: Grid, cell: Cell) -> str:
+    source = grid.source if grid.source is not None else "<grid file>"
+    return f"robomutual experiment {source} --only='{cell.id}'"
+
+
+def select_cells(cells: list[Cell], only: str | None) -> list[Cell]:
+    if not only:
+        return cells
+    patterns = [p.strip() for p in only.split(",") if p.strip()]
+    chosen = [c for c in cells if any(fnmatch.fnmatchcase(c.id, p) for p in patterns)]
+    if not chosen:
+        raise InputError(f"no cell id matches {patterns}; ids look like {cells[0].id!r}")
+    return chosen
+
+
+def grid_folder(cfg: ExperimentConfig, grid: Grid) -> Path:
+    return Path(cfg.output_dir) if cfg.output_dir is not None else Path(cfg.output_root) / "experiment" / grid.name
+
+
+def run_experiment(cfg: ExperimentConfig) -> Path:
+    from robomutual.experiments.report import write_report
+
+    if not cfg.grid:
+        raise InputError("a grid file is required: `robomutual experiment grids/builtin.toml`")
+    grid = load_grid(cfg.grid)
+    threads = configure_threads(cfg.threads)
+    root = grid_folder(cfg, grid)
+    root.mkdir(parents=True, exist_ok=True)
+    recorded = root / "grid_source" / Path(cfg.grid).name
+    if recorded.is_file() and recorded.read_text() != Path(cfg.grid).read_text():
+        raise InputError(f"{root} holds results of a different version of {cfg.grid} (kept in {recorded}); "
+                         "pass another --output_dir or remove that folder")
+    recorded.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(cfg.grid, recorded)
+    _write_json(root / "grid.json", {"name": grid.name, "source": str(cfg.grid), "cells": len(grid.cells),
+                                     "methods": {k: m.to_dict() for k, m in grid.methods.items()}})
+    cells = select_cells(grid.cells, cfg.only)
+    start = time.perf_counter()
+    GridRunner(grid, root, threads, cfg.progress).run(cells)
+    timing_path = root / "timing.json"
+    timing = json.loads(timing_path.read_text()) if timing_path.is_file() else {"sessions": []}
+    timing["sessions"].append({"cells": len(cells), "seconds": time.perf_counter() - start,
+                               "finished": time.strftime("%Y-%m-%d %H:%M:%S")})
+    _write_json(timing_path, timing)
+    report = write_report(root)
+    print(f"[experiment {grid.name}] report -> {report}")
+    return root
