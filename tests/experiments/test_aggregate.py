@@ -1,0 +1,45 @@
+"""Aggregation over seeds and the paper-ordering checks, on hand-made cell results."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from robomutual.experiments.aggregate import aggregate, check_orderings
+
+
+def _r(method, train, ev, seed, pc, suite="ambiguous"):
+    return {"suite": suite, "method": method, "train": train, "eval": ev, "seed": seed, "pc_success": pc}
+
+
+def test_mean_and_sample_std_over_seeds_match_numpy():
+    values = [10.0, 35.0, 60.0]
+    results = [_r("robomutual", "visual", "text", s, v) for s, v in zip([2, 0, 1], values, strict=True)]
+    results.append(_r("robomutual", "visual", "visual", 0, 80.0))
+    aggs = aggregate(results)
+    a = aggs[("ambiguous", "robomutual", "visual", "text")]
+    assert a.seeds == (0, 1, 2) and a.values == (35.0, 60.0, 10.0)
+    assert a.mean == pytest.approx(np.mean(values))
+    assert a.std == pytest.approx(np.std(values, ddof=1))
+    single = aggs[("ambiguous", "robomutual", "visual", "visual")]
+    assert single.n == 1 and single.std == 0.0 and single.mean == 80.0
+
+
+def test_a_seed_reported_twice_is_an_error():
+    with pytest.raises(ValueError, match="seed 0"):
+        aggregate([_r("robomutual", "visual", "text", 0, 1.0), _r("robomutual", "visual", "text", 0, 2.0)])
+
+
+def test_orderings_hold_or_fail_as_the_numbers_say():
+    results = [_r("robomutual", "visual", "text", s, v) for s, v in enumerate([50.0, 60.0])]
+    results += [_r("no_collapse", "visual", "text", s, v) for s, v in enumerate([10.0, 20.0])]
+    results += [_r("synthetic", "text", "text", s, v) for s, v in enumerate([30.0, 70.0])]
+    checks = {c["worse"]: c for c in check_orderings(aggregate(results))}
+    assert set(checks) == {"no_collapse (visual->text)", "synthetic (text->text)"}  # unmeasured pairs left out
+    nc = checks["no_collapse (visual->text)"]
+    assert nc["holds"] and nc["clear"] and nc["difference"] == pytest.approx(40.0)
+    syn = checks["synthetic (text->text)"]
+    assert syn["holds"] and not syn["clear"]  # +5 inside a spread of ~29
+    assert syn["difference"] == pytest.approx(5.0)
+    tie = check_orderings(aggregate([_r("robomutual", "text", "visual", 0, 30.0), _r("narrow", "text", "visual", 0, 30.0)]))
+    assert len(tie) == 1 and not tie[0]["holds"]  # equal is not "above"

@@ -1,0 +1,72 @@
+"""Grid files: expansion into cells, strict keys, TOML and YAML alike."""
+
+from __future__ import annotations
+
+import pytest
+import yaml
+
+from robomutual.errors import InputError
+from robomutual.experiments.grid import load_grid, parse_grid
+from robomutual.experiments.methods import BUILTIN_METHODS
+
+
+def _grid(**extra):
+    return {"name": "g", "seeds": [0, 1], "cells": [
+        {"train": "visual", "eval": ["text", "visual"], "method": ["robomutual", "no_collapse"]},
+        {"train": "text", "eval": "text", "method": "synthetic"}], **extra}
+
+
+def test_cells_are_the_product_of_each_block_times_seeds():
+    grid = parse_grid(_grid())
+    assert len(grid.cells) == (2 * 2 + 1) * 2
+    ids = {c.id for c in grid.cells}
+    assert "ambiguous/no_collapse/train-visual/eval-visual/seed-1" in ids
+    assert "ambiguous/synthetic/train-text/eval-text/seed-0" in ids
+    # cells that differ only in their eval modality share one training
+    assert len({c.training_id for c in grid.cells}) == (2 + 1) * 2
+
+
+def test_repeated_cells_are_counted_once():
+    data = _grid()
+    data["cells"].append({"train": "visual", "eval": "text", "method": "robomutual"})
+    assert len(parse_grid(data).cells) == 10
+
+
+def test_toml_and_yaml_give_the_same_grid(tmp_path):
+    toml_text = """name = "g"\nseeds = [0, 1]\n[policy]\nsteps = 7\nprofile = "cpu"\n[methods.mine]\ncollapse = "delete"
+delete_k = 3\n[[cells]]\ntrain = "visual"\neval = ["text", "visual"]\nmethod = ["robomutual", "mine"]\n"""
+    (tmp_path / "g.toml").write_text(toml_text)
+    (tmp_path / "g.yaml").write_text(yaml.safe_dump({
+        "name": "g", "seeds": [0, 1], "policy": {"steps": 7, "profile": "cpu"},
+        "methods": {"mine": {"collapse": "delete", "delete_k": 3}},
+        "cells": [{"train": "visual", "eval": ["text", "visual"], "method": ["robomutual", "mine"]}]}))
+    a, b = load_grid(tmp_path / "g.toml"), load_grid(tmp_path / "g.yaml")
+    assert a.cells == b.cells and len(a.cells) == 8
+    assert a.policy.steps == b.policy.steps == 7
+    assert a.methods["mine"].gap.collapse == "delete" and a.methods["mine"].gap.delete_k == 3
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"sedes": [0]}, "sedes"),
+    ({"cells": [{"train": "visual", "eval": "txt", "method": "robomutual"}]}, "txt"),
+    ({"cells": [{"train": "audio", "eval": "text", "method": "robomutual"}]}, "audio"),
+    ({"cells": [{"train": "visual", "eval": "text", "method": "robomutal"}]}, "robomutal"),
+    ({"cells": [{"train": "visual", "eval": "text", "method": "synthetic"}]}, "train must be 'text'"),
+    ({"cells": [{"train": "visual", "eval": "text", "methods": "robomutual"}]}, "methods"),
+    ({"policy": {"profile": "cpu", "widht": 3}}, "widht"),
+    ({"eval": {"episode": 3}}, "episode"),
+    ({"suites": ["libero_nowhere"]}, "libero_nowhere"),
+    ({"methods": {"m": {"collapse": "squash"}}}, "squash"),
+    ({"captions": {"captioner": "openai"}}, "base_url"),
+])
+def test_bad_grids_fail_naming_the_bad_value(change, message):
+    with pytest.raises(InputError, match=message):
+        parse_grid({**_grid(), **change})
+
+
+def test_builtin_grids_parse_and_cover_every_builtin_method():
+    for name in ("builtin", "builtin_cpu"):
+        grid = load_grid(f"grids/{name}.toml")
+        assert len(grid.seeds) == 3
+        assert {c.method for c in grid.cells} == set(BUILTIN_METHODS) - {"no_noise"}
+        assert {(c.train, c.eval) for c in grid.cells} >= {("visual", "text"), ("text", "visual")}

@@ -1,0 +1,138 @@
+"""A tiny grid end to end, killed midway and resumed: finished cells are skipped, the rest completes."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from robomutual.cli import main
+
+TINY_GRID = """
+name = "tiny"
+seeds = [0, 1]
+data_root = "{data}"
+
+[data]
+num_demos = 2
+prompt_demos = 1
+corpus_demos = 2
+image_size = 32
+workers = 0
+tasks = ["drawer-open", "drawer-close"]
+corpus_tasks = ["drawer-open", "button-press"]
+
+[encoder]
+visual = "small-cnn"
+image_size = 32
+small_cnn_width = 8
+steps = 3
+batch_size = 4
+bf16 = false
+channels_last = false
+narrow_tasks = ["button-press"]
+
+[policy]
+profile = "custom"
+image_size = 32
+chunk = 4
+mlp_width = 64
+mlp_blocks = 1
+diffusion_steps = 5
+ddim_steps = 3
+time_dim = 32
+bf16 = false
+channels_last = false
+steps = 2
+batch_size = 4
+
+[eval]
+episodes = 1
+max_steps = 3
+workers = 0
+
+[[cells]]
+train = "visual"
+eval = ["text", "visual"]
+method = "robomutual"
+
+[[cells]]
+train = "text"
+eval = "visual"
+method = "narrow"
+
+[[cells]]
+train = "text"
+eval = "text"
+method = "synthetic"
+"""
+
+
+def _results(out: Path) -> dict[str, str]:
+    return {str(p.relative_to(out)): p.read_text() for p in sorted((out / "cells").rglob("result.json"))}
+
+
+def test_tiny_grid_killed_then_resumed(tmp_path, capsys):
+    grid = tmp_path / "tiny.toml"
+    grid.write_text(TINY_GRID.format(data=tmp_path / "data"))
+    out = tmp_path / "grid"
+    env = {**os.environ, "ROBOMUTUAL_THREADS": "1"}
+    process = subprocess.Popen([sys.executable, "-m", "robomutual.cli", "experiment", str(grid),
+                                f"--output_dir={out}", "--progress=false"], env=env,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 300
+    while not _results(out) if out.exists() else True:
+        assert process.poll() is None, process.stderr.read().decode()[-2000:]
+        assert time.monotonic() < deadline, "no cell finished within 300 s"
+        time.sleep(0.2)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    before = _results(out)
+    assert 1 <= len(before) < 8, "the kill should land after the first cell and before the last"
+
+    assert main(["experiment", str(grid), f"--output_dir={out}", "--progress=false", "--threads=1"]) == 0
+    log = capsys.readouterr().out
+    assert f"8 cells: {len(before)} finished, {8 - len(before)} to run" in log
+    after = _results(out)
+    assert len(after) == 8
+    for path, text in before.items():
+        assert after[path] == text, f"{path} was redone after the restart"
+    for text in after.values():
+        result = json.loads(text)
+        assert result["success_any"]["n"] == 2  # 2 tasks x 1 episode
+        assert "--only=" in result["command"] and result["id"] in result["command"]
+
+    # the synthetic cell trained on captions, none of which is a suite instruction
+    captions = json.loads((out / "shared" / "ambiguous" / "embeddings_captioned.done.json").read_text())
+    assert captions["captions_equal_to_a_suite_instruction"] == 0 and len(captions["captions"]) == 4
+
+    report = (out / "report.md").read_text()
+    assert "# Experiment `tiny`" in report and "8 of 8 cells finished" in report
+    assert "| `robomutual`" in report and "ambiguous/narrow/train-text/eval-visual/seed-1" in report
+    for name in ("main.png", "ablations.png"):
+        assert (out / name).stat().st_size > 5000, name
+    aggregates = json.loads((out / "results.json").read_text())["aggregates"]
+    assert {(a["method"], a["train"], a["eval"], a["n"]) for a in aggregates} == {
+        ("robomutual", "visual", "text", 2), ("robomutual", "visual", "visual", 2),
+        ("narrow", "text", "visual", 2), ("synthetic", "text", "text", 2)}
+
+    # a finished grid runs nothing, and `robomutual report` rebuilds the same report from the folder
+    assert main(["experiment", str(grid), f"--output_dir={out}", "--progress=false"]) == 0
+    assert "8 cells: 8 finished, 0 to run" in capsys.readouterr().out
+    (out / "report.md").unlink()
+    assert main(["report", str(out)]) == 0
+    assert (out / "report.md").read_text().split("## Cells")[1] == report.split("## Cells")[1]
+
+
+def test_a_changed_grid_file_is_refused_for_an_existing_folder(tmp_path, capsys):
+    grid = tmp_path / "g.toml"
+    grid.write_text('name = "g"\n[[cells]]\ntrain = "visual"\neval = "text"\nmethod = "robomutual"\n')
+    out = tmp_path / "out"
+    (out / "grid_source").mkdir(parents=True)
+    (out / "grid_source" / "g.toml").write_text("name = 'another version'\n")
+    assert main(["experiment", str(grid), f"--output_dir={out}"]) == 1
+    assert "different version" in capsys.readouterr().err
