@@ -1,26 +1,28 @@
-"""Index and read episode files in the LIBERO / robomimic HDF5 layout without loading them whole.
+"""Index and read episodes of any supported format without loading them whole.
 
-``index_episodes`` lists every demo of every ``*.hdf5`` file in a folder (or of the files given), with its
-length, task and instruction; ``FrameReader`` reads chosen frames of one demo, keeping files open per process.
+Formats: a folder of (or a list of) LIBERO / robomimic ``*.hdf5`` files, ours or the official ones
+(``libero_hdf5``), and a LeRobotDataset v3 folder, the one holding ``meta/info.json`` (``lerobot_v3``).
+``index_episodes`` lists every demo with its length, task and instruction; ``demo_for`` gives the lazy ``Demo``
+behind an index entry; ``FrameReader`` reads chosen frames. Every verb that takes ``--dataset`` goes through here.
 """
 
 from __future__ import annotations
 
-import json
-import os
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import h5py
 import numpy as np
 
+from robomutual.data.demo import Demo
+from robomutual.data.lerobot_v3 import is_lerobot_root, read_lerobot
+from robomutual.data.libero_hdf5 import close_handles, read_libero_hdf5
 from robomutual.errors import InputError
 
 
 @dataclass(frozen=True)
 class EpisodeRef:
-    path: str
+    path: str  # the HDF5 file, or the LeRobot dataset folder
     demo: str
     length: int
     task: str
@@ -28,29 +30,9 @@ class EpisodeRef:
     file_instruction: str
 
 
-def _task_name(path: Path, data: h5py.Group) -> str:
-    try:
-        task = json.loads(data.attrs.get("env_args", "{}")).get("task")
-    except (TypeError, json.JSONDecodeError):
-        task = None
-    return str(task) if task else path.stem.removesuffix("_demo")
-
-
-def _instruction(path: Path, data: h5py.Group) -> str:
-    raw = data.attrs.get("problem_info")
-    if raw is not None:
-        try:
-            text = json.loads(raw).get("language_instruction")
-        except (TypeError, json.JSONDecodeError) as exc:
-            raise InputError(f"{path}: data.attrs['problem_info'] is not JSON ({exc})") from exc
-        if text:
-            return str(text).strip()
-    # LIBERO's convention: the file name, less the scene prefix, is the instruction
-    stem = path.stem.removesuffix("_demo")
-    words = stem.split("_")
-    while words and (words[0].isupper() or words[0].startswith("SCENE")):
-        words = words[1:]
-    return " ".join(words)
+# Demos opened in this process, by (source, name): index entries are plain data (picklable into workers),
+# and each process re-opens a source the first time it needs it.
+_OPENED: dict[tuple[str, str], Demo] = {}
 
 
 def episode_files(source: str | Path | Sequence[str | Path]) -> list[Path]:
@@ -59,7 +41,8 @@ def episode_files(source: str | Path | Sequence[str | Path]) -> list[Path]:
         if source.is_dir():
             files = sorted(source.glob("*.hdf5"))
             if not files:
-                raise InputError(f"{source} holds no *.hdf5 episode files; generate them with `robomutual demos`")
+                raise InputError(f"{source} holds no *.hdf5 episode files and no meta/info.json (LeRobotDataset); "
+                                 "generate demos with `robomutual demos`")
             return files
         source = [source]
     files = [Path(p) for p in source]
@@ -69,59 +52,47 @@ def episode_files(source: str | Path | Sequence[str | Path]) -> list[Path]:
     return files
 
 
-def index_episodes(source: str | Path | Sequence[str | Path], image_key: str = "agentview_rgb") -> list[EpisodeRef]:
-    """Every demo with at least one frame under ``obs/<image_key>``, in file and demo order."""
-    refs: list[EpisodeRef] = []
-    for path in episode_files(source):
-        try:
-            f = h5py.File(path, "r")
-        except OSError as exc:
-            raise InputError(f"{path} is not a readable HDF5 file ({exc}); it may be truncated: regenerate it") from exc
-        with f:
-            if "data" not in f:
-                raise InputError(f"{path} has no 'data' group: not a LIBERO/robomimic episode file")
-            data = f["data"]
-            if "complete" in data.attrs and not bool(data.attrs["complete"]):
-                raise InputError(f"{path} is marked incomplete (an interrupted write); rerun `robomutual demos`")
-            task, file_text = _task_name(path, data), _instruction(path, data)
-            demos = sorted((k for k in data if k.startswith("demo_")), key=lambda k: int(k.split("_")[1]))
-            for demo in demos:
-                key = f"{demo}/obs/{image_key}"
-                if key not in data:
-                    raise InputError(f"{path}: key data/{key} is missing")
-                length = int(data[key].shape[0])
-                text = data[demo].attrs.get("language_instruction", file_text)
-                refs.append(EpisodeRef(str(path), demo, length, task, str(text), file_text))
-    return refs
+def _open_source(path: str | Path) -> list[Demo]:
+    demos = read_lerobot(path) if is_lerobot_root(path) else read_libero_hdf5(path).demos
+    for d in demos:
+        _OPENED[(d.source, d.name)] = d
+    return demos
+
+
+def open_demos(source: str | Path | Sequence[str | Path]) -> list[Demo]:
+    """Every demo of ``source`` (HDF5 files, a folder of them, or a LeRobot v3 folder), in file and demo order."""
+    if isinstance(source, str | Path) and is_lerobot_root(source):
+        return _open_source(source)
+    return [d for f in episode_files(source) for d in _open_source(f)]
+
+
+def index_episodes(source: str | Path | Sequence[str | Path]) -> list[EpisodeRef]:
+    """Every demo of ``source``, in file and demo order."""
+    return [EpisodeRef(d.source, d.name, d.length, d.task, d.instruction, d.file_instruction)
+            for d in open_demos(source)]
+
+
+def demo_for(ref: EpisodeRef) -> Demo:
+    key = (str(Path(ref.path)), ref.demo)
+    if key not in _OPENED:
+        _open_source(ref.path)
+    if key not in _OPENED:
+        raise InputError(f"{ref.path} has no demo {ref.demo} any more; re-index the dataset")
+    return _OPENED[key]
 
 
 class FrameReader:
-    """Reads frames of indexed demos; one open handle per file and process (safe with DataLoader workers)."""
+    """Reads frames of indexed demos of one camera (agent | wrist); safe in DataLoader workers."""
 
-    def __init__(self, image_key: str = "agentview_rgb") -> None:
-        self.image_key = image_key
-        self._files: dict[str, h5py.File] = {}
-        self._pid = os.getpid()
-
-    def _file(self, path: str) -> h5py.File:
-        if os.getpid() != self._pid:  # forked into a worker: handles are not shareable
-            self._files, self._pid = {}, os.getpid()
-        if path not in self._files:
-            self._files[path] = h5py.File(path, "r")
-        return self._files[path]
+    def __init__(self, camera: str = "agent") -> None:
+        self.camera = camera
 
     def read(self, ref: EpisodeRef, indices: Iterable[int]) -> np.ndarray:
-        """(len(indices), H, W, 3) uint8 frames, in the order asked (indices must be increasing)."""
-        idx = list(indices)
-        return self._file(ref.path)[f"data/{ref.demo}/obs/{self.image_key}"][idx]
+        """(len(indices), H, W, 3) uint8 frames, in the order asked."""
+        return demo_for(ref).frames(self.camera, list(indices))
 
     def close(self) -> None:
-        for f in self._files.values():
-            f.close()
-        self._files = {}
-
-    def __getstate__(self) -> dict:
-        return {"image_key": self.image_key, "_files": {}, "_pid": -1}
+        close_handles()
 
 
 class InMemoryFrames:
@@ -131,16 +102,8 @@ class InMemoryFrames:
     training step, which on a 2-core machine otherwise competes with the model for the CPU.
     """
 
-    def __init__(self, refs: Sequence[EpisodeRef], image_key: str = "agentview_rgb") -> None:
-        self.image_key = image_key
-        self._frames: dict[tuple[str, str], np.ndarray] = {}
-        by_file: dict[str, list[EpisodeRef]] = {}
-        for ref in refs:
-            by_file.setdefault(ref.path, []).append(ref)
-        for path, file_refs in by_file.items():
-            with h5py.File(path, "r") as f:
-                for ref in file_refs:
-                    self._frames[(ref.path, ref.demo)] = f[f"data/{ref.demo}/obs/{image_key}"][:]
+    def __init__(self, refs: Sequence[EpisodeRef], camera: str = "agent") -> None:
+        self._frames = {(r.path, r.demo): demo_for(r).frames(camera) for r in refs}
 
     @property
     def nbytes(self) -> int:

@@ -160,7 +160,8 @@ def make_jobs(suite: str, out_dir: Path, num_demos: int, seed: int, image_size: 
               max_attempts_factor: float, tasks: list[str] | None = None, corpus: bool = False) -> list[TaskJob]:
     """One job per task; ``max_steps=None`` uses each task's own episode budget."""
     if suite not in SUITES:
-        raise InputError(f"unknown suite {suite!r}; choose one of {SUITES}")
+        raise InputError(f"demos are generated for the built-in suites {SUITES}, not {suite!r}: LIBERO has no "
+                         "scripted experts, so use its official datasets (see the README's LIBERO section)")
     check_image_size(image_size)
     if num_demos < 1:
         raise InputError(f"num_demos={num_demos} must be >= 1")

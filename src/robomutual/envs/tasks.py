@@ -13,7 +13,10 @@ from importlib import resources
 
 from robomutual.errors import InputError
 
-SUITES = ("ambiguous", "mt10", "mt50")
+SUITES = ("ambiguous", "mt10", "mt50")  # built-in: scripted experts generate their demos
+# LIBERO's suites (the `libero` extra): evaluation on users' datasets, tasks read from LIBERO's benchmark
+LIBERO_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
+ALL_SUITES = SUITES + LIBERO_SUITES
 
 
 @dataclass(frozen=True)
@@ -80,13 +83,19 @@ def suite_tasks(suite: str) -> tuple[TaskSpec, ...]:
                     hand_init_pos=tuple(fam["hand_init_pos"]), qpos={int(k): float(v) for k, v in fam["qpos"].items()},
                     visible_sites=tuple(fam["visible_sites"])))
         return tuple(specs)
+    if suite in LIBERO_SUITES:
+        from robomutual.envs.libero_env import PROTOCOLS, libero_task_list
+
+        # one scene per LIBERO suite: the `wrong` control takes another task of the same suite
+        return tuple(TaskSpec(name=name, suite=suite, instruction=text, paraphrases=(), family=suite,
+                              max_steps=PROTOCOLS["official"].max_steps) for name, text in libero_task_list(suite))
     if suite == "mt10":
         names = data["mt10"]
     elif suite == "mt50":
         # Meta-World's 50 tasks less those whose scripted expert stays under 90% success (see suites.json).
         names = [n for n in all_task_names() if n not in data["excluded_from_mt50"]]
     else:
-        raise InputError(f"unknown suite {suite!r}; choose one of {SUITES}")
+        raise InputError(f"unknown suite {suite!r}; choose one of {ALL_SUITES}")
     return tuple(_spec(n, suite, visible_sites=("goal",) if n in markers else ()) for n in names)
 
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from robomutual.data.episodes import FrameReader, index_episodes
+from robomutual.data.episodes import FrameReader, demo_for, index_episodes
 from robomutual.envs.tasks import TaskSpec
 from robomutual.errors import InputError
 
@@ -92,15 +92,7 @@ class PromptBank:
         refs = self.visual[task]
         ref = refs[int(rng.integers(len(refs)))]
         return PromptSpec("visual", demo_path=ref.path, demo=ref.demo, source_task=task,
-                          demo_seed=_demo_seed(ref.path, ref.demo))
-
-
-def _demo_seed(path: str, demo: str) -> int | None:
-    import h5py
-
-    with h5py.File(path, "r") as f:
-        seed = f[f"data/{demo}"].attrs.get("seed")
-    return None if seed is None else int(seed)
+                          demo_seed=demo_for(ref).seed)
 
 
 def other_task_in_family(task: TaskSpec, tasks: list[TaskSpec], episode: int) -> str:

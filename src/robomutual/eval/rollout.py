@@ -89,18 +89,18 @@ def _goal(policy, prompt: PromptSpec):
 
 
 def run_episode(job: EpisodeJob) -> EpisodeResult:
-    from robomutual.envs.metaworld_env import MetaWorldTaskEnv
+    from robomutual.envs.factory import make_env
 
     settings: WorkerSettings = _state["settings"]
     policy = _state["policy"]
     envs = _state["envs"]
     if job.task not in envs:
-        envs[job.task] = MetaWorldTaskEnv(job.task, suite=job.suite, image_size=settings.image_size,
-                                          max_steps=settings.max_steps)
+        envs[job.task] = make_env(job.suite, job.task, settings.image_size, settings.max_steps)
     env = envs[job.task]
     policy.reset()
     goal = _goal(policy, job.prompt)
-    obs, info = env.reset(seed=job.seed)
+    # LIBERO: episode i starts from the task's i-th fixed initial state; Meta-World draws it from the seed
+    obs, info = env.reset(seed=job.seed, options={"init_state": job.episode})
     frames = [obs["agentview"]] if job.record_video else None
     first_success, success = None, False
     steps = 0

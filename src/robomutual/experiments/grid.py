@@ -30,7 +30,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 from robomutual.encoders.multimodal import EncoderConfig
-from robomutual.envs.tasks import SUITES, get_task
+from robomutual.envs.tasks import ALL_SUITES, LIBERO_SUITES, get_task
 from robomutual.errors import InputError
 from robomutual.experiments.methods import BUILTIN_METHODS, Method, method_from_dict
 from robomutual.policy.configuration import PolicyConfig
@@ -72,6 +72,12 @@ class DataSpec:
     # a subset of the suite's tasks (default: all), and of the corpus tasks (default: all of mt50)
     tasks: list[str] | None = None
     corpus_tasks: list[str] | None = None
+    # Users' datasets (any reader format), per suite: required for LIBERO suites, which have no experts.
+    # Visual prompts come from prompt_datasets[suite], else (the paper's LIBERO protocol) from the training demos.
+    datasets: dict[str, str] = field(default_factory=dict)
+    prompt_datasets: dict[str, str] = field(default_factory=dict)
+    # The encoder's pretraining corpus; default: the built-in MT50 corpus, generated under data_root.
+    corpus: str | None = None
 
 
 @dataclass
@@ -100,6 +106,8 @@ class EvalSpec:
     # receding horizon: one policy call per chunk, 6x fewer than temporal ensembling
     execution: str = "receding"
     workers: int = 2
+    # rendered image size; default data.image_size (set it to the dataset's size for LIBERO: 128)
+    image_size: int | None = None
 
 
 @dataclass
@@ -174,11 +182,15 @@ def parse_grid(data: dict, source: Path | None = None) -> Grid:
         raise InputError(f"{where}: a grid needs `name` and at least one [[cells]] block")
     suites = [str(s) for s in _as_list(data.get("suites", ["ambiguous"]), "suites", where)]
     for suite in suites:
-        if suite not in SUITES:
-            raise InputError(f"{where}: suite {suite!r} is not one of {SUITES}")
+        if suite not in ALL_SUITES:
+            raise InputError(f"{where}: suite {suite!r} is not one of {ALL_SUITES}")
     seeds = [int(s) for s in _as_list(data.get("seeds", [0]), "seeds", where)]
 
     data_spec = _dataclass_from(DataSpec, data.get("data", {}), f"{where} [data]")
+    for suite in suites:
+        if suite in LIBERO_SUITES and suite not in data_spec.datasets:
+            raise InputError(f"{where}: suite {suite!r} needs its demos under [data] datasets.{suite} = <folder of "
+                             "LIBERO HDF5 files or a LeRobot v3 folder>: LIBERO has no scripted experts")
     for suite in suites:
         for task in data_spec.tasks or []:
             get_task(suite, task)  # raises with the suite's task list

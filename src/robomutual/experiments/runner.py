@@ -25,7 +25,8 @@ from pathlib import Path
 from robomutual.data.embeddings import EmbeddingSet
 from robomutual.embed import embed_dataset
 from robomutual.encoders.multimodal import MultimodalEncoder
-from robomutual.envs.benchmark_data import BenchmarkData, prepare
+from robomutual.envs.benchmark_data import BenchmarkData, generate, prepare
+from robomutual.envs.demos import make_jobs
 from robomutual.errors import InputError
 from robomutual.eval.run import EvalConfig, evaluate
 from robomutual.experiments.captions import (
@@ -81,17 +82,31 @@ class GridRunner:
 
     # --- shared stages --------------------------------------------------------------------------------
     def data(self, suite: str) -> BenchmarkData:
+        """The suite's training and prompt demos: a user's dataset where the grid names one, else generated."""
         g = self.grid
+        if suite in g.data.datasets:
+            demos = Path(g.data.datasets[suite])
+            return BenchmarkData(demos, Path(g.data.prompt_datasets.get(suite, demos)), self.corpus())
         data = BenchmarkData.at(g.data_root, suite, g.data.image_size)
         once(self.shared / suite / "data.done.json", lambda: prepare(
             data, suite, g.data.num_demos, g.data.prompt_demos, g.data.corpus_demos, g.data.image_size,
             0, g.data.workers, self.shared / suite, tasks=g.data.tasks, corpus_tasks=g.data.corpus_tasks))
         return data
 
+    def corpus(self) -> Path:
+        g = self.grid
+        if g.data.corpus:
+            return Path(g.data.corpus)
+        corpus = BenchmarkData.at(g.data_root, "mt50", g.data.image_size).corpus
+        once(self.shared / "corpus.done.json", lambda: generate(
+            make_jobs("mt50", corpus, g.data.corpus_demos, 0, g.data.image_size, None, 2.0,
+                      tasks=g.data.corpus_tasks, corpus=True), g.data.workers, self.shared / "generation_corpus.json"))
+        return corpus
+
     def encoder_dir(self, kind: str) -> Path:
         g = self.grid
         out = self.shared / "encoders" / kind
-        corpus = BenchmarkData.at(g.data_root, g.suites[0], g.data.image_size).corpus
+        corpus = self.corpus()
         if kind == "narrow":
             files = [corpus / f"{t}_demo.hdf5" for t in g.encoder.narrow_tasks]
             missing = [str(f) for f in files if not f.is_file()]
@@ -207,7 +222,8 @@ class GridRunner:
         t = time.perf_counter()
         evaluate(EvalConfig(policy=str(checkpoint), suite=cell.suite, tasks=g.data.tasks,
                             prompt=PROMPT_OF_EVAL[cell.eval], prompt_dataset=str(data.prompts),
-                            episodes=g.eval.episodes, max_steps=g.eval.max_steps, image_size=g.data.image_size,
+                            episodes=g.eval.episodes, max_steps=g.eval.max_steps,
+                            image_size=g.eval.image_size or g.data.image_size,
                             execution=g.eval.execution, workers=g.eval.workers, seed=cell.seed, videos_per_task=0,
                             output_dir=eval_dir, threads=self.threads))
         info = json.loads((eval_dir / "eval_info.json").read_text())

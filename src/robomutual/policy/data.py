@@ -11,13 +11,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import h5py
 import numpy as np
 import torch
 import torch.nn.functional as F
 
 from robomutual.data.embeddings import EmbeddingSet
-from robomutual.data.episodes import index_episodes
+from robomutual.data.episodes import demo_for, index_episodes
 from robomutual.errors import IncompatibleError, InputError
 
 
@@ -63,15 +62,14 @@ class ChunkDataset:
                                         f"--dataset={dataset}` with the policy's encoder")
             if not embeddings.visual_text_row and ref.task not in canonical:
                 raise IncompatibleError(f"task {ref.task!r} has no canonical instruction in the embedding file")
-            with h5py.File(ref.path, "r") as f:
-                demo = f[f"data/{ref.demo}"]
-                for key_needed in ("obs/agentview_rgb", "obs/eye_in_hand_rgb", "robot_states", "actions"):
-                    if key_needed not in demo:
-                        raise InputError(f"{ref.path}: data/{ref.demo}/{key_needed} is missing")
-                agent.append(_resize_uint8(demo["obs/agentview_rgb"][:], image_size))
-                wrist.append(_resize_uint8(demo["obs/eye_in_hand_rgb"][:], image_size))
-                state.append(demo["robot_states"][:].astype(np.float32))
-                actions.append(demo["actions"][:].astype(np.float32))
+            demo = demo_for(ref)
+            if "wrist" not in demo.cameras:
+                raise InputError(f"{ref.path}:{ref.demo} has no wrist camera (obs/eye_in_hand_rgb); the policy "
+                                 "needs both views")
+            agent.append(_resize_uint8(demo.frames("agent"), image_size))
+            wrist.append(_resize_uint8(demo.frames("wrist"), image_size))
+            state.append(demo.robot_states())
+            actions.append(demo.actions())
             n = len(actions[-1])
             steps = np.minimum(np.arange(n)[:, None] + np.arange(chunk)[None], n - 1)
             chunk_rows.append(offset + steps)
