@@ -76,3 +76,13 @@ def test_bad_frames_fail(encoder):
         encoder.encode_frames(torch.zeros(32, 32, 3, dtype=torch.uint8))
     with pytest.raises(InputError, match="float images"):
         encoder.encode_frames(torch.zeros(1, 32, 32, 3))
+
+
+def test_small_cnn_width_must_suit_its_group_norm():
+    import pytest
+
+    from robomutual.encoders import EncoderConfig
+    from robomutual.errors import InputError
+
+    with pytest.raises(InputError, match="small_cnn_width=12"):
+        EncoderConfig(visual="small-cnn", image_size=32, small_cnn_width=12)

@@ -70,3 +70,36 @@ def test_builtin_grids_parse_and_cover_every_builtin_method():
         assert len(grid.seeds) == 3
         assert {c.method for c in grid.cells} == set(BUILTIN_METHODS) - {"no_noise"}
         assert {(c.train, c.eval) for c in grid.cells} >= {("visual", "text"), ("text", "visual")}
+
+
+def test_libero_grid_needs_datasets_and_reads_the_paper_settings():
+    with pytest.raises(InputError, match=r"datasets\.libero_goal"):
+        parse_grid({**_grid(), "suites": ["libero_goal"]})
+    grid = load_grid("grids/libero_paper.toml")
+    assert grid.policy.steps_for("visual") == 100000 and grid.policy.steps_for("text") == 50000
+    assert grid.encoder.pretrained and grid.eval.success == "last" and grid.eval.episodes == 10
+    assert {c.suite for c in grid.cells} == {"libero_goal", "libero_object", "libero_spatial", "libero_90",
+                                             "libero_10"}
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"policy": {"steps_by_train": {"audio": 3}}}, "audio"),
+    ({"eval": {"success": "first"}}, "first"),
+    ({"encoder": {"steps": 0, "narrow_overrides": {"visaul": "resnet18"}}}, "visaul"),
+])
+def test_more_bad_settings_fail_naming_the_value(change, message):
+    with pytest.raises(InputError, match=message):
+        parse_grid({**_grid(), **change})
+
+
+def test_steps_zero_uses_the_configured_encoder_without_pretraining(tmp_path):
+    from robomutual.encoders.multimodal import MultimodalEncoder
+    from robomutual.experiments.runner import GridRunner
+
+    grid = parse_grid({**_grid(), "encoder": {"visual": "small-cnn", "image_size": 32, "small_cnn_width": 8,
+                                              "steps": 0, "narrow_overrides": {"small_cnn_width": 16}}})
+    runner = GridRunner(grid, tmp_path, threads=1, show_progress=False)
+    broad = MultimodalEncoder.load(runner.encoder_dir("broad"))
+    narrow = MultimodalEncoder.load(runner.encoder_dir("narrow"))
+    assert broad.config.small_cnn_width == 8 and narrow.config.small_cnn_width == 16
+    assert not (tmp_path / "shared" / "encoders" / "broad" / "checkpoints").exists()  # nothing was trained

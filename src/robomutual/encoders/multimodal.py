@@ -64,6 +64,9 @@ class EncoderConfig:
             raise InputError(f"visual='clip-rn50' needs image_size={CLIP_INPUT_SIZE}, got {self.image_size}")
         if not 32 <= int(self.image_size) <= 512:
             raise InputError(f"image_size={self.image_size} must be between 32 and 512")
+        if self.visual == "small-cnn" and (int(self.small_cnn_width) < 8 or int(self.small_cnn_width) % 8):
+            raise InputError(f"small_cnn_width={self.small_cnn_width} must be a positive multiple of 8 "
+                             "(its GroupNorm layers use 8 groups)")
 
     @property
     def architecture(self) -> str:

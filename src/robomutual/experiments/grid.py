@@ -86,6 +86,14 @@ class EncoderSpec:
     pretrain: dict = field(default_factory=lambda: {"steps": 600, "batch_size": 64, "brightness": 0.0,
                                                     "crop_scale_min": 0.8, "bf16": True, "channels_last": True})
     narrow_tasks: list[str] = field(default_factory=lambda: list(NARROW_TASKS))
+    # With steps = 0 nothing is pretrained: the configured encoder is used as it is (a DecisionNCE / CLIP
+    # checkpoint through clip_checkpoint), and the narrow encoder is the same config with these fields changed
+    # (e.g. {clip_checkpoint = "decisionnce_epick.pth"}).
+    narrow_overrides: dict = field(default_factory=dict)
+
+    @property
+    def pretrained(self) -> bool:
+        return int(self.pretrain["steps"]) == 0
 
 
 @dataclass
@@ -94,6 +102,11 @@ class PolicySpec:
     steps: int = 1000
     batch_size: int = 64
     warmup_steps: int | None = None
+    # steps per train modality where they differ (the paper: 100k on visual goals, 50k on text)
+    steps_by_train: dict[str, int] = field(default_factory=dict)
+
+    def steps_for(self, train: str) -> int:
+        return int(self.steps_by_train.get(train, self.steps))
 
     def policy_config(self) -> PolicyConfig:
         return PolicyConfig(**self.config)  # validated here, at load time
@@ -108,6 +121,9 @@ class EvalSpec:
     workers: int = 2
     # rendered image size; default data.image_size (set it to the dataset's size for LIBERO: 128)
     image_size: int | None = None
+    # which success a cell reports: any (at any step: LIBERO's official protocol) | last (at the last step:
+    # the Robo-MUTUAL code's); both are kept in each cell's result
+    success: str = "any"
 
 
 @dataclass
@@ -197,13 +213,22 @@ def parse_grid(data: dict, source: Path | None = None) -> Grid:
 
     enc = dict(data.get("encoder", {}))
     narrow = [str(t) for t in enc.pop("narrow_tasks", NARROW_TASKS)]
+    narrow_overrides = dict(enc.pop("narrow_overrides", {}))
     pretrain = {**EncoderSpec().pretrain, **{k: enc.pop(k) for k in list(enc) if k in PRETRAIN_KEYS}}
-    encoder = EncoderSpec(_dataclass_from(EncoderConfig, {"visual": "resnet18", "image_size": 64, **enc},
-                                          f"{where} [encoder]"), pretrain, narrow)
+    encoder_config = _dataclass_from(EncoderConfig, {"visual": "resnet18", "image_size": 64, **enc},
+                                     f"{where} [encoder]")
+    encoder = EncoderSpec(encoder_config, pretrain, narrow, narrow_overrides)
+    if encoder.pretrained:
+        _dataclass_from(EncoderConfig, {**vars(encoder_config), **narrow_overrides}, f"{where} [encoder] narrow_overrides")
 
     pol = dict(data.get("policy", {}))
-    policy = PolicySpec({k: v for k, v in pol.items() if k not in ("steps", "batch_size", "warmup_steps")},
-                        int(pol.get("steps", 1000)), int(pol.get("batch_size", 64)), pol.get("warmup_steps"))
+    loop_keys = ("steps", "batch_size", "warmup_steps", "steps_by_train")
+    policy = PolicySpec({k: v for k, v in pol.items() if k not in loop_keys},
+                        int(pol.get("steps", 1000)), int(pol.get("batch_size", 64)), pol.get("warmup_steps"),
+                        {str(k): int(v) for k, v in pol.get("steps_by_train", {}).items()})
+    unknown = sorted(set(policy.steps_by_train) - set(TRAIN_MODALITIES))
+    if unknown:
+        raise InputError(f"{where} [policy] steps_by_train: {unknown} are not train modalities {TRAIN_MODALITIES}")
     if "profile" not in policy.config:
         policy.config["profile"] = "cpu"
     try:
@@ -211,6 +236,8 @@ def parse_grid(data: dict, source: Path | None = None) -> Grid:
     except TypeError as exc:
         raise InputError(f"{where} [policy]: {exc}") from exc
     eval_spec = _dataclass_from(EvalSpec, data.get("eval", {}), f"{where} [eval]")
+    if eval_spec.success not in ("any", "last"):
+        raise InputError(f"{where} [eval]: success={eval_spec.success!r} must be 'any' or 'last'")
     captions = _dataclass_from(CaptionSpec, data.get("captions", {}), f"{where} [captions]")
     if captions.captioner not in ("retrieval", "openai"):
         raise InputError(f"{where} [captions]: captioner={captions.captioner!r} must be 'retrieval' or 'openai'")

@@ -116,6 +116,12 @@ def write_figures(aggs: dict[tuple[str, str, str, str], Aggregate], out: Path) -
     return figures
 
 
+def _protocol_words(results: list[dict]) -> str:
+    protocols = {r.get("protocol", "success_any") for r in results}
+    words = {"success_any": "at any step", "success_last": "at the last step"}
+    return " / ".join(words[p] for p in sorted(protocols))
+
+
 def _fmt(a: Aggregate | None) -> str:
     return "" if a is None else f"{a.mean:.1f} ± {a.std:.1f} (n={a.n})"
 
@@ -131,8 +137,8 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
     lines = [f"# Experiment `{grid_info.get('name', root.name)}`", "",
              f"{len(results)} of {total} cells finished; grid file: {', '.join(f'`{s.name}`' for s in sources) or 'unknown'}; "
              f"wall time over {len(sessions)} run(s) of the grid: {wall / 60:.1f} min.", "",
-             "Success: mean over tasks of the success rate at any step, then mean ± standard deviation over seeds "
-             "(n = seeds).", ""]
+             f"Success: mean over tasks of the success rate {_protocol_words(results)}, then mean ± standard "
+             "deviation over seeds (n = seeds).", ""]
     for suite in sorted({k[0] for k in aggs}):
         conditions = [c for c in CONDITIONS if any(k[0] == suite and f"{k[2]}->{k[3]}" == c for k in aggs)]
         lines += [f"## {suite}", "", "| method | " + " | ".join(c.replace("->", " -> ") for c in conditions) + " |",

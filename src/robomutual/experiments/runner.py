@@ -22,9 +22,11 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import numpy as np
+
 from robomutual.data.embeddings import EmbeddingSet
 from robomutual.embed import embed_dataset
-from robomutual.encoders.multimodal import MultimodalEncoder
+from robomutual.encoders.multimodal import EncoderConfig, MultimodalEncoder
 from robomutual.envs.benchmark_data import BenchmarkData, generate, prepare
 from robomutual.envs.demos import make_jobs
 from robomutual.errors import InputError
@@ -106,8 +108,10 @@ class GridRunner:
     def encoder_dir(self, kind: str) -> Path:
         g = self.grid
         out = self.shared / "encoders" / kind
-        corpus = self.corpus()
-        if kind == "narrow":
+        corpus = self.corpus() if not g.encoder.pretrained else Path()
+        if g.encoder.pretrained:
+            datasets = []
+        elif kind == "narrow":
             files = [corpus / f"{t}_demo.hdf5" for t in g.encoder.narrow_tasks]
             missing = [str(f) for f in files if not f.is_file()]
             if missing:
@@ -118,6 +122,15 @@ class GridRunner:
             datasets = [str(corpus)]
 
         def work() -> dict:
+            if g.encoder.pretrained:  # a given checkpoint, used as it is
+                config = g.encoder.config
+                if kind == "narrow":
+                    if not g.encoder.narrow_overrides:
+                        raise InputError("encoder.steps = 0 with the narrow method needs encoder.narrow_overrides "
+                                         "(e.g. the narrow checkpoint): otherwise narrow == broad")
+                    config = EncoderConfig(**{**vars(config), **g.encoder.narrow_overrides})
+                MultimodalEncoder(config).save(out / "encoder")
+                return {"encoder": str(out / "encoder"), "pretrained": False, "config": vars(config)}
             resume = str(out) if (out / "checkpoints" / "last").exists() else None
             p = g.encoder.pretrain
             pretrain(PretrainConfig(datasets=datasets, encoder=g.encoder.config, output_dir=out, threads=self.threads,
@@ -196,7 +209,7 @@ class GridRunner:
             policy = g.policy.policy_config()
             policy.train_modality, policy.gap = cell.train, method.gap
             resume = str(out) if (out / "checkpoints" / "last").exists() else None
-            steps = g.policy.steps
+            steps = g.policy.steps_for(cell.train)
             warmup = g.policy.warmup_steps if g.policy.warmup_steps is not None else min(500, steps // 10)
             train(TrainConfig(dataset=str(dataset), embeddings=str(embeddings), encoder_dir=str(encoder_dir),
                               policy=policy, steps=steps, batch_size=g.policy.batch_size, warmup_steps=warmup,
@@ -228,9 +241,12 @@ class GridRunner:
                             output_dir=eval_dir, threads=self.threads))
         info = json.loads((eval_dir / "eval_info.json").read_text())
         agg = info["aggregated"]
-        result = {**asdict(cell), "id": cell.id, "pc_success": agg["pc_success"],
+        protocol = "success_any" if g.eval.success == "any" else "success_last"
+        per_task = {k: v[protocol]["pc_success"] for k, v in info["per_task"].items()}
+        result = {**asdict(cell), "id": cell.id, "pc_success": float(np.mean(list(per_task.values()))),
+                  "protocol": protocol,
                   "success_any": agg["success_any"], "success_last": agg.get("success_last"),
-                  "per_task": {k: v["success_any"]["pc_success"] for k, v in info["per_task"].items()},
+                  "per_task": per_task,
                   "method": cell.method, "method_spec": g.methods[cell.method].to_dict(),
                   "train_seconds": train_seconds, "eval_seconds": time.perf_counter() - t,
                   "cell_seconds": time.perf_counter() - start, "checkpoint": str(checkpoint),
