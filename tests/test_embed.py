@@ -38,8 +38,11 @@ def test_embed_cli_then_gap_report(tmp_path):
     write_square_episodes(tmp_path / "d", num_tasks=4, demos=3)
     out = tmp_path / "emb.safetensors"
     assert main(["embed", f"--dataset={tmp_path / 'd'}", f"--out={out}", f"--output_dir={tmp_path / 'run'}",
-                 "--encoder.visual=small-cnn", "--encoder.image_size=32", "--threads=1"]) == 0
-    assert EmbeddingSet.load(out).visual.shape[0] == 12
+                 "--encoder.visual=small-cnn", "--encoder.image_size=32", "--threads=1",
+                 f"--save_encoder={tmp_path / 'enc'}"]) == 0
+    emb = EmbeddingSet.load(out)
+    assert emb.visual.shape[0] == 12
+    assert MultimodalEncoder.load(tmp_path / "enc").identity == emb.encoder  # the encoder that embedded them
     assert main(["gap", "report", f"--embeddings={out}", f"--output_dir={tmp_path / 'rep'}", "--gap.delete_k=10",
                  "--tsne=false"]) == 0
     assert (tmp_path / "rep" / "report.json").is_file()

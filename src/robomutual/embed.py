@@ -35,6 +35,9 @@ class EmbedConfig(RunConfig):
     batch_size: int = 64
     # Output file; default <run folder>/embeddings.safetensors.
     out: str | None = None
+    # Also save the encoder here (for one built from `encoder` flags, e.g. a DecisionNCE checkpoint), so that
+    # `robomutual train --encoder_dir=<it>` can record its identity.
+    save_encoder: str | None = None
 
 
 def load_or_build_encoder(encoder_dir: str | None, config: EncoderConfig) -> MultimodalEncoder:
@@ -77,6 +80,8 @@ def embed(cfg: EmbedConfig) -> Path:
         raise InputError("--dataset is required: a folder of episode HDF5 files (from `robomutual demos`)")
     configure_threads(cfg.threads)
     encoder = load_or_build_encoder(cfg.encoder_dir, cfg.encoder)
+    if cfg.save_encoder:
+        encoder.save(cfg.save_encoder)
     embeddings = embed_dataset(encoder, cfg.dataset, cfg.paraphrases, cfg.batch_size)
     run_dir = make_run_dir("embed", cfg)
     out = Path(cfg.out) if cfg.out else run_dir / "embeddings.safetensors"
