@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -49,3 +51,18 @@ def test_protocols_are_the_official_and_the_papers():
         20, 600, "any")
     assert (PROTOCOLS["robomutual"].episodes, PROTOCOLS["robomutual"].max_steps, PROTOCOLS["robomutual"].success) == (
         10, 300, "last")
+
+
+def test_eval_jobs_on_a_libero_suite_use_its_instructions_and_init_states():
+    from robomutual.eval.run import EvalConfig, make_jobs
+
+    jobs = make_jobs(EvalConfig(policy="unused", suite="libero_goal", prompt="text", episodes=2))
+    assert len(jobs) == 20 and {j.episode for j in jobs} == {0, 1}  # episode i starts from init state i
+    texts = {j.task: j.prompt.text for j in jobs}
+    assert texts["open_the_middle_drawer_of_the_cabinet"] == "open the middle drawer of the cabinet"
+    wrong = make_jobs(EvalConfig(policy="unused", suite="libero_goal", prompt="text", control="wrong", episodes=1))
+    assert all(j.prompt.source_task != j.task for j in wrong)
+    from robomutual.envs.demos import make_jobs as demo_jobs
+
+    with pytest.raises(InputError, match="LIBERO has no scripted experts"):
+        demo_jobs("libero_goal", Path("unused"), 1, 0, 64, None, 2.0)
