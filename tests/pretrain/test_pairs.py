@@ -56,3 +56,19 @@ def test_step_sampler_splits_the_global_batch_across_ranks():
     assert ranks[1] == [list(range(20, 24)), list(range(28, 32))]
     with pytest.raises(InputError, match="divisible"):
         StepBatchSampler(0, 1, 7, 0, 2)
+
+
+def test_pairs_from_a_lerobot_folder_mixed_with_hdf5(tmp_path):
+    from tests.data.layouts import episode_arrays, write_lerobot_v3
+
+    write_square_episodes(tmp_path / "hdf5", num_tasks=1, demos=2)
+    write_lerobot_v3(tmp_path / "lerobot", [("stack the cups", episode_arrays(6, 32, seed=0))])
+    sources = [index_episodes(tmp_path / "hdf5"), index_episodes(tmp_path / "lerobot")]
+    lazy = FramePairDataset(sources, [1.0, 1.0], 24, seed=0)
+    eager = FramePairDataset(sources, [1.0, 1.0], 24, seed=0, preload=True)
+    texts = set()
+    for k in range(12):
+        a, b = lazy[k], eager[k]
+        assert torch.equal(a["frames"], b["frames"]) and a["text"] == b["text"]
+        texts.add(a["text"])
+    assert "stack the cups" in texts and len(texts) == 2
