@@ -175,3 +175,16 @@ def test_lerobot_error_cases_name_the_file_and_key(tmp_path):
 def test_a_folder_of_neither_format_says_what_it_expected(tmp_path):
     with pytest.raises(InputError, match=re.escape("no *.hdf5 episode files and no meta/info.json")):
         open_demos(tmp_path)
+
+
+def test_a_file_replaced_after_reading_is_read_anew(tmp_path):
+    path = tmp_path / "task_demo.hdf5"
+    write_official_libero(path, "x", [4])
+    before = index_episodes(tmp_path)
+    FrameReader().read(before[0], [0])  # opens and keeps a handle
+    tmp = tmp_path / "new.partial"
+    written = write_official_libero(tmp, "x", [6, 3])
+    tmp.replace(path)  # how demo generation finishes a file: an atomic rename
+    after = index_episodes(tmp_path)
+    assert [r.length for r in after] == [6, 3]
+    np.testing.assert_array_equal(FrameReader().read(after[1], [2]), written[1]["agent"][[2]])

@@ -105,6 +105,12 @@ class _Handles:
             f.close()
         self.files = {}
 
+    def drop(self, path: str) -> None:
+        """Forget ``path``'s handle: a file replaced since it was opened is read anew."""
+        handle = self.files.pop(path, None)
+        if handle is not None:
+            handle.close()
+
 
 _HANDLES = _Handles()
 
@@ -153,6 +159,7 @@ def read_libero_hdf5(path: str | Path) -> TaskDemos:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"episode file {path} does not exist")
+    _HANDLES.drop(str(path))
     with open_hdf5(path) as f:
         if "data" not in f:
             raise InputError(f"{path} has no 'data' group: not a LIBERO/robomimic episode file")
