@@ -123,6 +123,7 @@ def test_tiny_grid_killed_then_resumed(tmp_path, capsys):
     # a finished grid runs nothing, and `robomutual report` rebuilds the same report from the folder
     assert main(["experiment", str(grid), f"--output_dir={out}", "--progress=false"]) == 0
     assert "8 cells: 8 finished, 0 to run" in capsys.readouterr().out
+    assert all(len(list(p.glob("0*"))) == 1 for p in (out / "cells").rglob("checkpoints"))  # pruned
     (out / "report.md").unlink()
     assert main(["report", str(out)]) == 0
     assert (out / "report.md").read_text().split("## Cells")[1] == report.split("## Cells")[1]
@@ -136,3 +137,14 @@ def test_a_changed_grid_file_is_refused_for_an_existing_folder(tmp_path, capsys)
     (out / "grid_source" / "g.toml").write_text("name = 'another version'\n")
     assert main(["experiment", str(grid), f"--output_dir={out}"]) == 1
     assert "different version" in capsys.readouterr().err
+
+
+def test_prune_keeps_only_the_last_checkpoint(tmp_path):
+    from robomutual.checkpointing import save_checkpoint
+    from robomutual.experiments.runner import prune_checkpoints
+
+    for step in (1, 2, 3):
+        save_checkpoint(tmp_path, step, lambda folder, s=step: (folder / "weights").write_text(str(s)))
+    prune_checkpoints(tmp_path / "checkpoints")
+    left = sorted(p.name for p in (tmp_path / "checkpoints").iterdir())
+    assert left == ["000003", "last"] and (tmp_path / "checkpoints" / "last" / "weights").read_text() == "3"

@@ -218,6 +218,7 @@ class GridRunner:
             return {"checkpoint": str(out / "checkpoints" / "last")}
 
         once(self.training_dir(cell) / "train.done.json", work)
+        prune_checkpoints(out / "checkpoints")
         return out / "checkpoints" / "last"
 
     def run_cell(self, cell: Cell) -> dict:
@@ -275,6 +276,18 @@ class GridRunner:
             print(f"[experiment] {cell.id}: {result['pc_success']:.1f}% ({result['cell_seconds']:.0f} s)", flush=True)
         bar.close()
         return results
+
+
+def prune_checkpoints(folder: Path) -> None:
+    """Keep only the checkpoint ``last`` points to: a grid trains dozens of policies, and each intermediate
+    checkpoint (weights + optimizer state, ~0.5 GB for the cpu profile) is only needed until the run finishes."""
+    last = folder / "last"
+    if not last.exists():
+        return
+    keep = last.resolve().name
+    for entry in folder.iterdir():
+        if entry.is_dir() and not entry.is_symlink() and entry.name != keep:
+            shutil.rmtree(entry)
 
 
 def reproduce_command(grid: Grid, cell: Cell) -> str:
