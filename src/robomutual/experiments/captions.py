@@ -29,7 +29,8 @@ CAPTION_PROMPT = ("The first image shows a robot scene before a task, the second
                   "imperative instruction (at most 10 words) describing the task the robot performed.")
 
 
-def _normal(text: str) -> str:
+def normalize_instruction(text: str) -> str:
+    """Case, spacing and full stops removed: how instructions are compared for equality."""
     return " ".join(text.lower().replace(".", " ").split())
 
 
@@ -37,7 +38,7 @@ def excluded_texts(suite: str) -> set[str]:
     """Every instruction and paraphrase of the suite's tasks, normalised (case, spaces, full stops)."""
     out = set()
     for spec in suite_tasks(suite):
-        out |= {_normal(t) for t in (spec.instruction, *spec.paraphrases)}
+        out |= {normalize_instruction(t) for t in (spec.instruction, *spec.paraphrases)}
     return out
 
 
@@ -49,7 +50,7 @@ def caption_vocabulary(suite: str) -> list[str]:
     for task, texts in sorted(instructions().items()):
         if task in suite_names:
             continue
-        vocabulary += [t for t in texts if _normal(t) not in banned and t not in vocabulary]
+        vocabulary += [t for t in texts if normalize_instruction(t) not in banned and t not in vocabulary]
     if not vocabulary:
         raise InputError(f"no caption vocabulary is left for suite {suite!r} once its own instructions are removed")
     return vocabulary

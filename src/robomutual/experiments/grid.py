@@ -150,10 +150,6 @@ class Grid:
     captions: CaptionSpec = field(default_factory=CaptionSpec)
     source: Path | None = None
 
-    def encoders_needed(self) -> set[str]:
-        return {self.methods[c.method].encoder for c in self.cells} | (
-            {"broad"} if any(self.methods[c.method].captions for c in self.cells) else set())
-
 
 def _dataclass_from(cls, data: dict, where: str):
     names = {f.name for f in fields(cls)}

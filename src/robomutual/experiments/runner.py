@@ -36,6 +36,7 @@ from robomutual.experiments.captions import (
     caption_vocabulary,
     captioned_embeddings,
     excluded_texts,
+    normalize_instruction,
     retrieval_captions,
 )
 from robomutual.experiments.grid import Cell, Grid, load_grid
@@ -170,7 +171,7 @@ class GridRunner:
                 captions = retrieval_captions(emb, encoder, vocabulary)
             captioned_embeddings(emb, captions, encoder).save(path)
             banned = excluded_texts(suite)
-            true_hits = sum(" ".join(c.lower().replace(".", " ").split()) in banned for c in captions)
+            true_hits = sum(normalize_instruction(c) in banned for c in captions)
             per_demo = dict(zip(emb.visual_episode, captions, strict=True))
             return {"embeddings": str(path), "captioner": self.grid.captions.captioner, "captions": per_demo,
                     "vocabulary": vocabulary, "captions_equal_to_a_suite_instruction": true_hits}
