@@ -4,25 +4,75 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from robomutual.cli import main
 from robomutual.envs.episode_file import is_complete
 
 
-def test_quickstart_tiny_end_to_end(tmp_path):
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    tmp_path = tmp_path_factory.mktemp("quickstart")
     run_dir = tmp_path / "run"
-    assert main(["quickstart", "--tiny=true", f"--data_root={tmp_path / 'data'}", f"--output_dir={run_dir}",
+    # a bare --tiny, as a user types it
+    assert main(["quickstart", "--tiny", f"--data_root={tmp_path / 'data'}", f"--output_dir={run_dir}",
                  "--workers=1", "--threads=1"]) == 0
+    return tmp_path, run_dir
+
+
+def test_quickstart_tiny_end_to_end(tiny_run):
+    tmp_path, run_dir = tiny_run
     report = json.loads((run_dir / "report.json").read_text())
     assert report["demos"]["demos"] == 4 and report["corpus"]["demos"] == 4 and report["prompt_demos"]["demos"] == 2
     assert is_complete(tmp_path / "data" / "ambiguous_32px" / "drawer-open_demo.hdf5", 2)
     assert set(report["retrieval"]) == {"none", "centralize", "delete", "both"}
+    checks = report["encoder_checks"]
+    assert checks["num_prompt_demos"] == 2 and 0 <= checks["collapsed/visual_to_text_top1"] <= 1
+    assert 0 <= checks["raw/visual_to_visual_family_top1"] <= 1
     assert set(report["eval"]) == {"visual", "text", "paraphrase", "wrong (visual)", "blind"}
     for label, result in report["eval"].items():
         assert result["success_any"]["n"] == 2, label
     markdown = (run_dir / "report.md").read_text()
     assert "| visual |" in markdown and "| blind |" in markdown and "| centralize |" in markdown
-    for name in ("success.png", "success_last_step.png", "gap/heatmap_raw.png", "gap/heatmap_collapsed.png",
+    assert "95% interval" in markdown and "Encoder checks" in markdown
+    for name in ("success.png", "gap/heatmap_raw.png", "gap/heatmap_collapsed.png",
                  "gap/tsne.png", "gap/mean_difference.png"):
         assert (run_dir / name).stat().st_size > 2000, name
     assert "(success.png)" in markdown and "(gap/tsne.png)" in markdown
     assert (run_dir / "train" / "checkpoints" / "last" / "model.safetensors").is_file()
+
+
+def test_no_evaluation_text_reaches_the_corpus_statistics_or_policy(tiny_run):
+    """The held-out paraphrases are evaluation prompts only: not in the corpus, not in the texts the gap
+    statistics are fitted on, not in the policy's embedding file, and the policy's statistics are the corpus's."""
+    import h5py
+    import torch
+
+    from robomutual.data.embeddings import EmbeddingSet
+    from robomutual.embed import embed_dataset
+    from robomutual.encoders import MultimodalEncoder
+    from robomutual.envs.tasks import suite_tasks
+    from robomutual.gap import GapStats
+    from robomutual.policy.checkpoint import load_policy
+
+    tmp_path, run_dir = tiny_run
+    held_out = {p for suite in ("ambiguous", "mt50") for s in suite_tasks(suite) for p in s.eval_paraphrases}
+    assert len(held_out) == 2 * 48  # two per MT50 task (the ambiguous ones are among them)
+    corpus = tmp_path / "data" / "corpus_mt50_policycam_32px"
+    corpus_texts = set()
+    for path in corpus.glob("*.hdf5"):
+        with h5py.File(path, "r") as f:
+            corpus_texts |= {f["data"][d].attrs["language_instruction"] for d in f["data"]}
+    assert corpus_texts and not corpus_texts & held_out
+    encoder = MultimodalEncoder.load(run_dir / "pretrain" / "encoder")
+    corpus_emb = embed_dataset(encoder, corpus)
+    assert not set(corpus_emb.instructions) & held_out
+    stats = GapStats.load(run_dir / "gap_stats_corpus.safetensors")
+    refit = GapStats.fit(corpus_emb.visual, corpus_emb.text)
+    torch.testing.assert_close(stats.text_mean, refit.text_mean)
+    torch.testing.assert_close(stats.visual_mean, refit.visual_mean)
+    policy_emb = EmbeddingSet.load(run_dir / "embeddings.safetensors")
+    assert not set(policy_emb.instructions) & held_out
+    model, _ = load_policy(run_dir / "train" / "checkpoints" / "last")
+    torch.testing.assert_close(model.reducer.text_mean, stats.text_mean)
+    torch.testing.assert_close(model.reducer.visual_mean, stats.visual_mean)

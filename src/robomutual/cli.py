@@ -2,12 +2,16 @@
 
 Flags are parsed by draccus (the parser LeRobot uses), so nested fields take dotted flags such as
 ``--gap.collapse=delete --gap.delete_k=40`` and ``--config_path=file.yaml`` loads a saved config.
+A bare boolean flag means true: ``--tiny`` is ``--tiny=true`` (draccus alone would ask for a value).
 ``robomutual <verb> --help`` lists every flag of a verb with its default.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import sys
+import types
+import typing
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -63,6 +67,44 @@ def _usage(verbs: dict[str, Verb]) -> str:
     return "\n".join(lines)
 
 
+def _unwrap_optional(typ: object) -> object:
+    """``X | None`` -> ``X``; any other type unchanged."""
+    if typing.get_origin(typ) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(typ) if a is not type(None)]
+        if len(args) == 1:
+            return args[0]
+    return typ
+
+
+def bool_flags(config_class: type, prefix: str = "") -> set[str]:
+    """Dotted names of every ``bool`` (or ``bool | None``) field of a config dataclass, nested ones included."""
+    # get_type_hints resolves the string annotations that `from __future__ import annotations` leaves
+    hints = typing.get_type_hints(config_class)
+    names: set[str] = set()
+    for f in dataclasses.fields(config_class):
+        typ = _unwrap_optional(hints[f.name])
+        if typ is bool:
+            names.add(prefix + f.name)
+        elif dataclasses.is_dataclass(typ) and isinstance(typ, type):
+            names |= bool_flags(typ, f"{prefix}{f.name}.")
+    return names
+
+
+def expand_bare_bools(args: Sequence[str], config_class: type) -> list[str]:
+    """``--flag`` -> ``--flag=true`` for the config's bool fields; every other argument unchanged.
+
+    A flag followed by a value (``--flag false``) keeps that value: only a flag at the end or followed by
+    another flag is bare.
+    """
+    flags = bool_flags(config_class)
+    out = []
+    for i, arg in enumerate(args):
+        bare = arg.startswith("--") and "=" not in arg and arg[2:] in flags
+        followed_by_value = i + 1 < len(args) and not args[i + 1].startswith("-")
+        out.append(f"{arg}=true" if bare and not followed_by_value else arg)
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     verbs = _verbs()
@@ -80,6 +122,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     if verb.positional and rest and not rest[0].startswith("-"):
         rest = [f"--{verb.positional}={rest[0]}", *rest[1:]]
+    rest = expand_bare_bools(rest, verb.config_class)
     cfg = draccus.parse(verb.config_class, args=rest, prog=f"robomutual {name}")
     try:
         verb.run(cfg)

@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from robomutual.data.embeddings import EmbeddingSet
-from robomutual.data.episodes import FrameReader, index_episodes
+from robomutual.data.embeddings import EmbeddingSet, demo_fingerprint
+from robomutual.data.episodes import FrameReader, demo_for, index_episodes
 from robomutual.encoders.multimodal import EncoderConfig, MultimodalEncoder
-from robomutual.envs.tasks import instructions
+from robomutual.envs.tasks import training_paraphrases
 from robomutual.errors import InputError
 from robomutual.runs import RunConfig, make_run_dir
 from robomutual.runtime import configure_threads
@@ -30,7 +30,7 @@ class EmbedConfig(RunConfig):
     # Saved encoder folder (from `robomutual pretrain`); without it, a fresh encoder from `encoder` (untrained).
     encoder_dir: str | None = None
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
-    # Add the built-in paraphrases of known tasks to the texts.
+    # Add the built-in TRAINING paraphrases of known tasks to the texts (never the held-out evaluation ones).
     paraphrases: bool = True
     batch_size: int = 64
     # Output file; default <run folder>/embeddings.safetensors.
@@ -52,18 +52,23 @@ def embed_dataset(encoder: MultimodalEncoder, dataset: str | Path, paraphrases: 
     task_names = sorted({r.task for r in refs})
     task_index = {t: i for i, t in enumerate(task_names)}
     reader = FrameReader()
-    goals = []
+    goals, fingerprints = [], []
     for start in range(0, len(refs), batch_size):
         chunk = refs[start:start + batch_size]
-        firsts = torch.from_numpy(np.stack([reader.read(r, [0])[0] for r in chunk]))
-        lasts = torch.from_numpy(np.stack([reader.read(r, [r.length - 1])[0] for r in chunk]))
-        goals.append(encoder.encode_visual_goal(firsts, lasts))
+        firsts = np.stack([reader.read(r, [0])[0] for r in chunk])
+        lasts = np.stack([reader.read(r, [r.length - 1])[0] for r in chunk])
+        # the frames just read identify the demo (with its actions), so that training can tell a different
+        # dataset under the same file names
+        for ref, first, last in zip(chunk, firsts, lasts, strict=True):
+            fingerprints.append(demo_fingerprint(first, last, demo_for(ref).actions()))
+        goals.append(encoder.encode_visual_goal(torch.from_numpy(firsts), torch.from_numpy(lasts)))
     reader.close()
-    builtin = instructions()
     texts, text_task, canonical = [], [], []
     for task in task_names:
         own = next(r.file_instruction for r in refs if r.task == task)
-        options = [own] + ([p for p in builtin.get(task, ())[1:] if p != own] if paraphrases else [])
+        # training paraphrases only: the held-out ones are evaluation prompts and must not reach the cache,
+        # the gap statistics fitted on it, or a policy trained on it
+        options = [own] + ([p for p in training_paraphrases(task) if p != own] if paraphrases else [])
         texts += options
         text_task += [task_index[task]] * len(options)
         canonical += [True] + [False] * (len(options) - 1)
@@ -72,7 +77,7 @@ def embed_dataset(encoder: MultimodalEncoder, dataset: str | Path, paraphrases: 
         visual=torch.cat(goals).float().cpu(), visual_task=torch.tensor([task_index[r.task] for r in refs]),
         text=text_emb.float().cpu(), text_task=torch.tensor(text_task), task_names=task_names, instructions=texts,
         encoder=encoder.identity, visual_episode=[f"{Path(r.path).name}:{r.demo}" for r in refs],
-        text_is_canonical=canonical)
+        text_is_canonical=canonical, visual_fingerprint=fingerprints)
 
 
 def embed(cfg: EmbedConfig) -> Path:

@@ -1,12 +1,15 @@
 """``robomutual quickstart``: the whole method end to end on the built-in benchmark, offline.
 
 1. scripted-expert demos of the ``ambiguous`` suite (training data), a held-out set for visual prompts and
-   the out-of-domain encoder corpus (MT50 tasks, other cameras, paraphrased instructions);
+   the encoder corpus (Meta-World's 48 MT50 tasks in their native form, several cameras, training texts only);
 2. DecisionNCE-T pretraining of the visual tower on the corpus;
-3. the embedding cache of the training demos and their instructions, the gap statistics and their figures;
+3. the gap statistics, fitted on the corpus (the paper's D_O, never the evaluation texts); the embedding cache
+   of the training demos; the encoder checks on the held-out prompt demos; the gap figures;
 4. the policy, trained on VISUAL goals only;
-5. evaluation with visual prompts, text prompts, unseen paraphrases, and the wrong / blind controls;
-6. report.md with the results table and the figures.
+5. evaluation with visual prompts, text prompts, held-out paraphrases, and the wrong / blind controls;
+6. report.md with the results table (95% Wilson intervals), the targets, and the figures.
+
+Evaluation texts (the held-out paraphrases, ``TaskSpec.eval_paraphrases``) reach nothing but evaluation.
 
 ``--tiny=true`` runs the same path at toy size (2 tasks, a few steps) in well under a minute.
 """
@@ -21,9 +24,11 @@ from pathlib import Path
 from robomutual.embed import embed_dataset
 from robomutual.encoders.multimodal import EncoderConfig, MultimodalEncoder
 from robomutual.envs.benchmark_data import BenchmarkData, prepare
+from robomutual.envs.tasks import suite_tasks
+from robomutual.eval.encoder_checks import prompt_retrieval
 from robomutual.eval.plots import plot_success
 from robomutual.eval.run import EvalConfig, evaluate
-from robomutual.gap.reducer import GapConfig
+from robomutual.gap.reducer import GapConfig, GapReducer
 from robomutual.gap.report import fit_stats, write_report
 from robomutual.policy.configuration import PolicyConfig
 from robomutual.policy.train import TrainConfig, train
@@ -38,6 +43,10 @@ CONDITIONS = {  # label -> (prompt kind, control, output folder)
     "wrong (visual)": ("visual", "wrong", "wrong_visual"),
     "blind": ("visual", "blind", "blind"),
 }
+# The issue's targets, checked in the report: condition -> (what, threshold as a share of visual or absolute)
+TARGETS = {"visual": (">=", 70.0), "text": (">= x visual", 0.85), "paraphrase": (">= x visual", 0.75),
+           "wrong (visual)": ("<= x visual", 0.3)}
+ENCODER_TARGETS = {"collapsed/visual_to_text_top1": 0.80, "raw/visual_to_visual_family_top1": 0.95}
 
 
 @dataclass
@@ -46,8 +55,8 @@ class QuickstartConfig(RunConfig):
     # Toy sizes (2 tasks, 2 demos, 32 px, a few steps) to check the whole path quickly.
     tiny: bool = False
     num_demos: int = 50
-    prompt_demos: int = 5
-    corpus_demos: int = 8
+    prompt_demos: int = 10
+    corpus_demos: int = 10
     image_size: int = 96
     workers: int = 2
     encoder: EncoderConfig = field(default_factory=lambda: EncoderConfig(visual="resnet18", image_size=64))
@@ -57,14 +66,26 @@ class QuickstartConfig(RunConfig):
     # machine, those settings left held-in retrieval at 37% top-1 after 300 steps, these at 74%.
     pretrain_brightness: float = 0.0
     pretrain_crop_scale_min: float = 0.8
+    # From random init, same-instruction masking, a learned temperature (CLIP's 1/0.07 start) and pairs that
+    # are the clip's (first, last) frames half the time (the pairs goals are made of); see the README's ladder.
+    pretrain_mask_same_instruction: bool = True
+    pretrain_learn_logit_scale: bool = True
+    pretrain_logit_scale: float = 14.3
+    pretrain_endpoint_prob: float = 0.5
     gap: GapConfig = field(default_factory=GapConfig)
     policy: PolicyConfig = field(default_factory=lambda: PolicyConfig(profile="cpu"))
-    policy_steps: int = 1000
+    policy_steps: int = 3000
     policy_batch: int = 64
-    eval_episodes: int = 4
+    # a quarter of every batch from the first 12 steps of the demos, where the two tasks of a family differ
+    # only in their goal
+    policy_early_frames: int = 12
+    policy_early_fraction: float = 0.25
+    eval_episodes: int = 10
     eval_max_steps: int = 150
     # receding horizon acts on a whole chunk per prediction: 6x fewer policy calls than temporal ensembling
     eval_execution: str = "receding"
+    # end an episode once its any-step outcome is fixed (only the any-step protocol is then reported)
+    eval_early_stop: bool = True
     # Datasets are kept here between runs, so a second quickstart resumes instead of regenerating.
     data_root: Path = Path("data")
 
@@ -74,8 +95,10 @@ class QuickstartConfig(RunConfig):
             self.encoder = EncoderConfig(visual="small-cnn", image_size=32, small_cnn_width=8)
             self.pretrain_steps, self.pretrain_batch = 3, 4
             self.gap = GapConfig(delete_k=16)
-            self.policy = PolicyConfig(profile="custom", image_size=32, chunk=4, mlp_width=64, mlp_blocks=1,
-                                       diffusion_steps=5, ddim_steps=3, time_dim=32, bf16=False, channels_last=False)
+            self.policy = PolicyConfig(profile="custom", backbone="convnet", conv_widths=(8, 16), image_size=32,
+                                       chunk=4, mlp_width=64, mlp_blocks=1, diffusion_steps=5, ddim_steps=3,
+                                       time_dim=32, bf16=False, channels_last=False, goal_proj_dim=16,
+                                       goal_to_denoiser=True, goal_dropout=0.1)
             self.policy_steps, self.policy_batch = 2, 4
             self.eval_episodes, self.eval_max_steps = 1, 3
 
@@ -109,23 +132,37 @@ def quickstart(cfg: QuickstartConfig) -> Path:
                                            bf16=not cfg.tiny, channels_last=not cfg.tiny, threads=threads,
                                            seed=cfg.seed, preload=True, num_workers=0,
                                            brightness=cfg.pretrain_brightness,
-                                           crop_scale_min=cfg.pretrain_crop_scale_min))
+                                           crop_scale_min=cfg.pretrain_crop_scale_min,
+                                           mask_same_instruction=cfg.pretrain_mask_same_instruction,
+                                           learn_logit_scale=cfg.pretrain_learn_logit_scale,
+                                           logit_scale=cfg.pretrain_logit_scale,
+                                           endpoint_prob=cfg.pretrain_endpoint_prob))
     seconds["pretrain"] = time.perf_counter() - t
 
-    t = _stage(3, "embedding cache, gap statistics, retrieval and figures")
+    t = _stage(3, "gap statistics on the corpus, embedding cache, encoder checks on held-out demos, figures")
     encoder_dir = pretrain_dir / "encoder"
-    embeddings = embed_dataset(MultimodalEncoder.load(encoder_dir), demos_dir)
+    encoder = MultimodalEncoder.load(encoder_dir)
+    # the statistics come from the corpus (the paper's D_O): never from the evaluated prompts or texts
+    stats = fit_stats(embed_dataset(encoder, corpus_dir))
+    stats_path = stats.save(run_dir / "gap_stats_corpus.safetensors")
+    embeddings = embed_dataset(encoder, demos_dir)
     embeddings_path = embeddings.save(run_dir / "embeddings.safetensors")
-    gap = write_report(embeddings, fit_stats(embeddings), cfg.gap, run_dir / "gap", seed=cfg.seed)
+    gap = write_report(embeddings, stats, cfg.gap, run_dir / "gap", seed=cfg.seed)
     report["retrieval"] = {c: m["retrieval"] for c, m in gap["by_collapse"].items()}
+    specs = [s for s in suite_tasks("ambiguous") if tasks is None or s.name in tasks]
+    report["encoder_checks"] = prompt_retrieval(encoder, embeddings, embed_dataset(encoder, prompts_dir, paraphrases=False),
+                                                GapReducer(cfg.gap, stats), specs)
     seconds["embed_gap"] = time.perf_counter() - t
 
     t = _stage(4, f"policy on VISUAL goals only, {cfg.policy_steps} steps")
     cfg.policy.train_modality, cfg.policy.gap = "visual", cfg.gap
     train_dir = train(TrainConfig(dataset=str(demos_dir), embeddings=str(embeddings_path), encoder_dir=str(encoder_dir),
-                                  policy=cfg.policy, steps=cfg.policy_steps, batch_size=cfg.policy_batch,
-                                  warmup_steps=min(500, cfg.policy_steps // 10), save_every=cfg.policy_steps,
-                                  output_dir=run_dir / "train", threads=threads, seed=cfg.seed))
+                                  gap_stats=str(stats_path), policy=cfg.policy, steps=cfg.policy_steps,
+                                  batch_size=cfg.policy_batch, warmup_steps=min(500, cfg.policy_steps // 10),
+                                  save_every=cfg.policy_steps, early_frames=cfg.policy_early_frames,
+                                  early_fraction=cfg.policy_early_fraction, output_dir=run_dir / "train",
+                                  threads=threads, seed=cfg.seed))
+    report["goal_check"] = _last_goal_check(train_dir)
     seconds["train"] = time.perf_counter() - t
 
     t = _stage(5, "evaluation: " + ", ".join(CONDITIONS))
@@ -134,14 +171,16 @@ def quickstart(cfg: QuickstartConfig) -> Path:
         folder = evaluate(EvalConfig(policy=str(train_dir / "checkpoints" / "last"), tasks=tasks, prompt=prompt,
                                      control=control, prompt_dataset=str(prompts_dir), episodes=cfg.eval_episodes,
                                      max_steps=cfg.eval_max_steps, image_size=size, execution=cfg.eval_execution,
-                                     workers=cfg.workers, seed=cfg.seed,
+                                     early_stop=cfg.eval_early_stop, workers=cfg.workers, seed=cfg.seed,
                                      output_dir=run_dir / "eval" / folder_name))
         results[label] = json.loads((folder / "eval_info.json").read_text())
     plot_success(results, run_dir / "success.png")
-    plot_success(results, run_dir / "success_last_step.png", protocol="success_last")
+    if not cfg.eval_early_stop:
+        plot_success(results, run_dir / "success_last_step.png", protocol="success_last")
     report["eval"] = {label: {"mean_pc_success": info["aggregated"]["pc_success"],
                               "success_any": info["aggregated"]["success_any"],
                               "success_last": info["aggregated"].get("success_last"),
+                              "prompt_task_success_any": info["aggregated"].get("prompt_task_success_any"),
                               "per_task": {k: v["success_any"]["pc_success"] for k, v in info["per_task"].items()}}
                       for label, info in results.items()}
     seconds["eval"] = time.perf_counter() - t
@@ -153,29 +192,80 @@ def quickstart(cfg: QuickstartConfig) -> Path:
     return run_dir
 
 
+def _last_goal_check(train_dir: Path) -> dict[str, float] | None:
+    """The last goal-check record of a training run's history.jsonl (None if it logged none)."""
+    path = train_dir / "history.jsonl"
+    records = [json.loads(line) for line in path.read_text().splitlines()] if path.is_file() else []
+    checked = [r for r in records if "goal_check/gap" in r]
+    return {k: v for k, v in checked[-1].items() if k.startswith("goal_check/") or k == "step"} if checked else None
+
+
+def _target_text(label: str, rate: float, visual: float) -> str:
+    if label not in TARGETS:
+        return ""
+    kind, value = TARGETS[label]
+    if kind == ">=":
+        return f">= {value:.0f}%: {'met' if rate >= value else 'MISSED'}"
+    ratio = rate / visual if visual > 0 else float("nan")
+    ok = ratio >= value if kind.startswith(">=") else ratio <= value
+    return f"{kind.replace('x visual', '')}{value:.2f} x visual: {'met' if ok else 'MISSED'}"
+
+
 def _markdown(cfg: QuickstartConfig, report: dict, gap: dict) -> str:
     ev = report["eval"]
     visual = ev["visual"]["mean_pc_success"]
+    protocol = "any step, episodes end once decided" if cfg.eval_early_stop else "any step and last step"
     lines = ["# robomutual quickstart report", "",
              f"Policy trained on **visual goals only** ({cfg.policy_steps} steps, profile `{cfg.policy.profile}`), "
              f"evaluated on the `ambiguous` suite, {cfg.eval_episodes} episodes per task and condition, "
-             f"{cfg.eval_max_steps} steps, execution `{cfg.eval_execution}`. Total time "
+             f"{cfg.eval_max_steps} steps, execution `{cfg.eval_execution}`, success at {protocol}. Total time "
              f"{report['seconds']['total'] / 60:.1f} min.", "",
-             "## Success (mean over tasks)", "",
-             "| prompt | success at any step | success at last step | vs visual |", "|---|---|---|---|"]
+             "## Success (mean over tasks, 95% Wilson interval over episodes)", "",
+             "| prompt | success | 95% interval | episodes | vs visual | target |", "|---|---|---|---|---|---|"]
     for label, e in ev.items():
-        last = e["success_last"]["pc_success"] if e["success_last"] else float("nan")
+        a = e["success_any"]
         ratio = e["mean_pc_success"] / visual if visual > 0 else float("nan")
-        lines.append(f"| {label} | {e['mean_pc_success']:.1f}% | {last:.1f}% | {ratio:.2f} |")
+        lines.append(f"| {label} | {e['mean_pc_success']:.1f}% | {a['ci95_low']:.1f}-{a['ci95_high']:.1f}% | {a['n']} | "
+                     f"{ratio:.2f} | {_target_text(label, e['mean_pc_success'], visual)} |")
+    wrong = ev.get("wrong (visual)", {}).get("prompt_task_success_any")
+    if wrong:
+        lines += ["", f"The wrong control scores an episode of task A prompted with its sibling B only if A succeeded "
+                      f"and B never did; in {wrong['pc_success']:.1f}% of its episodes ({wrong['ci95_low']:.1f}-"
+                      f"{wrong['ci95_high']:.1f}%) the policy did B, the task its (wrong) prompt asked for."]
+    if not cfg.eval_early_stop:
+        lines += ["", "Success at the last step: " + ", ".join(
+            f"{k} {e['success_last']['pc_success']:.1f}%" for k, e in ev.items() if e.get("success_last"))]
     tasks = sorted(ev["visual"]["per_task"])
     lines += ["", "## Per task (success at any step, %)", "", "| task | " + " | ".join(ev) + " |",
               "|---|" + "---|" * len(ev)]
     for task in tasks:
         lines.append(f"| {task} | " + " | ".join(f"{ev[c]['per_task'].get(task, float('nan')):.0f}" for c in ev) + " |")
-    lines += ["", "![success](success.png)", "![success at the last step](success_last_step.png)", "",
-              "## Encoder and modality gap", "",
+    lines += ["", "![success](success.png)"]
+    if not cfg.eval_early_stop:
+        lines.append("![success at the last step](success_last_step.png)")
+    checks = report["encoder_checks"]
+    lines += ["", "## Encoder checks on the held-out prompt demos", "",
+              f"{checks['num_prompt_demos']} held-out demos of {checks['num_tasks']} tasks (chance top-1 "
+              f"{checks['chance_top1']:.2f}; within a family 0.50); collapse `{checks['collapse']}` with the "
+              "statistics fitted on the corpus.", "",
+              "| retrieval | raw | collapsed | target |", "|---|---|---|---|"]
+    for name in ("visual_to_text_top1", "visual_to_visual_family_top1", "canonical_text_to_visual_top1",
+                 "heldout_paraphrase_to_visual_top1"):
+        if f"raw/{name}" not in checks:
+            continue
+        target = next((f">= {v:.2f} ({k.split('/')[0]}): {'met' if checks[k] >= v else 'MISSED'}"
+                       for k, v in ENCODER_TARGETS.items() if k.endswith(name)), "")
+        lines.append(f"| {name.replace('_top1', '').replace('_', ' ')} | {checks[f'raw/{name}']:.3f} | "
+                     f"{checks[f'collapsed/{name}']:.3f} | {target} |")
+    check = report.get("goal_check")
+    if check:
+        null = f", null goal {check['goal_check/null']:.4f}" if "goal_check/null" in check else ""
+        lines += ["", f"Goal check at step {check['step']} (denoising loss on early frames): own goal "
+                      f"{check['goal_check/own']:.4f}, sibling's goal {check['goal_check/sibling']:.4f}{null}; "
+                      f"gap {check['goal_check/gap']:.4f} (a policy that ignores its goal has none)."]
+    lines += ["", "## Encoder and modality gap (training demos)", "",
               f"Encoder `{gap['encoder']['architecture']}` pretrained {cfg.pretrain_steps} steps on "
-              f"{report['corpus']['demos']} out-of-domain demos; retrieval over {gap['num_tasks']} tasks "
+              f"{report['corpus']['demos']} corpus demos; retrieval over {gap['num_tasks']} tasks "
               f"(chance {1 / max(1, gap['num_tasks']):.2f}):", "",
               "| collapse | visual->text top-1 | text->visual top-1 | matched cosine | margin |", "|---|---|---|---|---|"]
     for collapse, m in gap["by_collapse"].items():

@@ -65,13 +65,19 @@ class TrainingProgress:
         self.history: list[dict[str, float]] = []
         self.tick, self.seen = time.perf_counter(), 0
 
-    def update(self, step: int, samples: int, loss: torch.Tensor, lr: float) -> None:
+    def due(self, step: int) -> bool:
+        """Whether ``update(step, ...)`` will write a record (every ``log_every`` steps and the last)."""
+        return step % self.log_every == 0 or step == self.total
+
+    def update(self, step: int, samples: int, loss: torch.Tensor, lr: float,
+               extra: dict[str, float] | None = None) -> None:
+        """Count a step; on logging steps record loss, lr, throughput and ``extra`` (scalars by name)."""
         self.seen += samples
         self.bar.update(1)
-        if step % self.log_every and step != self.total:
+        if not self.due(step):
             return
         rate = self.seen / (time.perf_counter() - self.tick)
-        record = {"step": step, "loss": loss.item(), "lr": lr, "samples_per_s": rate}
+        record = {"step": step, "loss": loss.item(), "lr": lr, "samples_per_s": rate, **(extra or {})}
         self.history.append(record)
         self.bar.set_postfix(loss=f"{record['loss']:.4f}", sps=f"{rate:.0f}")
         self.loggers.log({k: v for k, v in record.items() if k != "step"}, step)

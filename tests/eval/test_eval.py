@@ -84,3 +84,24 @@ def test_eval_loop_on_meta_world(tiny_data, prompt_dataset, tmp_path):
         assert {"n", "pc_success", "ci95_low", "ci95_high"} <= set(stats["success_any"])
     assert (out / "videos" / "drawer-open_ep0.gif").stat().st_size > 0
     assert (out / "success.png").stat().st_size > 2000
+
+
+def test_paraphrase_prompts_are_held_out_only():
+    from robomutual.envs.tasks import suite_tasks
+
+    jobs = make_jobs(EvalConfig(policy="-", prompt="paraphrase", episodes=4))
+    specs = {s.name: s for s in suite_tasks("ambiguous")}
+    assert {j.task for j in jobs} == set(specs)
+    for job in jobs:
+        spec = specs[job.task]
+        assert job.prompt.text in spec.eval_paraphrases and job.prompt.text not in spec.training_texts
+    # every held-out paraphrase gets used across episodes (the prompt varies, it is not one fixed string)
+    assert all({j.prompt.text for j in jobs if j.task == name} == set(s.eval_paraphrases) for name, s in specs.items())
+
+
+def test_paraphrase_prompts_need_held_out_paraphrases():
+    from robomutual.envs.tasks import TaskSpec
+    from robomutual.eval.prompts import PromptBank
+
+    with pytest.raises(InputError, match=r"\['bare'\] have no held-out paraphrases"):
+        PromptBank([TaskSpec("bare", "s", "do it", paraphrases=())], "paraphrase")

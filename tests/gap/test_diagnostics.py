@@ -80,3 +80,19 @@ def test_diagnostics_reject_bad_inputs():
         retrieval_accuracy(torch.randn(3, 4), torch.randn(2, 4), torch.tensor([0, 1, 2]), torch.tensor([0, 1]))
     with pytest.raises(InputError, match="visual_labels has 2 entries"):
         retrieval_accuracy(torch.randn(3, 4), torch.randn(3, 4), torch.tensor([0, 1]), torch.tensor([0, 1, 2]))
+
+
+def test_within_group_retrieval_only_competes_inside_the_group():
+    from robomutual.gap.diagnostics import within_group_retrieval
+
+    # classes 0/1 form group 0, classes 2/3 group 1; query of class 0 is closest to class 2 overall, but 2 is
+    # in another group, so within its group it must pick 0 (closer than 1)
+    keys = torch.tensor([[1.0, 0.2, 0.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    queries = torch.tensor([[1.0, 0.0, 0.0], [0.1, 1.0, 0.0], [0.0, 0.1, 1.0]], dtype=torch.float64)
+    out = within_group_retrieval(queries, torch.tensor([0, 1, 2]), keys, torch.tensor([0, 1, 2, 3]),
+                                 {0: 0, 1: 0, 2: 1, 3: 1})
+    # query 2 (class 2) is closer to class 3 inside its group: wrong; the other two right
+    assert out["top1"] == pytest.approx(2 / 3)
+    assert out["chance_top1"] == pytest.approx(0.5)
+    with pytest.raises(InputError, match="no group"):
+        within_group_retrieval(queries, torch.tensor([0, 1, 2]), keys, torch.tensor([0, 1, 2, 3]), {0: 0, 1: 0})

@@ -168,3 +168,61 @@ def test_ema_checkpoint_serves_averaged_weights_and_live_batchnorm_stats(tiny_da
     assert torch.equal(served[bn], raw[bn])  # running statistics follow the trained model
     weight = "agent_encoder.stem.0.weight"
     assert not torch.equal(served[weight], raw[weight])  # parameters are averaged
+
+
+def test_overfit_policy_follows_its_goal(tiny_data):
+    """Two samples with the same images and state but different goals and actions: after overfitting, sampling
+    with each goal gives that goal's actions (a policy that ignored its goal could only average them)."""
+    torch.manual_seed(0)
+    data = _data(tiny_data)
+    cfg = tiny_policy_config(dropout=0.0, backbone="convnet", goal_proj_dim=32, goal_to_denoiser=True,
+                             conv_widths=(8, 16))
+    model = build_policy(_train_cfg(tiny_data, None, policy=cfg), data).train()
+    copies = 16  # each sample repeated, so that every step averages over several noise draws
+    base = data.batch(torch.zeros(2 * copies, dtype=torch.long), "visual")
+    goals = torch.nn.functional.normalize(torch.randn(2, model.reducer.output_dim), dim=-1)
+    low, high = model.action_norm.low[0], model.action_norm.high[0]  # the tiny demos move along x only
+    targets = torch.zeros(2, 4, model.cfg.action_dim)
+    targets[0, :, 0], targets[1, :, 0] = low + 0.2 * (high - low), low + 0.8 * (high - low)
+    batch = {**base, "actions": targets.repeat_interleave(copies, 0)}
+    opt = torch.optim.Adam(model.parameters(), lr=2e-3)
+    for step in range(250):
+        loss = model.per_sample_loss(batch, torch.Generator().manual_seed(step),
+                                     goal=goals.repeat_interleave(copies, 0)).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    model.eval()
+    chunks = model.sample_chunk(base["agent"][:2], base["wrist"][:2], base["state"][:2], goals, sampler="ddpm",
+                                generator=torch.Generator().manual_seed(1))
+    err_own = (chunks[..., 0] - targets[..., 0]).abs().mean(dim=1)
+    err_swapped = (chunks[..., 0] - targets.flip(0)[..., 0]).abs().mean(dim=1)
+    assert bool((err_own < 0.3 * err_swapped).all()), (err_own, err_swapped)
+
+
+def test_goal_dropout_trains_a_null_goal_and_blind_uses_it(tiny_data):
+    torch.manual_seed(0)
+    data = _data(tiny_data)
+    model = build_policy(_train_cfg(tiny_data, None, policy=tiny_policy_config(goal_dropout=0.5)), data).train()
+    goal = torch.nn.functional.normalize(torch.randn(64, model.reducer.output_dim), dim=-1)
+    dropped = model.drop_goals(goal, torch.Generator().manual_seed(0))
+    is_null = (dropped == model.null_goal[None]).all(dim=1)
+    assert 15 < int(is_null.sum()) < 49 and torch.equal(dropped[~is_null], goal[~is_null])
+    assert torch.equal(model.eval().drop_goals(goal), goal)  # never at inference
+    torch.testing.assert_close(model.blind_goal(2), model.null_goal.detach()[None].expand(2, -1))
+    plain = build_policy(_train_cfg(tiny_data, None, policy=tiny_policy_config()), data)
+    assert plain.null_goal is None and torch.equal(plain.blind_goal(1), torch.zeros(1, plain.reducer.output_dim))
+
+
+def test_goal_check_finds_siblings_and_logs_a_gap(tiny_data, tmp_path):
+    from robomutual.policy.goal_check import sibling_tasks
+
+    data = _data(tiny_data)
+    siblings = sibling_tasks(data)
+    assert set(siblings) == set(data.demo_task) and all(siblings[t] != t for t in siblings)
+    run = train(_train_cfg(tiny_data, tmp_path / "run", goal_check_every=2, early_fraction=0.5, early_frames=3))
+    records = [json.loads(line) for line in (run / "history.jsonl").read_text().splitlines()]
+    checked = [r for r in records if "goal_check/gap" in r]
+    assert [r["step"] for r in checked] == [2, 4]
+    for r in checked:
+        assert r["goal_check/gap"] == pytest.approx(r["goal_check/sibling"] - r["goal_check/own"])

@@ -72,3 +72,26 @@ def test_pairs_from_a_lerobot_folder_mixed_with_hdf5(tmp_path):
         assert torch.equal(a["frames"], b["frames"]) and a["text"] == b["text"]
         texts.add(a["text"])
     assert "stack the cups" in texts and len(texts) == 2
+
+
+def test_endpoint_pairs_are_first_and_last_frames(tmp_path):
+    import torchvision.transforms.v2.functional as TF
+
+    from robomutual.data.episodes import FrameReader
+
+    write_square_episodes(tmp_path, num_tasks=2, demos=2, length=7)
+    refs = index_episodes(tmp_path)
+    reader = FrameReader()
+    ends = {(r.path, r.demo): reader.read(r, [0, r.length - 1]) for r in refs}
+    always = FramePairDataset([refs], None, 24, seed=1, augment=False, endpoint_prob=1.0)
+    for k in range(8):
+        got = always[k]["frames"]
+        expected = [TF.resize(torch.from_numpy(e).permute(0, 3, 1, 2), [24, 24], antialias=True).float() / 255.0
+                    for e in ends.values()]
+        assert any(torch.equal(got, e) for e in expected)
+    # at 0.5, both kinds of pair occur
+    half = FramePairDataset([refs], None, 24, seed=1, augment=False, endpoint_prob=0.5)
+    kinds = {any(torch.equal(half[k]["frames"], e) for e in expected) for k in range(40)}
+    assert kinds == {True, False}
+    with pytest.raises(InputError, match="endpoint_prob"):
+        FramePairDataset([refs], None, 24, endpoint_prob=1.5)

@@ -2,15 +2,20 @@
 
 One safetensors file holds the visual-goal embeddings (phi_V(last) - phi_V(first) of each demo) and the text
 embeddings (each instruction and paraphrase), their task labels, and in its JSON header the task names,
-the instruction strings, the demo of each visual goal and the encoder identity. Policy training and the
-gap tools read this file instead of running the encoder.
+the instruction strings, the demo of each visual goal with its fingerprint, and the encoder identity. Policy
+training and the gap tools read this file instead of running the encoder.
+
+Demos are named by file and demo (``file.hdf5:demo_3``), which another folder can repeat with other content;
+the fingerprint (``demo_fingerprint``) lets policy training refuse embeddings of a different dataset.
 """
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from robomutual.encoders.identity import EncoderIdentity
@@ -21,6 +26,20 @@ from robomutual.tagged_file import read_tagged, write_tagged
 FORMAT_KEY = "robomutual.embeddings"
 FORMAT_VERSION = 1
 TENSOR_KEYS = ("visual", "visual_task", "text", "text_task")
+
+
+def demo_fingerprint(first_frame: np.ndarray, last_frame: np.ndarray, actions: np.ndarray) -> str:
+    """Identity of one demo: its length and a digest of its first and last agent-view frames and its actions.
+
+    Cheap on purpose (two frames, the small action array; hashing every frame would cost about as much as
+    decoding the dataset), yet it changes with any re-generated demo: a new seed moves the first frame.
+    """
+    digest = hashlib.sha256()
+    for array in (first_frame, last_frame, actions):
+        array = np.ascontiguousarray(array)
+        digest.update(f"{array.dtype.str}{array.shape}".encode())  # so that equal bytes of another shape differ
+        digest.update(array.tobytes())
+    return f"T{len(actions)}:{digest.hexdigest()[:24]}"
 
 
 @dataclass
@@ -39,6 +58,8 @@ class EmbeddingSet:
     # Row in ``text`` of each visual goal's own instruction, where demos of one task carry different texts
     # (synthetic captions); empty: every demo's instruction is its task's canonical one.
     visual_text_row: list[int] = field(default_factory=list)
+    # ``demo_fingerprint`` of each visual goal's demo; empty in files written before it was recorded
+    visual_fingerprint: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         check_embeddings(self.visual, "visual")
@@ -56,6 +77,8 @@ class EmbeddingSet:
             raise InputError(f"{len(self.instructions)} instructions for {self.text.shape[0]} text embeddings")
         if self.visual_episode and len(self.visual_episode) != self.visual.shape[0]:
             raise InputError(f"{len(self.visual_episode)} episode names for {self.visual.shape[0]} visual embeddings")
+        if self.visual_fingerprint and len(self.visual_fingerprint) != self.visual.shape[0]:
+            raise InputError(f"{len(self.visual_fingerprint)} demo fingerprints for {self.visual.shape[0]} visual embeddings")
         if self.text_is_canonical and len(self.text_is_canonical) != self.text.shape[0]:
             raise InputError(f"{len(self.text_is_canonical)} canonical flags for {self.text.shape[0]} text embeddings")
         if self.visual_text_row:
@@ -77,6 +100,7 @@ class EmbeddingSet:
             "visual_episode": self.visual_episode,
             "text_is_canonical": self.text_is_canonical,
             "visual_text_row": self.visual_text_row,
+            "visual_fingerprint": self.visual_fingerprint,
             "encoder": self.encoder.to_dict(),
         }
         return write_tagged(path, {k: getattr(self, k) for k in TENSOR_KEYS}, FORMAT_KEY, meta)
@@ -93,4 +117,5 @@ class EmbeddingSet:
             visual_episode=list(meta.get("visual_episode", [])),
             text_is_canonical=[bool(b) for b in meta.get("text_is_canonical", [])],
             visual_text_row=[int(r) for r in meta.get("visual_text_row", [])],
+            visual_fingerprint=[str(f) for f in meta.get("visual_fingerprint", [])],
         )

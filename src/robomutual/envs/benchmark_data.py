@@ -3,7 +3,11 @@
 - ``<root>/<suite>_<size>px``: training demos of the suite (policy camera views, canonical instructions);
 - ``<root>/<suite>_prompts_<size>px``: held-out demos for visual prompts, generated with seed + 1000 so that
   a prompt never shares an initial state with a training demo;
-- ``<root>/corpus_mt50_<size>px``: the out-of-domain encoder corpus (other cameras, paraphrased instructions).
+- ``<root>/corpus_mt50_policycam_<size>px``: the encoder corpus: Meta-World's own 48 MT50 tasks in their native
+  form (their own resets, not the suite's constructed families), a random camera per episode (the policy's
+  third-person camera half the time, never the wrist), each episode's instruction drawn from its task's
+  canonical instruction and TRAINING paraphrases (the held-out evaluation paraphrases never appear). No demo of
+  the suite's training or prompt datasets is in it: its episodes are other resets with other seeds.
 
 Generation skips task files that are already complete, so a second run costs nothing.
 """
@@ -29,7 +33,7 @@ class BenchmarkData:
     def at(cls, root: str | Path, suite: str, image_size: int) -> BenchmarkData:
         root = Path(root)
         return cls(root / f"{suite}_{image_size}px", root / f"{suite}_prompts_{image_size}px",
-                   root / f"corpus_mt50_{image_size}px")
+                   root / f"corpus_mt50_policycam_{image_size}px")
 
 
 def generate(jobs, workers: int, summary_path: Path) -> dict[str, object]:

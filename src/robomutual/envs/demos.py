@@ -19,14 +19,18 @@ from pathlib import Path
 
 import numpy as np
 
-from robomutual.envs.episode_file import Episode, EpisodeFileWriter, complete_demo_count
+from robomutual.envs.episode_file import Episode, EpisodeFileWriter, complete_demo_count, recorded_env_args
 from robomutual.envs.experts import make_expert
 from robomutual.envs.metaworld_env import AGENT_CAMERA, WRIST_CAMERA, MetaWorldTaskEnv
 from robomutual.envs.rendering import check_image_size
 from robomutual.envs.tasks import SUITES, TaskSpec, get_task, suite_tasks
 from robomutual.errors import InputError
 
-CORPUS_CAMERAS = ("corner", "corner2", "corner3", "topview")  # never the policy's corner4 / gripperPOV
+# Corpus cameras: the policy's third-person view (corner4) in half of the episodes, else one of the others; never
+# the wrist view. The paper's corpus (Open-X, DROID, EPIC) is out of domain in its data, not necessarily in its
+# viewpoint, and an encoder that never saw the policy's camera does not transfer to it from random init.
+CORPUS_CAMERAS = (AGENT_CAMERA, "corner", "corner2", "corner3", "topview")
+CORPUS_POLICY_CAMERA_SHARE = 0.5
 
 
 def episode_seed(seed: int, task_key: str, attempt: int) -> int:
@@ -46,8 +50,25 @@ class TaskJob:
     image_size: int
     max_steps: int
     max_attempts: int
-    corpus: bool = False  # out-of-domain corpus: one random non-policy camera per episode, paraphrases
+    corpus: bool = False  # encoder corpus: one random camera per episode, training texts of the task
     cameras: tuple[str, ...] = CORPUS_CAMERAS
+
+    @property
+    def env_args(self) -> dict[str, object]:
+        """What the file records about how it was made; a finished file made otherwise is not reused."""
+        agent = (f"random:{','.join(self.cameras)}:policy_share={CORPUS_POLICY_CAMERA_SHARE}" if self.corpus
+                 else AGENT_CAMERA)
+        return {"type": "metaworld", "suite": self.spec.suite, "task": self.spec.name, "image_size": self.image_size,
+                "max_steps": self.max_steps, "agent_camera": agent,
+                "wrist_camera": None if self.corpus else WRIST_CAMERA, "visible_sites": list(self.spec.visible_sites)}
+
+
+def corpus_camera(cameras: tuple[str, ...], rng: np.random.Generator) -> str:
+    """The policy camera with probability CORPUS_POLICY_CAMERA_SHARE, else one of the other cameras."""
+    others = [c for c in cameras if c != AGENT_CAMERA]
+    if AGENT_CAMERA in cameras and (not others or rng.random() < CORPUS_POLICY_CAMERA_SHARE):
+        return AGENT_CAMERA
+    return str(rng.choice(others))
 
 
 @dataclass
@@ -105,6 +126,11 @@ def generate_task(job: TaskJob) -> TaskResult:
     start = time.perf_counter()
     name = job.spec.key
     existing = complete_demo_count(job.path)
+    if existing is not None:
+        recorded = recorded_env_args(job.path)
+        if recorded != job.env_args:
+            raise InputError(f"{job.path} is a finished file made with other settings ({recorded}) than asked "
+                             f"({job.env_args}); delete it to regenerate, or write to another folder")
     if existing is not None and existing >= job.num_demos:
         # a finished file with at least as many demos: its first num_demos demos are the ones asked for
         # (episode seeds depend only on the attempt number), so keep it
@@ -117,10 +143,7 @@ def generate_task(job: TaskJob) -> TaskResult:
     rng = np.random.default_rng(episode_seed(job.seed, name, -1))
     env = MetaWorldTaskEnv(job.spec, image_size=job.image_size, agent_camera=AGENT_CAMERA,
                            wrist_camera=None if job.corpus else WRIST_CAMERA, max_steps=job.max_steps)
-    env_args = {"type": "metaworld", "suite": job.spec.suite, "task": job.spec.name, "image_size": job.image_size,
-                "max_steps": job.max_steps, "agent_camera": "random:" + ",".join(job.cameras) if job.corpus else AGENT_CAMERA,
-                "wrist_camera": None if job.corpus else WRIST_CAMERA, "visible_sites": list(job.spec.visible_sites)}
-    writer = EpisodeFileWriter(job.path, job.spec.env_name, job.spec.instruction, env_args)
+    writer = EpisodeFileWriter(job.path, job.spec.env_name, job.spec.instruction, job.env_args)
     attempts = successes = steps = 0
     lengths: list[int] = []
     try:
@@ -128,7 +151,7 @@ def generate_task(job: TaskJob) -> TaskResult:
             seed = episode_seed(job.seed, name, attempts)
             attempts += 1
             if job.corpus:
-                env.agent_camera = str(rng.choice(job.cameras))
+                env.agent_camera = corpus_camera(job.cameras, rng)
             ep = run_expert_episode(env, seed)
             steps += len(ep)
             if not ep.success:
@@ -136,7 +159,8 @@ def generate_task(job: TaskJob) -> TaskResult:
             successes += 1
             lengths.append(len(ep))
             if job.corpus:
-                texts = (job.spec.instruction, *job.spec.paraphrases)
+                # never a held-out evaluation paraphrase (spec.eval_paraphrases): those are test prompts
+                texts = job.spec.training_texts
                 ep.attrs = {"language_instruction": str(rng.choice(texts)), "camera": env.agent_camera}
             writer.add(ep)
             if _progress is not None:

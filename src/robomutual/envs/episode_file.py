@@ -120,6 +120,13 @@ def complete_demo_count(path: Path) -> int | None:
         return None
 
 
+def recorded_env_args(path: Path) -> dict | None:
+    """The ``env_args`` a file was written with (None if it records none)."""
+    with h5py.File(path, "r") as f:
+        raw = f["data"].attrs.get("env_args")
+    return None if raw is None else json.loads(raw)
+
+
 def is_complete(path: Path, num_demos: int | None = None) -> bool:
     """True when ``path`` is a finished episode file (with ``num_demos`` demos, when given)."""
     if not Path(path).is_file():

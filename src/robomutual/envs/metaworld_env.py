@@ -4,6 +4,8 @@ Observation (what a policy sees): ``agentview`` (corner4 camera, rotated upright
 (gripperPOV) uint8 images of ``image_size`` pixels, and ``state`` = hand position (3) + gripper opening (1).
 The goal coordinates are never part of it; the full 39-d Meta-World vector that the scripted experts need
 is in ``info["expert_obs"]``. ``info["is_success"]`` is Meta-World's success flag at that step.
+``success_probe(other_task)`` reads another task's success flag on this environment's state (the guard of
+the `wrong` control: see ``SuccessProbe``).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
 from robomutual.envs.rendering import FastRenderer, check_image_size, hide_sites
 from robomutual.envs.tasks import TaskSpec, get_task
+from robomutual.errors import InputError
 
 AGENT_CAMERA = "corner4"
 WRIST_CAMERA = "gripperPOV"
@@ -121,6 +124,11 @@ class MetaWorldTaskEnv(gym.Env):
             self._renderer = None
         self._env.close()
 
+    def success_probe(self, task: TaskSpec | str) -> SuccessProbe:
+        """A probe of ``task``'s success criterion on this environment's state (``task`` names one of its suite)."""
+        spec = task if isinstance(task, TaskSpec) else get_task(self.spec_task.suite, task)
+        return SuccessProbe(self, spec)
+
     # --- helpers -------------------------------------------------------------------------------------
     def render_camera(self, camera: str) -> np.ndarray:
         if self._renderer is None:
@@ -162,3 +170,52 @@ class MetaWorldTaskEnv(gym.Env):
             if self.wrist_camera is not None:
                 out["wrist"] = self.render_camera(self.wrist_camera)
         return out
+
+
+class SuccessProbe:
+    """Meta-World's own success flag of ANOTHER task of the same scene, evaluated on an environment's state.
+
+    The `wrong` control runs task A prompted with its sibling B's prompt. Where B's success implies A's
+    (pick-place carries the puck through the goal, which is reach's success), a policy that follows the
+    wrong prompt would score on A; the probe says whether it did B. It is a render-less environment of B,
+    reset with the episode's seed (so its objects and goal are drawn as A's are), whose physics state is
+    overwritten with A's after each step before B's ``evaluate_state`` reads it: the criterion is
+    Meta-World's, not a copy of it.
+    """
+
+    def __init__(self, env: MetaWorldTaskEnv, task: TaskSpec) -> None:
+        if task.name == env.spec_task.name:
+            raise InputError(f"a success probe of {task.name!r} on its own environment measures nothing; "
+                             "probe another task of the family")
+        self._env = env
+        self.task = task
+        self.shadow = MetaWorldTaskEnv(task, render_images=False, max_steps=env.max_steps)
+        src, dst = env._env.model, self.shadow._env.model
+        if (src.nq, src.nv, src.nmocap) != (dst.nq, dst.nv, dst.nmocap):
+            self.shadow.close()
+            raise InputError(f"{task.name!r} and {env.spec_task.name!r} do not share a scene (qpos sizes "
+                             f"{dst.nq} and {src.nq}): the probe can only copy a state between tasks of one family")
+
+    def reset(self, seed: int) -> None:
+        """Reset the shadow with the seed the environment was just reset with; refuses a different start."""
+        self.shadow.reset(seed=seed)
+        if not np.array_equal(self.shadow.physics_state, self._env.physics_state):
+            raise InputError(f"{self.task.name!r} reset with seed {seed} does not start where "
+                             f"{self._env.spec_task.name!r} does: reset the environment with the same seed first "
+                             "(and use tasks of one family, which share their initial-state distribution)")
+
+    def success(self, action: np.ndarray) -> bool:
+        """B's success flag on the environment's current state, computed as Meta-World's ``step`` computes it."""
+        src, dst = self._env._env.data, self.shadow._env.data
+        dst.qpos[:], dst.qvel[:] = src.qpos, src.qvel
+        dst.mocap_pos[:], dst.mocap_quat[:] = src.mocap_pos, src.mocap_quat
+        env = self.shadow._env
+        mujoco.mj_forward(env.model, env.data)
+        # as SawyerXYZEnv.step: observation (which also advances B's frame stack), clipped, then evaluate_state
+        space = env.sawyer_observation_space
+        obs = np.clip(env._get_obs(), a_min=space.low, a_max=space.high, dtype=np.float64)
+        _, info = env.evaluate_state(obs, np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0))
+        return bool(info["success"])
+
+    def close(self) -> None:
+        self.shadow.close()

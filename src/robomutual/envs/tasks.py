@@ -13,7 +13,11 @@ from importlib import resources
 
 from robomutual.errors import InputError
 
-SUITES = ("ambiguous", "mt10", "mt50")  # built-in: scripted experts generate their demos
+SUITES = ("ambiguous", "mt10", "mt50")
+# The last EVAL_PARAPHRASES paraphrases of every task are held out: they are the "never seen" prompts of
+# evaluation and reach nothing else (not the encoder corpus, the gap statistics, the embedding cache or any
+# policy). The other paraphrases may be used in training (the corpus draws instructions from them).
+EVAL_PARAPHRASES = 2  # built-in: scripted experts generate their demos
 # LIBERO's suites (the `libero` extra): evaluation on users' datasets, tasks read from LIBERO's benchmark
 LIBERO_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
 ALL_SUITES = SUITES + LIBERO_SUITES
@@ -36,6 +40,21 @@ class TaskSpec:
     max_steps: int = 300  # episode budget: enough for the scripted expert with margin
 
     @property
+    def train_paraphrases(self) -> tuple[str, ...]:
+        """Paraphrases that training data may use (the encoder corpus)."""
+        return self.paraphrases[: max(0, len(self.paraphrases) - EVAL_PARAPHRASES)]
+
+    @property
+    def eval_paraphrases(self) -> tuple[str, ...]:
+        """Held-out paraphrases: evaluation prompts only (an empty tuple for tasks without paraphrases)."""
+        return self.paraphrases[max(0, len(self.paraphrases) - EVAL_PARAPHRASES):]
+
+    @property
+    def training_texts(self) -> tuple[str, ...]:
+        """Every text of the task that training may see: the canonical instruction and the training paraphrases."""
+        return (self.instruction, *self.train_paraphrases)
+
+    @property
     def env_name(self) -> str:
         return f"{self.name}-v3"
 
@@ -54,6 +73,12 @@ def instructions() -> dict[str, tuple[str, ...]]:
     data = _load("instructions.json")
     data.pop("_about", None)
     return {k: tuple(v) for k, v in data.items()}
+
+
+def training_paraphrases(task: str) -> tuple[str, ...]:
+    """The built-in paraphrases of ``task`` that training may use (empty for a task without built-in texts)."""
+    texts = instructions().get(task)
+    return () if texts is None else texts[1:max(1, len(texts) - EVAL_PARAPHRASES)]
 
 
 def all_task_names() -> list[str]:

@@ -1,7 +1,7 @@
 """Which prompt each evaluated episode gets.
 
-- text: the task's canonical instruction, a paraphrase the policy never saw in training (chosen per episode),
-  or a user's JSON file mapping task names to lists of instructions.
+- text: the task's canonical instruction, a held-out paraphrase (``TaskSpec.eval_paraphrases``: never in any
+  training data, chosen per episode), or a user's JSON file mapping task names to lists of instructions.
 - visual: the first and last agent-view frame of a HELD-OUT demo of the task (a demo from a separate prompt
   dataset, generated with another seed, so never the evaluated episode's own initial state).
 - controls: ``wrong`` gives each episode the prompt of another task of the same family; ``blind`` a zero goal.
@@ -78,6 +78,11 @@ class PromptBank:
             missing = sorted(set(self.tasks) - set(custom_texts))
             if missing:
                 raise InputError(f"the instruction file has no entries for the tasks {missing}")
+        if kind == "paraphrase":
+            bare = sorted(t.name for t in tasks if not t.eval_paraphrases)
+            if bare:
+                raise InputError(f"prompt=paraphrase: the tasks {bare} have no held-out paraphrases; use "
+                                 "prompt=custom_text --instructions=<json file> to give them unseen instructions")
         self.custom = custom_texts or {}
 
     def prompt(self, task: str, episode: int, rng: np.random.Generator) -> PromptSpec:
@@ -85,7 +90,9 @@ class PromptBank:
         if self.kind == "text":
             return PromptSpec("text", text=spec.instruction, source_task=task)
         if self.kind == "paraphrase":
-            return PromptSpec("text", text=spec.paraphrases[episode % len(spec.paraphrases)], source_task=task)
+            # only the held-out ones: a training paraphrase would test recall, not generalisation to new words
+            held_out = spec.eval_paraphrases
+            return PromptSpec("text", text=held_out[episode % len(held_out)], source_task=task)
         if self.kind == "custom_text":
             options = self.custom[task]
             return PromptSpec("text", text=options[episode % len(options)], source_task=task)

@@ -2,15 +2,24 @@
 
 Each worker loads the policy once and keeps one environment per task. Episodes run to ``max_steps`` so that
 both protocols can be read off one rollout: success at ANY step (LIBERO's official protocol) and success at
-the LAST step (the Robo-MUTUAL code's); ``early_stop`` ends an episode at its first success (faster, and then
-only the any-step protocol is reported).
+the LAST step (the Robo-MUTUAL code's); ``early_stop`` ends an episode once its outcome is fixed (faster, and
+then only the any-step protocol is reported).
+
+The `wrong` control (task A prompted with its sibling B's prompt) is guarded on Meta-World: a probe tracks B's
+own success criterion on A's state, and the episode counts as a success only if A succeeded and B never did,
+so following the wrong prompt can never score (doing pick-place passes through reach's goal). Early stop
+then ends the episode at B's first success only, since a later B success would still turn an A success into
+a failure. LIBERO has no probe, and tasks of different scenes (mt10, mt50) have nothing to probe: their wrong-control
+episodes keep plain scoring and say so (``prompt_guard``).
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -38,10 +47,14 @@ class EpisodeResult:
     prompt: str
     prompt_task: str | None
     prompt_demo_seed: int | None
-    success_any: bool
+    success_any: bool  # the score: under the guarded wrong control, A succeeded and B never did
     success_last: bool | None
-    first_success_step: int | None
+    first_success_step: int | None  # the episode task's first success, whether or not it counts
     steps: int
+    task_success_any: bool  # the episode task's own success at some step, unguarded
+    prompt_guard: bool = False  # whether the prompted task's success was tracked (wrong control, Meta-World)
+    prompt_task_success_any: bool | None = None  # the prompted task succeeded: the wrong prompt was followed
+    prompt_task_first_success_step: int | None = None
     frames: list | None = None
 
     def to_dict(self) -> dict:
@@ -88,6 +101,93 @@ def _goal(policy, prompt: PromptSpec):
     return VisualPrompt(first, last)
 
 
+class Probe(Protocol):
+    """Another task's success criterion on an environment's state (``envs.metaworld_env.SuccessProbe``)."""
+
+    def reset(self, seed: int) -> None: ...
+
+    def success(self, action: np.ndarray) -> bool: ...
+
+    def close(self) -> None: ...
+
+
+@dataclass
+class Outcome:
+    """Step-by-step success of one episode: its task's and, when guarded, the prompted task's."""
+
+    guarded: bool
+    steps: int = 0
+    first_success: int | None = None
+    last_success: bool = False
+    prompt_first_success: int | None = None
+
+    def update(self, success: bool, prompt_success: bool) -> None:
+        self.steps += 1
+        self.last_success = success
+        if success and self.first_success is None:
+            self.first_success = self.steps
+        if prompt_success and self.prompt_first_success is None:
+            self.prompt_first_success = self.steps
+
+    @property
+    def settled(self) -> bool:
+        """Whether no later step can change the any-step score (when early stop may end the episode)."""
+        if self.guarded:  # an A success is revoked by any later B success: only B's success settles it
+            return self.prompt_first_success is not None
+        return self.first_success is not None
+
+    @property
+    def success_any(self) -> bool:
+        return self.first_success is not None and self.prompt_first_success is None
+
+    @property
+    def success_last(self) -> bool:
+        return self.last_success and self.prompt_first_success is None
+
+
+def play_episode(env: Any, act: Callable[[dict, dict], np.ndarray], seed: int, init_state: int,
+                 probe: Probe | None = None, early_stop: bool = False,
+                 on_frame: Callable[[dict], None] | None = None) -> Outcome:
+    """One episode of ``env`` with actions ``act(obs, info)``; ``probe`` guards it with the prompted task's success."""
+    # LIBERO: episode i starts from the task's i-th fixed initial state; Meta-World draws it from the seed
+    obs, info = env.reset(seed=seed, options={"init_state": init_state})
+    if probe is not None:
+        probe.reset(seed)
+    if on_frame is not None:
+        on_frame(obs)
+    outcome = Outcome(guarded=probe is not None)
+    for _ in range(env.max_steps):
+        action = act(obs, info)
+        obs, _, terminated, truncated, info = env.step(action)
+        outcome.update(bool(info["is_success"]), probe is not None and probe.success(action))
+        if on_frame is not None:
+            on_frame(obs)
+        if (early_stop and outcome.settled) or terminated or truncated:
+            break
+    return outcome
+
+
+def _probe_for(job: EpisodeJob, env: Any) -> Probe | None:
+    """The prompted task's probe for a wrong-control episode on Meta-World; None where there is none."""
+    from robomutual.envs.metaworld_env import MetaWorldTaskEnv
+    from robomutual.envs.tasks import get_task
+
+    if job.control != "wrong" or not isinstance(env, MetaWorldTaskEnv):
+        return None  # matched/blind need none; LIBERO has no shadow (recorded as prompt_guard=False)
+    if job.prompt.source_task is None:
+        raise ValueError(f"wrong-control episode {job.task}#{job.episode} has no prompted task (source_task)")
+    family = get_task(job.suite, job.task).family
+    if family is None or get_task(job.suite, job.prompt.source_task).family != family:
+        # another scene (mt10/mt50): the prompted task's objects are not there to be judged; plain scoring,
+        # recorded as prompt_guard=False
+        return None
+    probes = _state.setdefault("probes", {})
+    key = (job.task, job.prompt.source_task)
+    if key not in probes:
+        probes[key] = env.success_probe(job.prompt.source_task)
+    return probes[key]
+
+
 def run_episode(job: EpisodeJob) -> EpisodeResult:
     from robomutual.envs.factory import make_env
 
@@ -99,25 +199,22 @@ def run_episode(job: EpisodeJob) -> EpisodeResult:
     env = envs[job.task]
     policy.reset()
     goal = _goal(policy, job.prompt)
-    # LIBERO: episode i starts from the task's i-th fixed initial state; Meta-World draws it from the seed
-    obs, info = env.reset(seed=job.seed, options={"init_state": job.episode})
-    frames = [obs["agentview"]] if job.record_video else None
-    first_success, success = None, False
-    steps = 0
-    for steps in range(1, env.max_steps + 1):
-        obs, _, terminated, truncated, info = env.step(policy.select_action(obs, goal))
-        success = info["is_success"]
-        if frames is not None:
-            frames.append(obs["agentview"])
-        if success and first_success is None:
-            first_success = steps
-            if settings.early_stop:
-                break
-        if terminated or truncated:
-            break
-    return EpisodeResult(job.task, job.episode, job.seed, job.control, job.prompt.kind, job.prompt.describe(),
-                         job.prompt.source_task, job.prompt.demo_seed, first_success is not None,
-                         None if settings.early_stop else bool(success), first_success, steps, frames)
+    probe = _probe_for(job, env)
+    frames: list | None = [] if job.record_video else None
+    outcome = play_episode(env, lambda obs, _info: policy.select_action(obs, goal), job.seed, job.episode, probe,
+                           settings.early_stop, None if frames is None else lambda obs: frames.append(obs["agentview"]))
+    return episode_result(job, outcome, settings.early_stop, frames)
+
+
+def episode_result(job: EpisodeJob, outcome: Outcome, early_stop: bool, frames: list | None = None) -> EpisodeResult:
+    guarded = outcome.guarded
+    return EpisodeResult(
+        job.task, job.episode, job.seed, job.control, job.prompt.kind, job.prompt.describe(), job.prompt.source_task,
+        job.prompt.demo_seed, success_any=outcome.success_any,
+        success_last=None if early_stop else outcome.success_last, first_success_step=outcome.first_success,
+        steps=outcome.steps, task_success_any=outcome.first_success is not None, prompt_guard=guarded,
+        prompt_task_success_any=(outcome.prompt_first_success is not None) if guarded else None,
+        prompt_task_first_success_step=outcome.prompt_first_success, frames=frames)
 
 
 def run_episodes(jobs: list[EpisodeJob], settings: WorkerSettings, workers: int, progress: bool = True
@@ -133,7 +230,7 @@ def run_episodes(jobs: list[EpisodeJob], settings: WorkerSettings, workers: int,
                 results.append(run_episode(job))
                 bar.update(1)
         finally:
-            for env in _state.get("envs", {}).values():
+            for env in [*_state.get("envs", {}).values(), *_state.get("probes", {}).values()]:
                 env.close()
             _state.clear()
     else:

@@ -10,6 +10,11 @@
 
 Writes eval_info.json (per episode; per task and overall pc_success with 95% Wilson intervals, for both
 protocols), videos of the first episodes of each task, and success.png.
+
+Under ``--control=wrong`` on Meta-World an episode of task A prompted with B's prompt scores a success only if
+A succeeded and B's own criterion was never met (``prompt_task_success_any``: B was done, the wrong prompt
+followed); eval_info's ``prompt_task_guard`` says whether that guard applied (it does for the families of the
+ambiguous suite; not on LIBERO or between the different scenes of mt10/mt50, which keep plain scoring).
 """
 
 from __future__ import annotations
@@ -97,18 +102,41 @@ def make_jobs(cfg: EvalConfig) -> list[EpisodeJob]:
     return jobs
 
 
+NO_GUARD_NOTE = ("not applied: the prompted task's success could not be probed (LIBERO environments have no "
+                 "probe; tasks of different scenes share no objects), so a wrong-control success_any is the episode "
+                 "task's plain success (following the wrong prompt may score where the tasks' criteria overlap)")
+
+
+def _prompt_guard(results: list[EpisodeResult]) -> bool:
+    guards = {r.prompt_guard for r in results}
+    if len(guards) != 1:
+        raise RuntimeError(f"some wrong-control episodes were guarded and some not ({len(results)} episodes): "
+                           "one suite's environments must all have or all lack a success probe")
+    return guards.pop()
+
+
+def _summaries(rows: list[EpisodeResult], cfg: EvalConfig, guarded: bool) -> dict:
+    """Wilson summaries of one group of episodes: success at any step, at the last step, prompted-task success."""
+    out = {"success_any": summarize(r.success_any for r in rows)}
+    if not cfg.early_stop:  # an early-stopped episode has no meaningful last step
+        out["success_last"] = summarize(bool(r.success_last) for r in rows)
+    if guarded:
+        out["prompt_task_success_any"] = summarize(bool(r.prompt_task_success_any) for r in rows)
+    return out
+
+
 def eval_info(results: list[EpisodeResult], cfg: EvalConfig) -> dict:
+    guarded = cfg.control == "wrong" and _prompt_guard(results)
     per_task = {}
     for task in sorted({r.task for r in results}):
-        rows = [r for r in results if r.task == task]
-        per_task[task] = {"success_any": summarize(r.success_any for r in rows)}
-        if not cfg.early_stop:
-            per_task[task]["success_last"] = summarize(bool(r.success_last) for r in rows)
-    aggregated = {"success_any": summarize(r.success_any for r in results)}
-    if not cfg.early_stop:
-        aggregated["success_last"] = summarize(bool(r.success_last) for r in results)
+        per_task[task] = _summaries([r for r in results if r.task == task], cfg, guarded)
+    aggregated = _summaries(results, cfg, guarded)
     # the suite mean of per-task rates (equal weight per task), as the paper reports
     aggregated["pc_success"] = float(np.mean([v["success_any"]["pc_success"] for v in per_task.values()]))
+    if cfg.control == "wrong":
+        aggregated["prompt_task_guard"] = guarded
+        if not guarded:
+            aggregated["prompt_task_guard_note"] = NO_GUARD_NOTE
     return {"per_episode": [r.to_dict() for r in results], "per_task": per_task, "aggregated": aggregated,
             "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}}
 
@@ -130,6 +158,11 @@ def evaluate(cfg: EvalConfig) -> Path:
     plot_success({label: info}, run_dir / "success.png")
     agg = info["aggregated"]
     last = f", last step {agg['success_last']['pc_success']:.1f}%" if "success_last" in agg else ""
+    followed = (f", prompted task done {agg['prompt_task_success_any']['pc_success']:.1f}%"
+                if "prompt_task_success_any" in agg else "")
     print(f"{cfg.suite} / prompt={cfg.prompt} control={cfg.control}: success at any step "
-          f"{agg['success_any']['pc_success']:.1f}%{last} over {len(results)} episodes -> {run_dir / 'eval_info.json'}")
+          f"{agg['success_any']['pc_success']:.1f}%{last}{followed} over {len(results)} episodes -> "
+          f"{run_dir / 'eval_info.json'}")
+    if cfg.control == "wrong" and not agg["prompt_task_guard"]:
+        print(f"  wrong-control guard {NO_GUARD_NOTE}")
     return run_dir

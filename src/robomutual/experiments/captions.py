@@ -127,4 +127,4 @@ def captioned_embeddings(embeddings: EmbeddingSet, captions: list[str], encoder:
         text_task=torch.tensor([votes[c].most_common(1)[0][0] for c in unique]),
         task_names=embeddings.task_names, instructions=unique, encoder=embeddings.encoder,
         visual_episode=embeddings.visual_episode, text_is_canonical=[False] * len(unique),
-        visual_text_row=[row[c] for c in captions])
+        visual_text_row=[row[c] for c in captions], visual_fingerprint=embeddings.visual_fingerprint)

@@ -122,3 +122,29 @@ def modality_gap_norm(visual: torch.Tensor, text: torch.Tensor) -> float:
     check_embeddings(visual, "visual")
     check_embeddings(text, "text", dim=visual.shape[1])
     return float((l2_normalize(visual.double()).mean(0) - l2_normalize(text.double()).mean(0)).norm())
+
+
+def within_group_retrieval(queries: torch.Tensor, query_labels: torch.Tensor, keys: torch.Tensor,
+                           key_labels: torch.Tensor, groups: dict[int, int]) -> dict[str, float]:
+    """Top-1 retrieval where each query chooses only among the classes of its own group.
+
+    ``groups`` maps a class label to its group (e.g. a task to its family). For the `ambiguous` suite this is the
+    2-way question a visual prompt must answer: does this held-out demo's goal look like the training goals of
+    its own task or of its sibling (whose demos start from the same pixels)?
+    """
+    check_embeddings(queries, "queries")
+    check_embeddings(keys, "keys", dim=queries.shape[1])
+    ql = _labels(query_labels, queries.shape[0], "query_labels")
+    kl = _labels(key_labels, keys.shape[0], "key_labels")
+    classes, protos = class_prototypes(keys, kl)
+    missing = sorted({int(c) for c in torch.cat([ql, classes]).tolist()} - set(groups))
+    if missing:
+        raise InputError(f"labels {missing} have no group in `groups`")
+    group_of_class = torch.tensor([groups[int(c)] for c in classes])
+    sims = l2_normalize(queries.double()) @ protos.T
+    own_group = torch.tensor([groups[int(c)] for c in ql])
+    sims = sims.masked_fill(group_of_class[None, :] != own_group[:, None], float("-inf"))
+    pred = classes[sims.argmax(dim=1)]
+    sizes = torch.bincount(group_of_class)
+    return {"top1": float((pred == ql).double().mean()), "count": int(ql.numel()),
+            "chance_top1": float((1.0 / sizes[own_group].double()).mean())}

@@ -2,8 +2,10 @@
 
 ``paper`` matches the released recipe (ResNet34 on two 128 px views, FiLM on every residual block, residual
 MLP 3x256, DDPM with T=25 VP steps, chunk 6, Adam 3e-4, 2000 warm-up steps then cosine, batch 64).
-``cpu`` keeps the architecture and the diffusion but uses ResNet18 on 64 px views, bf16 autocast and
-channels_last, and fewer steps, so that it trains in reasonable time on a 2-core machine.
+``cpu`` keeps the diffusion, the FiLM conditioning and the denoiser but swaps the ResNets for a small FiLM CNN
+(``convnet``) on 64 px views with bf16 autocast, so that it trains several times more steps in the same time on
+a 2-core machine, and gives the goal more weight: a learned projection with LayerNorm before FiLM, the goal
+also fed to the denoiser, and goal dropout to a learned null goal (the "no prompt" input of the blind control).
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ from dataclasses import dataclass, field, fields
 from robomutual.errors import InputError
 from robomutual.gap.reducer import GapConfig
 
-BACKBONES = ("resnet18", "resnet34")
+BACKBONES = ("resnet18", "resnet34", "convnet")
 MODALITIES = ("visual", "text", "both")
 
 
@@ -21,9 +23,11 @@ MODALITIES = ("visual", "text", "both")
 class PolicyConfig:
     # paper | cpu | custom: a named profile overrides the fields it lists (see PROFILES)
     profile: str = "cpu"
+    # resnet18 | resnet34 (FiLM after every block, average pooled) | convnet (FiLMConvNet, spatial layout kept)
     backbone: str = "resnet18"
     image_size: int = 64
-    feature_dim: int = 512  # per view, after average pooling (ResNet18/34 width)
+    feature_dim: int = 512  # per view (ResNet18/34 width; convnet projects its flattened map to this)
+    conv_widths: tuple[int, ...] = (32, 64, 128, 256)  # convnet stage widths (multiples of 8: GroupNorm)
     film_hidden_mult: int = 4  # FiLM MLP: cond -> mult*C -> 2C
     state_dim: int = 4
     action_dim: int = 4
@@ -44,6 +48,14 @@ class PolicyConfig:
     # goal conditioning: which prompt modality the policy trains on, and how the gap is closed
     train_modality: str = "visual"
     gap: GapConfig = field(default_factory=GapConfig)
+    # > 0: the reduced goal passes through Linear(->goal_proj_dim) + LayerNorm before FiLM (0: the paper's
+    # path, the unit goal vector straight into every FiLM MLP)
+    goal_proj_dim: int = 0
+    # also feed the (projected) goal to the denoiser's input, not only through FiLM
+    goal_to_denoiser: bool = False
+    # probability, per training sample, of replacing the goal by a learned null goal; the policy then knows
+    # "no prompt" as an input (the blind control) instead of meeting a zero vector it never saw
+    goal_dropout: float = 0.0
     # image augmentation at training: rrc (RandomResizedCrop 0.75-1 + ColorJitter, the paper's) | shift | none
     augment: str = "shift"
     bf16: bool = True
@@ -64,6 +76,16 @@ class PolicyConfig:
             raise InputError(f"sampler={self.sampler!r} must be 'ddpm' or 'ddim'")
         if self.augment not in ("rrc", "shift", "none"):
             raise InputError(f"augment={self.augment!r} must be 'rrc', 'shift' or 'none'")
+        if not 0.0 <= self.goal_dropout < 1.0:
+            raise InputError(f"goal_dropout={self.goal_dropout} must be in [0, 1)")
+        if int(self.goal_proj_dim) < 0:
+            raise InputError(f"goal_proj_dim={self.goal_proj_dim} must be >= 0 (0: no projection)")
+        if self.backbone == "convnet":
+            if any(int(w) < 8 or int(w) % 8 for w in self.conv_widths) or not self.conv_widths:
+                raise InputError(f"conv_widths={list(self.conv_widths)} must be positive multiples of 8 (GroupNorm)")
+            if self.image_size % 2 ** len(self.conv_widths):
+                raise InputError(f"image_size={self.image_size} must be divisible by {2 ** len(self.conv_widths)} "
+                                 f"for a convnet of {len(self.conv_widths)} stages")
         if not 1 <= self.ddim_steps <= self.diffusion_steps:
             raise InputError(f"ddim_steps={self.ddim_steps} must be in [1, diffusion_steps={self.diffusion_steps}]")
         for name in ("chunk", "diffusion_steps", "mlp_blocks", "image_size"):
@@ -73,6 +95,7 @@ class PolicyConfig:
     def to_dict(self) -> dict:
         out = {f.name: getattr(self, f.name) for f in fields(self)}
         out["gap"] = dict(vars(self.gap))
+        out["conv_widths"] = list(self.conv_widths)
         out["profile"] = "custom"  # the resolved values are saved: loading must not re-apply a profile
         return out
 
@@ -80,6 +103,8 @@ class PolicyConfig:
     def from_dict(cls, data: dict) -> PolicyConfig:
         data = dict(data)
         gap = GapConfig(**data.pop("gap"))
+        if "conv_widths" in data:
+            data["conv_widths"] = tuple(data["conv_widths"])
         unknown = set(data) - {f.name for f in fields(cls)}
         if unknown:
             raise InputError(f"unknown policy config keys {sorted(unknown)}")
@@ -88,7 +113,10 @@ class PolicyConfig:
 
 PROFILES: dict[str, dict] = {
     "custom": {},
-    "cpu": {"backbone": "resnet18", "image_size": 64, "augment": "shift", "bf16": True, "channels_last": True},
+    "cpu": {"backbone": "convnet", "image_size": 64, "augment": "shift", "bf16": True, "channels_last": True,
+            "goal_proj_dim": 256, "goal_to_denoiser": True, "goal_dropout": 0.1},
+    # the previous CPU profile (ResNet18 @ 64, the paper's goal path), kept for comparison
+    "cpu_resnet": {"backbone": "resnet18", "image_size": 64, "augment": "shift", "bf16": True, "channels_last": True},
     "paper": {"backbone": "resnet34", "image_size": 128, "augment": "rrc", "bf16": False, "channels_last": False,
               "chunk": 6, "mlp_width": 256, "mlp_blocks": 3, "diffusion_steps": 25, "sampler": "ddpm"},
 }

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from robomutual.data.embeddings import EmbeddingSet
+from robomutual.data.embeddings import EmbeddingSet, demo_fingerprint
 from robomutual.data.episodes import demo_for, index_episodes
 from robomutual.errors import IncompatibleError, InputError
 
@@ -53,6 +53,11 @@ class ChunkDataset:
                                                      strict=True)):
             if is_canonical:
                 canonical.setdefault(embeddings.task_names[task], i)
+        # goals are matched to demos by file name: the fingerprints tell a same-named demo of another dataset
+        if not embeddings.visual_fingerprint:
+            raise IncompatibleError(f"the embedding file records no demo fingerprints (written by an older robomutual), "
+                                    f"so nothing shows it embedded {dataset}; re-run `robomutual embed "
+                                    f"--dataset={dataset}` with the policy's encoder")
         agent, wrist, state, actions, chunk_rows, frame_demo, goal_rows, text_rows, tasks = ([] for _ in range(9))
         offset = 0
         for d, ref in enumerate(refs):
@@ -66,7 +71,13 @@ class ChunkDataset:
             if "wrist" not in demo.cameras:
                 raise InputError(f"{ref.path}:{ref.demo} has no wrist camera (obs/eye_in_hand_rgb); the policy "
                                  "needs both views")
-            agent.append(_resize_uint8(demo.frames("agent"), image_size))
+            agent_frames = demo.frames("agent")
+            recorded = embeddings.visual_fingerprint[row_of[key]]
+            if demo_fingerprint(agent_frames[0], agent_frames[-1], demo.actions()) != recorded:
+                raise IncompatibleError(f"demo {key} of {dataset} is not the demo the embedding file embedded under "
+                                        "that name (its length, first/last frame or actions differ): the embeddings "
+                                        f"come from another dataset; re-run `robomutual embed --dataset={dataset}`")
+            agent.append(_resize_uint8(agent_frames, image_size))
             wrist.append(_resize_uint8(demo.frames("wrist"), image_size))
             state.append(demo.robot_states())
             actions.append(demo.actions())
@@ -88,6 +99,24 @@ class ChunkDataset:
     def __len__(self) -> int:
         return len(self.actions)
 
+    @property
+    def frame_step(self) -> torch.Tensor:
+        """(N,) index of each frame inside its demo (0 = the demo's first frame)."""
+        if getattr(self, "_frame_step", None) is None:
+            starts = torch.searchsorted(self.frame_demo, self.frame_demo)  # frames are stored demo after demo
+            self._frame_step = torch.arange(len(self.frame_demo)) - starts
+        return self._frame_step
+
+    def goal_embeddings(self, demos: torch.Tensor, modality: str) -> torch.Tensor:
+        """Raw goal embeddings of ``demos``: their visual goals, or their instructions' text embeddings."""
+        if modality == "text":
+            return self.embeddings.text[self.demo_text_row[demos]]
+        return self.embeddings.visual[self.demo_goal_row[demos]]
+
+    def early_frames(self, early: int) -> torch.Tensor:
+        """Rows of the frames at steps < ``early`` of every demo."""
+        return torch.nonzero(self.frame_step < early).flatten()
+
     def batch(self, indices: torch.Tensor, modality: str, generator: torch.Generator | None = None) -> dict:
         """The samples at frame rows ``indices``; ``modality`` picks the goal: visual | text | both (half each)."""
         demos = self.frame_demo[indices]
@@ -97,8 +126,7 @@ class ChunkDataset:
             is_text = torch.ones(len(indices), dtype=torch.bool)
         else:
             is_text = torch.rand(len(indices), generator=generator) < 0.5
-        goal = torch.where(is_text[:, None], self.embeddings.text[self.demo_text_row[demos]],
-                           self.embeddings.visual[self.demo_goal_row[demos]])
+        goal = torch.where(is_text[:, None], self.goal_embeddings(demos, "text"), self.goal_embeddings(demos, "visual"))
         idx = indices.numpy()
         return {"agent": torch.from_numpy(self.agent[idx]), "wrist": torch.from_numpy(self.wrist[idx]),
                 "state": self.state[indices], "actions": self.actions[self.chunk_index[indices]],

@@ -24,7 +24,10 @@ def make_scheduler(kind: str, steps: int, beta_min: float, beta_max: float):
               "clip_sample_range": 1.0, "prediction_type": "epsilon"}
     if kind == "ddpm":
         return DDPMScheduler(**common, variance_type="fixed_small")
-    return DDIMScheduler(**common, set_alpha_to_one=True, timestep_spacing="leading")
+    # "trailing" starts at the noisiest step T-1 (24, 21, ..., 1 for T=25, 10 steps). "leading" (diffusers'
+    # default) would start at T - T/n (20, 18, ..., 0 here): the sampler would never denoise from the
+    # near-pure-noise levels that training covers and that a sample starts from.
+    return DDIMScheduler(**common, set_alpha_to_one=True, timestep_spacing="trailing")
 
 
 def add_noise(scheduler: DDPMScheduler, x0: torch.Tensor, generator: torch.Generator | None = None

@@ -90,8 +90,9 @@ class Policy:
         raise InputError(f"prompt must be a TextPrompt or a VisualPrompt, got {type(prompt).__name__}")
 
     def blind_goal(self) -> torch.Tensor:
-        """A zero goal vector (the 'blind' control: no task information at all)."""
-        return torch.zeros(1, self.model.reducer.output_dim)
+        """The 'no prompt' goal vector (the blind control): the policy's learned null goal, trained by goal
+        dropout, or a zero vector for a policy trained without goal dropout (an input it never saw)."""
+        return self.model.blind_goal(1)
 
     @torch.no_grad()
     def select_action(self, observation: dict[str, np.ndarray], prompt: Prompt | torch.Tensor) -> np.ndarray:

@@ -1,7 +1,8 @@
 """``RoboMutualPolicy``: observation + goal embedding -> action chunk, by diffusion.
 
-goal embedding (cache or encoder) -> GapReducer (collapse; corrupt when training; normalise) -> FiLM in both
-view encoders -> features ++ state -> residual-MLP denoiser -> DDPM / DDIM over a chunk of normalised actions.
+goal embedding (cache or encoder) -> GapReducer (collapse; corrupt when training; normalise) -> [goal dropout to
+a learned null goal] -> [projection + LayerNorm] -> FiLM in both view encoders -> features ++ state [++ goal] ->
+residual-MLP denoiser -> DDPM / DDIM over a chunk of normalised actions.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from robomutual.errors import InputError
 from robomutual.gap.reducer import GapReducer
 from robomutual.policy.configuration import PolicyConfig
 from robomutual.policy.diffusion import add_noise, make_scheduler
-from robomutual.policy.networks import FiLMResNet, ResidualMLPDenoiser
+from robomutual.policy.networks import GoalProjection, ResidualMLPDenoiser, image_encoder
 from robomutual.policy.normalization import MinMax
 
 
@@ -29,9 +30,13 @@ class RoboMutualPolicy(nn.Module):
             raise InputError(f"normalisation has {action_norm.low.numel()} action / {state_norm.low.numel()} state dims, "
                              f"the config says {cfg.action_dim} / {cfg.state_dim}")
         cond = reducer.output_dim
-        self.agent_encoder = FiLMResNet(cfg.backbone, cond, cfg.film_hidden_mult)
-        self.wrist_encoder = FiLMResNet(cfg.backbone, cond, cfg.film_hidden_mult)
-        self.denoiser = ResidualMLPDenoiser(cfg, 2 * self.agent_encoder.out_dim)
+        self.goal_proj = GoalProjection(cond, cfg.goal_proj_dim) if cfg.goal_proj_dim > 0 else nn.Identity()
+        cond = cfg.goal_proj_dim or cond
+        # the "no prompt" goal (a unit vector in the reduced space, learned through goal dropout)
+        self.null_goal = nn.Parameter(F.normalize(torch.randn(reducer.output_dim), dim=0)) if cfg.goal_dropout > 0 else None
+        self.agent_encoder = image_encoder(cfg, cond)
+        self.wrist_encoder = image_encoder(cfg, cond)
+        self.denoiser = ResidualMLPDenoiser(cfg, 2 * self.agent_encoder.out_dim, cond if cfg.goal_to_denoiser else 0)
         self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         self.train_scheduler = make_scheduler("ddpm", cfg.diffusion_steps, cfg.beta_min, cfg.beta_max)
@@ -60,22 +65,51 @@ class RoboMutualPolicy(nn.Module):
                 out[rows] = self.reducer(embeddings[rows], name, generator=generator)
         return out
 
-    def features(self, agent: torch.Tensor, wrist: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    def blind_goal(self, batch: int = 1) -> torch.Tensor:
+        """The goal vector meaning "no prompt": the learned null goal, or zeros without goal dropout."""
+        if self.null_goal is None:
+            return torch.zeros(batch, self.reducer.output_dim, device=self.pixel_mean.device)
+        return self.null_goal.detach()[None].expand(batch, -1).clone()
+
+    def drop_goals(self, goal: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Training only: each row replaced by the null goal with probability ``goal_dropout``."""
+        if self.null_goal is None or not self.training:
+            return goal
+        where = generator.device if generator is not None else goal.device
+        drop = (torch.rand(goal.shape[0], generator=generator, device=where) < self.cfg.goal_dropout).to(goal.device)
+        return torch.where(drop[:, None], self.null_goal.to(goal.dtype)[None], goal)
+
+    def features(self, agent: torch.Tensor, wrist: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """Both views' FiLM features; ``cond`` is the projected goal (``project_goal``)."""
         # bf16 autocast speeds training up 2x on AMX CPUs, but at batch 1 (acting) it is 2.6x slower than fp32
         bf16 = self.cfg.bf16 and (self.training or self.cfg.bf16_inference)
         with torch.autocast(agent.device.type, dtype=torch.bfloat16, enabled=bf16):
-            feats = torch.cat([self.agent_encoder(agent, goal), self.wrist_encoder(wrist, goal)], dim=-1)
+            feats = torch.cat([self.agent_encoder(agent, cond), self.wrist_encoder(wrist, cond)], dim=-1)
         return feats.float()
+
+    def project_goal(self, goal: torch.Tensor) -> torch.Tensor:
+        return self.goal_proj(goal)
+
+    def denoise(self, feats: torch.Tensor, t: torch.Tensor, noisy: torch.Tensor, state: torch.Tensor,
+                cond: torch.Tensor) -> torch.Tensor:
+        return self.denoiser(feats, t, noisy, state, cond if self.cfg.goal_to_denoiser else None)
 
     # --- training ------------------------------------------------------------------------------------
     def compute_loss(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
         """Epsilon-prediction MSE on one batch: agent/wrist uint8 images, state, action chunk, goal embedding."""
-        goal = self.goal_vectors(batch["goal"], batch["goal_is_text"], generator)
-        feats = self.features(self.prepare_images(batch["agent"]), self.prepare_images(batch["wrist"]), goal)
+        return self.per_sample_loss(batch, generator).mean()
+
+    def per_sample_loss(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None,
+                        goal: torch.Tensor | None = None) -> torch.Tensor:
+        """(B,) epsilon MSE per sample; ``goal`` overrides the batch's goal with already reduced vectors."""
+        if goal is None:
+            goal = self.drop_goals(self.goal_vectors(batch["goal"], batch["goal_is_text"], generator), generator)
+        cond = self.project_goal(goal)
+        feats = self.features(self.prepare_images(batch["agent"]), self.prepare_images(batch["wrist"]), cond)
         x0 = self.action_norm.normalize(batch["actions"])
         noisy, noise, t = add_noise(self.train_scheduler, x0, generator)
-        eps = self.denoiser(feats, t, noisy, self.state_norm.normalize(batch["state"]))
-        return F.mse_loss(eps, noise)
+        eps = self.denoise(feats, t, noisy, self.state_norm.normalize(batch["state"]), cond)
+        return (eps - noise).pow(2).flatten(1).mean(1)
 
     def forward(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
         return self.compute_loss(batch, generator)
@@ -88,14 +122,15 @@ class RoboMutualPolicy(nn.Module):
         sampler = sampler or self.cfg.sampler
         scheduler = make_scheduler(sampler, self.cfg.diffusion_steps, self.cfg.beta_min, self.cfg.beta_max)
         scheduler.set_timesteps(self.cfg.ddim_steps if sampler == "ddim" else self.cfg.diffusion_steps)
-        feats = self.features(self.prepare_images(agent), self.prepare_images(wrist), goal)
+        cond = self.project_goal(goal)
+        feats = self.features(self.prepare_images(agent), self.prepare_images(wrist), cond)
         state = self.state_norm.normalize(state)
         where = generator.device if generator is not None else agent.device
         x = torch.randn(agent.shape[0], self.cfg.chunk, self.cfg.action_dim, generator=generator,
                         device=where).to(agent.device)
         for t in scheduler.timesteps:
             steps = torch.full((x.shape[0],), int(t), device=x.device)
-            eps = self.denoiser(feats, steps, x, state)  # fp32: bf16 makes the small MLP slower on CPU
+            eps = self.denoise(feats, steps, x, state, cond)  # fp32: bf16 makes the small MLP slower on CPU
             # DDPM draws its step noise from `generator` (diffusers moves CPU draws to the sample's device);
             # DDIM with eta=0 draws none
             x = scheduler.step(eps, int(t), x, generator=generator).prev_sample

@@ -1,4 +1,9 @@
-"""The policy's networks: a FiLM-conditioned ResNet per camera view and an IDQL-style residual MLP denoiser."""
+"""The policy's networks: a FiLM-conditioned image encoder per camera view and an IDQL-style residual MLP denoiser.
+
+Image encoders: torchvision ResNet18/34 with FiLM after every block (the official recipe), or ``FiLMConvNet``,
+a four-stage CNN for CPUs that keeps the spatial layout of its last feature map (flattened, not pooled), since
+where a small goal marker is in the image is what reach and pick-place need.
+"""
 
 from __future__ import annotations
 
@@ -50,6 +55,58 @@ class FiLMResNet(nn.Module):
         return self.pool(h).flatten(1)
 
 
+class FiLMConvNet(nn.Module):
+    """Four stages of two 3x3 convolutions (the first with stride 2), GroupNorm, Mish, FiLM after each stage.
+
+    The last feature map (widths[-1] x S/16 x S/16) is flattened and projected to ``out_dim``, so the features
+    keep where things are; GroupNorm makes the features independent of the batch (training equals acting).
+    """
+
+    def __init__(self, cond_dim: int, image_size: int, widths: tuple[int, ...] = (32, 64, 128, 256),
+                 hidden_mult: int = 4, out_dim: int = 512) -> None:
+        super().__init__()
+        if image_size % 2 ** len(widths):
+            raise ValueError(f"image_size={image_size} must be divisible by {2 ** len(widths)} for {len(widths)} stages")
+        stages, films, c_in = [], [], 3
+        for c in widths:
+            stages.append(nn.Sequential(nn.Conv2d(c_in, c, 3, stride=2, padding=1), nn.GroupNorm(8, c), nn.Mish(),
+                                        nn.Conv2d(c, c, 3, padding=1), nn.GroupNorm(8, c), nn.Mish()))
+            films.append(FiLM(cond_dim, c, hidden_mult))
+            c_in = c
+        self.stages, self.films = nn.ModuleList(stages), nn.ModuleList(films)
+        side = image_size // 2 ** len(widths)
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(c_in * side * side, out_dim), nn.LayerNorm(out_dim), nn.Mish())
+        self.out_dim = out_dim
+
+    def forward(self, image: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        h = image
+        for stage, film in zip(self.stages, self.films, strict=True):
+            h = film(stage(h), cond)
+        return self.head(h)
+
+
+def image_encoder(cfg: PolicyConfig, cond_dim: int) -> nn.Module:
+    """The per-view encoder the config names (``backbone``)."""
+    if cfg.backbone == "convnet":
+        return FiLMConvNet(cond_dim, cfg.image_size, tuple(cfg.conv_widths), cfg.film_hidden_mult, cfg.feature_dim)
+    return FiLMResNet(cfg.backbone, cond_dim, cfg.film_hidden_mult)
+
+
+class GoalProjection(nn.Module):
+    """Unit goal vector -> Linear -> LayerNorm: every goal reaches FiLM at unit scale per feature from step 0.
+
+    Without it the goal enters FiLM as a unit vector of 384 dims (entries ~0.05) through a default-initialised
+    MLP, so its effect on the pre-activations starts about as small as the bias.
+    """
+
+    def __init__(self, in_dim: int, out_dim: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(in_dim, out_dim), nn.LayerNorm(out_dim))
+
+    def forward(self, goal: torch.Tensor) -> torch.Tensor:
+        return self.net(goal)
+
+
 class FourierTimeEmbedding(nn.Module):
     """Random Fourier features of the diffusion step, then an MLP (IDQL)."""
 
@@ -74,18 +131,24 @@ class ResidualBlock(nn.Module):
 
 
 class ResidualMLPDenoiser(nn.Module):
-    """eps(features, time, noisy chunk, state): residual MLP (IDQL's LN-ResNet)."""
+    """eps(features, time, noisy chunk, state[, goal]): residual MLP (IDQL's LN-ResNet).
 
-    def __init__(self, cfg: PolicyConfig, feature_dim: int) -> None:
+    ``goal_dim`` > 0 adds the (projected) goal to the input: a direct path from the prompt to the actions,
+    beside FiLM, for the first steps of an episode where the images of two tasks are identical.
+    """
+
+    def __init__(self, cfg: PolicyConfig, feature_dim: int, goal_dim: int = 0) -> None:
         super().__init__()
         self.time = FourierTimeEmbedding(cfg.time_fourier_dim, cfg.time_fourier_std, cfg.time_dim)
-        in_dim = feature_dim + cfg.time_dim + cfg.chunk * cfg.action_dim + cfg.state_dim
+        in_dim = feature_dim + cfg.time_dim + cfg.chunk * cfg.action_dim + cfg.state_dim + goal_dim
         self.inp = nn.Linear(in_dim, cfg.mlp_width)
         self.blocks = nn.Sequential(*[ResidualBlock(cfg.mlp_width, cfg.mlp_expansion, cfg.dropout)
                                       for _ in range(cfg.mlp_blocks)])
         self.out = nn.Sequential(nn.Mish(), nn.Linear(cfg.mlp_width, cfg.chunk * cfg.action_dim))
         self.chunk, self.action_dim = cfg.chunk, cfg.action_dim
 
-    def forward(self, features: torch.Tensor, t: torch.Tensor, noisy: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        x = torch.cat([features, self.time(t), noisy.flatten(1), state], dim=-1)
+    def forward(self, features: torch.Tensor, t: torch.Tensor, noisy: torch.Tensor, state: torch.Tensor,
+                goal: torch.Tensor | None = None) -> torch.Tensor:
+        parts = [features, self.time(t), noisy.flatten(1), state] + ([goal] if goal is not None else [])
+        x = torch.cat(parts, dim=-1)
         return self.out(self.blocks(self.inp(x))).view(-1, self.chunk, self.action_dim)

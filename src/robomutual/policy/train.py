@@ -4,8 +4,11 @@
         --encoder_dir=<pretrain run>/encoder --policy.train_modality=visual --steps=20000
     torchrun --nproc_per_node=2 -m robomutual.cli train ...      # DDP (gloo on CPU, NCCL on GPUs)
 
-The gap statistics are fitted on the embedding file (every demo's visual goal, every instruction) and saved
-with the policy. Each step draws its batch from a generator seeded by (seed, step, rank).
+The gap statistics come from ``--gap_stats`` (a file of `robomutual gap fit`, e.g. fitted on the encoder's
+corpus, the paper's D_O), else they are fitted on the embedding file (every demo's visual goal, every
+instruction); either way they are saved with the policy. Each step draws its batch from a generator seeded by
+(seed, step, rank); with ``early_fraction`` > 0 that share of every batch comes from the first
+``early_frames`` steps of the demos, where two tasks that start alike differ only in their goal.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ from robomutual.policy.augment import augment
 from robomutual.policy.checkpoint import load_policy, save_policy
 from robomutual.policy.configuration import PolicyConfig
 from robomutual.policy.data import ChunkDataset
+from robomutual.policy.goal_check import GoalCheck
 from robomutual.policy.modeling import RoboMutualPolicy
 from robomutual.policy.normalization import MinMax
 from robomutual.runs import RunConfig, make_run_dir
@@ -57,6 +61,13 @@ class TrainConfig(RunConfig):
     min_lr: float = 1e-6
     # Exponential moving average of the weights (0 = off); the EMA weights are what the checkpoint serves.
     ema: float = 0.0
+    # Gap statistics file (`robomutual gap fit`); default: fitted on --embeddings.
+    gap_stats: str | None = None
+    # Oversample the first `early_frames` steps of each demo: `early_fraction` of every batch is drawn there.
+    early_frames: int = 12
+    early_fraction: float = 0.0
+    # Own-goal vs sibling-goal loss on early frames (see policy.goal_check), every this many steps (0 = off).
+    goal_check_every: int = 250
     save_every: int = 5000
     log_every: int = 50
     resume: str | None = None
@@ -69,11 +80,17 @@ class TrainConfig(RunConfig):
             raise InputError(f"steps={self.steps} and batch_size={self.batch_size} must be >= 1")
         if not 0.0 <= self.ema < 1.0:
             raise InputError(f"ema={self.ema} must be in [0, 1)")
+        if not 0.0 <= self.early_fraction < 1.0 or self.early_frames < 1:
+            raise InputError(f"early_fraction={self.early_fraction} must be in [0, 1) and early_frames="
+                             f"{self.early_frames} >= 1")
 
 
 def build_policy(cfg: TrainConfig, data: ChunkDataset) -> RoboMutualPolicy:
     emb = data.embeddings
-    stats = GapStats.fit(emb.visual, emb.text, encoder=emb.encoder)
+    if cfg.gap_stats:
+        stats = GapStats.load(cfg.gap_stats, expected_encoder=emb.encoder)
+    else:
+        stats = GapStats.fit(emb.visual, emb.text, encoder=emb.encoder)
     action_norm = MinMax.fit(data.actions, "action")
     state_norm = MinMax.fit(data.state, "state")
     pcfg = cfg.policy
@@ -140,9 +157,15 @@ def train(cfg: TrainConfig) -> Path:
                                      "scheduler": scheduler.state_dict(), "rng": rng_state(),
                                      "raw_model": model.state_dict() if ema is not None else None})
 
+    early_rows = data.early_frames(cfg.early_frames)
+    num_early = round(local_batch * cfg.early_fraction)
+    check = (GoalCheck(data, cfg.policy.train_modality, seed=cfg.seed)
+             if cfg.goal_check_every > 0 and info.is_main and len(set(data.demo_task)) > 1 else None)
     while step < cfg.steps:
         g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step * 131 + info.rank)
         indices = torch.randint(0, len(data), (local_batch,), generator=g)
+        if num_early:
+            indices[:num_early] = early_rows[torch.randint(0, len(early_rows), (num_early,), generator=g)]
         batch = data.batch(indices, cfg.policy.train_modality, generator=g)
         batch["agent"] = augment(batch["agent"], cfg.policy.augment, g)
         batch["wrist"] = augment(batch["wrist"], cfg.policy.augment, g)
@@ -160,7 +183,10 @@ def train(cfg: TrainConfig) -> Path:
                 for e, b in zip(ema.buffers(), model.buffers(), strict=True):
                     e.copy_(b)
         step += 1
-        progress.update(step, local_batch * info.world, loss, scheduler.get_last_lr()[0])
+        extra = None
+        if check is not None and progress.due(step) and (step % cfg.goal_check_every == 0 or step == cfg.steps):
+            extra = check(ema if ema is not None else model)
+        progress.update(step, local_batch * info.world, loss, scheduler.get_last_lr()[0], extra)
         if info.is_main and (step % cfg.save_every == 0 or step == cfg.steps):
             save_checkpoint(run_dir, step, write)
     progress.close(run_dir if info.is_main else None)

@@ -1,5 +1,9 @@
 """Frame pairs for DecisionNCE: two distinct frames of one clip, sorted, with shared crop and per-frame jitter.
 
+With ``endpoint_prob`` > 0 a pair is, with that probability, the clip's first and last frame: the pair a
+visual goal is made of when the encoder is used (``phi(last) - phi(first)`` of a demo), which uniform pairs
+(mean gap a third of the clip) rarely are.
+
 Sample ``k`` of the dataset is drawn by a generator seeded with (seed, k), so a run's data depend only on the
 seed and the step: resuming at step s reproduces the batches an uninterrupted run would have seen.
 """
@@ -45,7 +49,7 @@ class FramePairDataset(torch.utils.data.Dataset):
 
     def __init__(self, sources: Sequence[Sequence[EpisodeRef]], weights: Sequence[float] | None, image_size: int,
                  crop_scale: tuple[float, float] = (0.2, 1.0), brightness: float = 0.5, seed: int = 0,
-                 augment: bool = True, preload: bool = False) -> None:
+                 augment: bool = True, preload: bool = False, endpoint_prob: float = 0.0) -> None:
         if not sources or any(len(s) == 0 for s in sources):
             raise InputError("every pretraining source needs at least one episode")
         weights = [1.0] * len(sources) if weights is None else list(weights)
@@ -57,6 +61,9 @@ class FramePairDataset(torch.utils.data.Dataset):
                 raise InputError(f"episodes shorter than 2 frames cannot give frame pairs: {short[:3]}")
         if not 0 <= brightness < 1:
             raise InputError(f"brightness={brightness} must be in [0, 1)")
+        if not 0.0 <= endpoint_prob <= 1.0:
+            raise InputError(f"endpoint_prob={endpoint_prob} must be a probability in [0, 1]")
+        self.endpoint_prob = float(endpoint_prob)
         self.sources = [list(s) for s in sources]
         self.probs = np.asarray(weights, dtype=np.float64) / sum(weights)
         self.image_size, self.crop_scale, self.brightness = image_size, crop_scale, brightness
@@ -71,7 +78,10 @@ class FramePairDataset(torch.utils.data.Dataset):
         rng = np.random.default_rng([self.seed, int(k)])
         source = self.sources[int(rng.choice(len(self.sources), p=self.probs))]
         ref = source[int(rng.integers(len(source)))]
-        i, j = sample_pair_indices(ref.length, rng)
+        if self.endpoint_prob > 0 and rng.random() < self.endpoint_prob:
+            i, j = 0, ref.length - 1
+        else:
+            i, j = sample_pair_indices(ref.length, rng)
         frames = torch.from_numpy(self.reader.read(ref, [i, j])).permute(0, 3, 1, 2)  # (2, 3, H, W) uint8
         size = (self.image_size, self.image_size)
         if self.augment:

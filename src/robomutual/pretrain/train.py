@@ -44,7 +44,19 @@ class PretrainConfig(RunConfig):
     encoder: EncoderConfig = field(default_factory=lambda: EncoderConfig(visual="resnet18", image_size=64))
     # t: DecisionNCE-T (embedding difference vs instruction) | p: DecisionNCE-P (difference of cosines)
     loss: str = "t"
+    # DecisionNCE's fixed 100 suits a CLIP initialisation; from random init a learned temperature starting at
+    # CLIP's 1/0.07 (learn_logit_scale, capped at 100) trains faster
     logit_scale: float = 100.0
+    learn_logit_scale: bool = False
+    # Leave the other samples of the same instruction out of each row and column (they are not negatives).
+    mask_same_instruction: bool = False
+    # Probability that a pair is the clip's (first, last) frame, the pair a visual goal is made of.
+    endpoint_prob: float = 0.0
+    # Contrast with the instructions' embeddings minus their mean (over the corpus's distinct instructions).
+    # The frozen text tower puts opposite instructions close together (MiniLM: cos("open the drawer", "close the
+    # drawer") = 0.905); their shared component is what centralize removes later, so the visual goals learn
+    # the directions that tell tasks apart instead of that shared offset.
+    center_text: bool = False
     # Global batch (frame pairs per step over all processes).
     batch_size: int = 64
     steps: int = 1500
@@ -72,6 +84,8 @@ class PretrainConfig(RunConfig):
     def __post_init__(self) -> None:
         if self.loss not in ("t", "p"):
             raise InputError(f"loss={self.loss!r} must be 't' (DecisionNCE-T) or 'p' (DecisionNCE-P)")
+        if not 0 < self.logit_scale <= 100:
+            raise InputError(f"logit_scale={self.logit_scale} must be in (0, 100]")
         if self.steps < 1 or self.batch_size < 2:
             raise InputError(f"steps={self.steps} must be >= 1 and batch_size={self.batch_size} >= 2 (negatives)")
 
@@ -83,13 +97,16 @@ def lr_at(step: int, cfg: PretrainConfig) -> float:
 def build_dataset(cfg: PretrainConfig) -> FramePairDataset:
     sources = [index_episodes(d) for d in cfg.datasets]
     return FramePairDataset(sources, cfg.weights, cfg.encoder.image_size, (cfg.crop_scale_min, 1.0),
-                            cfg.brightness, seed=cfg.seed, preload=cfg.preload)
+                            cfg.brightness, seed=cfg.seed, preload=cfg.preload, endpoint_prob=cfg.endpoint_prob)
 
 
 def contrastive_loss(model: torch.nn.Module, encoder: MultimodalEncoder, frames: torch.Tensor, text: torch.Tensor,
-                     info: DistInfo, kind: str = "t", logit_scale: float = 100.0, bf16: bool = False,
-                     channels_last: bool = False) -> torch.Tensor:
-    """DecisionNCE loss of this rank's frame pairs (b, 2, 3, S, S) against the pairs of every rank."""
+                     info: DistInfo, kind: str = "t", logit_scale: float | torch.Tensor = 100.0, bf16: bool = False,
+                     channels_last: bool = False, text_ids: torch.Tensor | None = None) -> torch.Tensor:
+    """DecisionNCE loss of this rank's frame pairs (b, 2, 3, S, S) against the pairs of every rank.
+
+    ``text_ids`` (b,): this rank's instruction ids; given, same-instruction pairs are masked (see losses).
+    """
     b = frames.shape[0]
     x = encoder.preprocess(frames.flatten(0, 1))
     if channels_last:
@@ -98,9 +115,22 @@ def contrastive_loss(model: torch.nn.Module, encoder: MultimodalEncoder, frames:
         emb = model(x).float().view(b, 2, -1)
     first, last = gather_with_grad(emb[:, 0], info), gather_with_grad(emb[:, 1], info)
     text_all = gather_with_grad(text, info)
+    ids = None if text_ids is None else gather_with_grad(text_ids.float()[:, None], info)[:, 0].long()
     if kind == "t":
-        return decisionnce_t_loss(last - first, text_all, logit_scale)
-    return decisionnce_p_loss(first, last, text_all, logit_scale)
+        return decisionnce_t_loss(last - first, text_all, logit_scale, ids)
+    return decisionnce_p_loss(first, last, text_all, logit_scale, ids)
+
+
+class LogitScale(torch.nn.Module):
+    """A learned temperature kept as log(scale), clamped to at most ``cap`` (CLIP's parameterisation)."""
+
+    def __init__(self, init: float, cap: float = 100.0) -> None:
+        super().__init__()
+        self.log_scale = torch.nn.Parameter(torch.tensor(float(init)).log())
+        self.cap = cap
+
+    def forward(self) -> torch.Tensor:
+        return self.log_scale.exp().clamp(max=self.cap)
 
 
 def pretrain(cfg: PretrainConfig) -> Path:
@@ -125,19 +155,25 @@ def pretrain(cfg: PretrainConfig) -> Path:
     with torch.no_grad():
         text_table = torch.cat([encoder.encode_text(texts[i:i + 256]) for i in range(0, len(texts), 256)])
     text_index = {t: i for i, t in enumerate(texts)}
+    if cfg.center_text:
+        text_table = text_table - text_table.mean(dim=0, keepdim=True)
 
     visual = encoder.visual_tower
     model = torch.nn.parallel.DistributedDataParallel(visual) if info.enabled else visual
     decay = [p for n, p in visual.named_parameters() if p.ndim > 1]
     no_decay = [p for n, p in visual.named_parameters() if p.ndim <= 1]
-    optimizer = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
-                                   {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr,
-                                  fused=info.device.type == "cpu" or None)
+    scale = LogitScale(cfg.logit_scale).to(info.device)
+    groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    if cfg.learn_logit_scale:  # one scalar, identical on every rank (same gradient after the all-gather)
+        groups.append({"params": list(scale.parameters()), "weight_decay": 0.0})
+    optimizer = torch.optim.AdamW(groups, lr=cfg.lr, fused=info.device.type == "cpu" or None)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_at(s, cfg))
     if cfg.resume:
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         torch.set_rng_state(state["rng"]["torch"])
+        if "logit_scale" in state:
+            scale.load_state_dict(state["logit_scale"])
 
     sampler = StepBatchSampler(start_step, cfg.steps, cfg.batch_size, info.rank, info.world)
     loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, num_workers=cfg.num_workers,
@@ -149,21 +185,25 @@ def pretrain(cfg: PretrainConfig) -> Path:
     def write_checkpoint(folder: Path) -> None:
         encoder.save(folder / "encoder")
         save_training_state(folder, {"step": step, "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-                                     "rng": rng_state(), "config": json.dumps(asdict(cfg), default=str)})
+                                     "rng": rng_state(), "config": json.dumps(asdict(cfg), default=str),
+                                     "logit_scale": scale.state_dict()})
 
     model.train()
     for batch in loader:
         frames = batch["frames"].to(info.device)  # (b, 2, 3, S, S)
-        text = text_table[torch.tensor([text_index[t] for t in batch["text"]], device=text_table.device)]
-        loss = contrastive_loss(model, encoder, frames, text, info, cfg.loss, cfg.logit_scale, cfg.bf16,
-                                cfg.channels_last)
+        ids = torch.tensor([text_index[t] for t in batch["text"]], device=text_table.device)
+        text = text_table[ids]
+        loss = contrastive_loss(model, encoder, frames, text, info, cfg.loss,
+                                scale() if cfg.learn_logit_scale else cfg.logit_scale, cfg.bf16, cfg.channels_last,
+                                text_ids=ids if cfg.mask_same_instruction else None)
         b = frames.shape[0]
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
         scheduler.step()
         step += 1
-        progress.update(step, b * info.world, loss, scheduler.get_last_lr()[0])
+        progress.update(step, b * info.world, loss, scheduler.get_last_lr()[0],
+                        {"logit_scale": float(scale().detach())} if cfg.learn_logit_scale else None)
         if info.is_main and (step % cfg.save_every == 0 or step == cfg.steps):
             save_checkpoint(run_dir, step, write_checkpoint)
     progress.close(run_dir if info.is_main else None)
