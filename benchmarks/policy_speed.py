@@ -2,7 +2,8 @@
 
     python benchmarks/policy_speed.py            # quiet machine, 2 threads
 
-1. Training samples/s (batch 64) of the `cpu` and `paper` profiles on cached goal embeddings.
+1. Training samples/s (batch 64) of the `cpu` (FiLM convnet), `cpu_resnet` (FiLM ResNet18, the previous CPU
+   profile) and `paper` profiles on cached goal embeddings; the convnet's speed-up over ResNet18.
 2. The same `cpu` step when goals are re-encoded by an encoder every step (the official design: first and last
    frame of every sample through the visual tower), for our resnet18@64 encoder and for CLIP RN50 @224; ratio.
 3. Latency of one chunk at batch 1: DDPM (25 steps) and DDIM (10 steps).
@@ -83,6 +84,9 @@ def main() -> None:
     cpu = make_policy("cpu")
     data = batch(cpu, 64)
     out["cpu_samples_per_s"] = train_rate(cpu, data, args.steps)
+    resnet = make_policy("cpu_resnet")
+    out["cpu_resnet_samples_per_s"] = train_rate(resnet, batch(resnet, 64), args.steps)
+    out["convnet_speedup_vs_resnet18"] = out["cpu_samples_per_s"] / out["cpu_resnet_samples_per_s"]
     ours = MultimodalEncoder(EncoderConfig(visual="resnet18", image_size=64)).eval()
     out["cpu_reencode_resnet18_64_samples_per_s"] = train_rate(cpu, data, args.steps, ours)
     clip = MultimodalEncoder(EncoderConfig(visual="clip-rn50", image_size=224), text_tower=ours.text_tower).eval()

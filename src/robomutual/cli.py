@@ -40,6 +40,7 @@ def _verbs() -> dict[str, Verb]:
     from robomutual.gap import cli as gap_cli
     from robomutual.policy.train import TrainConfig, train
     from robomutual.pretrain.train import PretrainConfig, pretrain
+    from robomutual.serving.cli import ServeConfig, serve
 
     return {
         "quickstart": Verb(quickstart.QuickstartConfig, quickstart.quickstart,
@@ -54,6 +55,7 @@ def _verbs() -> dict[str, Verb]:
                            positional="grid"),
         "report": Verb(ReportConfig, report, "markdown + figures of a grid folder's finished cells",
                        positional="grid_dir"),
+        "serve": Verb(ServeConfig, serve, "a trained policy behind a WebSocket on openpi's protocol, for robots"),
         "gap fit": Verb(gap_cli.GapFitConfig, gap_cli.gap_fit, "fit per-modality gap statistics on an embedding file"),
         "gap report": Verb(gap_cli.GapReportConfig, gap_cli.gap_report,
                            "retrieval, cosine statistics, heatmaps and t-SNE of an embedding file"),

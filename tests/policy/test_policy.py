@@ -226,3 +226,26 @@ def test_goal_check_finds_siblings_and_logs_a_gap(tiny_data, tmp_path):
     assert [r["step"] for r in checked] == [2, 4]
     for r in checked:
         assert r["goal_check/gap"] == pytest.approx(r["goal_check/sibling"] - r["goal_check/own"])
+
+
+@pytest.mark.parametrize("sampler", ["ddpm", "ddim"])
+def test_one_generator_per_row_makes_rows_independent_of_their_batch(tiny_data, sampler):
+    torch.manual_seed(0)
+    data = _data(tiny_data)
+    model = build_policy(_train_cfg(tiny_data, None), data).eval()
+    batch = data.batch(torch.arange(0, 24, 8), "visual")
+    goal = model.goal_vectors(batch["goal"], "visual")
+
+    def chunk(rows, seeds):
+        return model.sample_chunk(batch["agent"][rows], batch["wrist"][rows], batch["state"][rows], goal[rows],
+                                  sampler=sampler, generator=[torch.Generator().manual_seed(s) for s in seeds])
+
+    together = chunk([0, 1, 2], [5, 6, 7])
+    for i, seed in enumerate([5, 6, 7]):
+        torch.testing.assert_close(together[i], chunk([i], [seed])[0], atol=1e-5, rtol=1e-5)
+    # a list of one generator is the generator itself, bit for bit
+    single = model.sample_chunk(batch["agent"][:1], batch["wrist"][:1], batch["state"][:1], goal[:1],
+                                sampler=sampler, generator=torch.Generator().manual_seed(5))
+    assert torch.equal(single, chunk([0], [5]))
+    with pytest.raises(InputError, match="one per row"):
+        chunk([0, 1], [5])

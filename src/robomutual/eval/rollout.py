@@ -73,6 +73,9 @@ class WorkerSettings:
     sampler: str | None
     execution: str
     threads: int = 1
+    # ws://host:port of a `robomutual serve`: chunks come from it instead of a policy loaded here
+    server: str | None = None
+    server_token: str | None = None
 
 
 _state: dict = {}
@@ -85,8 +88,20 @@ def _init(settings: WorkerSettings) -> None:
     from robomutual.policy.inference import Policy
 
     _state["settings"] = settings
-    _state["policy"] = Policy.from_pretrained(settings.policy_path, encoder_dir=settings.encoder_dir,
-                                              sampler=settings.sampler, execution=settings.execution)
+    if settings.server:
+        from robomutual.serving.client import PolicyClient
+        from robomutual.serving.remote import RemotePolicy
+
+        # the same acting interface and chunk execution as Policy, with Policy's default seed (0)
+        _state["policy"] = RemotePolicy(PolicyClient(settings.server, token=settings.server_token),
+                                        execution=settings.execution)
+        if mp.parent_process() is not None:  # a pool worker: close the connection when the worker exits
+            from multiprocessing import util
+
+            util.Finalize(None, _close_policy, exitpriority=10)
+    else:
+        _state["policy"] = Policy.from_pretrained(settings.policy_path, encoder_dir=settings.encoder_dir,
+                                                  sampler=settings.sampler, execution=settings.execution)
     _state["envs"] = {}
 
 
@@ -188,6 +203,13 @@ def _probe_for(job: EpisodeJob, env: Any) -> Probe | None:
     return probes[key]
 
 
+def _close_policy() -> None:
+    """Close a RemotePolicy's server connection (an in-process Policy has nothing to close)."""
+    policy = _state.get("policy")
+    if hasattr(policy, "close"):
+        policy.close()
+
+
 def run_episode(job: EpisodeJob) -> EpisodeResult:
     from robomutual.envs.factory import make_env
 
@@ -232,6 +254,7 @@ def run_episodes(jobs: list[EpisodeJob], settings: WorkerSettings, workers: int,
         finally:
             for env in [*_state.get("envs", {}).values(), *_state.get("probes", {}).values()]:
                 env.close()
+            _close_policy()
             _state.clear()
     else:
         ctx = mp.get_context("spawn")
@@ -241,6 +264,11 @@ def run_episodes(jobs: list[EpisodeJob], settings: WorkerSettings, workers: int,
             for result in pool.imap_unordered(run_episode, ordered, chunksize=1):
                 results.append(result)
                 bar.update(1)
+            if settings.server:
+                # let the workers exit on their own (rather than be terminated) so that their finalizers close
+                # their server connections
+                pool.close()
+                pool.join()
     bar.close()
     return sorted(results, key=lambda r: (r.task, r.episode))
 

@@ -7,6 +7,7 @@
     robomutual eval ... --prompt=custom_text --instructions=my_prompts.json
     robomutual eval ... --control=wrong                     # another task of the same family's prompt
     robomutual eval ... --control=blind                     # zero goal vector
+    robomutual eval --server=ws://127.0.0.1:8000 ...        # rollouts through a `robomutual serve`
 
 Writes eval_info.json (per episode; per task and overall pc_success with 95% Wilson intervals, for both
 protocols), videos of the first episodes of each task, and success.png.
@@ -20,7 +21,7 @@ ambiguous suite; not on LIBERO or between the different scenes of mt10/mt50, whi
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -62,8 +63,20 @@ class EvalConfig(RunConfig):
     workers: int = 2
     videos_per_task: int = 1
     video_format: str = "mp4"
+    # ws://host:port of a `robomutual serve` (instead of --policy): the rollouts ask it for action chunks.
+    # Success equals in-process eval's exactly because the server runs each request alone: with --workers > 1
+    # the server must run with --max_batch=1 (refused otherwise: batched rows agree only to float rounding, and
+    # which rows share a batch depends on timing).
+    server: str | None = None
+    # The server's --token, when it has one.
+    server_token: str | None = None
 
     def __post_init__(self) -> None:
+        if self.server is not None and not self.server.startswith(("ws://", "wss://")):
+            raise InputError(f"server={self.server!r} must be a ws:// or wss:// address of `robomutual serve`")
+        if self.server and self.control == "blind":
+            raise InputError("control='blind' needs the policy in process (its null goal is not a prompt a server "
+                             "takes): pass --policy instead of --server")
         if self.control not in CONTROLS:
             raise InputError(f"control={self.control!r} is not one of {CONTROLS}")
         if self.episodes < 1:
@@ -141,18 +154,44 @@ def eval_info(results: list[EpisodeResult], cfg: EvalConfig) -> dict:
             "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}}
 
 
+def _server_metadata(cfg: EvalConfig) -> dict:
+    """The server's metadata; refuses a --sampler the server does not use (it samples, not this process), and
+    several workers against a server that batches (results would then depend on timing)."""
+    from robomutual.serving.client import PolicyClient
+
+    with PolicyClient(cfg.server, token=cfg.server_token) as client:
+        meta = client.metadata
+    served = meta.get("policy", {}).get("sampler")
+    if cfg.sampler and cfg.sampler != served:
+        raise InputError(f"--sampler={cfg.sampler} but the server at {cfg.server} samples with {served!r}; "
+                         "leave --sampler out or restart the server with `robomutual serve --sampler=...`")
+    server = meta.get("server")
+    max_batch = server.get("max_batch") if isinstance(server, dict) else None
+    if cfg.workers > 1 and max_batch != 1:
+        said = f"--max_batch={max_batch}" if max_batch is not None else "no max_batch in its metadata"
+        raise InputError(f"--workers={cfg.workers} against a server that may batch requests ({cfg.server}: {said}): "
+                         "rows that share a batch agree with in-process eval only to float rounding, and which rows "
+                         "share one depends on timing; use --workers=1 or start the server with --max_batch=1")
+    return meta
+
+
 def evaluate(cfg: EvalConfig) -> Path:
-    if not cfg.policy:
-        raise InputError("--policy is required: a checkpoint folder of `robomutual train`")
+    if bool(cfg.policy) == bool(cfg.server):
+        raise InputError("pass one of --policy (a checkpoint folder of `robomutual train`, evaluated in process) "
+                         "or --server (a ws:// address of `robomutual serve`)")
+    server_meta = _server_metadata(cfg) if cfg.server else None
     jobs = make_jobs(cfg)
-    run_dir = make_run_dir("eval", cfg)
-    settings = WorkerSettings(cfg.policy, cfg.encoder_dir, cfg.image_size, cfg.max_steps, cfg.early_stop,
-                              cfg.sampler, cfg.execution)
+    shown = replace(cfg, server_token="<redacted>") if cfg.server_token else cfg  # saved files keep no secret
+    run_dir = make_run_dir("eval", shown)
+    if server_meta is not None:
+        (run_dir / "server_metadata.json").write_text(json.dumps(server_meta, indent=2) + "\n")
+    settings = WorkerSettings(cfg.policy or "", cfg.encoder_dir, cfg.image_size, cfg.max_steps, cfg.early_stop,
+                              cfg.sampler, cfg.execution, server=cfg.server, server_token=cfg.server_token)
     results = run_episodes(jobs, settings, cfg.workers)
     for r in results:
         if r.frames:
             write_video(r.frames, run_dir / "videos" / f"{r.task}_ep{r.episode}.{cfg.video_format}")
-    info = eval_info(results, cfg)
+    info = eval_info(results, shown)
     (run_dir / "eval_info.json").write_text(json.dumps(info, indent=2) + "\n")
     label = f"{cfg.prompt}" + ("" if cfg.control == "matched" else f" ({cfg.control})")
     plot_success({label: info}, run_dir / "success.png")

@@ -27,7 +27,7 @@ class PolicyConfig:
     backbone: str = "resnet18"
     image_size: int = 64
     feature_dim: int = 512  # per view (ResNet18/34 width; convnet projects its flattened map to this)
-    conv_widths: tuple[int, ...] = (32, 64, 128, 256)  # convnet stage widths (multiples of 8: GroupNorm)
+    conv_widths: tuple[int, ...] = (32, 64, 128, 256)  # convnet stage widths
     film_hidden_mult: int = 4  # FiLM MLP: cond -> mult*C -> 2C
     state_dim: int = 4
     action_dim: int = 4
@@ -81,8 +81,8 @@ class PolicyConfig:
         if int(self.goal_proj_dim) < 0:
             raise InputError(f"goal_proj_dim={self.goal_proj_dim} must be >= 0 (0: no projection)")
         if self.backbone == "convnet":
-            if any(int(w) < 8 or int(w) % 8 for w in self.conv_widths) or not self.conv_widths:
-                raise InputError(f"conv_widths={list(self.conv_widths)} must be positive multiples of 8 (GroupNorm)")
+            if not self.conv_widths or any(int(w) < 1 for w in self.conv_widths):
+                raise InputError(f"conv_widths={list(self.conv_widths)} must be a non-empty list of positive widths")
             if self.image_size % 2 ** len(self.conv_widths):
                 raise InputError(f"image_size={self.image_size} must be divisible by {2 ** len(self.conv_widths)} "
                                  f"for a convnet of {len(self.conv_widths)} stages")

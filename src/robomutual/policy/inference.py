@@ -13,7 +13,6 @@ predicted when the queue is empty and its actions are executed in order before t
 
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,6 +22,7 @@ import torch
 from robomutual.encoders.multimodal import MultimodalEncoder
 from robomutual.errors import InputError
 from robomutual.policy.checkpoint import load_policy
+from robomutual.policy.execution import ChunkExecutor
 from robomutual.policy.modeling import RoboMutualPolicy
 
 
@@ -45,11 +45,10 @@ Prompt = TextPrompt | VisualPrompt
 class Policy:
     def __init__(self, model: RoboMutualPolicy, encoder: MultimodalEncoder, execution: str = "ensemble",
                  ensemble_decay: float = 0.25, sampler: str | None = None, seed: int = 0) -> None:
-        if execution not in ("ensemble", "receding"):
-            raise InputError(f"execution={execution!r} must be 'ensemble' or 'receding'")
+        self.executor = ChunkExecutor(execution, ensemble_decay)
         model.reducer.stats.check_compatible(encoder.dim, encoder.identity)
         self.model, self.encoder = model.eval(), encoder.eval()
-        self.execution, self.decay, self.sampler = execution, ensemble_decay, sampler
+        self.execution, self.sampler = execution, sampler
         self.generator = torch.Generator().manual_seed(seed)
         self.seed = seed
         self.reset()
@@ -70,9 +69,7 @@ class Policy:
 
     def reset(self) -> None:
         """Call at the start of every episode: clears the chunk history and the prompt cache."""
-        self._history: deque[tuple[int, torch.Tensor]] = deque()
-        self._queue: deque[np.ndarray] = deque()
-        self._t = 0
+        self.executor.reset()
         self._prompt: Prompt | None = None
         self._goal: torch.Tensor | None = None
         self.generator.manual_seed(self.seed)
@@ -106,21 +103,7 @@ class Policy:
         for key in ("agentview", "wrist", "state"):
             if key not in observation:
                 raise InputError(f"observation lacks {key!r}; it has {sorted(observation)}")
-        if self.execution == "receding" and self._queue:
-            self._t += 1
-            return self._queue.popleft()
-        chunk = self.model.sample_chunk(torch.as_tensor(observation["agentview"])[None],
-                                        torch.as_tensor(observation["wrist"])[None],
-                                        torch.as_tensor(observation["state"], dtype=torch.float32)[None], goal,
-                                        sampler=self.sampler, generator=self.generator)[0]
-        if self.execution == "receding":
-            self._queue.extend(chunk.numpy())
-            self._t += 1
-            return self._queue.popleft()
-        self._history.append((self._t, chunk))
-        while self._history and self._history[0][0] + len(chunk) <= self._t:
-            self._history.popleft()  # chunks that no longer cover this step
-        preds = torch.stack([c[self._t - start] for start, c in self._history])  # oldest first
-        weights = torch.exp(-self.decay * torch.arange(len(preds), dtype=torch.float32))
-        self._t += 1
-        return ((weights[:, None] * preds).sum(0) / weights.sum()).numpy()
+        return self.executor.step(lambda: self.model.sample_chunk(
+            torch.as_tensor(observation["agentview"])[None], torch.as_tensor(observation["wrist"])[None],
+            torch.as_tensor(observation["state"], dtype=torch.float32)[None], goal, sampler=self.sampler,
+            generator=self.generator)[0])

@@ -7,6 +7,8 @@ residual-MLP denoiser -> DDPM / DDIM over a chunk of normalised actions.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -117,21 +119,37 @@ class RoboMutualPolicy(nn.Module):
     # --- inference -----------------------------------------------------------------------------------
     @torch.no_grad()
     def sample_chunk(self, agent: torch.Tensor, wrist: torch.Tensor, state: torch.Tensor, goal: torch.Tensor,
-                     sampler: str | None = None, generator: torch.Generator | None = None) -> torch.Tensor:
-        """(B, chunk, action_dim) actions in the env's units; ``goal`` is already reduced (goal_vectors)."""
+                     sampler: str | None = None,
+                     generator: torch.Generator | Sequence[torch.Generator] | None = None) -> torch.Tensor:
+        """(B, chunk, action_dim) actions in the env's units; ``goal`` is already reduced (goal_vectors).
+
+        ``generator`` may be one per row (a sequence of B): each row then draws its initial noise and its DDPM
+        step noise from its own generator, in the order and shapes a batch of one draws them, so a row's
+        chunk does not depend on the other rows of its batch (the policy server batches clients this way).
+        """
         sampler = sampler or self.cfg.sampler
+        rows = list(generator) if isinstance(generator, Sequence) else None
+        if rows is not None and len(rows) != agent.shape[0]:
+            raise InputError(f"{len(rows)} generators for a batch of {agent.shape[0]}: give one per row or one in all")
         scheduler = make_scheduler(sampler, self.cfg.diffusion_steps, self.cfg.beta_min, self.cfg.beta_max)
         scheduler.set_timesteps(self.cfg.ddim_steps if sampler == "ddim" else self.cfg.diffusion_steps)
         cond = self.project_goal(goal)
         feats = self.features(self.prepare_images(agent), self.prepare_images(wrist), cond)
         state = self.state_norm.normalize(state)
-        where = generator.device if generator is not None else agent.device
-        x = torch.randn(agent.shape[0], self.cfg.chunk, self.cfg.action_dim, generator=generator,
-                        device=where).to(agent.device)
+        shape = (self.cfg.chunk, self.cfg.action_dim)
+        if rows is None:
+            where = generator.device if generator is not None else agent.device
+            x = torch.randn(agent.shape[0], *shape, generator=generator, device=where).to(agent.device)
+        else:
+            x = torch.cat([torch.randn(1, *shape, generator=g, device=g.device).to(agent.device) for g in rows])
         for t in scheduler.timesteps:
             steps = torch.full((x.shape[0],), int(t), device=x.device)
             eps = self.denoise(feats, steps, x, state, cond)  # fp32: bf16 makes the small MLP slower on CPU
             # DDPM draws its step noise from `generator` (diffusers moves CPU draws to the sample's device);
             # DDIM with eta=0 draws none
-            x = scheduler.step(eps, int(t), x, generator=generator).prev_sample
+            if rows is not None and sampler == "ddpm":
+                x = torch.cat([scheduler.step(eps[i:i + 1], int(t), x[i:i + 1], generator=g).prev_sample
+                               for i, g in enumerate(rows)])
+            else:
+                x = scheduler.step(eps, int(t), x, generator=None if rows is not None else generator).prev_sample
         return self.action_norm.unnormalize(x.clamp(-1, 1))

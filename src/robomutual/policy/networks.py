@@ -56,10 +56,11 @@ class FiLMResNet(nn.Module):
 
 
 class FiLMConvNet(nn.Module):
-    """Four stages of two 3x3 convolutions (the first with stride 2), GroupNorm, Mish, FiLM after each stage.
+    """Four stages of two 3x3 convolutions (the first with stride 2), BatchNorm, ReLU, FiLM after each stage.
 
     The last feature map (widths[-1] x S/16 x S/16) is flattened and projected to ``out_dim``, so the features
-    keep where things are; GroupNorm makes the features independent of the batch (training equals acting).
+    keep where things are. BatchNorm and ReLU, not GroupNorm and Mish: on a CPU the latter two took half of
+    a training step (GroupNorm's backward 22%, Mish 30% in a profile of batch 64 at 64 px).
     """
 
     def __init__(self, cond_dim: int, image_size: int, widths: tuple[int, ...] = (32, 64, 128, 256),
@@ -69,13 +70,14 @@ class FiLMConvNet(nn.Module):
             raise ValueError(f"image_size={image_size} must be divisible by {2 ** len(widths)} for {len(widths)} stages")
         stages, films, c_in = [], [], 3
         for c in widths:
-            stages.append(nn.Sequential(nn.Conv2d(c_in, c, 3, stride=2, padding=1), nn.GroupNorm(8, c), nn.Mish(),
-                                        nn.Conv2d(c, c, 3, padding=1), nn.GroupNorm(8, c), nn.Mish()))
+            stages.append(nn.Sequential(nn.Conv2d(c_in, c, 3, stride=2, padding=1, bias=False), nn.BatchNorm2d(c),
+                                        nn.ReLU(inplace=True), nn.Conv2d(c, c, 3, padding=1, bias=False),
+                                        nn.BatchNorm2d(c), nn.ReLU(inplace=True)))
             films.append(FiLM(cond_dim, c, hidden_mult))
             c_in = c
         self.stages, self.films = nn.ModuleList(stages), nn.ModuleList(films)
         side = image_size // 2 ** len(widths)
-        self.head = nn.Sequential(nn.Flatten(), nn.Linear(c_in * side * side, out_dim), nn.LayerNorm(out_dim), nn.Mish())
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(c_in * side * side, out_dim), nn.LayerNorm(out_dim), nn.ReLU())
         self.out_dim = out_dim
 
     def forward(self, image: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,260 @@
+"""``robomutual serve``: a trained policy behind a WebSocket, on openpi's wire protocol.
+
+    robomutual serve --policy=<train run>/checkpoints/last                     # ws://127.0.0.1:8000
+    robomutual serve --policy=... --host=0.0.0.0 --port=8000 --token=$(openssl rand -hex 16)
+    curl localhost:8000/readyz; curl localhost:8000/metadata
+
+On connect the server sends its metadata (also ``GET /metadata``, JSON); then each binary frame is one request
+(``serving.protocol``) answered with one reply, or with a text frame naming what was wrong (the connection stays
+open). ``GET /healthz`` answers whenever the process is up (inference runs on a worker thread, never on the
+event loop); ``GET /readyz`` once the model has loaded and run once. Connections that arrive while the model
+loads wait for the metadata; if loading fails they are closed with code 1011 and the reason, and the server
+exits with the error. A request whose client disconnects while it waits in the queue is dropped unrun.
+
+Security: the server binds 127.0.0.1 unless told otherwise, and any other address needs ``--token``: the
+handshake must carry ``Authorization: Api-Key <token>`` (what openpi's client sends), checked before any model
+work. Frames larger than ``--max_message_mb`` close the connection with code 1009. Frames are msgpack with
+numeric arrays only: nothing is ever unpickled. The server speaks plain ws://; for a network you do not trust,
+put a TLS proxy in front (for example Caddy ``reverse_proxy 127.0.0.1:8000`` or nginx ``proxy_pass`` with
+``proxy_http_version 1.1`` and the Upgrade/Connection headers) and connect to wss://.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hmac
+import json
+import logging
+import signal
+import time
+import traceback
+from collections.abc import Callable
+from http import HTTPStatus
+from typing import Any
+
+from websockets.asyncio.server import ServerConnection
+from websockets.asyncio.server import serve as ws_serve
+from websockets.datastructures import Headers
+from websockets.exceptions import ConnectionClosed
+from websockets.frames import CloseCode
+from websockets.http11 import Request as HttpRequest
+from websockets.http11 import Response
+
+import robomutual
+from robomutual.errors import InputError
+from robomutual.serving.batcher import Batcher, Overloaded
+from robomutual.serving.cli import ServeConfig
+from robomutual.serving.protocol import (
+    BAD_REQUEST,
+    OVERLOADED,
+    PROTOCOL_VERSION,
+    SERVER_ERROR,
+    RequestError,
+    parse_request,
+)
+from robomutual.serving.spec import Engine
+from robomutual.serving.wire import packb, unpackb
+
+log = logging.getLogger(__name__)
+
+
+def _json_response(status: int, body: dict[str, Any]) -> Response:
+    data = (json.dumps(body, indent=2) + "\n").encode()
+    status_ = HTTPStatus(status)
+    headers = Headers([("Content-Type", "application/json"), ("Content-Length", str(len(data))),
+                       ("Connection", "close")])
+    return Response(status_.value, status_.phrase, headers, data)
+
+
+def _close_reason(text: str) -> str:
+    """A close frame's reason holds at most 123 bytes of UTF-8."""
+    data = text.encode()
+    return text if len(data) <= 123 else data[:120].decode(errors="ignore") + "..."
+
+
+class PolicyServer:
+    """The WebSocket front of an ``Engine``: handshake checks, HTTP probes, one request/reply per frame."""
+
+    def __init__(self, engine: Engine, cfg: ServeConfig) -> None:
+        self.engine, self.cfg = engine, cfg
+        self.connections = 0
+        self.ready = asyncio.Event()  # the model loaded and ran once
+        self._settled = asyncio.Event()  # loading ended (ready or failed) or the server is stopping
+        self.load_error: BaseException | None = None
+        self.batcher = Batcher(engine.run_batch, cfg.max_batch, cfg.max_wait_ms, cfg.max_queue,
+                               active_clients=lambda: self.connections, initializer=engine.load)
+        self._metadata: dict[str, Any] | None = None
+        self.port: int | None = None
+
+    def metadata(self) -> dict[str, Any]:
+        if self._metadata is None:
+            self._metadata = {
+                "protocol": "openpi-msgpack-numpy", "protocol_version": PROTOCOL_VERSION,
+                "robomutual_version": robomutual.__version__, **self.engine.metadata(),
+                "server": {"max_batch": self.cfg.max_batch, "max_wait_ms": self.cfg.max_wait_ms,
+                           "max_queue": self.cfg.max_queue, "max_message_bytes": self.max_size,
+                           "token_required": self.cfg.token is not None},
+            }
+        return self._metadata
+
+    @property
+    def max_size(self) -> int:
+        return int(self.cfg.max_message_mb * 2**20)
+
+    def _load_failure(self) -> str:
+        exc = self.load_error
+        return f"the policy failed to load: {type(exc).__name__}: {exc}"
+
+    def _authorized(self, request: HttpRequest) -> bool:
+        if self.cfg.token is None:
+            return True
+        given = request.headers.get("Authorization", "")
+        return hmac.compare_digest(given.encode(), f"Api-Key {self.cfg.token}".encode())
+
+    def _process_request(self, connection: ServerConnection, request: HttpRequest) -> Response | None:
+        path = request.path.split("?", 1)[0]
+        if path == "/healthz":  # probes carry no token: they reveal nothing about the policy
+            return connection.respond(HTTPStatus.OK, "ok\n")
+        if path == "/readyz":
+            if self.ready.is_set():
+                return connection.respond(HTTPStatus.OK, "ready\n")
+            if self.load_error is not None:
+                return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "failed: the policy did not load\n")
+            return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "loading\n")
+        if not self._authorized(request):
+            return connection.respond(HTTPStatus.UNAUTHORIZED, "missing or wrong token: send the header "
+                                      "`Authorization: Api-Key <token>` with the server's --token\n")
+        if path == "/metadata":
+            if not self.ready.is_set():
+                return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "loading\n")
+            return _json_response(200, self.metadata())
+        return None  # the WebSocket handshake goes on (a plain GET elsewhere gets websockets' 426)
+
+    async def _reply(self, ws: ServerConnection, session: Any, frame: bytes | str) -> bytes | str | None:
+        """The reply frame; None if the client left before its reply was ready. Never raises: a bug answers
+        a SERVER_ERROR text frame and the connection goes on."""
+        try:
+            return await self._answer(ws, session, frame)
+        except Exception:
+            log.exception("request failed")
+            return SERVER_ERROR + traceback.format_exc()
+
+    async def _answer(self, ws: ServerConnection, session: Any, frame: bytes | str) -> bytes | str | None:
+        if isinstance(frame, str):
+            return BAD_REQUEST + "requests are binary msgpack frames; this was a text frame"
+        try:
+            request = parse_request(unpackb(frame), self.engine.state_dim)
+        except InputError as exc:
+            return BAD_REQUEST + str(exc)
+        try:
+            job = self.batcher.submit(session, request)
+        except Overloaded as exc:
+            return OVERLOADED + str(exc)
+        reply = asyncio.wrap_future(job.future)
+        closed = asyncio.ensure_future(ws.wait_closed())
+        try:
+            await asyncio.wait({reply, closed}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            closed.cancel()
+        if not reply.done():  # the client left: a queued job is skipped by the worker, a running one finishes
+            job.future.cancel()
+            reply.cancel()
+            return None
+        try:
+            result = reply.result()
+        except RequestError as exc:
+            return BAD_REQUEST + str(exc)
+        except Exception:
+            log.exception("inference failed for one request")
+            return SERVER_ERROR + traceback.format_exc()
+        timing = {"infer_ms": 1000 * (job.finished_at - job.started_at),
+                  "queue_ms": 1000 * (job.started_at - job.queued_at), "batch_size": job.batch_size}
+        return packb({"actions": result.actions, "server_timing": timing, "prompt_cached": result.prompt_cached})
+
+    async def _handle(self, ws: ServerConnection) -> None:
+        self.connections += 1
+        try:
+            await self._settled.wait()
+            if self.load_error is not None:
+                await ws.close(CloseCode.INTERNAL_ERROR, _close_reason(self._load_failure()))
+                return
+            if not self.ready.is_set():
+                await ws.close(CloseCode.GOING_AWAY, "the server stopped before the policy loaded")
+                return
+            session = self.engine.new_session()
+            await ws.send(packb(self.metadata()))
+            async for frame in ws:
+                reply = await self._reply(ws, session, frame)
+                if reply is None:
+                    return
+                await ws.send(reply)
+        except ConnectionClosed:
+            pass  # the client left (or sent a frame over --max_message_mb: websockets closed with 1009)
+        finally:
+            self.connections -= 1
+
+    async def _drain(self, timeout: float = 5.0) -> None:
+        """Give the handlers that waited for the model the time to close their connections themselves."""
+        deadline = time.monotonic() + timeout
+        while self.connections and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
+
+    async def run(self, stop: asyncio.Event | None = None, announce: bool = True,
+                  on_ready: Callable[[], None] | None = None) -> None:
+        """Serve until ``stop`` is set (SIGINT / SIGTERM set it in the main thread); raises the load's error
+        if the model fails to load. Stopping while the model loads returns at once."""
+        stop = stop or asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            with contextlib.suppress(NotImplementedError, RuntimeError):  # not on Windows / not the main thread
+                loop.add_signal_handler(sig, stop.set)
+        stopping = asyncio.ensure_future(stop.wait())
+        try:
+            async with ws_serve(self._handle, self.cfg.host, self.cfg.port, compression=None,
+                                max_size=self.max_size, process_request=self._process_request) as server:
+                self.port = server.sockets[0].getsockname()[1]
+                try:
+                    await self._serve(stopping, announce, on_ready)
+                finally:  # before the server closes: handlers still waiting for the model close (1001) and end
+                    self._settled.set()
+        finally:
+            stopping.cancel()
+            # a worker still loading cannot be interrupted (it is a daemon thread): do not wait for it
+            self.batcher.stop(timeout=10.0 if self.batcher.loaded.is_set() else 0.0)
+
+    async def _serve(self, stopping: asyncio.Future, announce: bool, on_ready: Callable[[], None] | None) -> None:
+        loop = asyncio.get_running_loop()
+        loaded: asyncio.Future[BaseException | None] = loop.create_future()
+
+        def on_loaded(error: BaseException | None) -> None:  # on the worker thread
+            def settle() -> None:
+                if not loaded.done():
+                    loaded.set_result(error)
+
+            with contextlib.suppress(RuntimeError):  # the loop is gone: the server stopped while loading
+                loop.call_soon_threadsafe(settle)
+
+        if announce:
+            print(f"robomutual serve: listening on ws://{self.cfg.host}:{self.port} (loading the policy)", flush=True)
+        start = time.perf_counter()
+        self.batcher.start(on_loaded)
+        await asyncio.wait({loaded, stopping}, return_when=asyncio.FIRST_COMPLETED)
+        if not loaded.done():
+            if announce:
+                print("robomutual serve: stopped while the policy was loading", flush=True)
+            return
+        error = loaded.result()
+        if error is not None:
+            self.load_error = error
+            self._settled.set()
+            await self._drain()  # the waiting handlers close with 1011 and the reason
+            raise error
+        self.ready.set()
+        self._settled.set()
+        if on_ready is not None:
+            on_ready()
+        if announce:
+            print(f"robomutual serve: ready after {time.perf_counter() - start:.1f} s: "
+                  f"{json.dumps(self.metadata().get('policy', {}))}", flush=True)
+        await stopping

@@ -1,0 +1,128 @@
+"""openpi's wire format: msgpack maps whose numpy arrays are ``{b"__ndarray__": True, b"data", b"dtype", b"shape"}``.
+
+Byte-compatible with ``openpi_client.msgpack_numpy`` (numpy scalars are ``{b"__npgeneric__": True, b"data",
+b"dtype"}``), so openpi's clients and ours speak to the same server. Object, void (structured) and complex
+dtypes are refused in both directions: the format never falls back to pickle, and nothing here can build a
+Python object other than numbers, strings, bytes, lists, maps and plain numeric arrays.
+
+Decoding is done in two passes (plain msgpack, then arrays) instead of openpi's ``object_hook``, so that an
+error can name the key whose array is bad ("'observation/image': ...") rather than just the dtype.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from robomutual.errors import InputError
+
+_REFUSED_KINDS = {"O": "object", "V": "void/structured", "c": "complex"}
+MAX_DEPTH = 16  # maps/lists inside the request map; deeper frames are refused before Python's recursion limit
+MAX_NDIM = 32  # numpy's own limit is 64
+
+
+class WireError(InputError):
+    """A frame that is not a valid request in openpi's msgpack-numpy format; the message names the key."""
+
+
+def _check_dtype(dtype: np.dtype, where: str) -> None:
+    if dtype.kind in _REFUSED_KINDS:
+        raise WireError(f"{where}: dtype {dtype.str!r} ({_REFUSED_KINDS[dtype.kind]}) is refused; send plain "
+                        "numeric arrays (uint8 images, float32 vectors)")
+
+
+def _pack_default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        _check_dtype(obj.dtype, "array")
+        return {b"__ndarray__": True, b"data": obj.tobytes(), b"dtype": obj.dtype.str, b"shape": obj.shape}
+    if isinstance(obj, np.generic):
+        _check_dtype(obj.dtype, "scalar")
+        return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
+    raise TypeError(f"cannot send a {type(obj).__name__} over the wire: use numbers, strings, lists, maps, numpy arrays")
+
+
+def packb(obj: Any) -> bytes:
+    """Encode a map of numpy arrays, scalars and plain values as openpi's ``msgpack_numpy.packb`` does."""
+    return msgpack.packb(obj, default=_pack_default)
+
+
+def _dtype(raw: Any, where: str) -> np.dtype:
+    if isinstance(raw, bytes):
+        raw = raw.decode("ascii", errors="replace")
+    if not isinstance(raw, str):
+        raise WireError(f"{where}: dtype must be a numpy dtype string such as '|u1' or '<f4', got {type(raw).__name__}")
+    try:
+        dtype = np.dtype(raw)
+    except (TypeError, ValueError, SyntaxError, OverflowError) as exc:  # "f4,," is parsed as a tuple: SyntaxError
+        raise WireError(f"{where}: {raw!r} is not a numpy dtype ({type(exc).__name__}: {exc}); send a dtype string "
+                        "such as '|u1' or '<f4'") from exc
+    _check_dtype(dtype, where)
+    if dtype.itemsize == 0:
+        raise WireError(f"{where}: dtype {raw!r} has no size (itemsize 0); send a sized dtype such as '|u1' or '<f4'")
+    return dtype
+
+
+def _array(obj: dict, where: str) -> np.ndarray:
+    dtype = _dtype(obj.get(b"dtype"), where)
+    data, shape = obj.get(b"data"), obj.get(b"shape")
+    if not isinstance(data, bytes):
+        raise WireError(f"{where}: array data must be msgpack bin bytes, got {type(data).__name__}")
+    if not isinstance(shape, list | tuple) or len(shape) > MAX_NDIM or not all(
+            isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape):
+        raise WireError(f"{where}: array shape must be a list of at most {MAX_NDIM} non-negative ints, got {shape!r}")
+    expected = math.prod(shape) * dtype.itemsize
+    if len(data) != expected:
+        raise WireError(f"{where}: {len(data)} bytes of data for shape {tuple(shape)} of {dtype.str} "
+                        f"(which needs {expected})")
+    try:
+        # read-only view of the frame's bytes: no copy on the hot path; consumers copy when they must write
+        return np.frombuffer(data, dtype=dtype).reshape(shape)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise WireError(f"{where}: cannot read {len(data)} bytes as {dtype.str} {tuple(shape)} "
+                        f"({type(exc).__name__}: {exc})") from exc
+
+
+def _scalar(obj: dict, where: str) -> np.generic:
+    dtype = _dtype(obj.get(b"dtype"), where)
+    value = obj.get(b"data")
+    if not isinstance(value, bool | int | float):
+        raise WireError(f"{where}: a numpy scalar's data must be a number, got {type(value).__name__}")
+    try:
+        return dtype.type(value)
+    except (TypeError, ValueError, OverflowError) as exc:  # 1000 as '|u1', 1.5 as a datetime
+        raise WireError(f"{where}: {value!r} is not a {dtype.str} scalar ({type(exc).__name__}: {exc})") from exc
+
+
+def _decode(value: Any, where: str, depth: int = 1) -> Any:
+    if isinstance(value, dict | list) and depth > MAX_DEPTH:
+        raise WireError(f"{where}: nested deeper than {MAX_DEPTH} maps/lists; a request is a flat map of named "
+                        "arrays")
+    if isinstance(value, dict):
+        if b"__ndarray__" in value:
+            return _array(value, where)
+        if b"__npgeneric__" in value:
+            return _scalar(value, where)
+        return {k: _decode(v, f"{where}/{k}" if isinstance(k, str) else where, depth + 1) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_decode(v, f"{where}[{i}]", depth + 1) for i, v in enumerate(value)]
+    if isinstance(value, msgpack.ExtType):
+        raise WireError(f"{where}: msgpack extension types are refused")
+    return value
+
+
+def unpackb(frame: bytes) -> dict[str, Any]:
+    """Decode one request frame: a msgpack map with string keys; arrays become read-only numpy arrays."""
+    try:
+        raw = msgpack.unpackb(frame, raw=False, strict_map_key=True)
+    except (ValueError, msgpack.UnpackException) as exc:  # ExtraData, FormatError and StackError are ValueErrors
+        raise WireError(f"the frame is not valid msgpack ({type(exc).__name__}: {exc})") from exc
+    if not isinstance(raw, dict):
+        raise WireError(f"a request must be a msgpack map of named arrays, got a {type(raw).__name__}")
+    bad = [k for k in raw if not isinstance(k, str)]
+    if bad:
+        raise WireError(f"request keys must be strings, got {bad[:3]!r}")
+    return {k: _decode(v, k) for k, v in raw.items()}  # depth 1: values of the request map
+

@@ -1,0 +1,154 @@
+"""Wire format: byte-compatible with openpi's msgpack_numpy, refuses what could not be plain numbers, names keys."""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+
+pytest.importorskip("msgpack", reason="the `serve` extra is not installed: pip install 'robomutual[serve]'")
+
+import msgpack
+
+from robomutual.serving.protocol import (
+    GOAL_FIRST,
+    OBS_IMAGE,
+    OBS_STATE,
+    PROMPT,
+    RequestError,
+    build_request,
+    parse_request,
+)
+from robomutual.serving.wire import WireError, packb, unpackb
+
+
+# openpi_client/msgpack_numpy.py (openpi-client 0.1.2), verbatim apart from names: the format to match
+def _openpi_pack_array(obj):
+    if (isinstance(obj, (np.ndarray, np.generic))) and obj.dtype.kind in ("V", "O", "c"):
+        raise ValueError(f"Unsupported dtype: {obj.dtype}")
+    if isinstance(obj, np.ndarray):
+        return {b"__ndarray__": True, b"data": obj.tobytes(), b"dtype": obj.dtype.str, b"shape": obj.shape}
+    if isinstance(obj, np.generic):
+        return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
+    return obj
+
+
+def _openpi_unpack_array(obj):
+    if b"__ndarray__" in obj:
+        return np.ndarray(buffer=obj[b"data"], dtype=np.dtype(obj[b"dtype"]), shape=obj[b"shape"])
+    if b"__npgeneric__" in obj:
+        return np.dtype(obj[b"dtype"]).type(obj[b"data"])
+    return obj
+
+
+openpi_packb = functools.partial(msgpack.packb, default=_openpi_pack_array)
+openpi_unpackb = functools.partial(msgpack.unpackb, object_hook=_openpi_unpack_array)
+
+MESSAGE = {"observation/image": np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3),
+           "observation/state": np.linspace(-1, 1, 5, dtype=np.float32), "prompt": "open the drawer",
+           "reset": np.bool_(True), "seed": np.int64(7), "nested": {"x": np.zeros((0, 2), np.float64), "n": [1, 2.5]}}
+
+
+def _same(a, b):
+    if isinstance(a, dict):
+        assert set(a) == set(b)
+        for k in a:
+            _same(a[k], b[k])
+    elif isinstance(a, np.ndarray | np.generic):
+        assert type(a) is type(b) and a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b)
+    else:
+        assert a == b and type(a) is type(b)
+
+
+def test_bytes_equal_openpis_and_each_side_reads_the_other():
+    ours = packb(MESSAGE)
+    assert ours == openpi_packb(MESSAGE)
+    _same(unpackb(ours), MESSAGE)
+    _same(openpi_unpackb(ours), MESSAGE)  # what an openpi client makes of our replies
+
+
+@pytest.mark.parametrize("value", [np.array([object()], dtype=object), np.array([1 + 2j]),
+                                   np.zeros(2, dtype=[("a", "<i4")]), np.complex64(1j)])
+def test_object_complex_and_void_are_refused_when_packing(value):
+    with pytest.raises(WireError, match="refused"):
+        packb({"x": value})
+
+
+def _array_frame(key, dtype, data=b"\x00" * 8, shape=(1,)):
+    return msgpack.packb({key: {b"__ndarray__": True, b"data": data, b"dtype": dtype, b"shape": list(shape)}})
+
+
+@pytest.mark.parametrize(("dtype", "kind"), [("|O", "object"), ("<c8", "complex"), ("|V8", "void")])
+def test_object_complex_and_void_frames_are_refused_naming_the_key(dtype, kind):
+    with pytest.raises(WireError, match=rf"'?observation/image'?: dtype .* \({kind}"):
+        unpackb(_array_frame("observation/image", dtype))
+
+
+def _deep(depth):
+    value = 0
+    for _ in range(depth):
+        value = [value]
+    return value
+
+
+@pytest.mark.parametrize(("frame", "message"), [
+    (b"\xc1\x00", "not valid msgpack"),
+    (msgpack.packb([1, 2]), "must be a msgpack map"),
+    (msgpack.packb({1: 2}), "int is not allowed for map key"),
+    (msgpack.packb({b"observation": 2}), "keys must be strings"),
+    (msgpack.packb({"a": 1}) + b"\x01", "not valid msgpack"),
+    (_array_frame("observation/state", "<f4", data=b"\x00" * 6, shape=(2,)), "observation/state: 6 bytes .* needs 8"),
+    (_array_frame("observation/state", "not-a-dtype"), "observation/state: 'not-a-dtype' is not a numpy dtype"),
+    (_array_frame("observation/state", "<f4", shape=(-1,)), "observation/state: array shape"),
+    (msgpack.packb({"x": msgpack.ExtType(1, b"p")}), "x: msgpack extension types are refused"),
+    (_array_frame("observation/state", "|S0", data=b""), "observation/state: dtype '|S0' has no size"),
+    (_array_frame("observation/state", "f4,,"), "observation/state: 'f4,,' is not a numpy dtype"),
+    (_array_frame("observation/state", "<f4", data=b"\x00" * 4, shape=(True,)), "observation/state: array shape"),
+    (_array_frame("observation/state", "<f4", data=b"", shape=[1] * 33), "at most 32"),
+    (msgpack.packb({"seed": {b"__npgeneric__": True, b"data": 1000, b"dtype": "|u1"}}),
+     "seed: 1000 is not a |u1 scalar"),
+    (msgpack.packb({"nested": _deep(40)}), "nested.*: nested deeper than 16"),
+    (msgpack.packb({"nested": _deep(1000)}), "nested deeper than 16"),  # beyond Python's recursion limit
+])
+def test_malformed_frames_say_what_is_wrong(frame, message):
+    with pytest.raises(WireError, match=message):
+        unpackb(frame)
+
+
+def _good(**over):
+    msg = build_request({"agentview": np.zeros((8, 8, 3), np.uint8), "wrist": np.zeros((8, 8, 3), np.uint8),
+                         "state": np.zeros(4, np.float32)}, "go")
+    msg.update(over)
+    return {k: v for k, v in msg.items() if v is not None}
+
+
+@pytest.mark.parametrize(("msg", "message"), [
+    (_good(**{OBS_STATE: None}), "missing key 'observation/state'"),
+    (_good(**{OBS_IMAGE: np.zeros((8, 8), np.uint8)}), r"'observation/image' must be uint8 \(H, W, 3\).*\(8, 8\)"),
+    (_good(**{OBS_IMAGE: np.zeros((8, 8, 3), np.float32)}), "'observation/image' must be uint8 .*float32"),
+    (_good(**{OBS_IMAGE: np.zeros((3, 8, 8), np.uint8)}), "'observation/image' .*transpose"),
+    (_good(**{OBS_STATE: np.zeros(5, np.float32)}), r"'observation/state' must have shape \(4,\)"),
+    (_good(**{OBS_STATE: np.zeros(4, np.int32)}), "'observation/state' must be a float32"),
+    (_good(**{PROMPT: None}), "no prompt"),
+    (_good(**{PROMPT: ""}), "'prompt' must be a non-empty string"),
+    (_good(**{GOAL_FIRST: np.zeros((8, 8, 3), np.uint8)}), "several prompts"),
+    (_good(**{PROMPT: None, GOAL_FIRST: np.zeros((8, 8, 3), np.uint8)}), "missing key 'goal/last_image'"),
+    (_good(seed=3), "'seed' is read only when a request starts an episode"),
+    (_good(reset=1), "'reset' must be a bool"),
+    (_good(**{OBS_STATE: np.array([0, np.nan, 0, np.inf], np.float32)}), r"'observation/state' has NaN or inf at index \[1, 3\]"),
+    (_good(**{OBS_STATE: np.array([0, 1e300, 0, 0], np.float64)}), r"'observation/state' has NaN or inf at index \[1\]"),
+    (_good(**{"observation/wrist": np.zeros(1)}), r"unknown key\(s\) \['observation/wrist'\]"),
+])
+def test_bad_requests_name_the_key(msg, message):
+    with pytest.raises(RequestError, match=message):
+        parse_request(unpackb(packb(msg)), state_dim=4)
+
+
+def test_a_good_request_survives_the_wire():
+    obs = {"agentview": np.full((8, 6, 3), 3, np.uint8), "wrist": np.zeros((4, 4, 3), np.uint8),
+           "state": np.arange(4, dtype=np.float64)}
+    request = parse_request(unpackb(packb(build_request(obs, "go", reset=True, seed=9))), state_dim=4)
+    assert request.kind == "text" and request.text == "go" and request.reset and request.seed == 9
+    assert request.state.dtype == np.float32 and np.array_equal(request.state, obs["state"])
+    assert np.array_equal(request.agent, obs["agentview"]) and request.wrist.shape == (4, 4, 3)
