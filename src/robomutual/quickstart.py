@@ -60,28 +60,29 @@ class QuickstartConfig(RunConfig):
     image_size: int = 96
     workers: int = 2
     encoder: EncoderConfig = field(default_factory=lambda: EncoderConfig(visual="resnet18", image_size=64))
-    pretrain_steps: int = 600
+    pretrain_steps: int = 400
     pretrain_batch: int = 64
     # Milder augmentation than DecisionNCE's (brightness 0.5, crop scale 0.2-1): from random init on this
     # machine, those settings left held-in retrieval at 37% top-1 after 300 steps, these at 74%.
     pretrain_brightness: float = 0.0
     pretrain_crop_scale_min: float = 0.8
-    # From random init, same-instruction masking, a learned temperature (CLIP's 1/0.07 start) and pairs that
-    # are the clip's (first, last) frames half the time (the pairs goals are made of); see the README's ladder.
+    # From random init: same-instruction masking, a learned temperature (CLIP's 1/0.07 start) and pairs that
+    # are always the clip's (first, last) frames, the pairs goals are made of (README: encoder recipe).
     pretrain_mask_same_instruction: bool = True
     pretrain_learn_logit_scale: bool = True
     pretrain_logit_scale: float = 14.3
-    pretrain_endpoint_prob: float = 0.5
+    pretrain_endpoint_prob: float = 1.0
     gap: GapConfig = field(default_factory=GapConfig)
     policy: PolicyConfig = field(default_factory=lambda: PolicyConfig(profile="cpu"))
-    policy_steps: int = 3000
+    policy_steps: int = 2500
     policy_batch: int = 64
     # a quarter of every batch from the first 12 steps of the demos, where the two tasks of a family differ
     # only in their goal
     policy_early_frames: int = 12
     policy_early_fraction: float = 0.25
     eval_episodes: int = 10
-    eval_max_steps: int = 150
+    # the scripted experts take ~55 steps; every success of the policies measured while tuning came by step 80
+    eval_max_steps: int = 120
     # receding horizon acts on a whole chunk per prediction: 6x fewer policy calls than temporal ensembling
     eval_execution: str = "receding"
     # end an episode once its any-step outcome is fixed (only the any-step protocol is then reported)
