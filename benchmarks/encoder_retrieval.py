@@ -7,8 +7,8 @@ retrieves its instruction among the suite's canonical instructions (V->T), and e
 task among the suites' visual-goal prototypes (T->V), before and after centralize. Centralize statistics are
 fitted on the even-numbered demos; retrieval is measured on the odd-numbered ones.
 
-Encoders: `pretrained` (DecisionNCE-T on the whole out-of-domain corpus: 48 MT50 tasks, other cameras,
-paraphrases), `narrow` (same recipe on 8 corpus tasks that are in neither evaluated suite, the paper's
+Encoders: `pretrained` (DecisionNCE-T with DecisionNCE's own settings on the whole corpus: 48 MT50 tasks,
+several cameras, training texts; benchmarks/encoder_recipe.py measures the quickstart's recipe), `narrow` (same recipe on 8 corpus tasks that are in neither evaluated suite, the paper's
 EPIC-only analogue), `untrained` (random visual tower). Prints a table and a JSON summary.
 """
 
@@ -55,7 +55,7 @@ def split_metrics(encoder: MultimodalEncoder, folder: Path) -> dict[str, object]
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--corpus", type=Path, default=Path("data/corpus_mt50_96px"))
+    p.add_argument("--corpus", type=Path, default=Path("data/corpus_mt50_policycam_96px"))
     p.add_argument("--data_root", type=Path, default=Path("data"))
     p.add_argument("--suites", nargs="+", default=["ambiguous", "mt10"])
     p.add_argument("--eval_demos", type=int, default=20)

@@ -1,6 +1,6 @@
 """``robomutual pretrain``: DecisionNCE on episode files; only the visual tower trains.
 
-    robomutual pretrain --datasets='[data/corpus_mt50_96px]' --steps=1500 --batch_size=64
+    robomutual pretrain --datasets='[data/corpus_mt50_policycam_96px]' --steps=1500 --batch_size=64
     torchrun --nproc_per_node=2 -m robomutual.cli pretrain ...     # DDP: gloo on CPU, NCCL on GPUs
 
 Per step: every rank embeds its share of frame pairs, the pairs and instruction embeddings of all ranks are
@@ -39,7 +39,7 @@ from robomutual.training import Loggers, TrainingProgress, warmup_cosine
 class PretrainConfig(RunConfig):
     name: str = "pretrain"
     # Folders (or files) of episode HDF5 files, ours or LIBERO's; mixed with `weights` (default: equal).
-    datasets: list[str] = field(default_factory=lambda: ["data/corpus_mt50_96px"])
+    datasets: list[str] = field(default_factory=lambda: ["data/corpus_mt50_policycam_96px"])
     weights: list[float] | None = None
     encoder: EncoderConfig = field(default_factory=lambda: EncoderConfig(visual="resnet18", image_size=64))
     # t: DecisionNCE-T (embedding difference vs instruction) | p: DecisionNCE-P (difference of cosines)

@@ -1,0 +1,91 @@
+"""Encoder recipes compared on the quickstart's data: pretrain on the corpus, retrieval on held-out prompt demos.
+
+    robomutual quickstart                      # once, for data/ambiguous_96px, its prompts and the corpus
+    python benchmarks/encoder_recipe.py --name e3 --steps 400 \\
+        --extra '{"mask_same_instruction": true, "learn_logit_scale": true, "logit_scale": 14.3, "endpoint_prob": 1.0}'
+
+Pretrains resnet18 @ 64 (batch 64, bf16, the quickstart's mild augmentation, plus the PretrainConfig fields in
+--extra) on the corpus, then measures on the 100 held-out prompt demos (policy camera; never in the corpus or
+the training demos): visual->text top-1 (10-way, canonical instructions), visual->visual within the family
+(2-way, against the training goals' prototypes), and the canonical instructions / held-out paraphrases
+retrieving their task among the training goals, raw and after centralize with statistics fitted on the corpus
+(`corpus_*`) or on the suite's training embeddings (`suite_*`). One JSON line per run is appended to --results.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from robomutual.embed import embed_dataset
+from robomutual.encoders import EncoderConfig, MultimodalEncoder
+from robomutual.envs.tasks import suite_tasks
+from robomutual.gap import GapStats, centralize, retrieval_accuracy
+from robomutual.gap.diagnostics import within_group_retrieval
+from robomutual.pretrain.train import PretrainConfig, pretrain
+from robomutual.runtime import configure_threads
+
+
+def metrics(encoder: MultimodalEncoder, train, prompts, corpus) -> dict[str, float]:
+    specs = {s.name: s for s in suite_tasks("ambiguous")}
+    canonical = torch.tensor(train.text_is_canonical)
+    text, text_task = train.text[canonical], train.text_task[canonical]
+    prompt_task = torch.tensor([train.task_names.index(prompts.task_names[t]) for t in prompts.visual_task.tolist()])
+    families = sorted({s.family for s in specs.values()})
+    family = {i: families.index(specs[n].family) for i, n in enumerate(train.task_names)}
+    held_out = [p for n in train.task_names for p in specs[n].eval_paraphrases]
+    held_out_task = torch.tensor([i for i, n in enumerate(train.task_names) for _ in specs[n].eval_paraphrases])
+    with torch.no_grad():
+        held_out_emb = encoder.encode_text(held_out)
+    out = {"raw_VT": retrieval_accuracy(prompts.visual, text, prompt_task, text_task)["visual_to_text"]["top1"],
+           "raw_VV_family": within_group_retrieval(prompts.visual, prompt_task, train.visual, train.visual_task,
+                                                   family)["top1"]}
+    for name, stats in {"corpus": GapStats.fit(corpus.visual, corpus.text),
+                        "suite": GapStats.fit(train.visual, train.text)}.items():
+        pv, tv = centralize(prompts.visual, stats.visual_mean), centralize(train.visual, stats.visual_mean)
+        tt, ho = centralize(text, stats.text_mean), centralize(held_out_emb, stats.text_mean)
+        out[f"{name}_VT"] = retrieval_accuracy(pv, tt, prompt_task, text_task)["visual_to_text"]["top1"]
+        out[f"{name}_VV_family"] = within_group_retrieval(pv, prompt_task, tv, train.visual_task, family)["top1"]
+        out[f"{name}_canonT_to_trainV"] = retrieval_accuracy(tv, tt, train.visual_task, text_task)["text_to_visual"]["top1"]
+        out[f"{name}_heldoutT_to_trainV"] = retrieval_accuracy(tv, ho, train.visual_task, held_out_task)[
+            "text_to_visual"]["top1"]
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--name", required=True)
+    p.add_argument("--steps", type=int, default=400)
+    p.add_argument("--extra", default="{}", help="JSON of further PretrainConfig fields")
+    p.add_argument("--data_root", type=Path, default=Path("data"))
+    p.add_argument("--out", type=Path, default=Path("outputs/benchmarks/encoder_recipe"))
+    p.add_argument("--results", type=Path, default=Path("outputs/benchmarks/encoder_recipe/results.jsonl"))
+    args = p.parse_args()
+    configure_threads(2)
+    corpus = args.data_root / "corpus_mt50_policycam_96px"
+    run = args.out / args.name
+    start = time.perf_counter()
+    cfg = dict(datasets=[str(corpus)], encoder=EncoderConfig(visual="resnet18", image_size=64), steps=args.steps,
+               batch_size=64, output_dir=run, bf16=True, channels_last=True, preload=True, num_workers=0,
+               brightness=0.0, crop_scale_min=0.8, threads=2, progress=False)
+    pretrain(PretrainConfig(**{**cfg, **json.loads(args.extra)}))
+    seconds = time.perf_counter() - start
+    encoder = MultimodalEncoder.load(run / "encoder")
+    m = metrics(encoder, embed_dataset(encoder, args.data_root / "ambiguous_96px"),
+                embed_dataset(encoder, args.data_root / "ambiguous_prompts_96px", paraphrases=False),
+                embed_dataset(encoder, corpus))
+    history = [json.loads(line) for line in (run / "history.jsonl").read_text().splitlines()]
+    m["final_loss"] = sum(h["loss"] for h in history[-5:]) / len(history[-5:])
+    m["pretrain_s"] = round(seconds)
+    print(args.name, json.dumps({k: round(v, 3) for k, v in m.items()}))
+    args.results.parent.mkdir(parents=True, exist_ok=True)
+    with args.results.open("a") as f:
+        f.write(json.dumps({"name": args.name, "steps": args.steps, "extra": json.loads(args.extra), **m}) + "\n")
+
+
+if __name__ == "__main__":
+    main()
