@@ -121,3 +121,20 @@ def test_existing_files_are_never_silently_overwritten(tmp_path):
     with pytest.raises(ValueError, match="finished file with 2 demos, fewer than the 3 asked for"):
         run_jobs(_jobs(tmp_path, tasks=TASKS[:1], num_demos=3), workers=1, show_progress=False)
     assert path.stat().st_mtime_ns == mtime
+
+
+def test_mt50_suite_demos_are_never_corpus_episodes(tmp_path, monkeypatch):
+    """The corpus is MT50 with `seed`; the mt50 suite's own training demos must be other episodes."""
+    import robomutual.envs.benchmark_data as bd
+    from robomutual.envs.demos import episode_seed
+
+    jobs = {}
+    monkeypatch.setattr(bd, "generate", lambda js, workers, path: jobs.setdefault(path.stem, js) and {})
+    for suite in ("mt50", "ambiguous"):
+        bd.prepare(bd.BenchmarkData.at(tmp_path, suite, 32), suite, 3, 2, 3, 32, 0, 1, tmp_path / suite,
+                   tasks=["drawer-open"], corpus_tasks=["drawer-open"])
+        seeds = {name: {episode_seed(j.seed, j.spec.key, a) for j in js for a in range(3)}
+                 for name, js in jobs.items()}
+        assert not seeds["generation_demos"] & seeds["generation_corpus"], suite
+        assert not seeds["generation_prompts"] & seeds["generation_corpus"], suite
+        jobs.clear()

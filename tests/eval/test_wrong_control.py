@@ -106,11 +106,28 @@ def test_without_a_probe_scoring_is_plain_and_early_stop_ends_at_success():
 
 
 def test_a_later_prompted_success_revokes_an_earlier_one():
-    outcome = Outcome(guarded=True)
+    outcome = Outcome(guarded=True, revokes=True)
     outcome.update(success=True, prompt_success=False)
     assert outcome.success_any and not outcome.settled  # could still be revoked
     outcome.update(success=True, prompt_success=True)
     assert not outcome.success_any and not outcome.success_last and outcome.settled
+
+
+def test_revocation_is_one_way_reach_only():
+    """Doing pick-place passes through reach's goal, not the reverse: only reach episodes are revoked, so a
+    policy that ignores its prompt and does pick-place keeps its pick-place successes in the wrong control."""
+    from robomutual.envs.tasks import get_task
+    from robomutual.eval.rollout import _implied_by
+
+    assert get_task("ambiguous", "reach").success_implied_by == ("pick-place",)
+    assert get_task("ambiguous", "pick-place").success_implied_by == ()
+    reach = EpisodeJob("reach", "ambiguous", 0, 0, PromptSpec("text", text="x", source_task="pick-place"), "wrong")
+    pick = EpisodeJob("pick-place", "ambiguous", 0, 0, PromptSpec("text", text="x", source_task="reach"), "wrong")
+    assert "pick-place" in _implied_by(reach) and "reach" not in _implied_by(pick)
+    tracked = Outcome(guarded=True, revokes=False)
+    tracked.update(success=False, prompt_success=True)  # the prompted task done first ...
+    tracked.update(success=True, prompt_success=True)  # ... then the episode's own: it still counts
+    assert tracked.success_any and tracked.prompt_first_success == 1 and tracked.settled
 
 
 def test_probe_refuses_its_own_task_and_another_scene():
@@ -129,7 +146,7 @@ def _results(guard: bool, prompt_done: list[bool]):
     for i, done in enumerate(prompt_done):
         job = EpisodeJob("reach" if i % 2 else "pick-place", "ambiguous", i, i,
                          PromptSpec("text", text="x", source_task="other"), "wrong")
-        outcome = Outcome(guarded=guard, steps=5, first_success=2, last_success=True,
+        outcome = Outcome(guarded=guard, revokes=guard, steps=5, first_success=2, last_success=True,
                           prompt_first_success=3 if done and guard else None)
         out.append(episode_result(job, outcome, early_stop=True))
     return out

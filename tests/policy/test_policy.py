@@ -226,6 +226,7 @@ def test_goal_check_finds_siblings_and_logs_a_gap(tiny_data, tmp_path):
     assert [r["step"] for r in checked] == [2, 4]
     for r in checked:
         assert r["goal_check/gap"] == pytest.approx(r["goal_check/sibling"] - r["goal_check/own"])
+        assert "goal_check/task" in r and "goal_check/null" not in r  # no goal dropout in this config
 
 
 @pytest.mark.parametrize("sampler", ["ddpm", "ddim"])

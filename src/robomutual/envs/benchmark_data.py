@@ -21,6 +21,10 @@ from pathlib import Path
 from robomutual.envs.demos import make_jobs, run_jobs, write_summary
 
 PROMPT_SEED_OFFSET = 1000
+# The corpus is MT50 drawn with `seed`; when the evaluated suite is mt50 itself, its training demos would be the
+# very same episodes (same task keys, same seed), so they are drawn with seed + this offset instead.
+CORPUS_SUITE = "mt50"
+CORPUS_SUITE_DEMO_OFFSET = 2000
 
 
 @dataclass(frozen=True)
@@ -50,11 +54,12 @@ def prepare(data: BenchmarkData, suite: str, num_demos: int, prompt_demos: int, 
             corpus_tasks: list[str] | None = None) -> dict[str, dict]:
     """Generate (or find complete) the training demos, the prompt demos and the corpus; summaries per dataset."""
     summary_dir.mkdir(parents=True, exist_ok=True)
+    demo_seed = seed + CORPUS_SUITE_DEMO_OFFSET if suite == CORPUS_SUITE else seed
     return {
-        "demos": generate(make_jobs(suite, data.demos, num_demos, seed, image_size, None, 2.0, tasks=tasks),
+        "demos": generate(make_jobs(suite, data.demos, num_demos, demo_seed, image_size, None, 2.0, tasks=tasks),
                           workers, summary_dir / "generation_demos.json"),
         "prompt_demos": generate(make_jobs(suite, data.prompts, prompt_demos, seed + PROMPT_SEED_OFFSET, image_size,
                                            None, 2.0, tasks=tasks), workers, summary_dir / "generation_prompts.json"),
-        "corpus": generate(make_jobs("mt50", data.corpus, corpus_demos, seed, image_size, None, 2.0,
+        "corpus": generate(make_jobs(CORPUS_SUITE, data.corpus, corpus_demos, seed, image_size, None, 2.0,
                                      tasks=corpus_tasks, corpus=True), workers, summary_dir / "generation_corpus.json"),
     }

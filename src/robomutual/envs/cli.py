@@ -25,15 +25,17 @@ class DemosConfig(RunConfig):
     workers: int = 2
     # Give up on a task after num_demos * this many episodes.
     max_attempts_factor: float = 2.0
-    # Write the out-of-domain encoder corpus instead: random non-policy camera per episode, paraphrased prompts.
+    # Write the encoder corpus instead: a random camera per episode (the policy's half the time), training texts.
     corpus: bool = False
-    # Dataset folder (stable, so re-runs resume); default data/<suite>_<size>px or data/corpus_<suite>_<size>px.
+    # Dataset folder (stable, so re-runs resume); default data/<suite>_<size>px or data/corpus_<suite>_policycam_<size>px
+    # (the folder the quickstart, the grids and `robomutual pretrain` use).
     out: Path | None = None
 
 
 def default_dataset_dir(cfg: DemosConfig) -> Path:
-    prefix = "corpus_" if cfg.corpus else ""
-    return Path("data") / f"{prefix}{cfg.suite}_{cfg.image_size}px"
+    if cfg.corpus:
+        return Path("data") / f"corpus_{cfg.suite}_policycam_{cfg.image_size}px"
+    return Path("data") / f"{cfg.suite}_{cfg.image_size}px"
 
 
 def demos(cfg: DemosConfig) -> Path:

@@ -37,6 +37,9 @@ class TaskSpec:
     hand_init_pos: tuple[float, ...] | None = None
     qpos: dict[int, float] = field(default_factory=dict)
     visible_sites: tuple[str, ...] = ()
+    # sibling tasks whose success passes through this task's (the wrong control revokes this task's success
+    # when the prompted sibling's is met, so that doing the sibling never scores)
+    success_implied_by: tuple[str, ...] = ()
     max_steps: int = 300  # episode budget: enough for the scripted expert with margin
 
     @property
@@ -106,7 +109,8 @@ def suite_tasks(suite: str) -> tuple[TaskSpec, ...]:
                 specs.append(_spec(
                     name, suite, family=family, reset_low=tuple(fam["reset_low"]), reset_high=tuple(fam["reset_high"]),
                     hand_init_pos=tuple(fam["hand_init_pos"]), qpos={int(k): float(v) for k, v in fam["qpos"].items()},
-                    visible_sites=tuple(fam["visible_sites"])))
+                    visible_sites=tuple(fam["visible_sites"]),
+                    success_implied_by=tuple(fam.get("success_implied_by", {}).get(name, ()))))
         return tuple(specs)
     if suite in LIBERO_SUITES:
         from robomutual.envs.libero_env import PROTOCOLS, libero_task_list

@@ -5,11 +5,14 @@ both protocols can be read off one rollout: success at ANY step (LIBERO's offici
 the LAST step (the Robo-MUTUAL code's); ``early_stop`` ends an episode once its outcome is fixed (faster, and
 then only the any-step protocol is reported).
 
-The `wrong` control (task A prompted with its sibling B's prompt) is guarded on Meta-World: a probe tracks B's
-own success criterion on A's state, and the episode counts as a success only if A succeeded and B never did,
-so following the wrong prompt can never score (doing pick-place passes through reach's goal). Early stop
-then ends the episode at B's first success only, since a later B success would still turn an A success into
-a failure. LIBERO has no probe, and tasks of different scenes (mt10, mt50) have nothing to probe: their wrong-control
+The `wrong` control (task A prompted with its sibling B's prompt) is tracked on Meta-World: a probe follows B's
+own success criterion on A's state (``prompt_task_success_any``: the policy did what the wrong prompt asked).
+Where doing B passes through A's success (``TaskSpec.success_implied_by``: pick-place carries the puck through
+reach's goal), the episode counts as a success only if A succeeded and B never did, so following the wrong
+prompt can never score; early stop then ends such an episode at B's first success only, since a later B
+success would still turn an A success into a failure. The revocation is one way on purpose: reach's success
+does not imply pick-place's, and revoking pick-place episodes whenever the hand passed near the goal would let
+a policy that ignores its prompt (and does pick-place) score 0 on the wrong control by accident. LIBERO has no probe, and tasks of different scenes (mt10, mt50) have nothing to probe: their wrong-control
 episodes keep plain scoring and say so (``prompt_guard``).
 """
 
@@ -53,6 +56,7 @@ class EpisodeResult:
     steps: int
     task_success_any: bool  # the episode task's own success at some step, unguarded
     prompt_guard: bool = False  # whether the prompted task's success was tracked (wrong control, Meta-World)
+    prompt_revokes: bool = False  # whether the prompted task's success revoked the episode task's (see above)
     prompt_task_success_any: bool | None = None  # the prompted task succeeded: the wrong prompt was followed
     prompt_task_first_success_step: int | None = None
     frames: list | None = None
@@ -131,6 +135,7 @@ class Outcome:
     """Step-by-step success of one episode: its task's and, when guarded, the prompted task's."""
 
     guarded: bool
+    revokes: bool = False  # a success of the prompted task revokes the episode task's (only where it implies it)
     steps: int = 0
     first_success: int | None = None
     last_success: bool = False
@@ -147,30 +152,35 @@ class Outcome:
     @property
     def settled(self) -> bool:
         """Whether no later step can change the any-step score (when early stop may end the episode)."""
-        if self.guarded:  # an A success is revoked by any later B success: only B's success settles it
+        if self.revokes:  # an A success is revoked by any later B success: only B's success settles it
             return self.prompt_first_success is not None
         return self.first_success is not None
 
     @property
+    def revoked(self) -> bool:
+        return self.revokes and self.prompt_first_success is not None
+
+    @property
     def success_any(self) -> bool:
-        return self.first_success is not None and self.prompt_first_success is None
+        return self.first_success is not None and not self.revoked
 
     @property
     def success_last(self) -> bool:
-        return self.last_success and self.prompt_first_success is None
+        return self.last_success and not self.revoked
 
 
 def play_episode(env: Any, act: Callable[[dict, dict], np.ndarray], seed: int, init_state: int,
                  probe: Probe | None = None, early_stop: bool = False,
-                 on_frame: Callable[[dict], None] | None = None) -> Outcome:
-    """One episode of ``env`` with actions ``act(obs, info)``; ``probe`` guards it with the prompted task's success."""
+                 on_frame: Callable[[dict], None] | None = None, revokes: bool = True) -> Outcome:
+    """One episode of ``env`` with actions ``act(obs, info)``; ``probe`` tracks the prompted task's success,
+    which revokes the episode task's when ``revokes``."""
     # LIBERO: episode i starts from the task's i-th fixed initial state; Meta-World draws it from the seed
     obs, info = env.reset(seed=seed, options={"init_state": init_state})
     if probe is not None:
         probe.reset(seed)
     if on_frame is not None:
         on_frame(obs)
-    outcome = Outcome(guarded=probe is not None)
+    outcome = Outcome(guarded=probe is not None, revokes=probe is not None and revokes)
     for _ in range(env.max_steps):
         action = act(obs, info)
         obs, _, terminated, truncated, info = env.step(action)
@@ -180,6 +190,12 @@ def play_episode(env: Any, act: Callable[[dict, dict], np.ndarray], seed: int, i
         if (early_stop and outcome.settled) or terminated or truncated:
             break
     return outcome
+
+
+def _implied_by(job: EpisodeJob) -> tuple[str, ...]:
+    from robomutual.envs.tasks import get_task
+
+    return get_task(job.suite, job.task).success_implied_by
 
 
 def _probe_for(job: EpisodeJob, env: Any) -> Probe | None:
@@ -222,9 +238,11 @@ def run_episode(job: EpisodeJob) -> EpisodeResult:
     policy.reset()
     goal = _goal(policy, job.prompt)
     probe = _probe_for(job, env)
+    revokes = probe is not None and job.prompt.source_task in _implied_by(job)
     frames: list | None = [] if job.record_video else None
     outcome = play_episode(env, lambda obs, _info: policy.select_action(obs, goal), job.seed, job.episode, probe,
-                           settings.early_stop, None if frames is None else lambda obs: frames.append(obs["agentview"]))
+                           settings.early_stop, None if frames is None else lambda obs: frames.append(obs["agentview"]),
+                           revokes)
     return episode_result(job, outcome, settings.early_stop, frames)
 
 
@@ -235,6 +253,7 @@ def episode_result(job: EpisodeJob, outcome: Outcome, early_stop: bool, frames: 
         job.prompt.demo_seed, success_any=outcome.success_any,
         success_last=None if early_stop else outcome.success_last, first_success_step=outcome.first_success,
         steps=outcome.steps, task_success_any=outcome.first_success is not None, prompt_guard=guarded,
+        prompt_revokes=outcome.revokes,
         prompt_task_success_any=(outcome.prompt_first_success is not None) if guarded else None,
         prompt_task_first_success_step=outcome.prompt_first_success, frames=frames)
 

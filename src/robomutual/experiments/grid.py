@@ -65,8 +65,10 @@ class Cell:
 @dataclass
 class DataSpec:
     num_demos: int = 50
-    prompt_demos: int = 5
-    corpus_demos: int = 8
+    # the quickstart's counts: grids and the quickstart share data_root's folders, and a finished file with
+    # fewer demos than asked is refused (one with more would be read whole)
+    prompt_demos: int = 10
+    corpus_demos: int = 10
     image_size: int = 96
     workers: int = 2
     # a subset of the suite's tasks (default: all), and of the corpus tasks (default: all of mt50)

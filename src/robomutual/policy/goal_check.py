@@ -4,7 +4,9 @@ In a family of the `ambiguous` suite both tasks start from the same pixels, so o
 only the goal says which way to go. ``GoalCheck`` takes a fixed set of such early frames and compares the
 denoising loss with each demo's OWN goal against the loss with the goal of its SIBLING task (same noise, same
 diffusion steps): a policy that ignores its goal shows no gap; one that uses it has ``sibling - own`` > 0.
-This is the number to tune on before spending rollouts.
+This is the number to tune on before spending rollouts. ``own`` is the demo's own goal, which training saw with
+these very frames; ``task`` is the goal of ANOTHER demo of the same task (how a prompt arrives at evaluation),
+so ``task`` well below ``sibling`` says the policy reads the task from the goal, not only the demo.
 
 Siblings are found from the data, not from task names: for each task, the other task whose demos' mean first
 agent-view frame is closest in pixels (tasks of one family start from identical frames).
@@ -50,17 +52,21 @@ class GoalCheck:
         own_demos = data.frame_demo[self.indices].tolist()
         sibling_demos = [int(rng.choice(demos_of[self.siblings[data.demo_task[d]]])) for d in own_demos]
         self.sibling_goal = data.goal_embeddings(torch.tensor(sibling_demos), self.modality)
+        # another demo of the same task where the task has one (else the demo itself)
+        same_task = [int(rng.choice([o for o in demos_of[data.demo_task[d]] if o != d] or [d])) for d in own_demos]
+        self.task_goal = data.goal_embeddings(torch.tensor(same_task), self.modality)
 
     @torch.no_grad()
     def __call__(self, model: torch.nn.Module) -> dict[str, float]:
         was_training = model.training
         model.eval()  # no goal noise, no dropout: the goals as the policy will be prompted
+        device = next(model.parameters()).device  # the check's tensors live on the CPU, the model may not
         try:
-            batch = self.data.batch(self.indices, self.modality)
+            batch = {k: v.to(device) for k, v in self.data.batch(self.indices, self.modality).items()}
             losses = {}
-            kinds = {"own": batch["goal"], "sibling": self.sibling_goal}
+            kinds = {"own": batch["goal"], "task": self.task_goal, "sibling": self.sibling_goal}
             for name, raw in kinds.items():
-                goal = model.goal_vectors(raw, self.modality)
+                goal = model.goal_vectors(raw.to(device), self.modality)
                 g = torch.Generator().manual_seed(self.seed)  # the same noise and steps for every goal
                 losses[name] = float(model.per_sample_loss(batch, g, goal=goal).mean())
             if getattr(model, "null_goal", None) is not None:
