@@ -103,3 +103,20 @@ def test_steps_zero_uses_the_configured_encoder_without_pretraining(tmp_path):
     narrow = MultimodalEncoder.load(runner.encoder_dir("narrow"))
     assert broad.config.small_cnn_width == 8 and narrow.config.small_cnn_width == 16
     assert not (tmp_path / "shared" / "encoders" / "broad" / "checkpoints").exists()  # nothing was trained
+
+
+def test_builtin_grids_pretrain_with_the_quickstarts_encoder_recipe():
+    from dataclasses import fields
+
+    from robomutual.pretrain.train import PretrainConfig
+    from robomutual.quickstart import QuickstartConfig
+
+    qs = QuickstartConfig()
+    names = {f.name for f in fields(PretrainConfig)}
+    for path in ("grids/builtin.toml", "grids/builtin_cpu.toml"):
+        pretrain = load_grid(path).encoder.pretrain
+        assert set(pretrain) <= names, path  # every key is a PretrainConfig field
+        assert pretrain["mask_same_instruction"] == qs.pretrain_mask_same_instruction
+        assert pretrain["learn_logit_scale"] == qs.pretrain_learn_logit_scale
+        assert pretrain["endpoint_prob"] == qs.pretrain_endpoint_prob
+        assert pretrain["logit_scale"] == qs.pretrain_logit_scale

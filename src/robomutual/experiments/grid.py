@@ -41,7 +41,7 @@ EVAL_MODALITIES = ("visual", "text", "paraphrase")
 NARROW_TASKS = ("button-press", "coffee-button", "dial-turn", "hammer", "lever-pull", "plate-slide", "sweep",
                 "shelf-place")
 PRETRAIN_KEYS = ("steps", "batch_size", "brightness", "crop_scale_min", "bf16", "channels_last", "logit_scale",
-                 "lr", "loss")
+                 "lr", "loss", "mask_same_instruction", "learn_logit_scale", "endpoint_prob", "center_text")
 
 
 @dataclass(frozen=True)
