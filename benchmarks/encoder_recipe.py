@@ -9,7 +9,8 @@ Pretrains resnet18 @ 64 (batch 64, bf16, the quickstart's mild augmentation, plu
 the training demos): visual->text top-1 (10-way, canonical instructions), visual->visual within the family
 (2-way, against the training goals' prototypes), and the canonical instructions / held-out paraphrases
 retrieving their task among the training goals, raw and after centralize with statistics fitted on the corpus
-(`corpus_*`) or on the suite's training embeddings (`suite_*`). One JSON line per run is appended to --results.
+(`corpus/*`) or on the suite's training embeddings (`suite/*`): the quickstart's encoder checks
+(robomutual.eval.encoder_checks.prompt_retrieval), computed by the same code. One JSON line per run is appended to --results.
 """
 
 from __future__ import annotations
@@ -19,40 +20,24 @@ import json
 import time
 from pathlib import Path
 
-import torch
-
 from robomutual.embed import embed_dataset
 from robomutual.encoders import EncoderConfig, MultimodalEncoder
 from robomutual.envs.tasks import suite_tasks
-from robomutual.gap import GapStats, centralize, retrieval_accuracy
-from robomutual.gap.diagnostics import within_group_retrieval
+from robomutual.eval.encoder_checks import prompt_retrieval
+from robomutual.gap.reducer import GapConfig, GapReducer
+from robomutual.gap.report import fit_stats
 from robomutual.pretrain.train import PretrainConfig, pretrain
 from robomutual.runtime import configure_threads
 
 
 def metrics(encoder: MultimodalEncoder, train, prompts, corpus) -> dict[str, float]:
-    specs = {s.name: s for s in suite_tasks("ambiguous")}
-    canonical = torch.tensor(train.text_is_canonical)
-    text, text_task = train.text[canonical], train.text_task[canonical]
-    prompt_task = torch.tensor([train.task_names.index(prompts.task_names[t]) for t in prompts.visual_task.tolist()])
-    families = sorted({s.family for s in specs.values()})
-    family = {i: families.index(specs[n].family) for i, n in enumerate(train.task_names)}
-    held_out = [p for n in train.task_names for p in specs[n].eval_paraphrases]
-    held_out_task = torch.tensor([i for i, n in enumerate(train.task_names) for _ in specs[n].eval_paraphrases])
-    with torch.no_grad():
-        held_out_emb = encoder.encode_text(held_out)
-    out = {"raw_VT": retrieval_accuracy(prompts.visual, text, prompt_task, text_task)["visual_to_text"]["top1"],
-           "raw_VV_family": within_group_retrieval(prompts.visual, prompt_task, train.visual, train.visual_task,
-                                                   family)["top1"]}
-    for name, stats in {"corpus": GapStats.fit(corpus.visual, corpus.text),
-                        "suite": GapStats.fit(train.visual, train.text)}.items():
-        pv, tv = centralize(prompts.visual, stats.visual_mean), centralize(train.visual, stats.visual_mean)
-        tt, ho = centralize(text, stats.text_mean), centralize(held_out_emb, stats.text_mean)
-        out[f"{name}_VT"] = retrieval_accuracy(pv, tt, prompt_task, text_task)["visual_to_text"]["top1"]
-        out[f"{name}_VV_family"] = within_group_retrieval(pv, prompt_task, tv, train.visual_task, family)["top1"]
-        out[f"{name}_canonT_to_trainV"] = retrieval_accuracy(tv, tt, train.visual_task, text_task)["text_to_visual"]["top1"]
-        out[f"{name}_heldoutT_to_trainV"] = retrieval_accuracy(tv, ho, train.visual_task, held_out_task)[
-            "text_to_visual"]["top1"]
+    """The quickstart's encoder checks (eval.encoder_checks), with statistics from the corpus and from the suite."""
+    specs = list(suite_tasks("ambiguous"))
+    out: dict[str, float] = {}
+    for name, stats in {"corpus": fit_stats(corpus), "suite": fit_stats(train)}.items():
+        checks = prompt_retrieval(encoder, train, prompts, GapReducer(GapConfig(), stats), specs)
+        out.update({f"{name}/{k}": v for k, v in checks.items() if k.startswith("collapsed/")})
+        out.update({k: v for k, v in checks.items() if k.startswith("raw/")})
     return out
 
 
