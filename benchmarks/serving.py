@@ -4,7 +4,9 @@
     python benchmarks/serving.py --policy=<checkpoint> # part 2 with a trained checkpoint instead of a random one
 
 1. Protocol overhead: an echo policy (no work), two 224x224x3 uint8 images and a 10-d state, ``--calls`` round
-   trips after ``--warmup``: p50 / p99 in ms. Target p50 < 1 ms, p99 < 3 ms.
+   trips after ``--warmup``: p50 / p99 in ms. Target p50 < 1 ms, p99 < 3 ms. In alternating blocks with the same
+   frames sent to a bare websockets server that answers at once (no decoding, no worker thread): the floor that
+   the loopback, websockets and this machine's thread wake-ups set, and our time over it.
 2. A real policy at batch 1 (the ``cpu`` profile, DDIM-10, one torch thread on both sides): client round trip
    minus in-process ``Policy.select_action``, p50 / p99. Target < 2 ms / 5 ms. Without ``--policy`` the
    checkpoint has random weights (the cost does not depend on them).
@@ -33,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from robomutual.serving import PolicyClient
+from robomutual.serving.wire import packb
 
 
 class Server:
@@ -106,15 +109,66 @@ def timed(fn, calls: int, warmup: int) -> list[float]:
     return out
 
 
-def protocol_overhead(calls: int, warmup: int) -> dict:
-    server = Server(["-m", "robomutual.serving.stubs", "--port=0", "--state_dim=10"])
+def bare_echo_server() -> None:
+    """websockets alone: answer every frame with one fixed reply, no decoding, no worker thread (the floor)."""
+    import asyncio
+    from http import HTTPStatus
+
+    from websockets.asyncio.server import serve
+
+    reply = packb({"actions": np.zeros((4, 10), np.float32),
+                   "server_timing": {"infer_ms": 0.0, "queue_ms": 0.0, "batch_size": 1}, "prompt_cached": True})
+
+    async def handler(ws) -> None:
+        await ws.send(reply)  # the "metadata"
+        async for _ in ws:
+            await ws.send(reply)
+
+    def ready(connection, request):
+        return connection.respond(HTTPStatus.OK, "ready\n") if request.path == "/readyz" else None
+
+    async def main() -> None:
+        async with serve(handler, "127.0.0.1", 0, compression=None, max_size=2**26, process_request=ready) as srv:
+            print(f"listening on ws://127.0.0.1:{srv.sockets[0].getsockname()[1]}", flush=True)
+            await asyncio.Future()
+
+    asyncio.run(main())
+
+
+def protocol_overhead(calls: int, warmup: int, blocks: int = 5) -> dict:
+    """Our server (echo stub) and the bare websockets floor, in alternating blocks so both see the same machine."""
+    from websockets.sync.client import connect
+
+    from robomutual.serving.protocol import build_request
+
+    ours = Server(["-m", "robomutual.serving.stubs", "--port=0", "--state_dim=10"])
+    try:
+        bare = Server([__file__, "--bare_echo_server"])
+    except BaseException:
+        ours.stop()
+        raise
     try:
         obs = observation(224)
-        with PolicyClient(server.url) as client:
-            result = percentiles(timed(lambda: client.infer(obs, "open the drawer"), calls, warmup))
+        frame = packb(build_request(obs, "open the drawer"))  # the same bytes our client sends
+        with PolicyClient(ours.url) as client, connect(bare.url, compression=None, max_size=2**26) as ws:
+            ws.recv()
+
+            def bare_call() -> None:
+                ws.send(frame)
+                ws.recv()
+
+            times: dict[str, list[float]] = {"robomutual": [], "websockets_floor": []}
+            for _ in range(blocks):
+                per_block = calls // blocks
+                times["robomutual"] += timed(lambda: client.infer(obs, "open the drawer"), per_block, warmup)
+                times["websockets_floor"] += timed(bare_call, per_block, warmup)
     finally:
-        server.stop()
-    result["target_met"] = result["p50_ms"] < 1 and result["p99_ms"] < 3
+        ours.stop()
+        bare.stop()
+    result = percentiles(times["robomutual"])
+    floor = percentiles(times["websockets_floor"])
+    result.update(websockets_floor=floor, over_floor_p50_ms=result["p50_ms"] - floor["p50_ms"],
+                  target_met=result["p50_ms"] < 1 and result["p99_ms"] < 3)
     return result
 
 
@@ -241,7 +295,10 @@ def main() -> None:
     parser.add_argument("--policy_image", type=int, default=224, help="camera size sent to the real policy")
     parser.add_argument("--concurrency_image", type=int, default=64)
     parser.add_argument("--skip", nargs="*", default=[], choices=["protocol", "policy", "concurrency"])
+    parser.add_argument("--bare_echo_server", action="store_true", help=argparse.SUPPRESS)  # part 1's floor
     args = parser.parse_args()
+    if args.bare_echo_server:
+        return bare_echo_server()
     out = {}
     if "protocol" not in args.skip:
         out["protocol_echo"] = protocol_overhead(args.calls, args.warmup)

@@ -47,7 +47,9 @@ openpi_unpackb = functools.partial(msgpack.unpackb, object_hook=_openpi_unpack_a
 
 MESSAGE = {"observation/image": np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3),
            "observation/state": np.linspace(-1, 1, 5, dtype=np.float32), "prompt": "open the drawer",
-           "reset": np.bool_(True), "seed": np.int64(7), "nested": {"x": np.zeros((0, 2), np.float64), "n": [1, 2.5]}}
+           "reset": np.bool_(True), "seed": np.int64(7), "nested": {"x": np.zeros((0, 2), np.float64), "n": [1, 2.5]},
+           # a strided big-endian view and a 0-d array: packed from a byte view of the data, not tobytes()
+           "strided": np.arange(12, dtype=">i4").reshape(3, 4)[:, ::2], "zero_d": np.array(3.5, np.float32)}
 
 
 def _same(a, b):

@@ -77,9 +77,12 @@ class Batcher:
                         job.future.set_exception(RuntimeError("the server is shutting down"))
         self.thread.join(timeout=timeout)
 
-    def submit(self, session: Any, request: Any) -> Job:
-        """Queue a request; its ``job.future`` gets the engine's result (or exception)."""
+    def submit(self, session: Any, request: Any, on_done: Callable[[Future], None] | None = None) -> Job:
+        """Queue a request; its ``job.future`` gets the engine's result (or exception). ``on_done(future)`` is
+        attached before the job is queued, so it runs (on the worker thread) however fast the job finishes."""
         job = Job(session, request)
+        if on_done is not None:
+            job.future.add_done_callback(on_done)
         try:
             self.queue.put_nowait(job)
         except queue.Full:

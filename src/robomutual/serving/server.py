@@ -30,6 +30,8 @@ import signal
 import time
 import traceback
 from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass
 from http import HTTPStatus
 from typing import Any
 
@@ -43,7 +45,7 @@ from websockets.http11 import Response
 
 import robomutual
 from robomutual.errors import InputError
-from robomutual.serving.batcher import Batcher, Overloaded
+from robomutual.serving.batcher import Batcher, Job, Overloaded
 from robomutual.serving.cli import ServeConfig
 from robomutual.serving.protocol import (
     BAD_REQUEST,
@@ -71,6 +73,20 @@ def _close_reason(text: str) -> str:
     """A close frame's reason holds at most 123 bytes of UTF-8."""
     data = text.encode()
     return text if len(data) <= 123 else data[:120].decode(errors="ignore") + "..."
+
+
+@dataclass
+class _Pending:
+    """A connection's request in flight: its job and the future its handler awaits."""
+
+    job: Job | None = None
+    reply: asyncio.Future | None = None
+
+
+def _settle(reply: asyncio.Future, future: Future) -> None:
+    """On the event loop: hand the finished job's future to the handler that awaits it."""
+    if not reply.done():
+        reply.set_result(future)
 
 
 class PolicyServer:
@@ -131,38 +147,45 @@ class PolicyServer:
             return _json_response(200, self.metadata())
         return None  # the WebSocket handshake goes on (a plain GET elsewhere gets websockets' 426)
 
-    async def _reply(self, ws: ServerConnection, session: Any, frame: bytes | str) -> bytes | str | None:
+    async def _reply(self, ws: ServerConnection, session: Any, frame: bytes | str,
+                     pending: _Pending) -> bytes | str | None:
         """The reply frame; None if the client left before its reply was ready. Never raises: a bug answers
         a SERVER_ERROR text frame and the connection goes on."""
         try:
-            return await self._answer(ws, session, frame)
+            return await self._answer(session, frame, pending)
         except Exception:
             log.exception("request failed")
             return SERVER_ERROR + traceback.format_exc()
 
-    async def _answer(self, ws: ServerConnection, session: Any, frame: bytes | str) -> bytes | str | None:
+    async def _answer(self, session: Any, frame: bytes | str, pending: _Pending) -> bytes | str | None:
         if isinstance(frame, str):
             return BAD_REQUEST + "requests are binary msgpack frames; this was a text frame"
         try:
             request = parse_request(unpackb(frame), self.engine.state_dim)
         except InputError as exc:
             return BAD_REQUEST + str(exc)
+        loop = asyncio.get_running_loop()
+        reply: asyncio.Future[Future | None] = loop.create_future()
+
+        def done(future: Future) -> None:  # on the worker thread
+            with contextlib.suppress(RuntimeError):  # the loop is gone: the server stopped
+                loop.call_soon_threadsafe(_settle, reply, future)
+
         try:
-            job = self.batcher.submit(session, request)
+            # submitting is the last step before awaiting: the sooner the event loop sleeps, the sooner the
+            # worker thread gets the GIL (each thread handoff is most of an echo request's server time)
+            job = self.batcher.submit(session, request, on_done=done)
         except Overloaded as exc:
             return OVERLOADED + str(exc)
-        reply = asyncio.wrap_future(job.future)
-        closed = asyncio.ensure_future(ws.wait_closed())
+        pending.job, pending.reply = job, reply
         try:
-            await asyncio.wait({reply, closed}, return_when=asyncio.FIRST_COMPLETED)
+            future = await reply  # set by `done`, or to None by the connection's watcher when the client left
         finally:
-            closed.cancel()
-        if not reply.done():  # the client left: a queued job is skipped by the worker, a running one finishes
-            job.future.cancel()
-            reply.cancel()
+            pending.job = pending.reply = None
+        if future is None:  # a queued job is skipped by the worker, a running one finishes
             return None
         try:
-            result = reply.result()
+            result = future.result()
         except RequestError as exc:
             return BAD_REQUEST + str(exc)
         except Exception:
@@ -172,8 +195,19 @@ class PolicyServer:
                   "queue_ms": 1000 * (job.started_at - job.queued_at), "batch_size": job.batch_size}
         return packb({"actions": result.actions, "server_timing": timing, "prompt_cached": result.prompt_cached})
 
+    @staticmethod
+    async def _watch(ws: ServerConnection, pending: _Pending) -> None:
+        """One per connection: when the client leaves, cancel its job (if still queued) and wake its handler.
+        (A watcher per request would cost a task per request on the hot path.)"""
+        await ws.wait_closed()
+        if pending.job is not None:
+            pending.job.future.cancel()
+        if pending.reply is not None and not pending.reply.done():
+            pending.reply.set_result(None)
+
     async def _handle(self, ws: ServerConnection) -> None:
         self.connections += 1
+        watcher: asyncio.Future | None = None
         try:
             await self._settled.wait()
             if self.load_error is not None:
@@ -183,15 +217,19 @@ class PolicyServer:
                 await ws.close(CloseCode.GOING_AWAY, "the server stopped before the policy loaded")
                 return
             session = self.engine.new_session()
+            pending = _Pending()
+            watcher = asyncio.ensure_future(self._watch(ws, pending))
             await ws.send(packb(self.metadata()))
             async for frame in ws:
-                reply = await self._reply(ws, session, frame)
+                reply = await self._reply(ws, session, frame, pending)
                 if reply is None:
                     return
                 await ws.send(reply)
         except ConnectionClosed:
             pass  # the client left (or sent a frame over --max_message_mb: websockets closed with 1009)
         finally:
+            if watcher is not None:
+                watcher.cancel()
             self.connections -= 1
 
     async def _drain(self, timeout: float = 5.0) -> None:

@@ -37,7 +37,9 @@ def _check_dtype(dtype: np.dtype, where: str) -> None:
 def _pack_default(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
         _check_dtype(obj.dtype, "array")
-        return {b"__ndarray__": True, b"data": obj.tobytes(), b"dtype": obj.dtype.str, b"shape": obj.shape}
+        # a byte view of the array instead of tobytes(): msgpack packs both as the same bin, one copy fewer
+        data = np.ascontiguousarray(obj).data.cast("B") if obj.size else b""
+        return {b"__ndarray__": True, b"data": data, b"dtype": obj.dtype.str, b"shape": obj.shape}
     if isinstance(obj, np.generic):
         _check_dtype(obj.dtype, "scalar")
         return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
