@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 import torch
 
@@ -80,6 +82,7 @@ def test_save_load_round_trip_and_state_dict(stats, tmp_path):
         ({"alpha": 2.0}, "alpha=2.0"),
         ({"gaussian_std": -1.0}, "std=-1.0"),
         ({"collapse": "delete", "delete_k": 0}, "delete_k=0"),
+        ({"collapse": "delete", "delete_fraction": 1.0}, "delete_fraction=1.0"),
     ],
 )
 def test_config_rejects_bad_values(kwargs, match):
@@ -105,3 +108,23 @@ def test_centralize_aligns_matched_pairs_of_a_gapped_space(gapped):
     same = gapped.visual_task[:, None] == gapped.text_task[None, :]
     # after centralize, matched pairs are far more similar than unmatched ones; before, the offset hides it
     assert (col[same].mean() - col[~same].mean()) > 3 * (raw[same].mean() - raw[~same].mean())
+
+
+def test_delete_removes_a_fraction_of_the_dimension_unless_k_is_given(stats, tmp_path):
+    dims = torch.Generator().manual_seed(1)
+    big = GapStats.fit(torch.randn(40, 384, generator=dims), torch.randn(40, 384, generator=dims) + 0.5,
+                       encoder=EncoderIdentity("synthetic", 384, "x"))
+    default = GapReducer(GapConfig(collapse="delete"), big)
+    assert default.delete_k == round(384 * 80 / 1024) == 30 and default.output_dim == 384 - 30
+    x = torch.randn(3, 384, generator=dims)
+    torch.testing.assert_close(default.eval()(x, "text"), _reference(x, big, "text", "delete", 30))
+    assert GapReducer(GapConfig(collapse="delete", delete_fraction=0.25), big).output_dim == 384 - 96
+    assert GapReducer(GapConfig(collapse="both", delete_k=7), big).output_dim == 384 - 7  # k wins
+    assert GapReducer(GapConfig(collapse="centralize"), big).delete_k == 0
+    assert GapReducer(GapConfig(collapse="delete", delete_fraction=0.01), stats).delete_k == 1  # at least one
+    # a reducer saved before the fraction existed (delete_k = 80 in its config) keeps its k
+    old = GapReducer(GapConfig(collapse="delete", delete_k=80), big).save(tmp_path / "old")
+    config = json.loads((old / "gap_config.json").read_text())
+    del config["delete_fraction"]
+    (old / "gap_config.json").write_text(json.dumps(config))
+    assert GapReducer.load(old).delete_k == 80

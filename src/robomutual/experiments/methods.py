@@ -34,7 +34,7 @@ class Method:
 
 
 def _m(name: str, description: str, **kwargs: object) -> Method:
-    gap_keys = {"collapse", "delete_k", "corrupt", "alpha", "gaussian_std"}
+    gap_keys = {"collapse", "delete_k", "delete_fraction", "corrupt", "alpha", "gaussian_std"}
     gap = GapConfig(**{k: v for k, v in kwargs.items() if k in gap_keys})
     return Method(name, description, gap, **{k: v for k, v in kwargs.items() if k not in gap_keys})
 
@@ -42,8 +42,9 @@ def _m(name: str, description: str, **kwargs: object) -> Method:
 BUILTIN_METHODS: dict[str, Method] = {m.name: m for m in (
     _m("robomutual", "Robo-MUTUAL: centralize + cosine noise (alpha 0.2)"),
     _m("no_collapse", "raw embeddings: no collapse, no noise", collapse="none", corrupt="none"),
-    _m("delete", "delete the 80 most different dimensions + cosine noise", collapse="delete", delete_k=80),
-    _m("centralize_delete", "centralize, then delete 80 dimensions + cosine noise", collapse="both", delete_k=80),
+    # the paper's share of the dimension (80 of 1024): 30 of MiniLM's 384 (k is in each result's method_spec)
+    _m("delete", "delete the 7.8% most different dimensions + cosine noise", collapse="delete"),
+    _m("centralize_delete", "centralize, then delete 7.8% of the dimensions + cosine noise", collapse="both"),
     _m("no_noise", "centralize, no corruption", corrupt="none"),
     _m("gaussian_0.02", "centralize + Gaussian noise, std 0.02", corrupt="gaussian", gaussian_std=0.02),
     _m("gaussian_0.1", "centralize + Gaussian noise, std 0.1", corrupt="gaussian", gaussian_std=0.1),
@@ -59,7 +60,8 @@ BUILTIN_METHODS: dict[str, Method] = {m.name: m for m in (
 
 def method_from_dict(name: str, data: dict) -> Method:
     """A grid file's ``[methods.<name>]`` table: description, encoder, captions and any GapConfig field."""
-    allowed = {"description", "encoder", "captions", "collapse", "delete_k", "corrupt", "alpha", "gaussian_std"}
+    allowed = {"description", "encoder", "captions", "collapse", "delete_k", "delete_fraction", "corrupt", "alpha",
+               "gaussian_std"}
     unknown = sorted(set(data) - allowed)
     if unknown:
         raise InputError(f"method {name!r}: unknown keys {unknown}; allowed: {sorted(allowed)}")

@@ -46,9 +46,9 @@ def gap_fit(cfg: GapFitConfig) -> Path:
     stats = fit_stats(embeddings)
     run_dir = make_run_dir("gap fit", cfg)
     stats.save(run_dir / "gap_stats.safetensors")
-    mean_difference_plot(stats, run_dir / "mean_difference.png", highlight_k=min(cfg.gap.delete_k, stats.dim - 1))
+    mean_difference_plot(stats, run_dir / "mean_difference.png", highlight_k=min(cfg.gap.deleted_count(stats.dim), stats.dim - 1))
     summary = {**stats.to_metadata(), "gap_norm": float(stats.gap.norm()),
-               "top_gap_dims": stats.top_gap_dims(min(cfg.gap.delete_k, stats.dim - 1)).tolist()}
+               "top_gap_dims": stats.top_gap_dims(min(cfg.gap.deleted_count(stats.dim), stats.dim - 1)).tolist()}
     (run_dir / "gap_stats.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(f"gap statistics of {embeddings.dim}-d embeddings -> {run_dir / 'gap_stats.safetensors'}")
     return run_dir

@@ -34,13 +34,15 @@ MODALITIES = ("visual", "text")
 class GapConfig:
     """How to close the modality gap.
 
-    collapse: none | centralize (subtract each modality's mean) | delete (drop the ``delete_k`` dimensions
-        with the largest mean difference) | both (centralize, then delete).
+    collapse: none | centralize (subtract each modality's mean) | delete (drop the dimensions with the largest
+        mean difference: ``delete_k`` of them if it is set, else ``delete_fraction`` of the embedding's dimension,
+        rounded, at least one; the paper deletes 80 of 1024 = 0.078) | both (centralize, then delete).
     corrupt: none | cosine (cosine-similarity noise, ``alpha``) | gaussian (``gaussian_std``); training only.
     """
 
     collapse: str = "centralize"
-    delete_k: int = 80
+    delete_k: int | None = None
+    delete_fraction: float = 80 / 1024
     corrupt: str = "cosine"
     alpha: float = 0.2
     gaussian_std: float = 0.1
@@ -50,10 +52,19 @@ class GapConfig:
             raise InputError(f"collapse={self.collapse!r} is not one of {COLLAPSES}")
         if self.corrupt not in CORRUPTS:
             raise InputError(f"corrupt={self.corrupt!r} is not one of {CORRUPTS}")
-        if self.collapse in ("delete", "both") and (isinstance(self.delete_k, bool) or int(self.delete_k) < 1):
-            raise InputError(f"delete_k={self.delete_k!r} must be >= 1 when collapse={self.collapse!r}")
+        if self.delete_k is not None and (isinstance(self.delete_k, bool) or int(self.delete_k) < 1):
+            raise InputError(f"delete_k={self.delete_k!r} must be >= 1 (or unset: delete_fraction of the dimension)")
+        if not 0.0 < float(self.delete_fraction) < 1.0:
+            raise InputError(f"delete_fraction={self.delete_fraction!r} must be in (0, 1): the share of the "
+                             "embedding's dimensions that `delete` removes")
         check_alpha(self.alpha)
         check_std(self.gaussian_std)
+
+    def deleted_count(self, dim: int) -> int:
+        """How many of ``dim`` dimensions ``delete`` removes: ``delete_k``, else ``delete_fraction`` x ``dim``."""
+        if self.delete_k is not None:
+            return int(self.delete_k)
+        return max(1, round(float(self.delete_fraction) * dim))
 
     @property
     def centralizes(self) -> bool:
@@ -72,7 +83,9 @@ class GapReducer(nn.Module):
         self.config = config
         self.stats = stats
         dim = stats.dim
-        deleted = stats.top_gap_dims(int(config.delete_k)) if config.deletes else torch.zeros(0, dtype=torch.long)
+        # the k actually used (0 when nothing is deleted): reports and checkpoints' metadata read it here
+        self.delete_k = config.deleted_count(dim) if config.deletes else 0
+        deleted = stats.top_gap_dims(self.delete_k) if config.deletes else torch.zeros(0, dtype=torch.long)
         keep = torch.ones(dim, dtype=torch.bool)
         keep[deleted] = False
         # Buffers, so the statistics move with .to(device) and live in the owner's state_dict.

@@ -43,12 +43,13 @@ def write_report(embeddings: EmbeddingSet, stats: GapStats, config: GapConfig, o
         "num_visual": int(embeddings.visual.shape[0]),
         "num_text": int(embeddings.text.shape[0]),
         "stats": stats.to_metadata(),
-        "delete_k": config.delete_k,
+        "delete_k": config.deleted_count(stats.dim),
+        "delete_fraction_of_dim": config.deleted_count(stats.dim) / stats.dim,
         "chosen_collapse": config.collapse,
         "by_collapse": {c: collapse_metrics(embeddings, r) for c, r in reducers.items()},
     }
     figures = {
-        "mean_difference": mean_difference_plot(stats, out_dir / "mean_difference.png", highlight_k=config.delete_k),
+        "mean_difference": mean_difference_plot(stats, out_dir / "mean_difference.png", highlight_k=config.deleted_count(stats.dim)),
         "heatmap_raw": cosine_heatmap(embeddings.visual, embeddings.text, embeddings.visual_task, embeddings.text_task,
                                       embeddings.task_names, out_dir / "heatmap_raw.png", "Before collapse (raw)"),
     }
