@@ -14,23 +14,49 @@ import torch
 
 from robomutual.data.embeddings import EmbeddingSet
 from robomutual.encoders.identity import EncoderIdentity
-from robomutual.envs.tasks import SUITES, suite_tasks
+from robomutual.envs.tasks import instructions, suite_tasks
 from robomutual.errors import InputError
 from robomutual.experiments.captions import (
     OpenAICaptioner,
+    caption_accuracy,
     caption_vocabulary,
     captioned_embeddings,
     retrieval_captions,
 )
 
 
-@pytest.mark.parametrize("suite", SUITES)
-def test_vocabulary_never_contains_an_evaluated_instruction(suite):
-    vocabulary = {" ".join(t.lower().replace(".", " ").split()) for t in caption_vocabulary(suite)}
-    assert vocabulary  # mt50 leaves only the two dropped tasks (soccer, stick-pull)
+@pytest.mark.parametrize("suite", ["ambiguous", "mt10"])
+def test_vocabulary_names_every_task_of_the_suite_in_words_no_prompt_uses(suite):
+    vocabulary = caption_vocabulary(suite)
+    norm = {" ".join(t.lower().replace(".", " ").split()) for t in vocabulary}
     for spec in suite_tasks(suite):
-        for text in (spec.instruction, *spec.paraphrases):
-            assert " ".join(text.lower().replace(".", " ").split()) not in vocabulary, (suite, text)
+        assert sum(task == spec.name for task in vocabulary.values()) >= 3, spec.name  # the captioner can name it
+    # no text of any built-in task (its instruction, training or held-out paraphrases) is a caption
+    for texts in instructions().values():
+        for text in texts:
+            assert " ".join(text.lower().replace(".", " ").split()) not in norm, text
+    # distractors: tasks outside the suite describe other scenes
+    assert set(vocabulary.values()) - {spec.name for spec in suite_tasks(suite)}
+
+
+@pytest.mark.parametrize("suite", ["mt50", "libero_goal"])
+def test_a_suite_with_tasks_the_captioner_cannot_name_is_refused(suite):
+    with pytest.raises(InputError, match="no caption phrasings"):
+        caption_vocabulary(suite)
+
+
+def test_caption_accuracy_counts_demos_captioned_with_their_own_task():
+    emb, _, _, _ = _setup()  # 10 demos of tasks "a" (6) and "b" (4)
+    tasks = [emb.task_names[t] for t in emb.visual_task.tolist()]
+    vocabulary = {"cap a": "a", "cap b": "b", "other": "c"}
+    wrong = {"a": "cap b", "b": "other"}
+    # demos 0-7 captioned with their own task, 8 and 9 with another
+    captions = [f"cap {t}" if i < 8 else wrong[t] for i, t in enumerate(tasks)]
+    acc = caption_accuracy(emb, captions, vocabulary)
+    assert acc["caption_accuracy"] == pytest.approx(0.8)
+    expected = {t: sum(c == f"cap {t}" for c, u in zip(captions, tasks, strict=True) if u == t) / tasks.count(t) for t in "ab"}
+    assert acc["caption_accuracy_per_task"] == pytest.approx(expected)
+    assert expected != {"a": 1.0, "b": 1.0}
 
 
 class _TableEncoder:

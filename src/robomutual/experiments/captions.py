@@ -2,9 +2,12 @@
 last frame, used to train the policy in place of the real instruction.
 
 Offline default (``retrieval_captions``): the nearest text, after centralizing both modalities, of a vocabulary
-of every built-in instruction and paraphrase EXCEPT those of the evaluated suite's tasks: the captioner can
-never hand the policy the instruction it will be evaluated with. With an OpenAI-compatible vision-language
-endpoint (``OpenAICaptioner``) the captions come from the model instead, as in the paper.
+of caption phrasings (``envs/data/captions.json``): a few descriptions of each built-in task in words that are
+none of its instructions or paraphrases, so the captioner can name the right task without ever handing the
+policy a text it will be evaluated with. The vocabulary holds the phrasings of every task that has them (the
+suite's own and the other built-in suites' as distractors); ``caption_accuracy`` is the share of demos
+captioned with a phrasing of their own task. With an OpenAI-compatible vision-language endpoint
+(``OpenAICaptioner``) the captions come from the model instead, as in the paper.
 """
 
 from __future__ import annotations
@@ -15,6 +18,8 @@ import json
 import os
 import urllib.request
 from collections import Counter
+from functools import cache
+from importlib import resources
 
 import numpy as np
 import torch
@@ -42,18 +47,46 @@ def excluded_texts(suite: str) -> set[str]:
     return out
 
 
-def caption_vocabulary(suite: str) -> list[str]:
-    """The built-in instructions and paraphrases of tasks outside the suite, minus any text of the suite's tasks."""
-    banned = excluded_texts(suite)
-    suite_names = {spec.name for spec in suite_tasks(suite)}
-    vocabulary = []
-    for task, texts in sorted(instructions().items()):
-        if task in suite_names:
-            continue
-        vocabulary += [t for t in texts if normalize_instruction(t) not in banned and t not in vocabulary]
-    if not vocabulary:
-        raise InputError(f"no caption vocabulary is left for suite {suite!r} once its own instructions are removed")
+@cache
+def caption_phrasings() -> dict[str, tuple[str, ...]]:
+    """Task name -> its caption phrasings (``envs/data/captions.json``)."""
+    data = json.loads(resources.files("robomutual.envs").joinpath("data", "captions.json").read_text())
+    data.pop("_about", None)
+    return {task: tuple(texts) for task, texts in data.items()}
+
+
+def caption_vocabulary(suite: str) -> dict[str, str]:
+    """Caption text -> the task it describes: the phrasings of every task that has them.
+
+    Refused when one of the suite's tasks has none (the captioner could never name it), or when a phrasing is
+    an instruction or paraphrase of any built-in task (it would leak an evaluation prompt into training).
+    """
+    phrasings = caption_phrasings()
+    missing = [spec.name for spec in suite_tasks(suite) if spec.name not in phrasings]
+    if missing:
+        raise InputError(f"suite {suite!r}: tasks {missing} have no caption phrasings in envs/data/captions.json, "
+                         "so the offline captioner could never name them; add phrasings there, or caption with a "
+                         "VLM ([captions] captioner = 'openai')")
+    instructed = {normalize_instruction(t) for texts in instructions().values() for t in texts}
+    vocabulary: dict[str, str] = {}
+    for task, texts in sorted(phrasings.items()):
+        for text in texts:
+            if normalize_instruction(text) in instructed:
+                raise InputError(f"caption phrasing {text!r} of {task!r} is also an instruction or paraphrase: "
+                                 "captions must be held-out phrasings")
+            vocabulary.setdefault(text, task)
     return vocabulary
+
+
+def caption_accuracy(embeddings: EmbeddingSet, captions: list[str], vocabulary: dict[str, str]) -> dict:
+    """The share of demos captioned with a phrasing of their own task, overall and per task."""
+    own = [vocabulary.get(c) == embeddings.task_names[t] for c, t in
+           zip(captions, embeddings.visual_task.tolist(), strict=True)]
+    per_task: dict[str, list[bool]] = {}
+    for hit, t in zip(own, embeddings.visual_task.tolist(), strict=True):
+        per_task.setdefault(embeddings.task_names[t], []).append(hit)
+    return {"caption_accuracy": sum(own) / len(own),
+            "caption_accuracy_per_task": {k: sum(v) / len(v) for k, v in sorted(per_task.items())}}
 
 
 @torch.no_grad()

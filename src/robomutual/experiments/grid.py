@@ -106,6 +106,9 @@ class PolicySpec:
     warmup_steps: int | None = None
     # steps per train modality where they differ (the paper: 100k on visual goals, 50k on text)
     steps_by_train: dict[str, int] = field(default_factory=dict)
+    # the quickstart's recipe: a quarter of every batch from the first 12 steps of the demos
+    early_frames: int = 12
+    early_fraction: float = 0.25
 
     def steps_for(self, train: str) -> int:
         return int(self.steps_by_train.get(train, self.steps))
@@ -220,10 +223,12 @@ def parse_grid(data: dict, source: Path | None = None) -> Grid:
         _dataclass_from(EncoderConfig, {**vars(encoder_config), **narrow_overrides}, f"{where} [encoder] narrow_overrides")
 
     pol = dict(data.get("policy", {}))
-    loop_keys = ("steps", "batch_size", "warmup_steps", "steps_by_train")
+    loop_keys = ("steps", "batch_size", "warmup_steps", "steps_by_train", "early_frames", "early_fraction")
     policy = PolicySpec({k: v for k, v in pol.items() if k not in loop_keys},
                         int(pol.get("steps", 1000)), int(pol.get("batch_size", 64)), pol.get("warmup_steps"),
-                        {str(k): int(v) for k, v in pol.get("steps_by_train", {}).items()})
+                        {str(k): int(v) for k, v in pol.get("steps_by_train", {}).items()},
+                        int(pol.get("early_frames", PolicySpec.early_frames)),
+                        float(pol.get("early_fraction", PolicySpec.early_fraction)))
     unknown = sorted(set(policy.steps_by_train) - set(TRAIN_MODALITIES))
     if unknown:
         raise InputError(f"{where} [policy] steps_by_train: {unknown} are not train modalities {TRAIN_MODALITIES}")

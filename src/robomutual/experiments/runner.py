@@ -23,6 +23,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from robomutual.data.embeddings import EmbeddingSet
 from robomutual.embed import embed_dataset
@@ -33,6 +34,7 @@ from robomutual.errors import InputError
 from robomutual.eval.run import EvalConfig, evaluate
 from robomutual.experiments.captions import (
     OpenAICaptioner,
+    caption_accuracy,
     caption_vocabulary,
     captioned_embeddings,
     excluded_texts,
@@ -40,6 +42,7 @@ from robomutual.experiments.captions import (
     retrieval_captions,
 )
 from robomutual.experiments.grid import Cell, Grid, load_grid
+from robomutual.gap.stats import GapStats
 from robomutual.policy.train import TrainConfig, train
 from robomutual.pretrain.train import PretrainConfig, pretrain
 from robomutual.runs import RunConfig
@@ -106,21 +109,23 @@ class GridRunner:
                       tasks=g.data.corpus_tasks, corpus=True), g.data.workers, self.shared / "generation_corpus.json"))
         return corpus
 
+    def encoder_corpus(self, kind: str) -> list[Path]:
+        """What the ``kind`` encoder is pretrained on (the broad one: the whole corpus; the narrow one: its
+        tasks' files), and what its gap statistics are fitted on (the paper's D_O)."""
+        corpus = self.corpus()
+        if kind != "narrow":
+            return [corpus]
+        files = [corpus / f"{t}_demo.hdf5" for t in self.grid.encoder.narrow_tasks]
+        missing = [str(f) for f in files if not f.is_file()]
+        if missing:
+            raise InputError(f"the narrow encoder's corpus files are missing: {missing}; its tasks "
+                             f"(encoder.narrow_tasks) must be among the corpus tasks (data.corpus_tasks)")
+        return files
+
     def encoder_dir(self, kind: str) -> Path:
         g = self.grid
         out = self.shared / "encoders" / kind
-        corpus = self.corpus() if not g.encoder.pretrained else Path()
-        if g.encoder.pretrained:
-            datasets = []
-        elif kind == "narrow":
-            files = [corpus / f"{t}_demo.hdf5" for t in g.encoder.narrow_tasks]
-            missing = [str(f) for f in files if not f.is_file()]
-            if missing:
-                raise InputError(f"the narrow encoder's corpus files are missing: {missing}; its tasks "
-                                 f"(encoder.narrow_tasks) must be among the corpus tasks (data.corpus_tasks)")
-            datasets = [str(f) for f in files]
-        else:
-            datasets = [str(corpus)]
+        datasets = [] if g.encoder.pretrained else [str(f) for f in self.encoder_corpus(kind)]
 
         def work() -> dict:
             if g.encoder.pretrained:  # a given checkpoint, used as it is
@@ -141,6 +146,24 @@ class GridRunner:
 
         once(out / "done.json", work)
         return out / "encoder"
+
+    def gap_stats(self, kind: str) -> Path:
+        """Gap statistics of the ``kind`` encoder fitted on its corpus: never on the evaluated suite's demos or
+        texts (the corpus holds training texts only). Synthetic-caption policies use the broad encoder's."""
+        kind = "broad" if kind == "captioned" else kind
+        path = self.shared / "encoders" / kind / "gap_stats_corpus.safetensors"
+        encoder_dir = self.encoder_dir(kind)
+
+        def work() -> dict:
+            encoder = MultimodalEncoder.load(encoder_dir)
+            sets = [embed_dataset(encoder, f) for f in self.encoder_corpus(kind)]
+            GapStats.fit(torch.cat([e.visual for e in sets]), torch.cat([e.text for e in sets]),
+                         encoder=encoder.identity).save(path)
+            return {"gap_stats": str(path), "fitted_on": [str(f) for f in self.encoder_corpus(kind)],
+                    "visual_goals": sum(e.visual.shape[0] for e in sets), "texts": sum(e.text.shape[0] for e in sets)}
+
+        once(path.with_suffix(".done.json"), work)
+        return path
 
     def embeddings(self, suite: str, kind: str) -> Path:
         path = self.shared / suite / f"embeddings_{kind}.safetensors"
@@ -163,18 +186,21 @@ class GridRunner:
         def work() -> dict:
             encoder = MultimodalEncoder.load(encoder_dir)
             emb = EmbeddingSet.load(broad)
+            accuracy: dict = {}
             if self.grid.captions.captioner == "openai":
                 captions = self._vlm_captions(suite)
                 vocabulary = None
             else:
                 vocabulary = caption_vocabulary(suite)
-                captions = retrieval_captions(emb, encoder, vocabulary)
+                captions = retrieval_captions(emb, encoder, list(vocabulary))
+                accuracy = caption_accuracy(emb, captions, vocabulary)
             captioned_embeddings(emb, captions, encoder).save(path)
             banned = excluded_texts(suite)
             true_hits = sum(normalize_instruction(c) in banned for c in captions)
             per_demo = dict(zip(emb.visual_episode, captions, strict=True))
-            return {"embeddings": str(path), "captioner": self.grid.captions.captioner, "captions": per_demo,
-                    "vocabulary": vocabulary, "captions_equal_to_a_suite_instruction": true_hits}
+            return {"embeddings": str(path), "captioner": self.grid.captions.captioner, **accuracy,
+                    "captions": per_demo, "vocabulary": vocabulary,
+                    "captions_equal_to_a_suite_instruction": true_hits}
 
         once(path.with_suffix(".done.json"), work)
         return path
@@ -204,6 +230,7 @@ class GridRunner:
         kind = "captioned" if method.captions else method.encoder
         embeddings = self.embeddings(cell.suite, kind)
         encoder_dir = self.encoder_dir(method.encoder if not method.captions else "broad")
+        gap_stats = self.gap_stats(kind)
         dataset = self.data(cell.suite).demos
 
         def work() -> dict:
@@ -213,6 +240,8 @@ class GridRunner:
             steps = g.policy.steps_for(cell.train)
             warmup = g.policy.warmup_steps if g.policy.warmup_steps is not None else min(500, steps // 10)
             train(TrainConfig(dataset=str(dataset), embeddings=str(embeddings), encoder_dir=str(encoder_dir),
+                              gap_stats=str(gap_stats), early_frames=g.policy.early_frames,
+                              early_fraction=g.policy.early_fraction,
                               policy=policy, steps=steps, batch_size=g.policy.batch_size, warmup_steps=warmup,
                               save_every=max(1, steps // 4), output_dir=out, threads=self.threads, seed=cell.seed,
                               resume=resume, progress=self.show_progress, name=cell.training_id))
@@ -221,6 +250,14 @@ class GridRunner:
         once(self.training_dir(cell) / "train.done.json", work)
         prune_checkpoints(out / "checkpoints")
         return out / "checkpoints" / "last"
+
+    def deleted_dims(self, cell: Cell) -> int:
+        """How many dimensions the cell's method deletes (0 without `delete`): k is a share of the dimension."""
+        method = self.grid.methods[cell.method]
+        if not method.gap.deletes:
+            return 0
+        stats = GapStats.load(self.gap_stats("captioned" if method.captions else method.encoder))
+        return method.gap.deleted_count(stats.dim)
 
     def run_cell(self, cell: Cell) -> dict:
         g = self.grid
@@ -250,6 +287,7 @@ class GridRunner:
                   "success_any": agg["success_any"], "success_last": agg.get("success_last"),
                   "per_task": per_task,
                   "method": cell.method, "method_spec": g.methods[cell.method].to_dict(),
+                  "delete_k_used": self.deleted_dims(cell),
                   "train_seconds": train_seconds, "eval_seconds": time.perf_counter() - t,
                   "cell_seconds": time.perf_counter() - start, "checkpoint": str(checkpoint),
                   "eval_info": str(eval_dir / "eval_info.json"),
