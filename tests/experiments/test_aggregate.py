@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from robomutual.experiments.aggregate import aggregate, check_orderings
+from robomutual.experiments.aggregate import aggregate
 
 
 def _r(method, train, ev, seed, pc, suite="ambiguous"):
@@ -28,18 +28,3 @@ def test_mean_and_sample_std_over_seeds_match_numpy():
 def test_a_seed_reported_twice_is_an_error():
     with pytest.raises(ValueError, match="seed 0"):
         aggregate([_r("robomutual", "visual", "text", 0, 1.0), _r("robomutual", "visual", "text", 0, 2.0)])
-
-
-def test_orderings_hold_or_fail_as_the_numbers_say():
-    results = [_r("robomutual", "visual", "text", s, v) for s, v in enumerate([50.0, 60.0])]
-    results += [_r("no_collapse", "visual", "text", s, v) for s, v in enumerate([10.0, 20.0])]
-    results += [_r("synthetic", "text", "text", s, v) for s, v in enumerate([30.0, 70.0])]
-    checks = {c["worse"]: c for c in check_orderings(aggregate(results))}
-    assert set(checks) == {"no_collapse (visual->text)", "synthetic (text->text)"}  # unmeasured pairs left out
-    nc = checks["no_collapse (visual->text)"]
-    assert nc["holds"] and nc["clear"] and nc["difference"] == pytest.approx(40.0)
-    syn = checks["synthetic (text->text)"]
-    assert syn["holds"] and not syn["clear"]  # +5 inside a spread of ~29
-    assert syn["difference"] == pytest.approx(5.0)
-    tie = check_orderings(aggregate([_r("robomutual", "text", "visual", 0, 30.0), _r("narrow", "text", "visual", 0, 30.0)]))
-    assert len(tie) == 1 and not tie[0]["holds"]  # equal is not "above"

@@ -1,4 +1,4 @@
-"""Aggregation of cell results over seeds, and the orderings the paper reports, checked on them."""
+"""Aggregation of cell results over seeds (the paper's claims are tested on episodes: ``claims``)."""
 
 from __future__ import annotations
 
@@ -55,36 +55,3 @@ def aggregate(results: list[dict]) -> dict[tuple[str, str, str, str], Aggregate]
         seeds = tuple(sorted(by_seed))
         out[key] = Aggregate(*key, seeds, tuple(by_seed[s] for s in seeds))
     return out
-
-
-# (better method, its condition) should beat (worse method, its condition): the paper's reported ordering in
-# cross-modal evaluation. GPT4-Synthetic trains on captions (text) and is evaluated with the real text, which
-# the paper compares with Robo-MUTUAL trained on visual goals and evaluated with text.
-PAPER_ORDERINGS = (
-    (("robomutual", "visual", "text"), ("no_collapse", "visual", "text")),
-    (("robomutual", "text", "visual"), ("no_collapse", "text", "visual")),
-    (("robomutual", "visual", "text"), ("narrow", "visual", "text")),
-    (("robomutual", "text", "visual"), ("narrow", "text", "visual")),
-    (("robomutual", "visual", "text"), ("synthetic", "text", "text")),
-)
-
-
-def check_orderings(aggregates: dict[tuple[str, str, str, str], Aggregate]) -> list[dict]:
-    """Each paper ordering whose two sides were measured: the difference of means and whether it holds.
-
-    ``clear`` says whether the difference exceeds the two spreads combined (sqrt(std_a^2 + std_b^2)); with
-    few seeds and episodes, a difference inside that is noise.
-    """
-    checks = []
-    suites = sorted({k[0] for k in aggregates})
-    for suite in suites:
-        for (ma, ta, ea), (mb, tb, eb) in PAPER_ORDERINGS:
-            a, b = aggregates.get((suite, ma, ta, ea)), aggregates.get((suite, mb, tb, eb))
-            if a is None or b is None:
-                continue
-            diff = a.mean - b.mean
-            spread = math.sqrt(a.std ** 2 + b.std ** 2)
-            checks.append({"suite": suite, "better": f"{ma} ({ta}->{ea})", "worse": f"{mb} ({tb}->{eb})",
-                           "better_mean": a.mean, "worse_mean": b.mean, "difference": diff,
-                           "holds": diff > 0, "clear": abs(diff) > spread, "spread": spread})
-    return checks

@@ -2,7 +2,8 @@
 
 Figures follow the paper's layout: ``main.png`` (figure 5: Robo-MUTUAL against its baselines per suite and per
 train -> eval modality) and ``ablations.png`` (figure 7: collapse methods, noise types, corruption strength,
-unseen paraphrases). Error bars are the standard deviation over seeds.
+unseen paraphrases). Error bars are 95% intervals of a bootstrap over seeds and episodes (``claims``), and
+the claims table says for each of the paper's claims whether it holds, from the interval of its difference.
 """
 
 from __future__ import annotations
@@ -18,7 +19,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from robomutual.errors import InputError
-from robomutual.experiments.aggregate import Aggregate, aggregate, check_orderings
+from robomutual.experiments.aggregate import Aggregate, aggregate
+from robomutual.experiments.claims import check_claims, condition_intervals
 from robomutual.runs import RunConfig
 
 CONDITIONS = ("visual->text", "visual->visual", "visual->paraphrase", "text->visual", "text->text",
@@ -40,7 +42,15 @@ def load_results(root: Path) -> list[dict]:
     return [json.loads(p.read_text()) for p in sorted(cells.rglob("result.json"))]
 
 
-def _panel(ax, aggs: dict, suite: str, methods: list[tuple[str, str]], title: str) -> bool:
+def _bars(ax, x, aggs: dict, keys: list, width: float, label: str, intervals: dict) -> None:
+    """Bars of the conditions ``keys`` (None: not measured) with their 95% intervals as error bars."""
+    means = [aggs[k].mean if k in aggs else np.nan for k in keys]
+    low = [means[i] - intervals[k][1][0] if k in intervals else 0 for i, k in enumerate(keys)]
+    high = [intervals[k][1][1] - means[i] if k in intervals else 0 for i, k in enumerate(keys)]
+    ax.bar(x, means, width, yerr=[low, high], capsize=3, label=label)
+
+
+def _panel(ax, aggs: dict, suite: str, methods: list[tuple[str, str]], title: str, intervals: dict) -> bool:
     """Bars of ``methods`` ((name, label) pairs) per condition they were measured in; False if none was."""
     present = [(m, label) for m, label in methods if any(k[0] == suite and k[1] == m for k in aggs)]
     conditions = [c for c in CONDITIONS if any((suite, m, *c.split("->")) in aggs for m, _ in present)]
@@ -50,12 +60,11 @@ def _panel(ax, aggs: dict, suite: str, methods: list[tuple[str, str]], title: st
     width = 0.8 / len(present)
     x = np.arange(len(conditions))
     for i, (m, label) in enumerate(present):
-        cells = [aggs.get((suite, m, *c.split("->"))) for c in conditions]
-        ax.bar(x + (i - (len(present) - 1) / 2) * width, [a.mean if a else np.nan for a in cells], width,
-               yerr=[a.std if a else 0 for a in cells], capsize=3, label=label)
-    ax.set_xticks(x, [c.replace("->", " -> ") for c in conditions], fontsize=8)
+        _bars(ax, x + (i - (len(present) - 1) / 2) * width, aggs, [(suite, m, *c.split("->")) for c in conditions],
+              width, label, intervals)
+    ax.set_xticks(x, [c.replace("->", " -> ") for c in conditions], fontsize=8, rotation=15)
     ax.set_ylim(0, 105)
-    ax.set_ylabel("success % (mean over seeds)")
+    ax.set_ylabel("success % (95% interval)")
     ax.set_title(title, fontsize=10)
     ax.legend(fontsize=7)
     return True
@@ -76,13 +85,13 @@ def _ablation_panels(methods: set[str]) -> list[tuple[str, list[tuple[str, str]]
     ]
 
 
-def write_figures(aggs: dict[tuple[str, str, str, str], Aggregate], out: Path) -> dict[str, str]:
+def write_figures(aggs: dict[tuple[str, str, str, str], Aggregate], out: Path, intervals: dict) -> dict[str, str]:
     suites = sorted({k[0] for k in aggs})
     methods = {k[1] for k in aggs}
     figures = {}
     fig, axes = plt.subplots(1, len(suites), figsize=(7 * len(suites), 4.2), squeeze=False)
     for ax, suite in zip(axes[0], suites, strict=True):
-        _panel(ax, aggs, suite, [(m, m) for m in MAIN_METHODS], f"{suite}: Robo-MUTUAL vs baselines")
+        _panel(ax, aggs, suite, [(m, m) for m in MAIN_METHODS], f"{suite}: Robo-MUTUAL vs baselines", intervals)
     fig.tight_layout()
     fig.savefig(out / "main.png", dpi=120)
     plt.close(fig)
@@ -93,16 +102,15 @@ def write_figures(aggs: dict[tuple[str, str, str, str], Aggregate], out: Path) -
                              squeeze=False)
     for row, suite in zip(axes, suites, strict=True):
         for ax, (title, members) in zip(row, panels, strict=False):
-            _panel(ax, aggs, suite, members, f"{suite} {title}")
+            _panel(ax, aggs, suite, members, f"{suite} {title}", intervals)
         # (d) unseen paraphrases: the same policy prompted with its instructions vs paraphrases
         ax = row[-1]
         trains = [t for t in ("visual", "text") if (suite, "robomutual", t, "paraphrase") in aggs]
         if trains:
             x, width = np.arange(len(trains)), 0.38
             for i, ev in enumerate(("text", "paraphrase")):
-                cells = [aggs.get((suite, "robomutual", t, ev)) for t in trains]
-                ax.bar(x + (i - 0.5) * width, [a.mean if a else np.nan for a in cells], width,
-                       yerr=[a.std if a else 0 for a in cells], capsize=3, label=f"eval {ev}")
+                _bars(ax, x + (i - 0.5) * width, aggs, [(suite, "robomutual", t, ev) for t in trains], width,
+                      f"eval {ev}", intervals)
             ax.set_xticks(x, [f"trained {t}" for t in trains], fontsize=8)
             ax.set_ylim(0, 105)
             ax.set_title(f"{suite} (d) unseen paraphrases", fontsize=10)
@@ -122,11 +130,15 @@ def _protocol_words(results: list[dict]) -> str:
     return " / ".join(words[p] for p in sorted(protocols))
 
 
-def _fmt(a: Aggregate | None) -> str:
-    return "" if a is None else f"{a.mean:.1f} ± {a.std:.1f} (n={a.n})"
+def _fmt(a: Aggregate | None, interval: tuple | None) -> str:
+    if a is None:
+        return ""
+    ci = f" [{interval[1][0]:.0f}, {interval[1][1]:.0f}]" if interval else ""
+    return f"{a.mean:.1f} ± {a.std:.1f}{ci} (n={a.n})"
 
 
-def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str]) -> str:
+def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str], intervals: dict,
+             claims: list[dict]) -> str:
     sources = sorted((root / "grid_source").glob("*")) if (root / "grid_source").is_dir() else []
     timing_path = root / "timing.json"
     sessions = json.loads(timing_path.read_text())["sessions"] if timing_path.is_file() else []
@@ -138,31 +150,43 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
              f"{len(results)} of {total} cells finished; grid file: {', '.join(f'`{s.name}`' for s in sources) or 'unknown'}; "
              f"wall time over {len(sessions)} run(s) of the grid: {wall / 60:.1f} min.", "",
              f"Success: mean over tasks of the success rate {_protocol_words(results)}, then mean ± standard "
-             "deviation over seeds (n = seeds).", ""]
+             "deviation over seeds [95% interval of a bootstrap over seeds and episodes] (n = seeds).", ""]
     for suite in sorted({k[0] for k in aggs}):
         conditions = [c for c in CONDITIONS if any(k[0] == suite and f"{k[2]}->{k[3]}" == c for k in aggs)]
         lines += [f"## {suite}", "", "| method | " + " | ".join(c.replace("->", " -> ") for c in conditions) + " |",
                   "|---|" + "---|" * len(conditions)]
         for method in sorted({k[1] for k in aggs if k[0] == suite}, key=lambda m: (m not in MAIN_METHODS, m)):
-            row = [_fmt(aggs.get((suite, method, *c.split("->")))) for c in conditions]
+            keys = [(suite, method, *c.split("->")) for c in conditions]
+            row = [_fmt(aggs.get(k), intervals.get(k)) for k in keys]
             lines.append(f"| `{method}`: {descriptions.get(method, '')} | " + " | ".join(row) + " |")
         lines.append("")
     lines += [f"![{k}]({v})" for k, v in figures.items()]
-    checks = check_orderings(aggs)
-    lines += ["", "## The paper's orderings in cross-modal evaluation", ""]
-    if checks:
-        lines += ["| suite | should be higher | should be lower | difference | holds | beyond the seeds' spread |",
-                  "|---|---|---|---|---|---|"]
-        for c in checks:
-            lines.append(f"| {c['suite']} | {c['better']} {c['better_mean']:.1f} | {c['worse']} {c['worse_mean']:.1f} "
-                         f"| {c['difference']:+.1f} | {'yes' if c['holds'] else '**no**'} | "
-                         f"{'yes' if c['clear'] else 'no'} |")
+    lines += ["", "## The paper's claims", "",
+              "Each claim's statistic is a difference of success in points (a - b, or a - 0.8 x b); its 95% "
+              "interval comes from a bootstrap over seeds (paired where both sides share them) and the episodes of "
+              "each seed and task. holds: the interval is above 0 (within +-10 points for `comparable`); does not "
+              "hold: wholly on the other side; cannot tell: otherwise.", ""]
+    if claims:
+        lines += ["| suite | claim | a | b | a % | b % | statistic | 95% interval | verdict | seeds | episodes |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for c in claims:
+            lo, hi = c["ci95"]
+            lines.append(f"| {c['suite']} | {c['group']}. {c['claim']} | {c['a']} | {c['b']} | {c['a_pc']:.1f} | "
+                         f"{c['b_pc']:.1f} | {c['measure']}: {c['statistic']:+.1f} | [{lo:+.1f}, {hi:+.1f}] | "
+                         f"**{c['verdict']}** | {c['seeds'][0]} / {c['seeds'][1]} | {c['episodes'][0]} / "
+                         f"{c['episodes'][1]} |")
     else:
-        lines.append("No ordering of the paper has both of its sides in this grid.")
-    lines += ["", "## Cells", "", "| cell | success % | train s | eval s | reproduce |", "|---|---|---|---|---|"]
+        lines.append("No claim of the paper has both of its sides in this grid.")
+    lines += ["", "## Cells", "", "Wall time per cell as it happened: training (shared by the cells of one policy, "
+              "counted once per policy in the total) and evaluation.", "",
+              "| cell | success % | episodes | delete k | train s | eval s | reproduce |", "|---|---|---|---|---|---|---|"]
     for r in sorted(results, key=lambda r: r["id"]):
-        lines.append(f"| {r['id']} | {r['pc_success']:.1f} | {r['train_seconds']:.0f} | {r['eval_seconds']:.0f} | "
-                     f"`{r['command']}` |")
+        episodes = r.get("success_any", {}).get("n", "")
+        lines.append(f"| {r['id']} | {r['pc_success']:.1f} | {episodes} | {r.get('delete_k_used', '')} | "
+                     f"{r['train_seconds']:.0f} | {r['eval_seconds']:.0f} | `{r['command']}` |")
+    trainings = {r["checkpoint"]: r["train_seconds"] for r in results}
+    lines += ["", f"Compute in these cells: {sum(trainings.values()) / 60:.1f} min of training ({len(trainings)} "
+              f"policies), {sum(r['eval_seconds'] for r in results) / 60:.1f} min of evaluation."]
     return "\n".join(lines) + "\n"
 
 
@@ -172,12 +196,14 @@ def write_report(root: str | Path) -> Path:
     if not results:
         raise InputError(f"{root} has no finished cells yet (no cells/**/result.json)")
     aggs = aggregate(results)
-    figures = write_figures(aggs, root)
-    (root / "results.json").write_text(json.dumps({"aggregates": [a.to_dict() for a in aggs.values()],
-                                                   "orderings": check_orderings(aggs), "cells": results},
-                                                  indent=2) + "\n")
+    intervals = condition_intervals(results)
+    claims = check_claims(results)
+    figures = write_figures(aggs, root, intervals)
+    (root / "results.json").write_text(json.dumps({
+        "aggregates": [{**a.to_dict(), "ci95": intervals[k][1]} for k, a in aggs.items()],
+        "claims": claims, "cells": results}, indent=2) + "\n")
     path = root / "report.md"
-    path.write_text(markdown(root, results, aggs, figures))
+    path.write_text(markdown(root, results, aggs, figures, intervals, claims))
     return path
 
 
