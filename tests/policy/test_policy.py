@@ -250,3 +250,17 @@ def test_one_generator_per_row_makes_rows_independent_of_their_batch(tiny_data, 
     assert torch.equal(single, chunk([0], [5]))
     with pytest.raises(InputError, match="one per row"):
         chunk([0, 1], [5])
+
+
+def test_a_profile_fills_only_the_fields_the_caller_left_unset():
+    import draccus
+
+    from robomutual.policy.configuration import PROFILES, PolicyConfig
+
+    assert PolicyConfig().goal_dropout == PROFILES["cpu"]["goal_dropout"] == 0.1
+    assert PolicyConfig(goal_dropout=0.0).goal_dropout == 0.0  # an ablation through a profile field happens
+    assert PolicyConfig(profile="paper", image_size=96).image_size == 96
+    assert PolicyConfig(profile="paper").image_size == 128
+    cfg = draccus.parse(TrainConfig, args=["--dataset=x", "--embeddings=y", "--policy.goal_dropout=0",
+                                           "--policy.goal_proj_dim=0"])
+    assert (cfg.policy.goal_dropout, cfg.policy.goal_proj_dim, cfg.policy.backbone) == (0.0, 0, "convnet")

@@ -10,6 +10,7 @@ also fed to the denoiser, and goal dropout to a learned null goal (the "no promp
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field, fields
 
 from robomutual.errors import InputError
@@ -19,9 +20,27 @@ BACKBONES = ("resnet18", "resnet34", "convnet")
 MODALITIES = ("visual", "text", "both")
 
 
+def _records_explicit_fields(cls: type) -> type:
+    """Wrap the dataclass ``__init__`` so an instance knows which fields its caller set (``_explicit``): a
+    profile then fills only the others. (draccus, grid files and ``from_dict`` pass only the fields they have.)"""
+    generated = cls.__init__
+    names = [f.name for f in fields(cls)]
+
+    @functools.wraps(generated)
+    def __init__(self, *args, **kwargs) -> None:
+        self._explicit = frozenset(names[:len(args)]) | frozenset(kwargs)
+        generated(self, *args, **kwargs)
+
+    cls.__init__ = __init__
+    return cls
+
+
+@_records_explicit_fields
 @dataclass
 class PolicyConfig:
-    # paper | cpu | custom: a named profile overrides the fields it lists (see PROFILES)
+    # paper | cpu | custom: a named profile sets the fields it lists (see PROFILES) that the caller did not set
+    # (--policy.goal_dropout=0 with the cpu profile is 0). dataclasses.replace passes every field, so replacing
+    # `profile` alone applies nothing: build a new PolicyConfig(profile=...) instead.
     profile: str = "cpu"
     # resnet18 | resnet34 (FiLM after every block, average pooled) | convnet (FiLMConvNet, spatial layout kept)
     backbone: str = "resnet18"
@@ -66,8 +85,10 @@ class PolicyConfig:
     def __post_init__(self) -> None:
         if self.profile not in PROFILES:
             raise InputError(f"profile={self.profile!r} is not one of {tuple(PROFILES)}")
+        explicit = getattr(self, "_explicit", frozenset())
         for key, value in PROFILES[self.profile].items():
-            setattr(self, key, value)
+            if key not in explicit:
+                setattr(self, key, value)
         if self.backbone not in BACKBONES:
             raise InputError(f"backbone={self.backbone!r} is not one of {BACKBONES}")
         if self.train_modality not in MODALITIES:
