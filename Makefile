@@ -25,7 +25,7 @@ venv: $(VENV)/.installed
 $(VENV)/.installed: pyproject.toml
 	[ -x $(PY) ] || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --upgrade pip
-	$(PY) -m pip install -e ".[all,dev]"
+	$(PY) -m pip install -e ".[all,cluster,dev]"
 	touch $@
 
 quickstart: system-deps venv

@@ -68,7 +68,13 @@ def test_builtin_grids_parse_and_cover_every_builtin_method():
     for name in ("builtin", "builtin_cpu"):
         grid = load_grid(f"grids/{name}.toml")
         assert len(grid.seeds) == 3
-        assert {c.method for c in grid.cells} == set(BUILTIN_METHODS) - {"no_noise"}
+        assert {c.method for c in grid.cells} == set(BUILTIN_METHODS)
+        main = [c for c in grid.cells if c.method in ("robomutual", "no_collapse", "narrow", "synthetic")]
+        episodes = {c.episodes or grid.eval.episodes for c in main}
+        assert len({c.seed for c in main}) == 3 and min(episodes) * 10 >= 100  # claims 1-2: 3 seeds x >= 100
+        ablations = [c for c in grid.cells if c not in main]
+        assert all(len({a.seed for a in ablations if a.method == m}) >= 2 for m in {a.method for a in ablations})
+        assert all((c.episodes or grid.eval.episodes) * 10 >= 60 for c in ablations)  # claim 3: >= 60 per cell
         assert {(c.train, c.eval) for c in grid.cells} >= {("visual", "text"), ("text", "visual")}
 
 
@@ -120,3 +126,19 @@ def test_builtin_grids_pretrain_with_the_quickstarts_encoder_recipe():
         assert pretrain["learn_logit_scale"] == qs.pretrain_learn_logit_scale
         assert pretrain["endpoint_prob"] == qs.pretrain_endpoint_prob
         assert pretrain["logit_scale"] == qs.pretrain_logit_scale
+
+
+def test_a_block_may_set_its_own_seeds_and_episodes_and_the_first_block_wins():
+    grid = parse_grid({"name": "g", "seeds": [0, 1, 2], "eval": {"episodes": 10, "early_stop": True}, "cells": [
+        {"train": "visual", "eval": "text", "method": "robomutual"},
+        {"train": "visual", "eval": "text", "method": ["robomutual", "delete"], "seeds": [0, 1], "episodes": 6}]})
+    by_id = {c.id: c for c in grid.cells}
+    assert len(grid.cells) == 3 + 2  # robomutual's seeds 0 and 1 are the first block's cells
+    assert [by_id[f"ambiguous/robomutual/train-visual/eval-text/seed-{s}"].episodes for s in (0, 1, 2)] == [None] * 3
+    assert {by_id[f"ambiguous/delete/train-visual/eval-text/seed-{s}"].episodes for s in (0, 1)} == {6}
+    assert "ambiguous/delete/train-visual/eval-text/seed-2" not in by_id
+    assert grid.eval.early_stop
+    with pytest.raises(InputError, match="episodes=0"):
+        parse_grid({"name": "g", "cells": [{"eval": "text", "episodes": 0}]})
+    with pytest.raises(InputError, match="early_stop"):
+        parse_grid({"name": "g", "eval": {"early_stop": True, "success": "last"}, "cells": [{"eval": "text"}]})

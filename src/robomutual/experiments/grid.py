@@ -13,6 +13,9 @@ A grid file is TOML or YAML::
     [eval]      # episodes, max_steps, execution, workers
     [captions]  # captioner = "retrieval" (offline) | "openai" (base_url, model, api_key_env)
     [methods.my_method]   # extra methods: GapConfig fields, encoder, captions
+    [launcher]  # what one training group needs on --launcher=ray|slurm: num_cpus, num_gpus
+    [launcher.slurm]      # --launcher=slurm's job template: partition, gpus_per_node, cpus_per_task, timeout_min,
+                          # mem_gb, setup (shell lines run before the job), additional_parameters (any sbatch flag)
 
     [[cells]]   # every combination of the lists in one block is a cell
     train = ["visual"]
@@ -51,6 +54,9 @@ class Cell:
     eval: str
     method: str
     seed: int
+    # evaluation episodes per task; None: [eval] episodes. Not part of the identity: where two blocks name the
+    # same cell, the first block's count is used
+    episodes: int | None = field(default=None, compare=False)
 
     @property
     def id(self) -> str:
@@ -129,6 +135,8 @@ class EvalSpec:
     # which success a cell reports: any (at any step: LIBERO's official protocol) | last (at the last step:
     # the Robo-MUTUAL code's); both are kept in each cell's result
     success: str = "any"
+    # end an episode once its any-step outcome is fixed (as the quickstart; only success "any" is then known)
+    early_stop: bool = False
 
 
 @dataclass
@@ -138,6 +146,43 @@ class CaptionSpec:
     base_url: str | None = None
     model: str | None = None
     api_key_env: str = "OPENAI_API_KEY"
+
+
+@dataclass
+class SlurmSpec:
+    """One SLURM job (per training group) of ``--launcher=slurm``; None: the [launcher] value / SLURM's default."""
+
+    partition: str | None = None
+    gpus_per_node: int | None = None  # default: [launcher] num_gpus
+    cpus_per_task: int | None = None  # default: [launcher] num_cpus
+    timeout_min: int = 24 * 60
+    mem_gb: float | None = None
+    # shell lines the job runs first (`module load cuda`, `source .venv/bin/activate`)
+    setup: list[str] = field(default_factory=list)
+    # any other sbatch flag, without its dashes: {account = "proj", qos = "high", constraint = "a100"}
+    additional_parameters: dict = field(default_factory=dict)
+
+
+@dataclass
+class LauncherSpec:
+    """What one training group (a policy, then each of its evaluations) needs from a worker."""
+
+    num_cpus: float = 1
+    num_gpus: float = 0
+    slurm: SlurmSpec = field(default_factory=SlurmSpec)
+
+
+def _launcher_from(data: dict, where: str) -> LauncherSpec:
+    table = dict(data)
+    slurm = _dataclass_from(SlurmSpec, dict(table.pop("slurm", {})), f"{where} [launcher.slurm]")
+    spec = _dataclass_from(LauncherSpec, {**table, "slurm": slurm}, f"{where} [launcher]")
+    if not all(isinstance(v, int | float) for v in (spec.num_cpus, spec.num_gpus)) or spec.num_cpus <= 0 \
+            or spec.num_gpus < 0:
+        raise InputError(f"{where} [launcher]: num_cpus={spec.num_cpus} must be > 0 and num_gpus={spec.num_gpus} >= 0")
+    if not isinstance(slurm.additional_parameters, dict) or not isinstance(slurm.setup, list):
+        raise InputError(f"{where} [launcher.slurm]: additional_parameters must be a table and setup a list of "
+                         "shell lines")
+    return spec
 
 
 @dataclass
@@ -154,6 +199,7 @@ class Grid:
     eval: EvalSpec = field(default_factory=EvalSpec)
     captions: CaptionSpec = field(default_factory=CaptionSpec)
     source: Path | None = None
+    launcher: LauncherSpec = field(default_factory=LauncherSpec)
 
 
 def _dataclass_from(cls, data: dict, where: str):
@@ -191,7 +237,7 @@ def parse_grid(data: dict, source: Path | None = None) -> Grid:
     where = str(source or "grid")
     data = dict(data)
     allowed = {"name", "suites", "seeds", "data_root", "data", "encoder", "policy", "eval", "captions", "methods",
-               "cells"}
+               "launcher", "cells"}
     unknown = sorted(set(data) - allowed)
     if unknown:
         raise InputError(f"{where}: unknown top-level keys {unknown}; allowed: {sorted(allowed)}")
@@ -241,6 +287,9 @@ def parse_grid(data: dict, source: Path | None = None) -> Grid:
     eval_spec = _dataclass_from(EvalSpec, data.get("eval", {}), f"{where} [eval]")
     if eval_spec.success not in ("any", "last"):
         raise InputError(f"{where} [eval]: success={eval_spec.success!r} must be 'any' or 'last'")
+    if eval_spec.early_stop and eval_spec.success != "any":
+        raise InputError(f"{where} [eval]: early_stop = true ends episodes before their last step, so success must "
+                         "be 'any'")
     captions = _dataclass_from(CaptionSpec, data.get("captions", {}), f"{where} [captions]")
     if captions.captioner not in ("retrieval", "openai"):
         raise InputError(f"{where} [captions]: captioner={captions.captioner!r} must be 'retrieval' or 'openai'")
@@ -257,9 +306,14 @@ def parse_grid(data: dict, source: Path | None = None) -> Grid:
     cells: list[Cell] = []
     for i, block in enumerate(blocks):
         bw = f"{where} cells[{i}]"
-        unknown = sorted(set(block) - {"train", "eval", "method"})
+        unknown = sorted(set(block) - {"train", "eval", "method", "seeds", "episodes"})
         if unknown:
-            raise InputError(f"{bw}: unknown keys {unknown}; a block has train, eval and method")
+            raise InputError(f"{bw}: unknown keys {unknown}; a block has train, eval, method and optionally seeds "
+                             "and episodes (per task)")
+        block_seeds = [int(s) for s in _as_list(block.get("seeds", seeds), "seeds", bw)]
+        episodes = block.get("episodes")
+        if episodes is not None and (isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1):
+            raise InputError(f"{bw}: episodes={episodes!r} must be a positive integer (evaluation episodes per task)")
         trains = _as_list(block.get("train", TRAIN_MODALITIES[0]), "train", bw)
         evals = _as_list(block.get("eval", []), "eval", bw)
         names = _as_list(block.get("method", "robomutual"), "method", bw)
@@ -273,10 +327,10 @@ def parse_grid(data: dict, source: Path | None = None) -> Grid:
                                  "(or define it under [methods.<name>])")
             if methods[name].captions and train != "text":
                 raise InputError(f"{bw}: method {name!r} trains on synthetic captions, so its train must be 'text'")
-            cells += [Cell(suite, train, ev, name, seed) for suite in suites for seed in seeds]
+            cells += [Cell(suite, train, ev, name, seed, episodes) for suite in suites for seed in block_seeds]
     unique = list(dict.fromkeys(cells))
     return Grid(str(data["name"]), unique, methods, suites, seeds, Path(data.get("data_root", "data")), data_spec,
-                encoder, policy, eval_spec, captions, source)
+                encoder, policy, eval_spec, captions, source, _launcher_from(data.get("launcher", {}), where))
 
 
 def load_grid(path: str | Path) -> Grid:

@@ -21,6 +21,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -41,12 +42,15 @@ from robomutual.experiments.captions import (
     normalize_instruction,
     retrieval_captions,
 )
-from robomutual.experiments.grid import Cell, Grid, load_grid
+from robomutual.experiments.grid import Cell, Grid, load_grid, read_grid_file
 from robomutual.gap.stats import GapStats
 from robomutual.policy.train import TrainConfig, train
 from robomutual.pretrain.train import PretrainConfig, pretrain
 from robomutual.runs import RunConfig
 from robomutual.runtime import configure_threads
+
+if TYPE_CHECKING:
+    from robomutual.experiments.launchers import Launcher
 
 PROMPT_OF_EVAL = {"visual": "visual", "text": "text", "paraphrase": "paraphrase"}
 
@@ -60,6 +64,15 @@ class ExperimentConfig(RunConfig):
     # (ids: suite/method/train-x/eval-y/seed-n).
     only: str | None = None
     progress: bool = True
+    # Where the cells run (robomutual.experiments.launchers): local (this machine) | ray | slurm.
+    launcher: str = "local"
+    # --launcher=local: processes running training groups at once (1: every cell in this process, in turn)
+    workers: int = 1
+    # --launcher=ray: the cluster's address (default: a Ray instance started on this machine)
+    ray_address: str | None = None
+    # CPUs / GPUs one training group needs on Ray or SLURM; default: the grid's [launcher] table (1 CPU, 0 GPU)
+    num_cpus: float | None = None
+    num_gpus: float | None = None
     # (--output_dir: the grid folder; default outputs/experiment/<grid name>, fixed so that a re-run resumes)
 
 
@@ -224,7 +237,9 @@ class GridRunner:
     def cell_dir(self, cell: Cell) -> Path:
         return self.root / "cells" / cell.id
 
-    def trained_policy(self, cell: Cell) -> Path:
+    def trained_policy(self, cell: Cell, shared_only: bool = False) -> Path | None:
+        """The cell's trained policy (trained now unless its marker says it is done); with ``shared_only``,
+        only the shared stages it needs, computed or found (what a launcher computes before dispatching)."""
         g, method = self.grid, self.grid.methods[cell.method]
         out = self.training_dir(cell) / "train"
         kind = "captioned" if method.captions else method.encoder
@@ -232,6 +247,8 @@ class GridRunner:
         encoder_dir = self.encoder_dir(method.encoder if not method.captions else "broad")
         gap_stats = self.gap_stats(kind)
         dataset = self.data(cell.suite).demos
+        if shared_only:
+            return None
 
         def work() -> dict:
             policy = g.policy.policy_config()
@@ -274,7 +291,8 @@ class GridRunner:
         t = time.perf_counter()
         evaluate(EvalConfig(policy=str(checkpoint), suite=cell.suite, tasks=g.data.tasks,
                             prompt=PROMPT_OF_EVAL[cell.eval], prompt_dataset=str(data.prompts),
-                            episodes=g.eval.episodes, max_steps=g.eval.max_steps,
+                            episodes=cell.episodes or g.eval.episodes, max_steps=g.eval.max_steps,
+                            early_stop=g.eval.early_stop,
                             image_size=g.eval.image_size or g.data.image_size,
                             execution=g.eval.execution, workers=g.eval.workers, seed=cell.seed, videos_per_task=0,
                             output_dir=eval_dir, threads=self.threads))
@@ -295,7 +313,10 @@ class GridRunner:
         _write_json(marker, result)
         return result
 
-    def run(self, cells: list[Cell]) -> list[dict]:
+    def run(self, cells: list[Cell], launcher: Launcher | None = None) -> list[dict]:
+        """Every cell's result. The shared stages the cells to run need are computed here first, in this process;
+        then the cells run here one after another, or, with a launcher, each training group (the cells of one
+        policy) as one task on a worker."""
         from tqdm import tqdm
 
         done = [c for c in cells if (self.cell_dir(c) / "result.json").is_file()]
@@ -305,15 +326,29 @@ class GridRunner:
         results = [self.run_cell(c) for c in done]
         # cells of one training run next to each other, so its policy is trained once, then evaluated
         todo.sort(key=lambda c: (c.training_id, c.eval))
+        for cell in todo:  # once, before any worker starts: no two workers ever compute a shared stage
+            self.trained_policy(cell, shared_only=True)
         bar = tqdm(total=len(cells), initial=len(done), unit="cell", desc=f"grid {self.grid.name}",
                    disable=not self.show_progress)
-        for cell in todo:
-            bar.set_postfix_str(cell.id)
-            result = self.run_cell(cell)
+
+        def finished(result: dict) -> None:
             results.append(result)
             bar.update(1)
-            print(f"[experiment] {cell.id}: {result['pc_success']:.1f}% ({result['cell_seconds']:.0f} s)", flush=True)
-        bar.close()
+            print(f"[experiment] {result['id']}: {result['pc_success']:.1f}% ({result['cell_seconds']:.0f} s)",
+                  flush=True)
+
+        try:
+            if launcher is None:
+                for cell in todo:
+                    bar.set_postfix_str(cell.id)
+                    finished(self.run_cell(cell))
+            else:
+                groups: dict[str, list[Cell]] = {}
+                for cell in todo:
+                    groups.setdefault(cell.training_id, []).append(cell)
+                launcher.dispatch(list(groups.values()), finished)
+        finally:
+            bar.close()
         return results
 
 
@@ -348,17 +383,33 @@ def grid_folder(cfg: ExperimentConfig, grid: Grid) -> Path:
     return Path(cfg.output_dir) if cfg.output_dir is not None else Path(cfg.output_root) / "experiment" / grid.name
 
 
+def same_grid(recorded: Path, current: Path) -> bool:
+    """Whether a grid file holds the grid a folder was run with: the same text, or the same settings but for
+    the [launcher] table (where cells run changes none of their results)."""
+    if recorded.read_text() == current.read_text():
+        return True
+    try:
+        old, new = read_grid_file(recorded), read_grid_file(current)
+    except Exception:  # a recorded copy that no longer parses is another version
+        return False
+    old.pop("launcher", None)
+    new.pop("launcher", None)
+    return old == new
+
+
 def run_experiment(cfg: ExperimentConfig) -> Path:
+    from robomutual.experiments.launchers import check_launcher, make_launcher
     from robomutual.experiments.report import write_report
 
     if not cfg.grid:
         raise InputError("a grid file is required: `robomutual experiment grids/builtin.toml`")
+    check_launcher(cfg)
     grid = load_grid(cfg.grid)
     threads = configure_threads(cfg.threads)
     root = grid_folder(cfg, grid)
     root.mkdir(parents=True, exist_ok=True)
     recorded = root / "grid_source" / Path(cfg.grid).name
-    if recorded.is_file() and recorded.read_text() != Path(cfg.grid).read_text():
+    if recorded.is_file() and not same_grid(recorded, Path(cfg.grid)):
         raise InputError(f"{root} holds results of a different version of {cfg.grid} (kept in {recorded}); "
                          "pass another --output_dir or remove that folder")
     recorded.parent.mkdir(parents=True, exist_ok=True)
@@ -366,12 +417,14 @@ def run_experiment(cfg: ExperimentConfig) -> Path:
     _write_json(root / "grid.json", {"name": grid.name, "source": str(cfg.grid), "cells": len(grid.cells),
                                      "methods": {k: m.to_dict() for k, m in grid.methods.items()}})
     cells = select_cells(grid.cells, cfg.only)
+    launcher = make_launcher(cfg, grid, root)
     start = time.perf_counter()
-    GridRunner(grid, root, threads, cfg.progress).run(cells)
+    GridRunner(grid, root, threads, cfg.progress).run(cells, launcher)
     timing_path = root / "timing.json"
     timing = json.loads(timing_path.read_text()) if timing_path.is_file() else {"sessions": []}
     timing["sessions"].append({"cells": len(cells), "seconds": time.perf_counter() - start,
-                               "finished": time.strftime("%Y-%m-%d %H:%M:%S")})
+                               "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
+                               **(launcher.info() if launcher else {"launcher": "local", "workers": 1})})
     _write_json(timing_path, timing)
     report = write_report(root)
     print(f"[experiment {grid.name}] report -> {report}")

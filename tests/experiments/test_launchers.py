@@ -1,0 +1,291 @@
+"""`robomutual experiment --launcher=local|ray|slurm` on a tiny grid: 2 training groups (2 seeds) of 2 cells each.
+
+SLURM is tested only by the job specs it would submit: there is no SLURM here, so fake `srun` and `sbatch`
+record what submitit hands them, and nothing runs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import sys
+import threading
+import time
+import tomllib
+from pathlib import Path
+
+import pytest
+import yaml
+
+from robomutual.cli import main
+from robomutual.errors import InputError
+from robomutual.experiments import runner as runner_module
+from robomutual.experiments.grid import load_grid, parse_grid
+from robomutual.experiments.launchers import (
+    GridTaskError,
+    LocalLauncher,
+    SlurmLauncher,
+    import_ray,
+    make_launcher,
+)
+from robomutual.experiments.runner import ExperimentConfig, same_grid
+from tests.experiments.conftest import TINY_GRID, finished_results
+
+# a convnet policy a few kB large: checkpoints cost nothing, a training step a few milliseconds
+FAST_POLICY = {
+    "backbone": "convnet",
+    "conv_widths": [8, 16],
+    "feature_dim": 32,
+    "film_hidden_mult": 1,
+    "mlp_width": 32,
+}
+GROUPS = {"ambiguous/robomutual/train-visual/seed-0", "ambiguous/robomutual/train-visual/seed-1"}
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory) -> Path:
+    """One data_root for the module: the demos are generated once (grids share data_root's datasets)."""
+    return tmp_path_factory.mktemp("data")
+
+
+def write_grid(folder: Path, data_root: Path, steps: int = 8, **tables) -> Path:
+    """The tiny grid of test_runner with one block (robomutual, trained on visual goals, 2 eval modalities)."""
+    data = tomllib.loads(TINY_GRID.format(data=data_root))
+    data["name"] = "launch"
+    data["policy"].update(FAST_POLICY, steps=steps)
+    data["cells"] = [{"train": "visual", "eval": ["text", "visual"], "method": "robomutual"}]
+    data.update(tables)
+    path = folder / "launch.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def _valid(results: dict[str, str]) -> dict[str, dict]:
+    out = {}
+    for path, text in results.items():
+        result = json.loads(text)
+        # 2 tasks x 1 episode
+        assert result["success_any"]["n"] == 2 and 0 <= result["pc_success"] <= 100, path
+        out[result["id"]] = result
+    return out
+
+
+def _weights(out: Path, training_id: str) -> dict:
+    from safetensors.torch import load_file
+
+    return load_file(out / "cells" / training_id / "train" / "checkpoints" / "last" / "model.safetensors")
+
+
+def test_local_pool_computes_shared_stages_once_and_matches_one_worker(tmp_path, data_root, monkeypatch):
+    grid = write_grid(tmp_path, data_root)
+    out = tmp_path / "two_workers"
+    computed: list[Path] = []  # the markers whose work ran in this (the calling) process
+    real_once = runner_module.once
+
+    def spy(marker, work):
+        return real_once(marker, lambda: (computed.append(marker), work())[1])
+
+    monkeypatch.setattr(runner_module, "once", spy)
+    at_dispatch: dict[Path, tuple[int, int]] = {}
+    real_dispatch = LocalLauncher.dispatch
+
+    def dispatch(self, groups, on_result):
+        assert {g[0].training_id for g in groups} == GROUPS and all(len(g) == 2 for g in groups)
+        for marker in (out / "shared").rglob("*.json"):
+            at_dispatch[marker] = (marker.stat().st_ino, marker.stat().st_mtime_ns)
+        return real_dispatch(self, groups, on_result)
+
+    monkeypatch.setattr(LocalLauncher, "dispatch", dispatch)
+    assert main(["experiment", str(grid), f"--output_dir={out}", "--workers=2", "--progress=false"]) == 0
+
+    two = _valid(finished_results(out))
+    assert len(two) == 4
+    shared = [m for m in computed if out / "shared" in m.parents]
+    assert shared and len(shared) == len(set(shared)), "a shared stage was computed twice"
+    assert set(shared) == {m for m in at_dispatch if m.name.endswith("done.json")}  # all, before dispatching
+    assert not [m for m in computed if out / "cells" in m.parents], "a cell ran in the calling process"
+    # no worker wrote a shared marker: each is the file the calling process wrote before dispatching
+    assert at_dispatch and {m: (m.stat().st_ino, m.stat().st_mtime_ns) for m in at_dispatch} == at_dispatch
+    assert set((out / "shared").rglob("*.json")) == set(at_dispatch)
+    pids = {json.loads((out / "cells" / g / "worker.json").read_text())["pid"] for g in GROUPS}
+    assert os.getpid() not in pids
+    session = json.loads((out / "timing.json").read_text())["sessions"][-1]
+    assert session["launcher"] == "local" and session["workers"] == 2 and session["threads_per_worker"] == 1
+    assert "4 of 4 cells finished" in (out / "report.md").read_text()
+
+    # one worker (today's in-process run) on the same shared stages gives the same cells, results and policies
+    monkeypatch.undo()
+    one_dir = tmp_path / "one_worker"
+    shutil.copytree(out / "shared", one_dir / "shared")
+    assert main(["experiment", str(grid), f"--output_dir={one_dir}", "--progress=false", "--threads=1"]) == 0
+    one = _valid(finished_results(one_dir))
+    assert set(one) == set(two)
+    keys = ("pc_success", "success_any", "success_last", "per_task", "command")
+    assert {c: {k: r[k] for k in keys} for c, r in one.items()} == {
+        c: {k: r[k] for k in keys} for c, r in two.items()
+    }
+    for group in GROUPS:
+        a, b = _weights(out, group), _weights(one_dir, group)
+        assert a.keys() == b.keys() and all((a[k] == b[k]).all() for k in a), group
+    session = json.loads((one_dir / "timing.json").read_text())["sessions"][-1]
+    assert session["launcher"] == "local" and session["workers"] == 1
+
+
+def test_ray_worker_killed_mid_training_resumes_its_policy(tmp_path, data_root, capsys):
+    try:
+        ray = import_ray()
+    except InputError:
+        pytest.skip("ray is not installed (pip install 'robomutual[cluster]')")
+    # long enough a training that the kill lands between its first checkpoint and its end
+    grid = write_grid(tmp_path, data_root, steps=240)
+    out = tmp_path / "ray"
+    victim = out / "cells" / "ambiguous/robomutual/train-visual/seed-0"
+    killed: dict = {}
+
+    def kill_after_first_checkpoint() -> None:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and not killed:
+            if (victim / "worker.json").is_file() and (victim / "train" / "checkpoints" / "last").exists():
+                killed["done_before"] = (victim / "train.done.json").exists()
+                killed["step"] = (victim / "train" / "checkpoints" / "last").resolve().name
+                killed["pid"] = json.loads((victim / "worker.json").read_text())["pid"]
+                os.kill(killed["pid"], signal.SIGKILL)
+            time.sleep(0.02)
+
+    ray.init(num_cpus=2, include_dashboard=False, object_store_memory=200 * 1024**2)
+    try:
+        watcher = threading.Thread(target=kill_after_first_checkpoint, daemon=True)
+        watcher.start()
+        # Ray re-runs a task whose worker died: the retry resumes the policy and the run completes
+        first = main(["experiment", str(grid), f"--output_dir={out}", "--launcher=ray", "--progress=false"])
+        watcher.join(timeout=1)
+        assert killed.get("pid"), "the watched group's worker never wrote its first checkpoint"
+        assert not killed["done_before"], "the kill landed after the training ended: make it longer"
+        assert first == 0
+        # a re-run finds every cell finished
+        assert (
+            main(["experiment", str(grid), f"--output_dir={out}", "--launcher=ray", "--progress=false"]) == 0
+        )
+    finally:
+        ray.shutdown()
+    assert "4 cells: 4 finished, 0 to run" in capsys.readouterr().out
+    results = _valid(finished_results(out))
+    assert len(results) == 4 and all(len(list((out / "cells" / c).glob("result.json"))) == 1 for c in results)
+    # the killed group resumed from its last checkpoint (its last training run started with --resume)
+    train_config = json.loads((victim / "train" / "config.json").read_text())["config"]
+    assert train_config["resume"] == str(victim / "train"), "the killed policy was trained again from nothing"
+    assert json.loads((victim / "worker.json").read_text())["pid"] != killed["pid"]
+    assert int(killed["step"]) < 240 and json.loads((victim / "train.done.json").read_text())
+    sessions = json.loads((out / "timing.json").read_text())["sessions"]
+    assert {s["launcher"] for s in sessions} == {"ray"} and sessions[0]["workers"] == 2
+
+
+FAKE_SLURM = """#!/bin/sh
+# stands in for sbatch: keeps each submitted script, answers like sbatch
+cp "$1" "{record}/$(date +%s%N).sh"
+echo "Submitted batch job 4242"
+"""
+
+
+def test_slurm_submits_one_job_per_training_group_from_the_template(tmp_path, data_root, monkeypatch):
+    # SLURM is tested only by its job specs: the sbatch script and the pickled task of each job
+    pytest.importorskip("submitit", reason="submitit is not installed (pip install 'robomutual[cluster]')")
+    from submitit.core.utils import DelayedSubmission
+
+    bin_dir, record = tmp_path / "bin", tmp_path / "submitted"
+    bin_dir.mkdir()
+    record.mkdir()
+    (bin_dir / "sbatch").write_text(FAKE_SLURM.format(record=record))
+    (bin_dir / "srun").write_text("#!/bin/sh\nexit 1\n")  # submitit looks for srun to know SLURM is here
+    for tool in bin_dir.iterdir():
+        tool.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{bin_dir}{os.pathsep}{os.environ['PATH']}")
+    slurm = {
+        "partition": "gpu-a100",
+        "gpus_per_node": 1,
+        "cpus_per_task": 4,
+        "timeout_min": 90,
+        "mem_gb": 16,
+        "setup": ["source .venv/bin/activate"],
+        "additional_parameters": {"account": "robots", "qos": "high"},
+    }
+    grid_file = write_grid(tmp_path, data_root, launcher={"num_cpus": 2, "slurm": slurm})
+    root = tmp_path / "grid"
+    (root / "grid_source").mkdir(parents=True)
+    shutil.copyfile(grid_file, root / "grid_source" / grid_file.name)
+    grid = load_grid(grid_file)
+    launcher = make_launcher(ExperimentConfig(grid=str(grid_file), launcher="slurm"), grid, root)
+    assert isinstance(launcher, SlurmLauncher)
+    groups: dict[str, list] = {}
+    for cell in grid.cells:
+        groups.setdefault(cell.training_id, []).append(cell)
+
+    jobs = launcher.submit(launcher.tasks(list(groups.values())))
+
+    scripts = list(record.iterdir())
+    assert len(scripts) == 1, "the groups go as one job array"
+    text = scripts[0].read_text()
+    for line in (
+        "#SBATCH --partition=gpu-a100",
+        "#SBATCH --gpus-per-node=1",
+        "#SBATCH --cpus-per-task=4",
+        "#SBATCH --time=90",
+        "#SBATCH --mem=16GB",
+        "#SBATCH --account=robots",
+        "#SBATCH --qos=high",
+        "#SBATCH --array=0-1%2",
+        "#SBATCH --job-name=robomutual-launch",
+        "source .venv/bin/activate",
+    ):
+        assert line in text, line
+    assert f"{sys.executable} -u -m submitit.core._submit" in text
+    assert [job.job_id for job in jobs] == ["4242_0", "4242_1"] and launcher.info()["workers"] == 2
+    tasks = [DelayedSubmission.load(job.paths.submitted_pickle).args[0] for job in jobs]
+    assert [t.cells for t in tasks] == [tuple(g) for g in groups.values()]  # one job per training group
+    assert {t.threads for t in tasks} == {4} and {t.root for t in tasks} == {str(root)}
+    assert tasks[0].grid_file == str(root / "grid_source" / grid_file.name) and tasks[0].source == str(
+        grid_file
+    )
+
+
+def test_unknown_launchers_and_launcher_keys_are_refused_by_name(tmp_path, data_root, capsys, monkeypatch):
+    grid = write_grid(tmp_path, data_root)
+    assert main(["experiment", str(grid), f"--output_dir={tmp_path / 'out'}", "--launcher=kubernetes"]) == 1
+    err = capsys.readouterr().err
+    assert "kubernetes" in err and "local, ray, slurm" in err and not (tmp_path / "out").exists()
+    assert main(["experiment", str(grid), "--launcher=ray", "--workers=2"]) == 1
+    assert "--workers applies to --launcher=local" in capsys.readouterr().err
+    data = tomllib.loads(TINY_GRID.format(data=data_root))
+    with pytest.raises(InputError, match=r"\[launcher.slurm\].*'partion'"):
+        parse_grid({**data, "launcher": {"slurm": {"partion": "gpu"}}})
+    with pytest.raises(InputError, match=r"\[launcher\].*'num_cpu'"):
+        parse_grid({**data, "launcher": {"num_cpu": 2}})
+    with pytest.raises(InputError, match="num_gpus=-1"):
+        parse_grid({**data, "launcher": {"num_gpus": -1}})
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if Ray were not installed
+    with pytest.raises(InputError, match=r"robomutual\[cluster\]"):
+        import_ray()
+
+
+def test_a_failing_group_fails_the_run_with_its_cell_id_and_traceback(tmp_path, data_root):
+    grid = load_grid(write_grid(tmp_path, data_root))
+    cfg = ExperimentConfig(grid=str(tmp_path / "gone.yaml"), workers=2)  # the workers find no grid file
+    launcher = make_launcher(cfg, grid, tmp_path / "out")
+    finished = []
+    with pytest.raises(GridTaskError) as info:
+        launcher.dispatch([[c for c in grid.cells if c.seed == 0]], finished.append)
+    message = str(info.value)
+    assert grid.cells[0].id in message and "Traceback (most recent call last)" in message
+    assert "gone.yaml does not exist" in message and "local worker" in message and not finished
+
+
+def test_a_grid_changed_only_in_its_launcher_table_is_the_same_grid(tmp_path, data_root):
+    (tmp_path / "a").mkdir()
+    recorded = write_grid(tmp_path / "a", data_root)
+    moved = write_grid(tmp_path, data_root, launcher={"num_cpus": 4, "slurm": {"partition": "gpu"}})
+    changed = tmp_path / "c.yaml"
+    changed.write_text(moved.read_text().replace("steps: 8", "steps: 9"))
+    assert same_grid(recorded, recorded) and same_grid(recorded, moved)
+    assert not same_grid(recorded, changed)
