@@ -1,4 +1,4 @@
-"""Claims tested on episodes: the bootstrap against explicit resampling, verdicts, pairing, and the seed level."""
+"""Claims tested on episodes: calibration under the null, verdicts, pairing, the seed level, the blind gate."""
 
 from __future__ import annotations
 
@@ -13,10 +13,10 @@ from robomutual.experiments.claims import (
     UNCLEAR,
     Claim,
     Episodes,
-    bootstrap,
     check_claim,
     check_claims,
     collect,
+    condition_intervals,
     paper_claims,
 )
 
@@ -28,42 +28,55 @@ def _episodes(rates_per_seed: list[list[float]], n: int = 20) -> Episodes:
                     np.full(rates.shape, float(n)), np.round(rates * n))
 
 
-def test_binomial_draws_match_resampling_seeds_then_episodes_explicitly():
-    ep = _episodes([[0.9, 0.2], [0.5, 0.5], [0.7, 0.1]], n=10)
-    fast = bootstrap(ep, reps=20_000, seed=1)[0]
-    # the same hierarchical bootstrap written out: draw seeds, then each (seed, task)'s episodes
-    rng = np.random.default_rng(2)
-    outcomes = [[np.r_[np.ones(int(k)), np.zeros(int(n - k))] for n, k in zip(ns, ks, strict=True)]
-                for ns, ks in zip(ep.n, ep.successes, strict=True)]
-    slow = []
-    for _ in range(4000):
-        seeds = rng.integers(0, 3, 3)
-        slow.append(100 * np.mean([[rng.choice(o, o.size).mean() for o in outcomes[s]] for s in seeds]))
-    assert fast.mean() == pytest.approx(np.mean(slow), abs=0.5)
-    assert fast.std() == pytest.approx(np.std(slow), rel=0.06)
-    assert fast.mean() == pytest.approx(ep.pc_success, abs=0.3)
+GREATER = Claim("2", "a beats b", ("a", "v", "t"), ("b", "v", "t"))
+
+
+@pytest.mark.parametrize("seeds", [2, 3])
+def test_a_null_difference_is_called_rarely_when_seeds_differ(seeds):
+    # both sides have the same expected success, each seed its own true rate (spread 10 points), 10 tasks x 10
+    # episodes: a verdict other than "cannot tell" is a false call. (A percentile bootstrap calls 17-21%.)
+    rng = np.random.default_rng(seeds)
+    calls = 0
+    for _ in range(400):
+        sides = []
+        for _side in range(2):
+            p = np.clip(0.5 + 0.1 * rng.standard_normal((seeds, 1)), 0, 1) * np.ones((seeds, 10))
+            sides.append(Episodes(list(range(seeds)), [f"t{i}" for i in range(10)], np.full((seeds, 10), 10.0),
+                                  rng.binomial(10, p).astype(float)))
+        calls += check_claim(GREATER, *sides)["verdict"] != UNCLEAR
+    assert calls / 400 <= 0.075
 
 
 def test_verdicts_follow_the_interval():
     good, bad = _episodes([[0.9] * 2] * 3, n=50), _episodes([[0.4] * 2] * 3, n=50)
-    greater = Claim("2", "a beats b", ("a", "v", "t"), ("b", "v", "t"))
-    assert check_claim(greater, good, bad)["verdict"] == HOLDS
-    assert check_claim(greater, bad, good)["verdict"] == FAILS
-    few_a, few_b = _episodes([[0.6]], n=5), _episodes([[0.4]], n=5)
-    result = check_claim(greater, few_a, few_b)
-    assert result["verdict"] == UNCLEAR and result["ci95"][0] < 0 < result["ci95"][1]
+    assert check_claim(GREATER, good, bad)["verdict"] == HOLDS
+    assert check_claim(GREATER, bad, good)["verdict"] == FAILS
+    one_seed = check_claim(GREATER, _episodes([[1.0]], n=100), _episodes([[0.0]], n=100))
+    assert one_seed["verdict"] == UNCLEAR and "fewer than 2 seeds" in one_seed["test"]  # no seed spread known
 
     ratio = Claim("1", "a reaches 0.8 b", ("a", "v", "t"), ("b", "v", "v"), "ratio", 0.8)
     near, full = _episodes([[0.46] * 2] * 3, n=200), _episodes([[0.5] * 2] * 3, n=200)  # 0.92 x
     out = check_claim(ratio, near, full)
     assert out["statistic"] == pytest.approx(46 - 0.8 * 50) and out["verdict"] == HOLDS
     assert out["ratio"] == pytest.approx(0.92)
+    # identical seeds: the interval is the episodes' binomial one, 1.96 x its standard error
+    se = np.sqrt((1e4 * 2 * 0.46 * 0.54 / 200 / 4 + 0.64 * 1e4 * 2 * 0.25 / 200 / 4) / 3)
+    assert out["ci95"][1] - out["ci95"][0] == pytest.approx(2 * 1.96 * se, rel=1e-3)
     assert check_claim(ratio, _episodes([[0.2] * 2] * 3, n=50), full)["verdict"] == FAILS  # 0.4 x
 
     comparable = Claim("3", "comparable", ("a", "v", "t"), ("b", "v", "t"), "comparable")
-    assert check_claim(comparable, full, _episodes([[0.52] * 2] * 3, n=50))["verdict"] == HOLDS
+    assert check_claim(comparable, full, _episodes([[0.52] * 2] * 3, n=200))["verdict"] == HOLDS
     assert check_claim(comparable, good, bad)["verdict"] == FAILS  # 50 points apart
-    assert check_claim(comparable, few_a, few_b)["verdict"] == UNCLEAR
+    assert check_claim(comparable, _episodes([[0.6]] * 3, n=5), _episodes([[0.4]] * 3, n=5))["verdict"] == UNCLEAR
+
+
+def test_the_seed_level_uses_t_quantiles():
+    # per-seed differences 10, 20, 30 with negligible episode noise: mean 20 +- t(2) x 10 / sqrt(3)
+    a = _episodes([[0.5], [0.6], [0.7]], n=10**6)
+    b = _episodes([[0.4], [0.4], [0.4]], n=10**6)
+    lo, hi = check_claim(GREATER, a, b)["ci95"]
+    half = 4.302652729749462 * 10 / np.sqrt(3)
+    assert (lo, hi) == (pytest.approx(20 - half, abs=0.05), pytest.approx(20 + half, abs=0.05))
 
 
 def test_seeds_that_disagree_widen_the_interval_beyond_what_pooled_episodes_say():
@@ -78,14 +91,17 @@ def test_seeds_that_disagree_widen_the_interval_beyond_what_pooled_episodes_say(
 
 
 def test_sides_that_share_seeds_are_paired():
-    # a is b plus 10 points on every seed, while seeds differ by 60 points: paired, the gap is clear
-    b = _episodes([[0.2], [0.5], [0.8]], n=200)
-    a = _episodes([[0.3], [0.6], [0.9]], n=200)
-    paired = check_claim(Claim("2", "x", ("a", "v", "t"), ("b", "v", "t")), a, b)
-    unpaired_b = Episodes([10, 11, 12], b.tasks, b.n, b.successes)  # other seeds: drawn independently
-    unpaired = check_claim(Claim("2", "x", ("a", "v", "t"), ("b", "v", "t")), a, unpaired_b)
-    assert paired["verdict"] == HOLDS and unpaired["verdict"] == UNCLEAR
-    assert np.diff(paired["ci95"])[0] < np.diff(unpaired["ci95"])[0] / 3
+    # a is b plus 10 points on every seed, while seeds differ by 30 points: paired, the gap is clear
+    b = _episodes([[0.2], [0.5], [0.8]], n=2000)
+    a = _episodes([[0.3], [0.6], [0.9]], n=2000)
+    paired = check_claim(GREATER, a, b)
+    unpaired_b = Episodes([10, 11, 12], b.tasks, b.n, b.successes)  # other seeds: Welch
+    unpaired = check_claim(GREATER, a, unpaired_b)
+    assert paired["verdict"] == HOLDS and "paired on 3 seeds" in paired["test"]
+    assert unpaired["verdict"] == UNCLEAR and "Welch" in unpaired["test"]
+    # partly shared seeds pair on the shared ones
+    partial = Episodes([0, 1], b.tasks, b.n[:2], b.successes[:2])
+    assert "paired on 2 seeds" in check_claim(GREATER, a, partial)["test"]
 
 
 def _cell(tmp_path, method, train, ev, seed, outcomes, protocol="success_any"):
@@ -107,9 +123,39 @@ def test_collect_counts_episodes_per_seed_and_task_under_the_cells_protocol(tmp_
     assert ours.n.tolist() == [[3, 3], [3, 3]] and ours.successes.tolist() == [[2, 1], [2, 1]]
     assert ours.pc_success == pytest.approx(50.0)
     assert eps[("ambiguous", "narrow", "visual", "text")].pc_success == 0.0  # success_last is False everywhere
-    claims = check_claims(results, reps=2000)
+    claims = check_claims(results)
     assert [c["claim"] for c in claims] == ["beats the narrow encoder, trained on visual goals, prompted with text"]
     assert claims[0]["episodes"] == [12, 6] and claims[0]["seeds"] == [2, 1]
+    mean, interval = condition_intervals(results)[("ambiguous", "robomutual", "visual", "text")]
+    assert mean == pytest.approx(50.0) and interval[0] < 50 < interval[1]
+    assert condition_intervals(results)[("ambiguous", "narrow", "visual", "text")][1] is None  # one seed
+
+
+def _conditions(tmp_path, rates: dict[tuple[str, str], float], seeds=(0, 1, 2), n=200):
+    """Cells of robomutual trained on visual goals with these success rates per eval modality."""
+    out = []
+    for (train, ev), rate in rates.items():
+        for s in seeds:
+            k = round(rate * n)
+            out.append(_cell(tmp_path, "robomutual", train, ev, s, {"x": [1] * k + [0] * (n - k)}))
+    return out
+
+
+def test_transfer_counts_only_where_the_blind_control_shows_the_prompt_is_used(tmp_path):
+    (tmp_path / "ignored").mkdir()
+    (tmp_path / "used").mkdir()
+    (tmp_path / "none").mkdir()
+    # a policy that ignores its prompt: every modality and the blind control at 50%
+    ignored = check_claims(_conditions(tmp_path / "ignored", {("visual", "visual"): 0.5, ("visual", "text"): 0.5,
+                                                               ("visual", "blind"): 0.5}))
+    transfer = next(c for c in ignored if c["claim"].startswith("transfers"))
+    assert transfer["verdict"] == UNCLEAR and transfer["measured_verdict"] == HOLDS
+    assert "does not show" in transfer["test"]
+    used = check_claims(_conditions(tmp_path / "used", {("visual", "visual"): 0.8, ("visual", "text"): 0.75,
+                                                        ("visual", "blind"): 0.1}))
+    assert {c["claim"][:18]: c["verdict"] for c in used} == {"uses its prompt: t": HOLDS, "transfers: trained": HOLDS}
+    none = check_claims(_conditions(tmp_path / "none", {("visual", "visual"): 0.8, ("visual", "text"): 0.75}))
+    assert none[0]["verdict"] == UNCLEAR and "no blind control" in none[0]["test"]
 
 
 def test_paper_claims_cover_the_grids_ablation_methods():

@@ -128,17 +128,21 @@ def test_builtin_grids_pretrain_with_the_quickstarts_encoder_recipe():
         assert pretrain["logit_scale"] == qs.pretrain_logit_scale
 
 
-def test_a_block_may_set_its_own_seeds_and_episodes_and_the_first_block_wins():
+def test_a_block_may_set_its_own_seeds_and_episodes():
     grid = parse_grid({"name": "g", "seeds": [0, 1, 2], "eval": {"episodes": 10, "early_stop": True}, "cells": [
         {"train": "visual", "eval": "text", "method": "robomutual"},
-        {"train": "visual", "eval": "text", "method": ["robomutual", "delete"], "seeds": [0, 1], "episodes": 6}]})
+        {"train": "visual", "eval": "text", "method": "delete", "seeds": [0, 1], "episodes": 6}]})
     by_id = {c.id: c for c in grid.cells}
-    assert len(grid.cells) == 3 + 2  # robomutual's seeds 0 and 1 are the first block's cells
+    assert len(grid.cells) == 3 + 2
     assert [by_id[f"ambiguous/robomutual/train-visual/eval-text/seed-{s}"].episodes for s in (0, 1, 2)] == [None] * 3
     assert {by_id[f"ambiguous/delete/train-visual/eval-text/seed-{s}"].episodes for s in (0, 1)} == {6}
     assert "ambiguous/delete/train-visual/eval-text/seed-2" not in by_id
     assert grid.eval.early_stop
+    with pytest.raises(InputError, match=r"robomutual/train-visual/eval-text/seed-0 is in two blocks"):
+        parse_grid({"name": "g", "cells": [{"eval": "text"}, {"eval": "text", "episodes": 6}]})
     with pytest.raises(InputError, match="episodes=0"):
         parse_grid({"name": "g", "cells": [{"eval": "text", "episodes": 0}]})
     with pytest.raises(InputError, match="early_stop"):
         parse_grid({"name": "g", "eval": {"early_stop": True, "success": "last"}, "cells": [{"eval": "text"}]})
+    with pytest.raises(InputError, match=r"early_fraction=1\.5"):
+        parse_grid({"name": "g", "policy": {"early_fraction": 1.5}, "cells": [{"eval": "text"}]})

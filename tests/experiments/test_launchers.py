@@ -289,3 +289,12 @@ def test_a_grid_changed_only_in_its_launcher_table_is_the_same_grid(tmp_path, da
     changed.write_text(moved.read_text().replace("steps: 8", "steps: 9"))
     assert same_grid(recorded, recorded) and same_grid(recorded, moved)
     assert not same_grid(recorded, changed)
+    # added cells (a blind control block) are the same grid; a cell evaluated with other episodes is not
+    (tmp_path / "e").mkdir()
+    added = write_grid(tmp_path / "e", data_root, cells=[
+        {"train": "visual", "eval": ["text", "visual"], "method": "robomutual"},
+        {"train": "visual", "eval": "blind", "method": "robomutual"}])
+    (tmp_path / "d").mkdir()
+    other_episodes = write_grid(tmp_path / "d", data_root, cells=[
+        {"train": "visual", "eval": ["text", "visual"], "method": "robomutual", "episodes": 3}])
+    assert same_grid(recorded, added) and not same_grid(recorded, other_episodes)

@@ -51,15 +51,20 @@ def test_tiny_grid_killed_then_resumed(tmp_path, capsys):
     assert set(captions["captions"].values()) <= set(caption_vocabulary("ambiguous"))  # held-out phrasings
     assert set(captions["caption_accuracy_per_task"]) == {"drawer-open", "drawer-close"}
     assert 0.0 <= captions["caption_accuracy"] <= 1.0
-    # each policy's gap statistics were fitted on its encoder's corpus, never on the suite's demos or texts
-    for kind, training, fitted_on in (("broad", "robomutual/train-visual", "corpus_mt50_policycam_32px"),
-                                      ("narrow", "narrow/train-text", "button-press_demo.hdf5"),
-                                      ("broad", "synthetic/train-text", "corpus_mt50_policycam_32px")):
-        stats = out / "shared" / "encoders" / kind / "gap_stats_corpus.safetensors"
+    # each policy's gap statistics were fitted on its encoder's corpus, never on the suite's demos or texts; the
+    # synthetic-caption policy's on its captioned embeddings (visual goals + captions: no real instruction)
+    shared = out / "shared"
+    for stats, training, fitted_on in (
+            (shared / "encoders" / "broad" / "gap_stats_corpus.safetensors", "robomutual/train-visual",
+             "corpus_mt50_policycam_32px"),
+            (shared / "encoders" / "narrow" / "gap_stats_corpus.safetensors", "narrow/train-text",
+             "button-press_demo.hdf5"),
+            (shared / "ambiguous" / "gap_stats_captioned.safetensors", "synthetic/train-text",
+             "embeddings_captioned.safetensors")):
         assert json.loads(stats.with_suffix(".done.json").read_text())["fitted_on"][0].endswith(fitted_on)
         config = json.loads((out / "cells" / "ambiguous" / training / "seed-0" / "train" / "config.json").read_text())
         assert config["config"]["gap_stats"] == str(stats)
-        assert config["config"]["early_fraction"] == 0.25
+        assert config["config"]["early_fraction"] == 0.0  # the grid's default (the built-in grids set 0.25)
 
     report = (out / "report.md").read_text()
     assert "# Experiment `tiny`" in report and "8 of 8 cells finished" in report

@@ -71,7 +71,8 @@ def test_bytes_equal_openpis_and_each_side_reads_the_other():
 
 
 @pytest.mark.parametrize("value", [np.array([object()], dtype=object), np.array([1 + 2j]),
-                                   np.zeros(2, dtype=[("a", "<i4")]), np.complex64(1j)])
+                                   np.zeros(2, dtype=[("a", "<i4")]), np.complex64(1j),
+                                   np.array(["2026-12-15"], dtype="datetime64[D]")])
 def test_object_complex_and_void_are_refused_when_packing(value):
     with pytest.raises(WireError, match="refused"):
         packb({"x": value})

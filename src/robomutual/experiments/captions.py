@@ -74,7 +74,10 @@ def caption_vocabulary(suite: str) -> dict[str, str]:
             if normalize_instruction(text) in instructed:
                 raise InputError(f"caption phrasing {text!r} of {task!r} is also an instruction or paraphrase: "
                                  "captions must be held-out phrasings")
-            vocabulary.setdefault(text, task)
+            if vocabulary.get(text, task) != task:
+                raise InputError(f"caption phrasing {text!r} is given for both {vocabulary[text]!r} and {task!r}: "
+                                 "a caption must name one task")
+            vocabulary[text] = task
     return vocabulary
 
 

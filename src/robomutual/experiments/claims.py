@@ -2,18 +2,25 @@
 
 Each claim compares two conditions (method, train modality, eval modality) of one suite. Its statistic is a
 difference of success rates in percentage points: ``a - b`` ("a beats b"), ``a - factor * b`` ("a reaches
-``factor`` x b", e.g. cross-modal success >= 0.8 x same-modal), or ``|a - b|`` against a margin ("a and b are
-comparable"). Its 95% interval comes from a hierarchical bootstrap that resamples what varies between runs:
+``factor`` x b", e.g. cross-modal success >= 0.8 x same-modal), or ``a - b`` against a margin ("a and b are
+comparable"). A seed is one replicate of the whole pipeline (it fixes a policy's initialisation, data order and
+evaluation episodes), so the test is on the per-seed values:
 
-1. the seeds, with replacement (the same draw for both sides where they share seeds: a seed fixes a policy's
-   initialisation and its evaluation episodes, so the comparison is paired at the seed level);
-2. the episodes of each (seed, task), with replacement; the number of successes of n resampled episodes with
-   success rate p is Binomial(n, p), which is what is drawn.
+- on the seeds both sides share (at least 2): the per-seed differences d_s, interval mean(d) +- t(S-1) sd(d)/sqrt(S)
+  (paired); otherwise Welch's interval on the two sides' per-seed values;
+- never narrower than the episodes alone allow: the half-width is at least 1.96 x the standard error that the
+  binomial noise of each seed's episodes gives (a seed's value is its mean over tasks of per-task rates).
 
-A condition's success is the mean over tasks of the per-task rate, then the mean over seeds (as the cells'
-``pc_success``). Verdicts: "holds" when the interval lies on the claim's side of zero (inside the margin for
-"comparable"), "does not hold" when it lies wholly on the other side, "cannot tell" otherwise. With three
-seeds the seed level has few distinct draws, so intervals are wide where seeds disagree, as they should be.
+With 3 seeds t(2) = 4.3: only differences that are large against the seeds' spread are called, which is the point
+(a percentile bootstrap over 3 seeds behaves like a z-interval and calls about 1 in 5 null differences). Verdicts:
+"holds" when the interval lies on the claim's side of zero (inside the margin for "comparable"), "does not hold"
+when it lies wholly on the other side, "cannot tell" otherwise, and always with fewer than 2 seeds per side. The
+claims are not corrected for being many: about 1 in 20 decided claims may be decided by chance.
+
+Claims that a policy ignoring its prompt would pass (transfer: cross ~ same-modal; paraphrases ~ instructions;
+"comparable" ablations) count only where the blind control shows the policy uses its prompt: the "uses its
+prompt" claim (same-modal prompts beat the blind control) must hold for that train modality, else they are
+"cannot tell" with the reason.
 """
 
 from __future__ import annotations
@@ -23,6 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.stats import t as student_t
 
 Condition = tuple[str, str, str]  # (method, train, eval)
 HOLDS, FAILS, UNCLEAR = "holds", "does not hold", "cannot tell"
@@ -31,12 +39,17 @@ COMPARABLE_MARGIN = 10.0  # percentage points: "comparable performance" in the p
 
 @dataclass(frozen=True)
 class Claim:
-    group: str  # "1" transfer, "2" baselines, "3" ablations
+    group: str  # "0" the prompt control, "1" transfer, "2" baselines, "3" ablations
     text: str
     a: Condition
     b: Condition
     kind: str = "greater"  # greater: a > b | ratio: a >= factor * b | comparable: |a - b| <= margin
     factor: float = 1.0
+
+    @property
+    def needs_prompt_use(self) -> bool:
+        """Whether a policy that ignores its prompt could pass it (then the blind control must fail first)."""
+        return self.kind in ("ratio", "comparable")
 
 
 def _cross(method: str, other: str, text: str) -> list[Claim]:
@@ -49,6 +62,10 @@ def _cross(method: str, other: str, text: str) -> list[Claim]:
 def paper_claims(methods: set[str]) -> list[Claim]:
     """Every claim of the paper a grid with these methods can test (gaussian_* / alpha_* by their names)."""
     claims = [
+        Claim("0", "uses its prompt: trained on visual goals, visual prompts beat the blind control",
+              ("robomutual", "visual", "visual"), ("robomutual", "visual", "blind")),
+        Claim("0", "uses its prompt: trained on text, text prompts beat the blind control",
+              ("robomutual", "text", "text"), ("robomutual", "text", "blind")),
         Claim("1", "transfers: trained on visual goals, text prompts reach 0.8 x visual prompts",
               ("robomutual", "visual", "text"), ("robomutual", "visual", "visual"), "ratio", 0.8),
         Claim("1", "transfers: trained on text, visual prompts reach 0.8 x text prompts",
@@ -96,10 +113,19 @@ class Episodes:
     def episodes(self) -> int:
         return int(self.n.sum())
 
+    def seed_values(self) -> np.ndarray:
+        """Each seed's success % (mean over tasks of per-task rates)."""
+        return 100 * self.rate.mean(axis=1)
+
+    def seed_variances(self) -> np.ndarray:
+        """The binomial variance of each seed's success % that its episodes alone give."""
+        p = self.rate
+        return 1e4 * (p * (1 - p) / self.n).sum(axis=1) / p.shape[1] ** 2
+
 
 def cell_outcomes(result: dict) -> dict[str, tuple[int, int]]:
     """task -> (episodes, successes) of one cell, under the cell's success protocol (any / last step)."""
-    info = json.loads(Path(result["eval_info"]).read_text())
+    info = json.loads(Path(result["eval_info"]).read_text())  # load_results makes it absolute
     key = result.get("protocol", "success_any")
     out: dict[str, list[int]] = {}
     for episode in info["per_episode"]:
@@ -127,62 +153,102 @@ def collect(results: list[dict]) -> dict[tuple[str, str, str, str], Episodes]:
     return out
 
 
-def _draw(ep: Episodes, seed_rows: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Bootstrap replicates (B,) of the condition's success in %, for seed draws ``seed_rows`` (B, S)."""
-    n = ep.n[seed_rows]  # (B, S, T)
-    k = rng.binomial(n.astype(np.int64), ep.rate[seed_rows])
-    return 100 * (k / n).mean(axis=(1, 2))
+
+Z95 = 1.959963984540054
 
 
-def bootstrap(a: Episodes, b: Episodes | None = None, reps: int = 10_000, seed: int = 0) -> tuple[np.ndarray, ...]:
-    """Replicates of each side's success %; sides that share their seeds draw the same seeds (paired)."""
-    rng = np.random.default_rng(seed)
-    rows_a = rng.integers(0, len(a.seeds), (reps, len(a.seeds)))
-    if b is None:
-        return (_draw(a, rows_a, rng),)
-    rows_b = rows_a if a.seeds == b.seeds else rng.integers(0, len(b.seeds), (reps, len(b.seeds)))
-    return _draw(a, rows_a, rng), _draw(b, rows_b, rng)
-
-
-def interval(samples: np.ndarray, level: float = 0.95) -> tuple[float, float]:
-    lo, hi = np.percentile(samples, [50 * (1 - level), 50 * (1 + level)])
-    return float(lo), float(hi)
-
-
-def check_claim(claim: Claim, a: Episodes, b: Episodes, reps: int = 10_000, seed: int = 0) -> dict:
-    ra, rb = bootstrap(a, b, reps, seed)
-    if claim.kind == "comparable":
-        stat, samples = a.pc_success - b.pc_success, ra - rb
-        lo, hi = interval(samples)
-        m = COMPARABLE_MARGIN
-        verdict = HOLDS if -m <= lo and hi <= m else FAILS if lo > m or hi < -m else UNCLEAR
-        measure = f"a - b, comparable within +-{m:g} points"
+def difference_interval(a: Episodes, b: Episodes, factor: float = 1.0) -> dict:
+    """``a - factor * b`` in points with its 95% interval (paired on shared seeds, else Welch; floored by
+    the episodes' binomial noise). ``interval`` is None with fewer than 2 seeds on a side."""
+    shared = sorted(set(a.seeds) & set(b.seeds))
+    va, vb = a.seed_values(), b.seed_values()
+    wa, wb = a.seed_variances(), b.seed_variances()
+    stat = float(va.mean() - factor * vb.mean())
+    if len(shared) >= 2:
+        ia, ib = [a.seeds.index(s) for s in shared], [b.seeds.index(s) for s in shared]
+        d = va[ia] - factor * vb[ib]
+        n_seeds = len(shared)
+        se_seeds, df = float(d.std(ddof=1) / np.sqrt(n_seeds)), n_seeds - 1
+        se_episodes = float(np.sqrt((wa[ia] + factor ** 2 * wb[ib]).mean() / n_seeds))
+        stat, how = float(d.mean()), f"paired on {n_seeds} seeds"
+    elif len(va) >= 2 and len(vb) >= 2:
+        qa, qb = va.var(ddof=1) / len(va), factor ** 2 * vb.var(ddof=1) / len(vb)
+        se_seeds = float(np.sqrt(qa + qb))
+        df = (qa + qb) ** 2 / (qa ** 2 / (len(va) - 1) + qb ** 2 / (len(vb) - 1)) if qa + qb > 0 else 1.0
+        se_episodes = float(np.sqrt(wa.mean() / len(va) + factor ** 2 * wb.mean() / len(vb)))
+        how = f"Welch, {len(va)} and {len(vb)} seeds"
     else:
-        f = claim.factor if claim.kind == "ratio" else 1.0
-        stat, samples = a.pc_success - f * b.pc_success, ra - f * rb
-        lo, hi = interval(samples)
-        verdict = HOLDS if lo > 0 else FAILS if hi < 0 else UNCLEAR
-        measure = "a - b" if f == 1.0 else f"a - {f:g} x b"
+        return {"statistic": stat, "interval": None, "how": "fewer than 2 seeds on a side"}
+    half = max(float(student_t.ppf(0.975, df)) * se_seeds, Z95 * se_episodes)
+    return {"statistic": stat, "interval": (stat - half, stat + half), "how": how}
+
+
+def check_claim(claim: Claim, a: Episodes, b: Episodes) -> dict:
+    f = claim.factor if claim.kind == "ratio" else 1.0
+    out = difference_interval(a, b, f)
+    m = COMPARABLE_MARGIN
+    measure = ("a - b" if f == 1.0 else f"a - {f:g} x b") + (f", comparable within +-{m:g}" if
+                                                              claim.kind == "comparable" else "")
+    if out["interval"] is None:
+        lo = hi = float("nan")
+        verdict, reason = UNCLEAR, out["how"]
+    else:
+        lo, hi = out["interval"]
+        if claim.kind == "comparable":
+            verdict = HOLDS if -m <= lo and hi <= m else FAILS if lo > m or hi < -m else UNCLEAR
+        else:
+            verdict = HOLDS if lo > 0 else FAILS if hi < 0 else UNCLEAR
+        reason = out["how"]
     ratio = a.pc_success / b.pc_success if b.pc_success > 0 else None
     return {"group": claim.group, "claim": claim.text, "a": "/".join(claim.a), "b": "/".join(claim.b),
-            "a_pc": a.pc_success, "b_pc": b.pc_success, "ratio": ratio, "measure": measure, "statistic": stat,
-            "ci95": [lo, hi], "verdict": verdict, "seeds": [len(a.seeds), len(b.seeds)],
-            "episodes": [a.episodes, b.episodes]}
+            "a_pc": a.pc_success, "b_pc": b.pc_success, "ratio": ratio, "measure": measure,
+            "statistic": out["statistic"], "ci95": [lo, hi], "verdict": verdict, "test": reason,
+            "seeds": [len(a.seeds), len(b.seeds)], "episodes": [a.episodes, b.episodes]}
 
 
-def check_claims(results: list[dict], reps: int = 10_000) -> list[dict]:
-    """Every paper claim whose two sides were measured, per suite."""
+def _gate(claim: Claim, result: dict, prompt_use: dict[str, dict]) -> dict:
+    """A claim a prompt-ignoring policy could pass counts only where the blind control says the prompt is used."""
+    if not claim.needs_prompt_use or result["verdict"] == UNCLEAR:
+        return result
+    train = claim.a[1]
+    control = prompt_use.get(train)
+    if control is None:
+        why = f"no blind control for policies trained on {train} (add eval = \"blind\" cells)"
+    elif control["verdict"] != HOLDS:
+        why = f"the blind control does not show that policies trained on {train} use their prompt"
+    else:
+        return result
+    return {**result, "verdict": UNCLEAR, "measured_verdict": result["verdict"], "test": f"{result['test']}; {why}"}
+
+
+def check_claims(results: list[dict]) -> list[dict]:
+    """Every paper claim whose two sides were measured, per suite (gated by the blind control, see above)."""
     episodes = collect(results)
     out = []
     for suite in sorted({k[0] for k in episodes}):
         methods = {k[1] for k in episodes if k[0] == suite}
+        prompt_use: dict[str, dict] = {}
         for claim in paper_claims(methods):
             a, b = episodes.get((suite, *claim.a)), episodes.get((suite, *claim.b))
-            if a is not None and b is not None:
-                out.append({"suite": suite, **check_claim(claim, a, b, reps)})
+            if a is None or b is None:
+                continue
+            result = check_claim(claim, a, b)
+            if claim.group == "0":
+                prompt_use[claim.a[1]] = result
+            out.append({"suite": suite, **_gate(claim, result, prompt_use)})
     return out
 
 
-def condition_intervals(results: list[dict], reps: int = 10_000) -> dict[tuple[str, str, str, str], tuple]:
-    """(suite, method, train, eval) -> (success %, 95% interval) of each condition, for the figures."""
-    return {key: (ep.pc_success, interval(bootstrap(ep, reps=reps)[0])) for key, ep in collect(results).items()}
+def condition_intervals(results: list[dict]) -> dict[tuple[str, str, str, str], tuple]:
+    """(suite, method, train, eval) -> (success %, 95% interval over seeds or None), for the figures."""
+    out = {}
+    for key, ep in collect(results).items():
+        values, n = ep.seed_values(), len(ep.seeds)
+        mean = float(values.mean())
+        if n < 2:
+            out[key] = (mean, None)
+            continue
+        half = max(float(student_t.ppf(0.975, n - 1)) * float(values.std(ddof=1)) / np.sqrt(n),
+                   Z95 * float(np.sqrt(ep.seed_variances().mean() / n)))
+        out[key] = (mean, (mean - half, mean + half))
+    return out

@@ -39,7 +39,8 @@ from robomutual.experiments.methods import BUILTIN_METHODS, Method, method_from_
 from robomutual.policy.configuration import PolicyConfig
 
 TRAIN_MODALITIES = ("visual", "text")
-EVAL_MODALITIES = ("visual", "text", "paraphrase")
+# blind: the control without a prompt (the policy's learned null goal, or a zero goal without goal dropout)
+EVAL_MODALITIES = ("visual", "text", "paraphrase", "blind")
 # 8 corpus tasks in neither the `ambiguous` nor the `mt10` suite: the narrow encoder's whole corpus
 NARROW_TASKS = ("button-press", "coffee-button", "dial-turn", "hammer", "lever-pull", "plate-slide", "sweep",
                 "shelf-place")
@@ -112,9 +113,10 @@ class PolicySpec:
     warmup_steps: int | None = None
     # steps per train modality where they differ (the paper: 100k on visual goals, 50k on text)
     steps_by_train: dict[str, int] = field(default_factory=dict)
-    # the quickstart's recipe: a quarter of every batch from the first 12 steps of the demos
+    # oversample the first `early_frames` steps of the demos: that share of every batch (the quickstart's
+    # recipe, and the built-in grids': 0.25)
     early_frames: int = 12
-    early_fraction: float = 0.25
+    early_fraction: float = 0.0
 
     def steps_for(self, train: str) -> int:
         return int(self.steps_by_train.get(train, self.steps))
@@ -275,6 +277,9 @@ def parse_grid(data: dict, source: Path | None = None) -> Grid:
                         {str(k): int(v) for k, v in pol.get("steps_by_train", {}).items()},
                         int(pol.get("early_frames", PolicySpec.early_frames)),
                         float(pol.get("early_fraction", PolicySpec.early_fraction)))
+    if not 0.0 <= policy.early_fraction < 1.0 or policy.early_frames < 1:
+        raise InputError(f"{where} [policy]: early_fraction={policy.early_fraction} must be in [0, 1) and "
+                         f"early_frames={policy.early_frames} >= 1")
     unknown = sorted(set(policy.steps_by_train) - set(TRAIN_MODALITIES))
     if unknown:
         raise InputError(f"{where} [policy] steps_by_train: {unknown} are not train modalities {TRAIN_MODALITIES}")
@@ -328,7 +333,13 @@ def parse_grid(data: dict, source: Path | None = None) -> Grid:
             if methods[name].captions and train != "text":
                 raise InputError(f"{bw}: method {name!r} trains on synthetic captions, so its train must be 'text'")
             cells += [Cell(suite, train, ev, name, seed, episodes) for suite in suites for seed in block_seeds]
-    unique = list(dict.fromkeys(cells))
+    unique: dict[Cell, Cell] = {}
+    for cell in cells:
+        first = unique.setdefault(cell, cell)
+        if first.episodes != cell.episodes:
+            raise InputError(f"{where}: cell {cell.id} is in two blocks with different episodes ({first.episodes} "
+                             f"and {cell.episodes}; None: [eval] episodes): give it one count")
+    unique = list(unique)
     return Grid(str(data["name"]), unique, methods, suites, seeds, Path(data.get("data_root", "data")), data_spec,
                 encoder, policy, eval_spec, captions, source, _launcher_from(data.get("launcher", {}), where))
 

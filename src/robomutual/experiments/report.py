@@ -2,8 +2,8 @@
 
 Figures follow the paper's layout: ``main.png`` (figure 5: Robo-MUTUAL against its baselines per suite and per
 train -> eval modality) and ``ablations.png`` (figure 7: collapse methods, noise types, corruption strength,
-unseen paraphrases). Error bars are 95% intervals of a bootstrap over seeds and episodes (``claims``), and
-the claims table says for each of the paper's claims whether it holds, from the interval of its difference.
+unseen paraphrases). Error bars are 95% t-intervals over seeds (``claims``), and the claims table says for
+each of the paper's claims whether it holds, from the interval of its difference.
 """
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ from robomutual.experiments.aggregate import Aggregate, aggregate
 from robomutual.experiments.claims import check_claims, condition_intervals
 from robomutual.runs import RunConfig
 
-CONDITIONS = ("visual->text", "visual->visual", "visual->paraphrase", "text->visual", "text->text",
-              "text->paraphrase")
+CONDITIONS = ("visual->text", "visual->visual", "visual->paraphrase", "visual->blind", "text->visual", "text->text",
+              "text->paraphrase", "text->blind")
 MAIN_METHODS = ("robomutual", "narrow", "synthetic", "no_collapse")
 
 
@@ -39,14 +39,22 @@ def load_results(root: Path) -> list[dict]:
     cells = root / "cells"
     if not cells.is_dir():
         raise InputError(f"{root} is not a grid folder of `robomutual experiment` (no cells/ in it)")
-    return [json.loads(p.read_text()) for p in sorted(cells.rglob("result.json"))]
+    results = []
+    for path in sorted(cells.rglob("result.json")):
+        result = json.loads(path.read_text())
+        # where the cell's episodes are now, wherever the folder was run from or moved to
+        result["eval_info"] = str(path.parent / "eval" / "eval_info.json")
+        results.append(result)
+    return results
 
 
 def _bars(ax, x, aggs: dict, keys: list, width: float, label: str, intervals: dict) -> None:
     """Bars of the conditions ``keys`` (None: not measured) with their 95% intervals as error bars."""
     means = [aggs[k].mean if k in aggs else np.nan for k in keys]
-    low = [means[i] - intervals[k][1][0] if k in intervals else 0 for i, k in enumerate(keys)]
-    high = [intervals[k][1][1] - means[i] if k in intervals else 0 for i, k in enumerate(keys)]
+    bounds = [intervals[k][1] if k in intervals and intervals[k][1] is not None else None for k in keys]
+    # max(0, ...): a bound that equals the mean may differ from it in the last bit
+    low = [max(0.0, means[i] - b[0]) if b else 0.0 for i, b in enumerate(bounds)]
+    high = [max(0.0, b[1] - means[i]) if b else 0.0 for i, b in enumerate(bounds)]
     ax.bar(x, means, width, yerr=[low, high], capsize=3, label=label)
 
 
@@ -133,7 +141,7 @@ def _protocol_words(results: list[dict]) -> str:
 def _fmt(a: Aggregate | None, interval: tuple | None) -> str:
     if a is None:
         return ""
-    ci = f" [{interval[1][0]:.0f}, {interval[1][1]:.0f}]" if interval else ""
+    ci = f" [{interval[1][0]:.0f}, {interval[1][1]:.0f}]" if interval and interval[1] is not None else ""
     return f"{a.mean:.1f} ± {a.std:.1f}{ci} (n={a.n})"
 
 
@@ -150,7 +158,7 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
              f"{len(results)} of {total} cells finished; grid file: {', '.join(f'`{s.name}`' for s in sources) or 'unknown'}; "
              f"wall time over {len(sessions)} run(s) of the grid: {wall / 60:.1f} min.", "",
              f"Success: mean over tasks of the success rate {_protocol_words(results)}, then mean ± standard "
-             "deviation over seeds [95% interval of a bootstrap over seeds and episodes] (n = seeds).", ""]
+             "deviation over seeds [95% t-interval over seeds] (n = seeds).", ""]
     for suite in sorted({k[0] for k in aggs}):
         conditions = [c for c in CONDITIONS if any(k[0] == suite and f"{k[2]}->{k[3]}" == c for k in aggs)]
         lines += [f"## {suite}", "", "| method | " + " | ".join(c.replace("->", " -> ") for c in conditions) + " |",
@@ -162,19 +170,23 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
         lines.append("")
     lines += [f"![{k}]({v})" for k, v in figures.items()]
     lines += ["", "## The paper's claims", "",
-              "Each claim's statistic is a difference of success in points (a - b, or a - 0.8 x b); its 95% "
-              "interval comes from a bootstrap over seeds (paired where both sides share them) and the episodes of "
-              "each seed and task. holds: the interval is above 0 (within +-10 points for `comparable`); does not "
-              "hold: wholly on the other side; cannot tell: otherwise.", ""]
+              "Each claim's statistic is a difference of success in points (a - b, or a - 0.8 x b). A seed is one "
+              "replicate of the pipeline: the 95% interval is a t-interval over the per-seed differences (paired on "
+              "the seeds both sides share, else Welch), never narrower than the episodes' binomial noise allows. "
+              "holds: the interval is above 0 (within +-10 points for `comparable`); does not hold: wholly on the "
+              "other side; cannot tell: otherwise, with fewer than 2 seeds, or (for claims a policy that ignores "
+              "its prompt would pass) where the blind control does not show that the prompt is used. No "
+              "correction for the number of claims.", ""]
     if claims:
-        lines += ["| suite | claim | a | b | a % | b % | statistic | 95% interval | verdict | seeds | episodes |",
+        lines += ["| suite | claim | a | b | a % | b % | statistic | 95% interval | verdict | test | episodes |",
                   "|---|---|---|---|---|---|---|---|---|---|---|"]
         for c in claims:
             lo, hi = c["ci95"]
+            ci = "n/a" if np.isnan(lo) else f"[{lo:+.1f}, {hi:+.1f}]"
+            measured = f" (measured: {c['measured_verdict']})" if "measured_verdict" in c else ""
             lines.append(f"| {c['suite']} | {c['group']}. {c['claim']} | {c['a']} | {c['b']} | {c['a_pc']:.1f} | "
-                         f"{c['b_pc']:.1f} | {c['measure']}: {c['statistic']:+.1f} | [{lo:+.1f}, {hi:+.1f}] | "
-                         f"**{c['verdict']}** | {c['seeds'][0]} / {c['seeds'][1]} | {c['episodes'][0]} / "
-                         f"{c['episodes'][1]} |")
+                         f"{c['b_pc']:.1f} | {c['measure']}: {c['statistic']:+.1f} | {ci} | "
+                         f"**{c['verdict']}**{measured} | {c['test']} | {c['episodes'][0]} / {c['episodes'][1]} |")
     else:
         lines.append("No claim of the paper has both of its sides in this grid.")
     lines += ["", "## Cells", "", "Wall time per cell as it happened: training (shared by the cells of one policy, "

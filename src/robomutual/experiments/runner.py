@@ -42,7 +42,7 @@ from robomutual.experiments.captions import (
     normalize_instruction,
     retrieval_captions,
 )
-from robomutual.experiments.grid import Cell, Grid, load_grid, read_grid_file
+from robomutual.experiments.grid import Cell, Grid, load_grid, parse_grid, read_grid_file
 from robomutual.gap.stats import GapStats
 from robomutual.policy.train import TrainConfig, train
 from robomutual.pretrain.train import PretrainConfig, pretrain
@@ -52,7 +52,9 @@ from robomutual.runtime import configure_threads
 if TYPE_CHECKING:
     from robomutual.experiments.launchers import Launcher
 
-PROMPT_OF_EVAL = {"visual": "visual", "text": "text", "paraphrase": "paraphrase"}
+# eval modality -> (prompt, control) of `robomutual eval`
+PROMPT_OF_EVAL = {"visual": ("visual", "matched"), "text": ("text", "matched"),
+                  "paraphrase": ("paraphrase", "matched"), "blind": ("visual", "blind")}
 
 
 @dataclass
@@ -160,14 +162,29 @@ class GridRunner:
         once(out / "done.json", work)
         return out / "encoder"
 
-    def gap_stats(self, kind: str) -> Path:
-        """Gap statistics of the ``kind`` encoder fitted on its corpus: never on the evaluated suite's demos or
-        texts (the corpus holds training texts only). Synthetic-caption policies use the broad encoder's."""
-        kind = "broad" if kind == "captioned" else kind
+    def gap_stats(self, suite: str, kind: str) -> Path:
+        """The gap statistics a ``kind`` policy trains with (the paper's D_O): fitted on the encoder's
+        pretraining corpus (training texts only, never the suite's demos). Two exceptions, recorded in the marker:
+        synthetic-caption policies use their captioned embeddings (visual goals + captions: no real
+        instruction), and a given pretrained encoder (encoder.steps = 0) without a data.corpus uses the suite's
+        embedding cache (training texts only), as there is no corpus it was trained on here."""
+        g = self.grid
+        if kind == "captioned" or (g.encoder.pretrained and not g.data.corpus):
+            source = self.embeddings(suite, kind)
+            path = self.shared / suite / f"gap_stats_{kind}.safetensors"
+
+            def work() -> dict:
+                emb = EmbeddingSet.load(source)
+                GapStats.fit(emb.visual, emb.text, encoder=emb.encoder).save(path)
+                return {"gap_stats": str(path), "fitted_on": [str(source)], "visual_goals": emb.visual.shape[0],
+                        "texts": emb.text.shape[0]}
+
+            once(path.with_suffix(".done.json"), work)
+            return path
         path = self.shared / "encoders" / kind / "gap_stats_corpus.safetensors"
         encoder_dir = self.encoder_dir(kind)
 
-        def work() -> dict:
+        def fit_on_corpus() -> dict:
             encoder = MultimodalEncoder.load(encoder_dir)
             sets = [embed_dataset(encoder, f) for f in self.encoder_corpus(kind)]
             GapStats.fit(torch.cat([e.visual for e in sets]), torch.cat([e.text for e in sets]),
@@ -175,7 +192,7 @@ class GridRunner:
             return {"gap_stats": str(path), "fitted_on": [str(f) for f in self.encoder_corpus(kind)],
                     "visual_goals": sum(e.visual.shape[0] for e in sets), "texts": sum(e.text.shape[0] for e in sets)}
 
-        once(path.with_suffix(".done.json"), work)
+        once(path.with_suffix(".done.json"), fit_on_corpus)
         return path
 
     def embeddings(self, suite: str, kind: str) -> Path:
@@ -245,7 +262,7 @@ class GridRunner:
         kind = "captioned" if method.captions else method.encoder
         embeddings = self.embeddings(cell.suite, kind)
         encoder_dir = self.encoder_dir(method.encoder if not method.captions else "broad")
-        gap_stats = self.gap_stats(kind)
+        gap_stats = self.gap_stats(cell.suite, kind)
         dataset = self.data(cell.suite).demos
         if shared_only:
             return None
@@ -268,13 +285,12 @@ class GridRunner:
         prune_checkpoints(out / "checkpoints")
         return out / "checkpoints" / "last"
 
-    def deleted_dims(self, cell: Cell) -> int:
-        """How many dimensions the cell's method deletes (0 without `delete`): k is a share of the dimension."""
-        method = self.grid.methods[cell.method]
-        if not method.gap.deletes:
-            return 0
-        stats = GapStats.load(self.gap_stats("captioned" if method.captions else method.encoder))
-        return method.gap.deleted_count(stats.dim)
+    @staticmethod
+    def deleted_dims(checkpoint: Path) -> int:
+        """How many dimensions the trained policy deletes (0 without `delete`): its own saved reducer's k."""
+        from robomutual.gap.reducer import GapReducer
+
+        return GapReducer.load(checkpoint).delete_k
 
     def run_cell(self, cell: Cell) -> dict:
         g = self.grid
@@ -290,7 +306,8 @@ class GridRunner:
             shutil.rmtree(eval_dir)
         t = time.perf_counter()
         evaluate(EvalConfig(policy=str(checkpoint), suite=cell.suite, tasks=g.data.tasks,
-                            prompt=PROMPT_OF_EVAL[cell.eval], prompt_dataset=str(data.prompts),
+                            prompt=PROMPT_OF_EVAL[cell.eval][0], control=PROMPT_OF_EVAL[cell.eval][1],
+                            prompt_dataset=str(data.prompts),
                             episodes=cell.episodes or g.eval.episodes, max_steps=g.eval.max_steps,
                             early_stop=g.eval.early_stop,
                             image_size=g.eval.image_size or g.data.image_size,
@@ -305,7 +322,7 @@ class GridRunner:
                   "success_any": agg["success_any"], "success_last": agg.get("success_last"),
                   "per_task": per_task,
                   "method": cell.method, "method_spec": g.methods[cell.method].to_dict(),
-                  "delete_k_used": self.deleted_dims(cell),
+                  "delete_k_used": self.deleted_dims(checkpoint),
                   "train_seconds": train_seconds, "eval_seconds": time.perf_counter() - t,
                   "cell_seconds": time.perf_counter() - start, "checkpoint": str(checkpoint),
                   "eval_info": str(eval_dir / "eval_info.json"),
@@ -384,16 +401,22 @@ def grid_folder(cfg: ExperimentConfig, grid: Grid) -> Path:
 
 
 def same_grid(recorded: Path, current: Path) -> bool:
-    """Whether a grid file holds the grid a folder was run with: the same text, or the same settings but for
-    the [launcher] table (where cells run changes none of their results)."""
+    """Whether a grid file holds the grid a folder was run with: the same text, or the same settings but for the
+    [launcher] table (where cells run changes none of their results) and its cells (blocks and seeds may be added
+    or removed), as long as every cell in both is evaluated with the same episodes."""
     if recorded.read_text() == current.read_text():
         return True
     try:
         old, new = read_grid_file(recorded), read_grid_file(current)
+        old_cells = {c.id: c.episodes for c in parse_grid(old, recorded).cells}
+        new_cells = {c.id: c.episodes for c in parse_grid(new, current).cells}
     except Exception:  # a recorded copy that no longer parses is another version
         return False
-    old.pop("launcher", None)
-    new.pop("launcher", None)
+    if any(new_cells[k] != v for k, v in old_cells.items() if k in new_cells):
+        return False
+    for data in (old, new):
+        for key in ("launcher", "cells", "seeds"):
+            data.pop(key, None)
     return old == new
 
 

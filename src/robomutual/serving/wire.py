@@ -19,7 +19,7 @@ import numpy as np
 
 from robomutual.errors import InputError
 
-_REFUSED_KINDS = {"O": "object", "V": "void/structured", "c": "complex"}
+_REFUSED_KINDS = {"O": "object", "V": "void/structured", "c": "complex", "M": "datetime", "m": "timedelta"}
 MAX_DEPTH = 16  # maps/lists inside the request map; deeper frames are refused before Python's recursion limit
 MAX_NDIM = 32  # numpy's own limit is 64
 
