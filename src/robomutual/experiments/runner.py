@@ -43,6 +43,7 @@ from robomutual.experiments.captions import (
     retrieval_captions,
 )
 from robomutual.experiments.grid import Cell, Grid, load_grid, parse_grid, read_grid_file
+from robomutual.gap.report import fit_stats
 from robomutual.gap.stats import GapStats
 from robomutual.policy.train import TrainConfig, train
 from robomutual.pretrain.train import PretrainConfig, pretrain
@@ -175,7 +176,7 @@ class GridRunner:
 
             def work() -> dict:
                 emb = EmbeddingSet.load(source)
-                GapStats.fit(emb.visual, emb.text, encoder=emb.encoder).save(path)
+                fit_stats(emb).save(path)
                 return {"gap_stats": str(path), "fitted_on": [str(source)], "visual_goals": emb.visual.shape[0],
                         "texts": emb.text.shape[0]}
 
@@ -186,10 +187,11 @@ class GridRunner:
 
         def fit_on_corpus() -> dict:
             encoder = MultimodalEncoder.load(encoder_dir)
-            sets = [embed_dataset(encoder, f) for f in self.encoder_corpus(kind)]
+            corpus = self.encoder_corpus(kind)
+            sets = [embed_dataset(encoder, f) for f in corpus]
             GapStats.fit(torch.cat([e.visual for e in sets]), torch.cat([e.text for e in sets]),
                          encoder=encoder.identity).save(path)
-            return {"gap_stats": str(path), "fitted_on": [str(f) for f in self.encoder_corpus(kind)],
+            return {"gap_stats": str(path), "fitted_on": [str(f) for f in corpus],
                     "visual_goals": sum(e.visual.shape[0] for e in sets), "texts": sum(e.text.shape[0] for e in sets)}
 
         once(path.with_suffix(".done.json"), fit_on_corpus)
