@@ -35,6 +35,7 @@ def _verbs() -> dict[str, Verb]:
     from robomutual.embed import EmbedConfig, embed
     from robomutual.envs import cli as envs_cli
     from robomutual.eval.run import EvalConfig, evaluate
+    from robomutual.experiments.archive import ArchiveConfig, archive
     from robomutual.experiments.report import ReportConfig, report
     from robomutual.experiments.runner import ExperimentConfig, run_experiment
     from robomutual.gap import cli as gap_cli
@@ -55,6 +56,8 @@ def _verbs() -> dict[str, Verb]:
                            positional="grid"),
         "report": Verb(ReportConfig, report, "markdown + figures of a grid folder's finished cells",
                        positional="grid_dir"),
+        "archive": Verb(ArchiveConfig, archive, "a grid folder's finished cells and report as a small folder to keep "
+                        "(--import_results resumes the grid from it elsewhere)", positional="grid_dir"),
         "serve": Verb(ServeConfig, serve, "a trained policy behind a WebSocket on openpi's protocol, for robots"),
         "gap fit": Verb(gap_cli.GapFitConfig, gap_cli.gap_fit, "fit per-modality gap statistics on an embedding file"),
         "gap report": Verb(gap_cli.GapReportConfig, gap_cli.gap_report,

@@ -221,9 +221,15 @@ def _gate(claim: Claim, result: dict, prompt_use: dict[str, dict]) -> dict:
     return {**result, "verdict": UNCLEAR, "measured_verdict": result["verdict"], "test": f"{result['test']}; {why}"}
 
 
-def check_claims(results: list[dict]) -> list[dict]:
-    """Every paper claim whose two sides were measured, per suite (gated by the blind control, see above)."""
-    episodes = collect(results)
+def _collected(results: list[dict] | dict) -> dict[tuple[str, str, str, str], Episodes]:
+    """Cell results, or what ``collect`` made of them already (a report reads every cell's episodes once)."""
+    return results if isinstance(results, dict) else collect(results)
+
+
+def check_claims(results: list[dict] | dict) -> list[dict]:
+    """Every paper claim whose two sides were measured, per suite (gated by the blind control, see above).
+    ``results``: the cells' results, or ``collect`` of them."""
+    episodes = _collected(results)
     out = []
     for suite in sorted({k[0] for k in episodes}):
         methods = {k[1] for k in episodes if k[0] == suite}
@@ -239,10 +245,11 @@ def check_claims(results: list[dict]) -> list[dict]:
     return out
 
 
-def condition_intervals(results: list[dict]) -> dict[tuple[str, str, str, str], tuple]:
-    """(suite, method, train, eval) -> (success %, 95% interval over seeds or None), for the figures."""
+def condition_intervals(results: list[dict] | dict) -> dict[tuple[str, str, str, str], tuple]:
+    """(suite, method, train, eval) -> (success %, 95% interval over seeds or None), for the figures.
+    ``results``: the cells' results, or ``collect`` of them."""
     out = {}
-    for key, ep in collect(results).items():
+    for key, ep in _collected(results).items():
         values, n = ep.seed_values(), len(ep.seeds)
         mean = float(values.mean())
         if n < 2:

@@ -20,7 +20,7 @@ import numpy as np
 
 from robomutual.errors import InputError
 from robomutual.experiments.aggregate import Aggregate, aggregate
-from robomutual.experiments.claims import check_claims, condition_intervals
+from robomutual.experiments.claims import check_claims, collect, condition_intervals
 from robomutual.runs import RunConfig
 
 CONDITIONS = ("visual->text", "visual->visual", "visual->paraphrase", "visual->blind", "text->visual", "text->text",
@@ -208,8 +208,9 @@ def write_report(root: str | Path) -> Path:
     if not results:
         raise InputError(f"{root} has no finished cells yet (no cells/**/result.json)")
     aggs = aggregate(results)
-    intervals = condition_intervals(results)
-    claims = check_claims(results)
+    episodes = collect(results)  # every cell's eval_info.json, read once
+    intervals = condition_intervals(episodes)
+    claims = check_claims(episodes)
     figures = write_figures(aggs, root, intervals)
     (root / "results.json").write_text(json.dumps({
         "aggregates": [{**a.to_dict(), "ci95": intervals[k][1]} for k, a in aggs.items()],

@@ -33,6 +33,7 @@ from robomutual.envs.benchmark_data import BenchmarkData, generate, prepare
 from robomutual.envs.demos import make_jobs
 from robomutual.errors import InputError
 from robomutual.eval.run import EvalConfig, evaluate
+from robomutual.experiments.archive import content_digest, import_archive
 from robomutual.experiments.captions import (
     OpenAICaptioner,
     caption_accuracy,
@@ -76,6 +77,9 @@ class ExperimentConfig(RunConfig):
     # CPUs / GPUs one training group needs on Ray or SLURM; default: the grid's [launcher] table (1 CPU, 0 GPU)
     num_cpus: float | None = None
     num_gpus: float | None = None
+    # An archive of this grid's finished cells (`robomutual archive`, e.g. from another machine): copied in first,
+    # where this machine regenerates the same inputs (content digests), so the grid resumes from them
+    import_results: str | None = None
     # (--output_dir: the grid folder; default outputs/experiment/<grid name>, fixed so that a re-run resumes)
 
 
@@ -101,6 +105,7 @@ class GridRunner:
     def __init__(self, grid: Grid, root: Path, threads: int | None = None, show_progress: bool = True) -> None:
         self.grid, self.root, self.threads, self.show_progress = grid, root, threads, show_progress
         self.shared = root / "shared"
+        self._digests: dict[str, str] = {}
 
     # --- shared stages --------------------------------------------------------------------------------
     def data(self, suite: str) -> BenchmarkData:
@@ -287,6 +292,36 @@ class GridRunner:
         prune_checkpoints(out / "checkpoints")
         return out / "checkpoints" / "last"
 
+    def digest(self, path: Path) -> str:
+        """Content digest of a finished stage's file or folder (``archive.content_digest``), once per process."""
+        key = str(Path(path).resolve())
+        if key not in self._digests:
+            self._digests[key] = content_digest(path)
+        return self._digests[key]
+
+    def shared_input_digests(self, cell: Cell) -> dict[str, str]:
+        """Digests of the shared stages a cell is computed from (what an imported cell must have been, too)."""
+        method = self.grid.methods[cell.method]
+        kind = "captioned" if method.captions else method.encoder
+        data = self.data(cell.suite)
+        paths = {"demos": data.demos, "prompt_demos": data.prompts,
+                 "encoder": self.encoder_dir(method.encoder if not method.captions else "broad"),
+                 "embeddings": self.embeddings(cell.suite, kind), "gap_stats": self.gap_stats(cell.suite, kind)}
+        return {name: self.digest(path) for name, path in paths.items()}
+
+    def check_policy_of_siblings(self, cell: Cell, policy_digest: str) -> None:
+        """Refuse to evaluate a policy unlike the one its finished sibling cells (same training, another eval
+        modality) were evaluated with: a policy retrained after an import must reproduce the archived one."""
+        seed_dirs = self.root / "cells" / cell.suite / cell.method / f"train-{cell.train}"
+        for result_path in sorted(seed_dirs.glob(f"eval-*/seed-{cell.seed}/result.json")):
+            recorded = json.loads(result_path.read_text()).get("inputs", {}).get("policy")
+            if recorded is not None and recorded != policy_digest:
+                raise InputError(
+                    f"the policy of {cell.training_id} here ({policy_digest[:12]}) is not the one "
+                    f"{result_path.parent} was evaluated with ({recorded[:12]}): this machine's training does not "
+                    "reproduce the imported cells' (another machine or library version). Run the grid into another "
+                    "--output_dir without --import_results, or remove this training's cells to redo them here")
+
     @staticmethod
     def deleted_dims(checkpoint: Path) -> int:
         """How many dimensions the trained policy deletes (0 without `delete`): its own saved reducer's k."""
@@ -303,6 +338,8 @@ class GridRunner:
         checkpoint = self.trained_policy(cell)
         train_seconds = json.loads((self.training_dir(cell) / "train.done.json").read_text())["seconds"]
         data = self.data(cell.suite)
+        inputs = {**self.shared_input_digests(cell), "policy": self.digest(checkpoint)}
+        self.check_policy_of_siblings(cell, inputs["policy"])
         eval_dir = self.cell_dir(cell) / "eval"
         if eval_dir.exists():  # a half-finished evaluation of a killed run: redo it whole
             shutil.rmtree(eval_dir)
@@ -327,7 +364,7 @@ class GridRunner:
                   "delete_k_used": self.deleted_dims(checkpoint),
                   "train_seconds": train_seconds, "eval_seconds": time.perf_counter() - t,
                   "cell_seconds": time.perf_counter() - start, "checkpoint": str(checkpoint),
-                  "eval_info": str(eval_dir / "eval_info.json"),
+                  "eval_info": str(eval_dir / "eval_info.json"), "inputs": inputs,
                   "command": reproduce_command(g, cell)}
         _write_json(marker, result)
         return result
@@ -444,7 +481,10 @@ def run_experiment(cfg: ExperimentConfig) -> Path:
     cells = select_cells(grid.cells, cfg.only)
     launcher = make_launcher(cfg, grid, root)
     start = time.perf_counter()
-    GridRunner(grid, root, threads, cfg.progress).run(cells, launcher)
+    runner = GridRunner(grid, root, threads, cfg.progress)
+    if cfg.import_results:
+        import_archive(runner, cfg.import_results, cells, cfg.grid)
+    runner.run(cells, launcher)
     timing_path = root / "timing.json"
     timing = json.loads(timing_path.read_text()) if timing_path.is_file() else {"sessions": []}
     timing["sessions"].append({"cells": len(cells), "seconds": time.perf_counter() - start,

@@ -1,0 +1,129 @@
+"""Archives of finished cells: content digests, export, import on a 'fresh machine' (data regenerated), and the
+refusals when the archive's inputs are not the ones this machine produces."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import save_file
+
+from robomutual.cli import main
+from robomutual.errors import InputError
+from robomutual.experiments.archive import content_digest
+from tests.experiments.conftest import TINY_GRID
+from tests.experiments.conftest import finished_results as _results
+
+
+def _write_h5(path, values, chunks=None, attr="a"):
+    with h5py.File(path, "w") as f:
+        g = f.create_group("data/demo_0")
+        g.attrs["instruction"] = attr
+        g.create_dataset("actions", data=values, chunks=chunks, compression="gzip" if chunks else None)
+
+
+def test_digests_see_values_not_file_layout(tmp_path):
+    values = np.arange(24, dtype=np.float32).reshape(6, 4)
+    _write_h5(tmp_path / "a.hdf5", values)
+    _write_h5(tmp_path / "b.hdf5", values, chunks=(2, 4))  # another layout, compressed: the same content
+    assert content_digest(tmp_path / "a.hdf5") == content_digest(tmp_path / "b.hdf5")
+    changed = values.copy()
+    changed[3, 1] += 1e-6
+    _write_h5(tmp_path / "c.hdf5", changed)
+    _write_h5(tmp_path / "d.hdf5", values, attr="b")
+    digests = {content_digest(tmp_path / f"{n}.hdf5") for n in "acd"}
+    assert len(digests) == 3  # a value or an attribute changes the digest
+
+    weights = {"w": torch.randn(3, 2).to(torch.bfloat16), "b": torch.zeros(2)}
+    save_file(weights, str(tmp_path / "x.safetensors"), metadata={"path": "/somewhere"})
+    save_file(weights, str(tmp_path / "y.safetensors"), metadata={"path": "/elsewhere"})
+    assert content_digest(tmp_path / "x.safetensors") == content_digest(tmp_path / "y.safetensors")
+    save_file({**weights, "b": torch.tensor([0.0, 1e-7])}, str(tmp_path / "z.safetensors"))
+    assert content_digest(tmp_path / "z.safetensors") != content_digest(tmp_path / "x.safetensors")
+
+    # a folder: its top-level weights and datasets by name (configs, which name paths, are not part of it)
+    for name in ("f1", "f2"):
+        (tmp_path / name).mkdir()
+        shutil.copyfile(tmp_path / "x.safetensors", tmp_path / name / "model.safetensors")
+        shutil.copyfile(tmp_path / "a.hdf5", tmp_path / name / "task_demo.hdf5")
+    (tmp_path / "f2" / "config.json").write_text('{"dir": "/elsewhere"}')
+    assert content_digest(tmp_path / "f1") == content_digest(tmp_path / "f2")
+    shutil.copyfile(tmp_path / "c.hdf5", tmp_path / "f2" / "task_demo.hdf5")
+    assert content_digest(tmp_path / "f1") != content_digest(tmp_path / "f2")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match=r"no \.safetensors"):
+        content_digest(tmp_path / "empty")
+
+
+def test_archive_then_resume_on_a_fresh_machine(tmp_path, capsys):
+    grid = tmp_path / "tiny.toml"
+    grid.write_text(TINY_GRID.format(data=tmp_path / "data"))
+    first, archive = tmp_path / "grid", tmp_path / "results"
+    run = ["experiment", str(grid), "--progress=false", "--threads=1"]
+    assert main([*run, f"--output_dir={first}", "--only=ambiguous/robomutual/train-visual/eval-text/*"]) == 0
+    assert main(["archive", str(first), f"--to={archive}"]) == 0
+    archived = _results(archive)
+    assert len(archived) == 2 and archived == _results(first)
+    kept = {p.relative_to(archive).as_posix() for p in archive.rglob("*") if p.is_file()}
+    assert not any(k.endswith((".safetensors", ".hdf5", ".pt")) for k in kept)  # no weights, no data
+    assert {"grid_source/tiny.toml", "timing.json", "report.md", "main.png"} <= kept
+    assert "2 of 8 cells finished" in (archive / "report.md").read_text()
+    inputs = json.loads(next(iter(archived.values())))["inputs"]
+    assert set(inputs) == {"demos", "prompt_demos", "encoder", "embeddings", "gap_stats", "policy"}
+
+    # a fresh machine: nothing but the archive. Its cells come in; their siblings (eval-visual) need the policies
+    # retrained here, which must reproduce the archived cells' policies to be evaluated at all
+    shutil.rmtree(tmp_path / "data")
+    second = tmp_path / "grid2"
+    capsys.readouterr()
+    assert main([*run, f"--output_dir={second}", f"--import_results={archive}",
+                 "--only=ambiguous/robomutual/*"]) == 0
+    log = capsys.readouterr().out
+    assert "imported 2 finished cells" in log and "4 cells: 2 finished, 2 to run" in log
+    resumed = _results(second)
+    assert len(resumed) == 4 and all(resumed[k] == v for k, v in archived.items())
+    for seed in (0, 1):
+        cells = second / "cells" / "ambiguous" / "robomutual" / "train-visual"
+        text, visual = (json.loads((cells / f"eval-{e}" / f"seed-{seed}" / "result.json").read_text())
+                        for e in ("text", "visual"))
+        assert visual["inputs"] == text["inputs"]  # the same data, encoder, statistics and policy
+    sessions = json.loads((second / "timing.json").read_text())["sessions"]
+    assert len(sessions) == 2  # the archived grid's session and this one
+
+    # an archive computed from other inputs (here: another encoder) is refused whole, naming the input
+    tampered = tmp_path / "tampered"
+    shutil.copytree(archive, tampered)
+    path = next(tampered.rglob("result.json"))
+    result = json.loads(path.read_text())
+    result["inputs"]["encoder"] = "0" * 64
+    path.write_text(json.dumps(result))
+    third = tmp_path / "grid3"
+    capsys.readouterr()
+    assert main([*run, f"--output_dir={third}", f"--import_results={tampered}"]) == 1
+    err = capsys.readouterr().err
+    assert "encoder 000000000000 archived" in err and "nothing was imported" in err
+    assert not _results(third) if (third / "cells").exists() else True
+
+    # a policy retrained here that differs from the one its finished siblings were evaluated with is refused
+    sibling = second / "cells" / "ambiguous" / "robomutual" / "train-visual" / "eval-text" / "seed-0" / "result.json"
+    result = json.loads(sibling.read_text())
+    result["inputs"]["policy"] = "f" * 64
+    sibling.write_text(json.dumps(result))
+    (second / "cells" / "ambiguous" / "robomutual" / "train-visual" / "eval-visual" / "seed-0" / "result.json").unlink()
+    assert main([*run, f"--output_dir={second}", "--only=ambiguous/robomutual/*"]) == 1
+    assert "does not reproduce the imported cells'" in capsys.readouterr().err
+
+
+def test_an_archive_of_another_grid_is_refused(tmp_path, capsys):
+    grid = tmp_path / "tiny.toml"
+    grid.write_text(TINY_GRID.format(data=tmp_path / "data"))
+    archive = tmp_path / "results"
+    (archive / "grid_source").mkdir(parents=True)
+    (archive / "grid_source" / "tiny.toml").write_text(TINY_GRID.format(data=tmp_path / "data").replace(
+        "steps = 2\n", "steps = 3\n"))
+    assert main(["experiment", str(grid), f"--output_dir={tmp_path / 'grid'}", f"--import_results={archive}"]) == 1
+    assert "another version of the grid" in capsys.readouterr().err
