@@ -10,7 +10,8 @@ import h5py
 import numpy as np
 import pytest
 import torch
-from safetensors.torch import save_file
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
 
 from robomutual.cli import main
 from robomutual.errors import InputError
@@ -55,8 +56,43 @@ def test_digests_see_values_not_file_layout(tmp_path):
     shutil.copyfile(tmp_path / "c.hdf5", tmp_path / "f2" / "task_demo.hdf5")
     assert content_digest(tmp_path / "f1") != content_digest(tmp_path / "f2")
     (tmp_path / "empty").mkdir()
-    with pytest.raises(InputError, match=r"no \.safetensors"):
+    with pytest.raises(InputError, match="empty folder"):
         content_digest(tmp_path / "empty")
+
+
+def test_digests_of_object_attributes_and_other_files_are_stable(tmp_path):
+    # vlen strings and lists of strings read back as object arrays, whose raw bytes are pointers
+    for name in ("a", "b"):
+        with h5py.File(tmp_path / f"{name}.hdf5", "w") as f:
+            f.attrs["tasks"] = ["open the drawer", "close it"]
+            f.attrs["nothing"] = h5py.Empty("f")
+            f.create_dataset("texts", data=["pick", "place"], dtype=h5py.string_dtype())
+    assert content_digest(tmp_path / "a.hdf5") == content_digest(tmp_path / "b.hdf5")
+    with h5py.File(tmp_path / "b.hdf5", "a") as f:
+        f["texts"][1] = "push"
+    assert content_digest(tmp_path / "a.hdf5") != content_digest(tmp_path / "b.hdf5")
+
+    # a folder without HDF5 / safetensors files (a LeRobot dataset): every file under it, by relative path
+    for name in ("l1", "l2"):
+        (tmp_path / name / "data" / "chunk-000").mkdir(parents=True)
+        (tmp_path / name / "meta").mkdir()
+        (tmp_path / name / "data" / "chunk-000" / "file-000.parquet").write_bytes(b"PAR1 rows")
+        (tmp_path / name / "meta" / "info.json").write_text('{"fps": 10}')
+    assert content_digest(tmp_path / "l1") == content_digest(tmp_path / "l2")
+    (tmp_path / "l2" / "meta" / "info.json").write_text('{"fps": 20}')
+    assert content_digest(tmp_path / "l1") != content_digest(tmp_path / "l2")
+
+
+def test_timing_sessions_merge_once_by_id(tmp_path):
+    from robomutual.experiments.archive import _merge_timing
+
+    source, target = tmp_path / "a.json", tmp_path / "b.json"
+    old = {"cells": 3, "seconds": 10.0}  # a session recorded before sessions had ids
+    target.write_text(json.dumps({"sessions": [old, {"id": "s2", "seconds": 5.0}]}))
+    source.write_text(json.dumps({"sessions": [old, {"id": "s2", "seconds": 9.0}, {"id": "s3", "seconds": 1.0}]}))
+    _merge_timing(source, target)
+    assert json.loads(target.read_text())["sessions"] == [old, {"id": "s2", "seconds": 9.0},
+                                                          {"id": "s3", "seconds": 1.0}]
 
 
 def test_archive_then_resume_on_a_fresh_machine(tmp_path, capsys):
@@ -94,19 +130,42 @@ def test_archive_then_resume_on_a_fresh_machine(tmp_path, capsys):
     sessions = json.loads((second / "timing.json").read_text())["sessions"]
     assert len(sessions) == 2  # the archived grid's session and this one
 
-    # an archive computed from other inputs (here: another encoder) is refused whole, naming the input
+    # a machine that regenerates other inputs (here: other gap statistics) is refused the archive whole,
+    # naming the input; so is an archive whose policy is not the one trained here
+    third = tmp_path / "grid3"
+    shutil.copytree(second / "shared", third / "shared")
+    stats = third / "shared" / "encoders" / "broad" / "gap_stats_corpus.safetensors"
+    tensors = load_file(str(stats))
+    first_key = sorted(tensors)[0]
+    tensors[first_key] = tensors[first_key] + 1e-3
+    with safe_open(str(stats), "pt") as f:
+        metadata = f.metadata()
+    save_file(tensors, str(stats), metadata=metadata)
+    capsys.readouterr()
+    assert main([*run, f"--output_dir={third}", f"--import_results={archive}"]) == 1
+    err = capsys.readouterr().err
+    assert "gap_stats" in err and "nothing was imported" in err and "encoder " not in err
+    assert not (third / "cells").exists() or not _results(third)
+
     tampered = tmp_path / "tampered"
     shutil.copytree(archive, tampered)
-    path = next(tampered.rglob("result.json"))
+    path = tampered / "cells" / "ambiguous" / "robomutual" / "train-visual" / "eval-text" / "seed-1" / "result.json"
     result = json.loads(path.read_text())
-    result["inputs"]["encoder"] = "0" * 64
+    result["inputs"]["policy"] = "e" * 64
     path.write_text(json.dumps(result))
-    third = tmp_path / "grid3"
+    (second / "cells" / "ambiguous" / "robomutual" / "train-visual" / "eval-text" / "seed-1" / "result.json").unlink()
     capsys.readouterr()
-    assert main([*run, f"--output_dir={third}", f"--import_results={tampered}"]) == 1
+    assert main([*run, f"--output_dir={second}", f"--import_results={tampered}", "--only=ambiguous/robomutual/*"]) == 1
     err = capsys.readouterr().err
-    assert "encoder 000000000000 archived" in err and "nothing was imported" in err
-    assert not _results(third) if (third / "cells").exists() else True
+    assert "policy eeeeeeeeeeee archived" in err and "trained here" in err
+
+    # a cell whose episodes are missing is refused before anything is copied
+    (archive / "cells" / "ambiguous" / "robomutual" / "train-visual" / "eval-text" / "seed-1" / "eval"
+     / "eval_info.json").unlink()
+    assert main([*run, f"--output_dir={second}", f"--import_results={archive}", "--only=ambiguous/robomutual/*"]) == 1
+    assert "is incomplete" in capsys.readouterr().err
+    assert not (second / "cells" / "ambiguous" / "robomutual" / "train-visual" / "eval-text" / "seed-1"
+                / "result.json").exists()
 
     # a policy retrained here that differs from the one its finished siblings were evaluated with is refused
     sibling = second / "cells" / "ambiguous" / "robomutual" / "train-visual" / "eval-text" / "seed-0" / "result.json"
@@ -116,6 +175,27 @@ def test_archive_then_resume_on_a_fresh_machine(tmp_path, capsys):
     (second / "cells" / "ambiguous" / "robomutual" / "train-visual" / "eval-visual" / "seed-0" / "result.json").unlink()
     assert main([*run, f"--output_dir={second}", "--only=ambiguous/robomutual/*"]) == 1
     assert "does not reproduce the imported cells'" in capsys.readouterr().err
+
+
+def test_export_refuses_to_mix_pipelines_in_one_archive(tmp_path):
+    from robomutual.experiments.archive import export_archive
+
+    def cell(root, cell_id, encoder):
+        folder = root / "cells" / cell_id
+        (folder / "eval").mkdir(parents=True)
+        (folder / "eval" / "eval_info.json").write_text("{}")
+        inputs = {"demos": "d", "prompt_demos": "p", "encoder": encoder, "embeddings": "e", "gap_stats": "g"}
+        (folder / "result.json").write_text(json.dumps({"inputs": inputs}))
+
+    for root in (tmp_path / "grid", tmp_path / "results"):
+        (root / "grid_source").mkdir(parents=True)
+        (root / "grid_source" / "g.toml").write_text('name = "g"\n')
+    cell(tmp_path / "grid", "ambiguous/robomutual/train-visual/eval-text/seed-1", "new")
+    cell(tmp_path / "results", "ambiguous/robomutual/train-visual/eval-text/seed-0", "old")
+    with pytest.raises(InputError, match="encoder differ"):
+        export_archive(tmp_path / "grid", tmp_path / "results")
+    assert not (tmp_path / "results" / "cells" / "ambiguous" / "robomutual" / "train-visual" / "eval-text"
+                / "seed-1").exists()
 
 
 def test_an_archive_of_another_grid_is_refused(tmp_path, capsys):

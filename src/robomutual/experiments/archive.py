@@ -38,8 +38,6 @@ if TYPE_CHECKING:
 
 # what a finished cell is, relative to its folder: its outcome and its episodes (the claims' input)
 CELL_FILES = ("result.json", "eval/eval_info.json")
-# the grid's own records, relative to the grid folder
-GRID_FILES = ("grid.json", "timing.json")
 DIGESTED_SUFFIXES = (".safetensors", ".hdf5")
 
 
@@ -52,9 +50,29 @@ class ArchiveConfig(RunConfig):
     to: str | None = None
 
 
+def _canonical(value: object) -> object:
+    """A JSON-able form of an object array's items (vlen strings read back as bytes or str)."""
+    if isinstance(value, bytes):
+        return value.decode("utf-8", "backslashreplace")
+    if isinstance(value, list | tuple):
+        return [_canonical(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _canonical(value.tolist())
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
 def _hash_array(h: hashlib._Hash, name: str, array: np.ndarray) -> None:
+    if isinstance(array, h5py.Empty):
+        h.update(f"{name}|empty|{array.dtype}|".encode())
+        return
+    array = np.asarray(array)
     h.update(f"{name}|{array.dtype.str}|{array.shape}|".encode())
-    h.update(np.ascontiguousarray(array).tobytes())
+    if array.dtype.kind == "O":  # the bytes of an object array are pointers: hash what they point to
+        h.update(json.dumps(_canonical(array.tolist()), default=str).encode())
+    else:
+        h.update(np.ascontiguousarray(array).tobytes())
 
 
 def _hdf5_digest(path: Path) -> str:
@@ -67,7 +85,7 @@ def _hdf5_digest(path: Path) -> str:
         for name in sorted(names):
             item = f[name]
             for key in sorted(item.attrs):
-                _hash_array(h, f"{name}@{key}", np.asarray(item.attrs[key]))
+                _hash_array(h, f"{name}@{key}", item.attrs[key])
             if isinstance(item, h5py.Dataset):
                 _hash_array(h, name, item[()])
     return h.hexdigest()
@@ -84,24 +102,38 @@ def _safetensors_digest(path: Path) -> str:
     return h.hexdigest()
 
 
+def _bytes_digest(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def content_digest(path: str | Path) -> str:
-    """sha256 of what an HDF5 or safetensors file holds; of a folder: of its top-level HDF5 and safetensors files
-    (a dataset's per-task files, a checkpoint's weights and statistics; not its configs, which name paths, nor
-    its optimizer state)."""
+    """sha256 of what an HDF5 or safetensors file holds (any other file: of its bytes). Of a folder: of its
+    top-level HDF5 and safetensors files where it has any (a dataset's per-task files, a checkpoint's weights and
+    statistics; not its configs, which name paths, nor its optimizer state), else of every file under it by
+    relative path (a user's LeRobot dataset: parquet, videos, metadata; given, not regenerated, so its bytes
+    are stable)."""
     path = Path(path)
     if path.is_dir():
         files = sorted(p for p in path.iterdir() if p.is_file() and p.suffix in DIGESTED_SUFFIXES)
         if not files:
-            raise InputError(f"{path} holds no {' / '.join(DIGESTED_SUFFIXES)} file to take a digest of")
+            files = sorted(p for p in path.rglob("*") if p.is_file())
+        if not files:
+            raise InputError(f"{path} is an empty folder: there is nothing to take a digest of")
         h = hashlib.sha256()
         for f in files:
-            h.update(f"{f.name}:{content_digest(f)}\n".encode())
+            h.update(f"{f.relative_to(path).as_posix()}:{content_digest(f)}\n".encode())
         return h.hexdigest()
+    if not path.is_file():
+        raise InputError(f"cannot take a content digest of {path}: no such file or folder")
     if path.suffix == ".hdf5":
         return _hdf5_digest(path)
     if path.suffix == ".safetensors":
         return _safetensors_digest(path)
-    raise InputError(f"cannot take a content digest of {path}: only {DIGESTED_SUFFIXES} files and folders of them")
+    return _bytes_digest(path)
 
 
 def finished_cells(root: Path) -> list[Path]:
@@ -109,29 +141,116 @@ def finished_cells(root: Path) -> list[Path]:
     return sorted(p.parent for p in (root / "cells").rglob("result.json"))
 
 
+def environment(threads: int) -> dict[str, object]:
+    """What else a cell's numbers depend on: the code and library versions, and torch's threads (the order of
+    float sums). Recorded per cell; an import lists the differences (digests decide what may be imported)."""
+    import importlib.metadata
+    import subprocess
+
+    versions = {}
+    for package in ("robomutual", "torch", "mujoco", "metaworld", "numpy"):
+        try:
+            versions[package] = importlib.metadata.version(package)
+        except importlib.metadata.PackageNotFoundError:
+            versions[package] = None
+    try:  # the commit, where the package runs from a git checkout
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True,
+                                text=True, timeout=10).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        commit = None
+    return {**versions, "commit": commit, "threads": threads}
+
+
+def _check_complete(cell_dir: Path) -> None:
+    missing = [str(cell_dir / n) for n in CELL_FILES if not (cell_dir / n).is_file()]
+    if missing:
+        raise InputError(f"the cell {cell_dir} is incomplete ({', '.join(missing)} missing): nothing was copied")
+
+
+def _copy_cell(source: Path, target: Path) -> None:
+    """A cell's files, episodes first and result.json last (atomically): a copy killed midway leaves no cell
+    that looks finished."""
+    _check_complete(source)
+    for name in reversed(CELL_FILES):
+        destination = target / name
+        destination.parent.mkdir(parents=True, exist_ok=True)
+        tmp = destination.with_name(destination.name + ".tmp")
+        shutil.copyfile(source / name, tmp)
+        tmp.replace(destination)
+
+
+def _inputs(cell_dir: Path) -> dict | None:
+    return json.loads((cell_dir / "result.json").read_text()).get("inputs")
+
+
+def _conflicts(ours: dict[str, dict], theirs: dict[str, dict]) -> list[str]:
+    """Pairs of cells that cannot come from one pipeline: of one suite with other demos, or of one suite and
+    method with another encoder, embedding cache or statistics (ids -> recorded inputs)."""
+    out = []
+    for a, inputs_a in ours.items():
+        suite_a, method_a = a.split("/")[:2]
+        for b, inputs_b in theirs.items():
+            suite_b, method_b = b.split("/")[:2]
+            if suite_a != suite_b:
+                continue
+            names = ("demos", "prompt_demos") if method_a != method_b else \
+                ("demos", "prompt_demos", "encoder", "embeddings", "gap_stats")
+            out += [f"{a} and {b}: {n}" for n in names if inputs_a.get(n) != inputs_b.get(n)]
+            if out:
+                return out
+    return out
+
+
+def _merge_timing(source: Path, target: Path) -> None:
+    """The grid sessions of ``source``'s timing.json join ``target``'s, each once: a session (by its id) archived
+    while it ran is replaced by its later record, which has more cells and seconds."""
+    if not source.is_file():
+        return
+    sessions = json.loads(target.read_text())["sessions"] if target.is_file() else []
+    for session in json.loads(source.read_text())["sessions"]:
+        same = [i for i, s in enumerate(sessions) if s == session or ("id" in session and s.get("id") == session["id"])]
+        if not same:
+            sessions.append(session)
+        elif session.get("seconds", 0) > sessions[same[0]].get("seconds", 0):
+            sessions[same[0]] = session
+    target.parent.mkdir(parents=True, exist_ok=True)
+    target.write_text(json.dumps({"sessions": sessions}, indent=2) + "\n")
+
+
 def export_archive(root: str | Path, dest: str | Path) -> Path:
     """Copy a grid folder's finished cells (result + episodes), its grid file, timing and the shared stages'
-    markers into ``dest``, and write the report there (``dest`` is itself a folder `robomutual report` reads)."""
+    markers into ``dest``, and write the report there (``dest`` is itself a folder `robomutual report` reads).
+    Cells ``dest`` already holds stay, if they come from the same pipeline (the digests of their inputs)."""
     from robomutual.experiments.report import write_report
+    from robomutual.experiments.runner import same_grid
 
     root, dest = Path(root), Path(dest)
     cells = finished_cells(root)
     if not cells:
         raise InputError(f"{root} has no finished cells (no cells/**/result.json) to archive")
-    if not (root / "grid_source").is_dir():
+    sources = sorted((root / "grid_source").glob("*")) if (root / "grid_source").is_dir() else []
+    if not sources:
         raise InputError(f"{root} has no grid_source/: it is not a grid folder of `robomutual experiment`")
-    for cell in cells:
-        for name in CELL_FILES:
-            source = cell / name
-            if not source.is_file():
-                raise InputError(f"{source} is missing: the cell {cell.relative_to(root / 'cells')} is incomplete")
-            target = dest / cell.relative_to(root) / name
-            target.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(source, target)
+    ids = {c.relative_to(root / "cells").as_posix(): c for c in cells}
+    kept = {c.relative_to(dest / "cells").as_posix(): c for c in finished_cells(dest)} if dest.is_dir() else {}
+    kept = {k: v for k, v in kept.items() if k not in ids}
+    if kept:
+        recorded = dest / "grid_source" / sources[0].name
+        if not recorded.is_file() or not same_grid(recorded, sources[0]):
+            raise InputError(f"{dest} holds cells of another grid than {root}: archive into another --to")
+        conflicts = _conflicts({k: _inputs(v) or {} for k, v in kept.items()},
+                               {k: _inputs(v) or {} for k, v in ids.items()})
+        if conflicts:
+            raise InputError(f"{dest} holds cells computed from other inputs than {root}'s ({conflicts[0]} differ); "
+                             "archive into another --to, or remove those cells from it")
+    for cell in ids.values():
+        _check_complete(cell)
+    for cell_id, cell in ids.items():
+        _copy_cell(cell, dest / "cells" / cell_id)
     shutil.copytree(root / "grid_source", dest / "grid_source", dirs_exist_ok=True)
-    for name in GRID_FILES:
-        if (root / name).is_file():
-            shutil.copyfile(root / name, dest / name)
+    if (root / "grid.json").is_file():
+        shutil.copyfile(root / "grid.json", dest / "grid.json")
+    _merge_timing(root / "timing.json", dest / "timing.json")
     # what the shared stages recorded (caption accuracy, what the gap statistics were fitted on, seconds)
     for marker in (root / "shared").rglob("*done.json") if (root / "shared").is_dir() else []:
         target = dest / "shared_markers" / marker.relative_to(root / "shared")
@@ -141,36 +260,27 @@ def export_archive(root: str | Path, dest: str | Path) -> Path:
     return dest
 
 
-def _merge_timing(archive: Path, root: Path) -> None:
-    """The archive's grid sessions join the grid folder's (each once), so the report's wall time covers both."""
-    source, target = archive / "timing.json", root / "timing.json"
-    if not source.is_file():
-        return
-    sessions = json.loads(target.read_text())["sessions"] if target.is_file() else []
-    for session in json.loads(source.read_text())["sessions"]:
-        if session not in sessions:
-            sessions.append(session)
-    target.write_text(json.dumps({"sessions": sessions}, indent=2) + "\n")
-
-
 def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], grid_file: str | Path) -> int:
     """Copy into ``runner``'s grid folder the archived cells among ``cells`` that it has not finished, after
-    checking that the archive holds this grid and that every imported cell's shared inputs have the digests this
-    machine regenerates. Returns how many cells were imported."""
+    checking that the archive holds this grid, that every imported cell's shared inputs have the digests this
+    machine regenerates, and that its policy is the one its siblings here (finished cells, a trained policy)
+    have. Returns how many cells were imported; imports nothing where anything differs."""
     from robomutual.experiments.runner import same_grid
 
-    archive = Path(archive)
-    sources = sorted((archive / "grid_source").glob("*")) if (archive / "grid_source").is_dir() else []
-    if not sources:
-        raise InputError(f"{archive} is not an archive of `robomutual archive` (no grid_source/ in it)")
-    if not same_grid(sources[0], Path(grid_file)):
-        raise InputError(f"{archive} holds results of another version of the grid (kept in {sources[0]}) than "
+    archive, grid_file = Path(archive), Path(grid_file)
+    recorded_grid = archive / "grid_source" / grid_file.name
+    if not recorded_grid.is_file():
+        raise InputError(f"{archive} is not an archive of {grid_file.name} (no grid_source/{grid_file.name} in it)")
+    if not same_grid(recorded_grid, grid_file):
+        raise InputError(f"{archive} holds results of another version of the grid (kept in {recorded_grid}) than "
                          f"{grid_file}; run without --import_results, or with the archive of this grid")
     archived = {c.relative_to(archive / "cells").as_posix(): c for c in finished_cells(archive)}
     chosen = [c for c in cells if c.id in archived and not (runner.cell_dir(c) / "result.json").is_file()]
-    mismatches = []
+    mismatches, notices = [], set()
+    here_environment = environment(runner.threads or 0)
     for cell in chosen:
-        recorded = json.loads((archived[cell.id] / "result.json").read_text()).get("inputs")
+        _check_complete(archived[cell.id])
+        recorded = _inputs(archived[cell.id])
         if recorded is None:
             raise InputError(f"{archived[cell.id]}/result.json records no input digests (an archive from before "
                              "they existed): its cells cannot be checked against this machine's, so none is imported")
@@ -178,18 +288,33 @@ def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], g
         here = runner.shared_input_digests(cell)
         mismatches += [f"{cell.id}: {name} {recorded.get(name, 'missing')[:12]} archived, {digest[:12]} here"
                        for name, digest in here.items() if recorded.get(name) != digest]
+        policy = recorded.get("policy")
+        siblings = runner.sibling_results(cell)
+        siblings += [archived[c.id] / "result.json" for c in chosen if c.training_id == cell.training_id]
+        for sibling in siblings:
+            other = (json.loads(sibling.read_text()).get("inputs") or {}).get("policy")
+            if other is not None and other != policy:
+                mismatches.append(f"{cell.id}: policy {policy[:12]} archived, {other[:12]} in {sibling.parent}")
+        if (runner.training_dir(cell) / "train.done.json").is_file():
+            trained = runner.digest(runner.training_dir(cell) / "train" / "checkpoints" / "last")
+            if trained != policy:
+                mismatches.append(f"{cell.id}: policy {policy[:12]} archived, {trained[:12]} trained here")
+        theirs = json.loads((archived[cell.id] / "result.json").read_text()).get("environment") or {}
+        notices |= {f"{k}: {theirs.get(k)} archived, {v} here" for k, v in here_environment.items()
+                    if theirs and theirs.get(k) != v}
     if mismatches:
         shown = "\n  ".join(mismatches[:10])
-        raise InputError(f"the archive's cells were computed from other inputs than this machine regenerates "
+        raise InputError(f"the archive's cells were computed from other inputs than this machine has "
                          f"({len(mismatches)} differences):\n  {shown}\nnothing was imported; run the grid into "
-                         "another --output_dir without --import_results to start it afresh here")
+                         "another --output_dir without --import_results to start it afresh here (the same torch "
+                         "threads on the same kind of CPU reproduce a grid's inputs; other CPUs may not)")
+    for note in sorted(notices):
+        print(f"[experiment] note: the imported cells ran with other code or settings ({note}); their inputs' "
+              "digests are the same", flush=True)
     for cell in chosen:
-        for name in CELL_FILES:
-            target = runner.cell_dir(cell) / name
-            target.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(archived[cell.id] / name, target)
+        _copy_cell(archived[cell.id], runner.cell_dir(cell))
     if chosen:
-        _merge_timing(archive, runner.root)
+        _merge_timing(archive / "timing.json", runner.root / "timing.json")
     print(f"[experiment] imported {len(chosen)} finished cells from {archive}", flush=True)
     return len(chosen)
 

@@ -18,6 +18,7 @@ import fnmatch
 import json
 import shutil
 import time
+import uuid
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -33,7 +34,7 @@ from robomutual.envs.benchmark_data import BenchmarkData, generate, prepare
 from robomutual.envs.demos import make_jobs
 from robomutual.errors import InputError
 from robomutual.eval.run import EvalConfig, evaluate
-from robomutual.experiments.archive import content_digest, import_archive
+from robomutual.experiments.archive import content_digest, environment, import_archive
 from robomutual.experiments.captions import (
     OpenAICaptioner,
     caption_accuracy,
@@ -309,11 +310,15 @@ class GridRunner:
                  "embeddings": self.embeddings(cell.suite, kind), "gap_stats": self.gap_stats(cell.suite, kind)}
         return {name: self.digest(path) for name, path in paths.items()}
 
+    def sibling_results(self, cell: Cell) -> list[Path]:
+        """result.json of the finished cells of the cell's training (itself included, if finished)."""
+        trainings = self.root / "cells" / cell.suite / cell.method / f"train-{cell.train}"
+        return sorted(trainings.glob(f"eval-*/seed-{cell.seed}/result.json"))
+
     def check_policy_of_siblings(self, cell: Cell, policy_digest: str) -> None:
         """Refuse to evaluate a policy unlike the one its finished sibling cells (same training, another eval
         modality) were evaluated with: a policy retrained after an import must reproduce the archived one."""
-        seed_dirs = self.root / "cells" / cell.suite / cell.method / f"train-{cell.train}"
-        for result_path in sorted(seed_dirs.glob(f"eval-*/seed-{cell.seed}/result.json")):
+        for result_path in self.sibling_results(cell):
             recorded = json.loads(result_path.read_text()).get("inputs", {}).get("policy")
             if recorded is not None and recorded != policy_digest:
                 raise InputError(
@@ -365,14 +370,16 @@ class GridRunner:
                   "train_seconds": train_seconds, "eval_seconds": time.perf_counter() - t,
                   "cell_seconds": time.perf_counter() - start, "checkpoint": str(checkpoint),
                   "eval_info": str(eval_dir / "eval_info.json"), "inputs": inputs,
+                  "environment": environment(self.threads or 0),
                   "command": reproduce_command(g, cell)}
         _write_json(marker, result)
         return result
 
-    def run(self, cells: list[Cell], launcher: Launcher | None = None) -> list[dict]:
+    def run(self, cells: list[Cell], launcher: Launcher | None = None,
+            on_result: Callable[[dict], None] | None = None) -> list[dict]:
         """Every cell's result. The shared stages the cells to run need are computed here first, in this process;
         then the cells run here one after another, or, with a launcher, each training group (the cells of one
-        policy) as one task on a worker."""
+        policy) as one task on a worker. ``on_result`` is called with each cell finished now."""
         from tqdm import tqdm
 
         done = [c for c in cells if (self.cell_dir(c) / "result.json").is_file()]
@@ -392,6 +399,8 @@ class GridRunner:
             bar.update(1)
             print(f"[experiment] {result['id']}: {result['pc_success']:.1f}% ({result['cell_seconds']:.0f} s)",
                   flush=True)
+            if on_result is not None:
+                on_result(result)
 
         try:
             if launcher is None:
@@ -484,13 +493,22 @@ def run_experiment(cfg: ExperimentConfig) -> Path:
     runner = GridRunner(grid, root, threads, cfg.progress)
     if cfg.import_results:
         import_archive(runner, cfg.import_results, cells, cfg.grid)
-    runner.run(cells, launcher)
     timing_path = root / "timing.json"
     timing = json.loads(timing_path.read_text()) if timing_path.is_file() else {"sessions": []}
-    timing["sessions"].append({"cells": len(cells), "seconds": time.perf_counter() - start,
-                               "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
-                               **(launcher.info() if launcher else {"launcher": "local", "workers": 1})})
-    _write_json(timing_path, timing)
+    session = {"id": uuid.uuid4().hex, "cells": len(cells), "started": time.strftime("%Y-%m-%d %H:%M:%S"), "cells_finished": 0,
+               **(launcher.info() if launcher else {"launcher": "local", "workers": 1})}
+    timing["sessions"].append(session)
+
+    def record(result: dict | None = None, finished: bool = False) -> None:
+        """This session's wall time so far, after every cell: a session killed midway keeps its time."""
+        session["cells_finished"] += result is not None
+        session["seconds"] = time.perf_counter() - start
+        session["finished" if finished else "last_cell"] = time.strftime("%Y-%m-%d %H:%M:%S")
+        _write_json(timing_path, timing)
+
+    record()
+    runner.run(cells, launcher, on_result=record)
+    record(finished=True)
     report = write_report(root)
     print(f"[experiment {grid.name}] report -> {report}")
     return root
