@@ -8,6 +8,7 @@
    frame of every sample through the visual tower), for our resnet18@64 encoder and for CLIP RN50 @224; ratio.
 3. Latency of one chunk at batch 1: DDPM (25 steps) and DDIM (10 steps).
 4. FLOPs of a training step (torch.utils.flop_counter) over its time, against a bf16 / fp32 matmul's rate.
+5. The `cpu` step with bf16 autocast against fp32, on this CPU (`cpu` picks bf16 only where it is native).
 Prints JSON.
 """
 
@@ -26,12 +27,13 @@ from robomutual.gap import GapConfig, GapReducer, GapStats
 from robomutual.policy.configuration import PolicyConfig
 from robomutual.policy.modeling import RoboMutualPolicy
 from robomutual.policy.normalization import MinMax
+from robomutual.runtime import native_bf16
 
 DIM = 384
 
 
-def make_policy(profile: str) -> RoboMutualPolicy:
-    cfg = PolicyConfig(profile=profile)
+def make_policy(profile: str, **fields) -> RoboMutualPolicy:
+    cfg = PolicyConfig(profile=profile, **fields)
     stats = GapStats.fit(torch.randn(64, DIM), torch.randn(16, DIM), encoder=EncoderIdentity("bench", DIM, "0"))
     model = RoboMutualPolicy(cfg, GapReducer(GapConfig(), stats), MinMax(-torch.ones(4), torch.ones(4)),
                              MinMax(-torch.ones(4), torch.ones(4)))
@@ -115,6 +117,13 @@ def main() -> None:
     out["cpu_step_gflop_per_s"] = flops / step_s / 1e9
     out["matmul_gflop_per_s"] = {"fp32": matmul_rate(torch.float32) / 1e9, "bf16": matmul_rate(torch.bfloat16) / 1e9}
     out["cpu_step_fraction_of_bf16_matmul"] = out["cpu_step_gflop_per_s"] / out["matmul_gflop_per_s"]["bf16"]
+
+    rates = {}
+    for name, bf16 in (("bf16", True), ("fp32", False)):
+        model = make_policy("cpu", bf16=bf16)
+        rates[name] = train_rate(model, batch(model, 64), args.steps)
+    out["cpu_profile_precision"] = {"native_bf16": native_bf16(), "bf16_samples_per_s": rates["bf16"],
+                                    "fp32_samples_per_s": rates["fp32"], "bf16_over_fp32": rates["bf16"] / rates["fp32"]}
     print(json.dumps(out, indent=2))
 
 

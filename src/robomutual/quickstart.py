@@ -34,7 +34,7 @@ from robomutual.policy.configuration import PolicyConfig
 from robomutual.policy.train import TrainConfig, train
 from robomutual.pretrain.train import PretrainConfig, pretrain
 from robomutual.runs import RunConfig, make_run_dir
-from robomutual.runtime import configure_threads
+from robomutual.runtime import configure_threads, native_bf16
 
 CONDITIONS = {  # label -> (prompt kind, control, output folder)
     "visual": ("visual", "matched", "visual"),
@@ -130,7 +130,8 @@ def quickstart(cfg: QuickstartConfig) -> Path:
     t = _stage(2, f"DecisionNCE pretraining, {cfg.pretrain_steps} steps")
     pretrain_dir = pretrain(PretrainConfig(datasets=[str(corpus_dir)], encoder=cfg.encoder, steps=cfg.pretrain_steps,
                                            batch_size=cfg.pretrain_batch, output_dir=run_dir / "pretrain",
-                                           bf16=not cfg.tiny, channels_last=not cfg.tiny, threads=threads,
+                                           bf16=not cfg.tiny and native_bf16(), channels_last=not cfg.tiny,
+                                           threads=threads,
                                            seed=cfg.seed, preload=True, num_workers=0,
                                            brightness=cfg.pretrain_brightness,
                                            crop_scale_min=cfg.pretrain_crop_scale_min,

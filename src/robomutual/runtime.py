@@ -16,6 +16,23 @@ import torch
 THREADS_ENV = "ROBOMUTUAL_THREADS"
 
 
+def native_bf16() -> bool:
+    """Whether this CPU computes bfloat16 natively (AVX512-BF16 or AMX). Without it, bf16 autocast is emulated
+    and slower than fp32: a `cpu`-profile policy step ran at 0.4x and a resnet18 pretraining step at 0.5x of
+    fp32 on an AVX512 Xeon without BF16 (README, results), where it is 2x faster on a CPU that has it. The
+    CPU defaults (policy `cpu` profiles, grids' and the quickstart's pretraining) use bf16 only where native."""
+    cpu = getattr(torch, "cpu", None)
+    checks = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    return any(bool(getattr(cpu, name, lambda: False)()) for name in checks)
+
+
+def warn_if_emulated_bf16(bf16: bool, device: torch.device | str = "cpu") -> None:
+    """Say so when bf16 was asked for on a CPU that only emulates it (a run this slow is rarely intended)."""
+    if bf16 and torch.device(device).type == "cpu" and not native_bf16():
+        print("note: bf16 autocast on this CPU (no AVX512-BF16 / AMX) is emulated and slower than fp32 "
+              "(about 0.4-0.5x here); pass bf16=false to train in fp32", flush=True)
+
+
 def available_cores() -> int:
     """Cores this process may run on (respects taskset / cgroup affinity, unlike os.cpu_count)."""
     try:

@@ -37,6 +37,7 @@ from robomutual.envs.tasks import ALL_SUITES, LIBERO_SUITES, get_task
 from robomutual.errors import InputError
 from robomutual.experiments.methods import BUILTIN_METHODS, Method, method_from_dict
 from robomutual.policy.configuration import PolicyConfig
+from robomutual.runtime import native_bf16
 
 TRAIN_MODALITIES = ("visual", "text")
 # blind: the control without a prompt (the policy's learned null goal, or a zero goal without goal dropout)
@@ -93,7 +94,8 @@ class DataSpec:
 class EncoderSpec:
     config: EncoderConfig = field(default_factory=lambda: EncoderConfig(visual="resnet18", image_size=64))
     pretrain: dict = field(default_factory=lambda: {"steps": 600, "batch_size": 64, "brightness": 0.0,
-                                                    "crop_scale_min": 0.8, "bf16": True, "channels_last": True})
+                                                    "crop_scale_min": 0.8, "bf16": native_bf16(),
+                                                    "channels_last": True})
     narrow_tasks: list[str] = field(default_factory=lambda: list(NARROW_TASKS))
     # With steps = 0 nothing is pretrained: the configured encoder is used as it is (a DecisionNCE / CLIP
     # checkpoint through clip_checkpoint), and the narrow encoder is the same config with these fields changed

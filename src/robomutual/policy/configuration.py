@@ -15,6 +15,7 @@ from dataclasses import dataclass, field, fields
 
 from robomutual.errors import InputError
 from robomutual.gap.reducer import GapConfig
+from robomutual.runtime import native_bf16
 
 BACKBONES = ("resnet18", "resnet34", "convnet")
 MODALITIES = ("visual", "text", "both")
@@ -134,10 +135,12 @@ class PolicyConfig:
 
 PROFILES: dict[str, dict] = {
     "custom": {},
-    "cpu": {"backbone": "convnet", "image_size": 64, "augment": "shift", "bf16": True, "channels_last": True,
+    # bf16 only where the CPU has it natively (runtime.native_bf16): emulated, it is 0.4x fp32
+    "cpu": {"backbone": "convnet", "image_size": 64, "augment": "shift", "bf16": native_bf16(), "channels_last": True,
             "goal_proj_dim": 256, "goal_to_denoiser": True, "goal_dropout": 0.1},
     # the previous CPU profile (ResNet18 @ 64, the paper's goal path), kept for comparison
-    "cpu_resnet": {"backbone": "resnet18", "image_size": 64, "augment": "shift", "bf16": True, "channels_last": True},
+    "cpu_resnet": {"backbone": "resnet18", "image_size": 64, "augment": "shift", "bf16": native_bf16(),
+                   "channels_last": True},
     "paper": {"backbone": "resnet34", "image_size": 128, "augment": "rrc", "bf16": False, "channels_last": False,
               "chunk": 6, "mlp_width": 256, "mlp_blocks": 3, "diffusion_steps": 25, "sampler": "ddpm"},
 }

@@ -40,7 +40,7 @@ from robomutual.policy.goal_check import GoalCheck
 from robomutual.policy.modeling import RoboMutualPolicy
 from robomutual.policy.normalization import MinMax
 from robomutual.runs import RunConfig, make_run_dir
-from robomutual.runtime import configure_threads, seed_everything
+from robomutual.runtime import configure_threads, seed_everything, warn_if_emulated_bf16
 from robomutual.training import Loggers, TrainingProgress, warmup_cosine
 
 
@@ -117,6 +117,7 @@ def train(cfg: TrainConfig) -> Path:
         state = load_training_state(ckpt)
         start_step = int(state["step"])
         cfg.policy = model.cfg
+    warn_if_emulated_bf16(cfg.policy.bf16, info.device)
     data = ChunkDataset.load(cfg.dataset, embeddings, cfg.policy.chunk, cfg.policy.image_size)
     served = None  # the checkpoint's served weights: the EMA's, when it trained with EMA
     if state is None:

@@ -31,7 +31,7 @@ from robomutual.errors import InputError
 from robomutual.pretrain.losses import decisionnce_p_loss, decisionnce_t_loss
 from robomutual.pretrain.pairs import FramePairDataset, StepBatchSampler
 from robomutual.runs import RunConfig, make_run_dir
-from robomutual.runtime import configure_threads, seed_everything
+from robomutual.runtime import configure_threads, seed_everything, warn_if_emulated_bf16
 from robomutual.training import Loggers, TrainingProgress, warmup_cosine
 
 
@@ -137,6 +137,7 @@ def pretrain(cfg: PretrainConfig) -> Path:
     info = init_distributed()
     configure_threads(cfg.threads)
     seed_everything(cfg.seed)
+    warn_if_emulated_bf16(cfg.bf16, info.device)
     run_dir = shared_run_dir(lambda: make_run_dir("pretrain", cfg), info)
 
     dataset = build_dataset(cfg)
