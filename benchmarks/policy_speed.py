@@ -75,14 +75,30 @@ def matmul_rate(dtype: torch.dtype, n: int = 2048, reps: int = 10) -> float:
     return 2 * n**3 * reps / (time.perf_counter() - start)
 
 
+def precision(steps: int) -> dict[str, object]:
+    """The `cpu` profile's training step with bf16 autocast and in fp32, alternating twice (noise shows)."""
+    rates: dict[str, list[float]] = {"bf16": [], "fp32": []}
+    for _ in range(2):
+        for name, bf16 in (("bf16", True), ("fp32", False)):
+            model = make_policy("cpu", bf16=bf16)
+            rates[name].append(train_rate(model, batch(model, 64), steps))
+    best = {k: max(v) for k, v in rates.items()}
+    return {"native_bf16": native_bf16(), "samples_per_s": rates, "bf16_over_fp32": best["bf16"] / best["fp32"]}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--steps", type=int, default=6)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--precision_only", action="store_true", help="only part 5 (bf16 vs fp32 on this CPU)")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     out: dict[str, object] = {"threads": args.threads, "batch": 64}
+    if args.precision_only:
+        out["cpu_profile_precision"] = precision(args.steps)
+        print(json.dumps(out, indent=2))
+        return
     cpu = make_policy("cpu")
     data = batch(cpu, 64)
     out["cpu_samples_per_s"] = train_rate(cpu, data, args.steps)
@@ -118,12 +134,7 @@ def main() -> None:
     out["matmul_gflop_per_s"] = {"fp32": matmul_rate(torch.float32) / 1e9, "bf16": matmul_rate(torch.bfloat16) / 1e9}
     out["cpu_step_fraction_of_bf16_matmul"] = out["cpu_step_gflop_per_s"] / out["matmul_gflop_per_s"]["bf16"]
 
-    rates = {}
-    for name, bf16 in (("bf16", True), ("fp32", False)):
-        model = make_policy("cpu", bf16=bf16)
-        rates[name] = train_rate(model, batch(model, 64), args.steps)
-    out["cpu_profile_precision"] = {"native_bf16": native_bf16(), "bf16_samples_per_s": rates["bf16"],
-                                    "fp32_samples_per_s": rates["fp32"], "bf16_over_fp32": rates["bf16"] / rates["fp32"]}
+    out["cpu_profile_precision"] = precision(args.steps)
     print(json.dumps(out, indent=2))
 
 

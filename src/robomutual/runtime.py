@@ -30,7 +30,7 @@ def warn_if_emulated_bf16(bf16: bool, device: torch.device | str = "cpu") -> Non
     """Say so when bf16 was asked for on a CPU that only emulates it (a run this slow is rarely intended)."""
     if bf16 and torch.device(device).type == "cpu" and not native_bf16():
         print("note: bf16 autocast on this CPU (no AVX512-BF16 / AMX) is emulated and slower than fp32 "
-              "(about 0.4-0.5x here); pass bf16=false to train in fp32", flush=True)
+              "(0.4-0.5x of fp32 on an AVX512 Xeon without BF16); pass bf16=false to train in fp32", flush=True)
 
 
 def available_cores() -> int:

@@ -1,6 +1,6 @@
 """A grid's finished cells as a small folder to keep (in git, say), and a grid resumed from one elsewhere.
 
-A grid can outlive the machine it started on: the claims grid takes ~7.5 h on a 2-core machine, and its folder
+A grid can outlive the machine it started on: the claims grid takes 7.5-28 h on a 2-core machine, and its folder
 (datasets, encoders, policies: GBs) does not travel. What its claims are computed from does: each cell's
 ``result.json`` and its episodes (``eval/eval_info.json``), a few kB per cell.
 
@@ -158,7 +158,9 @@ def environment(threads: int) -> dict[str, object]:
                                 text=True, timeout=10).stdout.strip() or None
     except (OSError, subprocess.SubprocessError):
         commit = None
-    return {**versions, "commit": commit, "threads": threads}
+    from robomutual.runtime import native_bf16
+
+    return {**versions, "commit": commit, "threads": threads, "native_bf16": native_bf16()}
 
 
 def _check_complete(cell_dir: Path) -> None:

@@ -495,13 +495,15 @@ def run_experiment(cfg: ExperimentConfig) -> Path:
         import_archive(runner, cfg.import_results, cells, cfg.grid)
     timing_path = root / "timing.json"
     timing = json.loads(timing_path.read_text()) if timing_path.is_file() else {"sessions": []}
-    session = {"id": uuid.uuid4().hex, "cells": len(cells), "started": time.strftime("%Y-%m-%d %H:%M:%S"), "cells_finished": 0,
-               **(launcher.info() if launcher else {"launcher": "local", "workers": 1})}
+    session = {"id": uuid.uuid4().hex, "cells": len(cells), "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+               "cells_finished": 0}
     timing["sessions"].append(session)
 
     def record(result: dict | None = None, finished: bool = False) -> None:
         """This session's wall time so far, after every cell: a session killed midway keeps its time."""
         session["cells_finished"] += result is not None
+        # the launcher's account so far (Ray counts the workers it has started)
+        session.update(launcher.info() if launcher else {"launcher": "local", "workers": 1})
         session["seconds"] = time.perf_counter() - start
         session["finished" if finished else "last_cell"] = time.strftime("%Y-%m-%d %H:%M:%S")
         _write_json(timing_path, timing)
