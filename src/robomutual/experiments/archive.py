@@ -206,6 +206,8 @@ def _conflicts(ours: dict[str, dict], theirs: dict[str, dict]) -> list[str]:
 def _merge_timing(source: Path, target: Path) -> None:
     """The grid sessions of ``source``'s timing.json join ``target``'s, each once: a session (by its id) archived
     while it ran is replaced by its later record, which has more cells and seconds."""
+    from robomutual.experiments.runner import _write_json  # atomic, as every grid record is
+
     if not source.is_file():
         return
     sessions = json.loads(target.read_text())["sessions"] if target.is_file() else []
@@ -215,8 +217,7 @@ def _merge_timing(source: Path, target: Path) -> None:
             sessions.append(session)
         elif session.get("seconds", 0) > sessions[same[0]].get("seconds", 0):
             sessions[same[0]] = session
-    target.parent.mkdir(parents=True, exist_ok=True)
-    target.write_text(json.dumps({"sessions": sessions}, indent=2) + "\n")
+    _write_json(target, {"sessions": sessions})
 
 
 def export_archive(root: str | Path, dest: str | Path) -> Path:

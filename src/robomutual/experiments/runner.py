@@ -312,7 +312,7 @@ class GridRunner:
 
     def sibling_results(self, cell: Cell) -> list[Path]:
         """result.json of the finished cells of the cell's training (itself included, if finished)."""
-        trainings = self.root / "cells" / cell.suite / cell.method / f"train-{cell.train}"
+        trainings = self.cell_dir(cell).parent.parent  # <suite>/<method>/train-<modality>, as Cell.id lays out
         return sorted(trainings.glob(f"eval-*/seed-{cell.seed}/result.json"))
 
     def check_policy_of_siblings(self, cell: Cell, policy_digest: str) -> None:
