@@ -4,8 +4,8 @@
     python benchmarks/encoder_recipe.py --name e3 --steps 400 \\
         --extra '{"mask_same_instruction": true, "learn_logit_scale": true, "logit_scale": 14.3, "endpoint_prob": 1.0}'
 
-Pretrains resnet18 @ 64 (batch 64, bf16, the quickstart's mild augmentation, plus the PretrainConfig fields in
---extra) on the corpus, then measures on the 100 held-out prompt demos (policy camera; never in the corpus or
+Pretrains resnet18 @ 64 (batch 64, bf16 where the CPU computes it natively else fp32, as the quickstart; its
+mild augmentation, plus the PretrainConfig fields in --extra) on the corpus, then measures on the 100 held-out prompt demos (policy camera; never in the corpus or
 the training demos): visual->text top-1 (10-way, canonical instructions), visual->visual within the family
 (2-way, against the training goals' prototypes), and the canonical instructions / held-out paraphrases
 retrieving their task among the training goals, raw and after centralize with statistics fitted on the corpus
@@ -27,7 +27,7 @@ from robomutual.eval.encoder_checks import prompt_retrieval
 from robomutual.gap.reducer import GapConfig, GapReducer
 from robomutual.gap.report import fit_stats
 from robomutual.pretrain.train import PretrainConfig, pretrain
-from robomutual.runtime import configure_threads
+from robomutual.runtime import configure_threads, native_bf16
 
 
 def metrics(encoder: MultimodalEncoder, train, prompts, corpus) -> dict[str, float]:
@@ -55,7 +55,7 @@ def main() -> None:
     run = args.out / args.name
     start = time.perf_counter()
     cfg = dict(datasets=[str(corpus)], encoder=EncoderConfig(visual="resnet18", image_size=64), steps=args.steps,
-               batch_size=64, output_dir=run, bf16=True, channels_last=True, preload=True, num_workers=0,
+               batch_size=64, output_dir=run, bf16=native_bf16(), channels_last=True, preload=True, num_workers=0,
                brightness=0.0, crop_scale_min=0.8, threads=2, progress=False)
     pretrain(PretrainConfig(**{**cfg, **json.loads(args.extra)}))
     seconds = time.perf_counter() - start

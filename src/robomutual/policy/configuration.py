@@ -78,7 +78,9 @@ class PolicyConfig:
     goal_dropout: float = 0.0
     # image augmentation at training: rrc (RandomResizedCrop 0.75-1 + ColorJitter, the paper's) | shift | none
     augment: str = "shift"
-    bf16: bool = True
+    # bf16 autocast when training; fp32 unless asked for (the `cpu` profiles turn it on only where the CPU
+    # computes bf16 natively: emulated, it ran at 0.06-0.47x of fp32 on two CPUs without it, README)
+    bf16: bool = False
     # bf16 also when acting (off: at batch 1 on a CPU, bf16 convolutions are slower than fp32)
     bf16_inference: bool = False
     channels_last: bool = True
