@@ -25,10 +25,13 @@ from robomutual.experiments import runner as runner_module
 from robomutual.experiments.grid import load_grid, parse_grid
 from robomutual.experiments.launchers import (
     GridTaskError,
+    GroupOutcome,
     LocalLauncher,
     SlurmLauncher,
+    _lost,
     import_ray,
     make_launcher,
+    worker_info,
 )
 from robomutual.experiments.runner import ExperimentConfig, same_grid
 from tests.experiments.conftest import TINY_GRID, finished_results
@@ -249,6 +252,22 @@ def test_slurm_submits_one_job_per_training_group_from_the_template(tmp_path, da
         grid_file
     )
 
+    # a re-run while a group's job is still queued would train its policy twice at once: refused, naming it
+    assert json.loads(launcher.jobs_file.read_text()) == dict(zip(groups, ["4242_0", "4242_1"], strict=True))
+    queue = tmp_path / "queue.txt"
+    (bin_dir / "squeue").write_text(f"#!/bin/sh\ncat {queue}\n")
+    (bin_dir / "squeue").chmod(0o755)
+    queue.write_text("4242_0 PENDING\n4242_1 COMPLETED\n999_0 RUNNING\n")
+    seed0, seed1 = sorted(groups)
+    again = make_launcher(ExperimentConfig(grid=str(grid_file), launcher="slurm"), grid, root)
+    with pytest.raises(InputError, match=r"still queued or running") as info:
+        again.submit(again.tasks(list(groups.values())))
+    assert f"{seed0} (job 4242_0, PENDING)" in str(info.value) and seed1 not in str(info.value)
+    assert "scancel 4242_0" in str(info.value) and len(list(record.iterdir())) == 1  # nothing submitted
+    queue.write_text("4242_0 COMPLETED\n")  # ended: the re-run submits what is left
+    again.submit(again.tasks([groups[seed0]]))
+    assert len(list(record.iterdir())) == 2 and set(json.loads(launcher.jobs_file.read_text())) == set(groups)
+
 
 def test_unknown_launchers_and_launcher_keys_are_refused_by_name(tmp_path, data_root, capsys, monkeypatch):
     grid = write_grid(tmp_path, data_root)
@@ -279,6 +298,26 @@ def test_a_failing_group_fails_the_run_with_its_cell_id_and_traceback(tmp_path, 
     message = str(info.value)
     assert grid.cells[0].id in message and "Traceback (most recent call last)" in message
     assert "gone.yaml does not exist" in message and "local worker" in message and not finished
+
+
+def test_groups_cancelled_after_a_failure_are_reported_as_not_started_not_as_failed(tmp_path, data_root):
+    grid = load_grid(write_grid(tmp_path, data_root))
+    launcher = make_launcher(ExperimentConfig(grid=str(tmp_path / "gone.yaml"), workers=2), grid, tmp_path / "out")
+    groups = [[c for c in grid.cells if c.seed == seed] for seed in (0, 1)]
+    failed, cancelled = launcher.tasks(groups)
+
+    def outcomes(tasks):  # what the pool yields when the first group fails and the second is cancelled
+        yield GroupOutcome(failed.training_id, [c.id for c in failed.cells], failed=failed.cells[0].id,
+                           error="Traceback: boom", worker=worker_info("local"))
+        yield _lost(cancelled, "not started: another group failed first", not_started=True)
+
+    launcher.run = outcomes
+    with pytest.raises(GridTaskError) as info:
+        launcher.dispatch(groups, lambda result: None)
+    message = str(info.value)
+    assert message.startswith("1 of 2 training groups failed") and "boom" in message
+    assert f"1 groups did not start, as a group had failed (a re-run runs them): {cancelled.training_id}" in message
+    assert f"cell {cancelled.cells[0].id}" not in message
 
 
 def test_a_grid_changed_only_in_its_launcher_table_is_the_same_grid(tmp_path, data_root):

@@ -17,11 +17,14 @@ groups already running have finished (their cells are kept).
 
 from __future__ import annotations
 
+import getpass
+import json
 import math
 import multiprocessing
 import os
 import shutil
 import socket
+import subprocess
 import sys
 import time
 import traceback
@@ -71,6 +74,7 @@ class GroupOutcome:
     failed: str | None = None  # the id of the cell that failed (None: the group finished)
     error: str | None = None  # the worker's traceback, or why the worker is gone
     worker: dict = field(default_factory=dict)
+    not_started: bool = False  # never ran: cancelled because another group failed first (not a failure itself)
 
 
 def worker_info(launcher: str) -> dict:
@@ -108,13 +112,15 @@ def run_group(task: GroupTask) -> GroupOutcome:
     return outcome
 
 
-def _lost(task: GroupTask, why: str) -> GroupOutcome:
-    """The outcome of a group whose worker is gone (killed, out of memory, a job SLURM cancelled)."""
+def _lost(task: GroupTask, why: str, not_started: bool = False) -> GroupOutcome:
+    """The outcome of a group whose worker is gone (killed, out of memory, a job SLURM cancelled), or that
+    never started."""
     done = {
         c.id for c in task.cells if (Path(task.cwd) / task.root / "cells" / c.id / "result.json").is_file()
     }
     first = next((c.id for c in task.cells if c.id not in done), task.cells[0].id)
-    return GroupOutcome(task.training_id, [c.id for c in task.cells], failed=first, error=why)
+    return GroupOutcome(task.training_id, [c.id for c in task.cells], failed=first, error=why,
+                        not_started=not_started)
 
 
 class Launcher:
@@ -136,11 +142,13 @@ class Launcher:
         """Run every group; ``on_result`` for each finished cell; raise naming each failed cell once all are done."""
         if not groups:
             return
-        failures = []
+        failures, not_started = [], []
         for outcome in self.run(self.tasks(groups)):
             for result in outcome.results:
                 on_result(result)
-            if outcome.error is not None:
+            if outcome.not_started:
+                not_started.append(outcome.training_id)
+            elif outcome.error is not None:
                 failures.append(outcome)
                 print(
                     f"[experiment] {outcome.failed} FAILED on {_where(outcome)}; the groups already running "
@@ -154,6 +162,9 @@ class Launcher:
                 "re-run to resume):"
             ]
             lines += [f"cell {o.failed} (group {o.training_id}) on {_where(o)}:\n{o.error}" for o in failures]
+            if not_started:
+                lines.append(f"{len(not_started)} groups did not start, as a group had failed (a re-run runs "
+                             f"them): {', '.join(sorted(not_started))}")
             raise GridTaskError("\n".join(lines))
 
 
@@ -185,12 +196,15 @@ class LocalLauncher(Launcher):
             for future in as_completed(futures):
                 task = futures[future]
                 if future.cancelled():
-                    outcome = _lost(task, "not started: another group failed first")
+                    outcome = _lost(task, "not started: another group failed first", not_started=True)
                 else:
                     try:
                         outcome = future.result()
                     except Exception as exc:  # the worker process died (BrokenProcessPool)
-                        outcome = _lost(task, f"its worker process died: {exc!r}")
+                        # Python's pool stops every worker once one dies: the groups running beside it stop too
+                        # (their policies resume from their last checkpoints on the re-run)
+                        outcome = _lost(task, f"its worker process died, or the pool stopped as another one "
+                                              f"died: {exc!r}")
                 if outcome.error is not None and not stopping:  # the groups not started yet never start
                     stopping = True
                     for other in futures:
@@ -300,9 +314,32 @@ class SlurmLauncher(Launcher):
             "slurm_additional_parameters": dict(s.additional_parameters) or None,
         }
 
+    @property
+    def jobs_file(self) -> Path:
+        """Which SLURM job each training group was last submitted as (training id -> job id)."""
+        return self.folder / "jobs.json"
+
+    def refuse_queued(self, tasks: list[GroupTask]) -> None:
+        """Refuse to submit a group whose job from an earlier run is still pending or running: a second job
+        would train the same policy at the same time, into the same folder."""
+        if not self.jobs_file.is_file():
+            return
+        submitted = json.loads(self.jobs_file.read_text())
+        alive = queued_slurm_jobs()
+        clash = sorted((t.training_id, submitted[t.training_id]) for t in tasks
+                       if submitted.get(t.training_id) in alive)
+        if clash:
+            listed = ", ".join(f"{group} (job {job}, {alive[job]})" for group, job in clash)
+            raise InputError(
+                f"{len(clash)} training groups are still queued or running from an earlier submission: {listed}. "
+                "Wait for them (a re-run then submits only what is left) or cancel them with scancel "
+                f"{' '.join(job for _, job in clash)}"
+            )
+
     def submit(self, tasks: list[GroupTask]) -> list:
         """Submit one job per task (one sbatch array); the submitit jobs."""
         submitit = import_submitit()
+        self.refuse_queued(tasks)
         try:
             executor = submitit.AutoExecutor(folder=self.folder / "%j", cluster="slurm")
         except RuntimeError as exc:  # no srun on PATH
@@ -316,6 +353,9 @@ class SlurmLauncher(Launcher):
         with executor.batch():
             jobs = [executor.submit(run_group, t) for t in tasks]
         self.job_ids = [job.job_id for job in jobs]
+        submitted = json.loads(self.jobs_file.read_text()) if self.jobs_file.is_file() else {}
+        submitted.update({t.training_id: job.job_id for t, job in zip(tasks, jobs, strict=True)})
+        _write_json(self.jobs_file, submitted)
         return jobs
 
     def run(self, tasks: list[GroupTask]) -> Iterator[GroupOutcome]:
@@ -332,6 +372,28 @@ class SlurmLauncher(Launcher):
             except Exception as exc:  # the job failed outside our code (timeout, memory, cancelled)
                 outcome = _lost(by_id[job.job_id], f"SLURM job {job.job_id} failed: {exc}")
             yield outcome
+
+
+# squeue states of a job that has not ended yet (SLURM's job state codes)
+LIVE_SLURM_STATES = {"PENDING", "RUNNING", "CONFIGURING", "COMPLETING", "REQUEUED", "REQUEUE_HOLD", "REQUEUE_FED",
+                     "RESIZING", "SUSPENDED", "STOPPED", "SIGNALING", "STAGE_OUT"}
+
+
+def queued_slurm_jobs() -> dict[str, str]:
+    """This user's SLURM jobs that have not ended, job id -> state, one line per array task (``squeue -r``)."""
+    command = ["squeue", "--noheader", "--array", "--format=%i %T", f"--user={getpass.getuser()}"]
+    try:
+        done = subprocess.run(command, capture_output=True, text=True, timeout=60, check=True)
+    except (OSError, subprocess.SubprocessError) as exc:
+        raise InputError(
+            f"--launcher=slurm could not ask squeue which earlier jobs still run ({' '.join(command)}): {exc}"
+        ) from exc
+    jobs = {}
+    for line in done.stdout.splitlines():
+        job, _, state = line.strip().partition(" ")
+        if state.strip() in LIVE_SLURM_STATES:
+            jobs[job] = state.strip()
+    return jobs
 
 
 def check_launcher(cfg: ExperimentConfig) -> None:
