@@ -18,7 +18,6 @@ import fnmatch
 import json
 import shutil
 import time
-import uuid
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -45,6 +44,7 @@ from robomutual.experiments.captions import (
     retrieval_captions,
 )
 from robomutual.experiments.grid import Cell, Grid, load_grid, parse_grid, read_grid_file
+from robomutual.experiments.timing import SessionTiming
 from robomutual.gap.report import fit_stats
 from robomutual.gap.stats import GapStats
 from robomutual.policy.train import TrainConfig, train
@@ -489,28 +489,13 @@ def run_experiment(cfg: ExperimentConfig) -> Path:
                                      "methods": {k: m.to_dict() for k, m in grid.methods.items()}})
     cells = select_cells(grid.cells, cfg.only)
     launcher = make_launcher(cfg, grid, root)
-    start = time.perf_counter()
     runner = GridRunner(grid, root, threads, cfg.progress)
-    if cfg.import_results:
-        import_archive(runner, cfg.import_results, cells, cfg.grid)
-    timing_path = root / "timing.json"
-    timing = json.loads(timing_path.read_text()) if timing_path.is_file() else {"sessions": []}
-    session = {"id": uuid.uuid4().hex, "cells": len(cells), "started": time.strftime("%Y-%m-%d %H:%M:%S"),
-               "cells_finished": 0}
-    timing["sessions"].append(session)
-
-    def record(result: dict | None = None, finished: bool = False) -> None:
-        """This session's wall time so far, after every cell: a session killed midway keeps its time."""
-        session["cells_finished"] += result is not None
-        # the launcher's account so far (Ray counts the workers it has started)
-        session.update(launcher.info() if launcher else {"launcher": "local", "workers": 1})
-        session["seconds"] = time.perf_counter() - start
-        session["finished" if finished else "last_cell"] = time.strftime("%Y-%m-%d %H:%M:%S")
-        _write_json(timing_path, timing)
-
-    record()
-    runner.run(cells, launcher, on_result=record)
-    record(finished=True)
+    launcher_info = launcher.info if launcher else (lambda: {"launcher": "local", "workers": 1})
+    # the session's time counts from here, the import's regenerated shared stages included
+    with SessionTiming(root / "timing.json", len(cells), launcher_info) as timing:
+        if cfg.import_results:
+            import_archive(runner, cfg.import_results, cells, cfg.grid)
+        runner.run(cells, launcher, on_result=timing.cell_finished)
     report = write_report(root)
     print(f"[experiment {grid.name}] report -> {report}")
     return root

@@ -1,0 +1,69 @@
+"""A grid session's wall time, as it happens, in the grid folder's ``timing.json``.
+
+Each run of ``robomutual experiment`` is one session: its id, when it started, its launcher, how many cells it
+finished and its seconds so far. The record is written when the session starts, after every finished cell and
+every ``HEARTBEAT_S`` seconds in between (from a background thread), so a session killed midway, in a shared stage
+or inside a policy's training, keeps its time to within a heartbeat. An archive merges sessions by id.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from pathlib import Path
+
+HEARTBEAT_S = 60.0
+
+
+class SessionTiming:
+    """Use as a context manager around the session's work; call ``cell_finished`` for each cell it finishes."""
+
+    def __init__(self, path: Path, cells: int, launcher_info: Callable[[], dict],
+                 heartbeat_s: float | None = None) -> None:
+        self.path, self.launcher_info = Path(path), launcher_info
+        self.heartbeat_s = HEARTBEAT_S if heartbeat_s is None else heartbeat_s
+        self.session = {"id": uuid.uuid4().hex, "cells": cells, "started": _now(), "cells_finished": 0}
+        self._start = time.perf_counter()
+        self._lock = threading.Lock()  # the heartbeat thread and the session's own records
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, name="grid-timing", daemon=True)
+
+    def record(self, key: str = "last_seen", finished_cell: bool = False) -> None:
+        """Write this session's time so far, stamped under ``key`` (last_seen | last_cell | finished | stopped)."""
+        from robomutual.experiments.runner import _write_json  # atomic, as every grid record is
+
+        with self._lock:
+            self.session["cells_finished"] += finished_cell
+            # the launcher's account so far (Ray counts the workers it has started)
+            self.session.update(self.launcher_info())
+            self.session["seconds"] = time.perf_counter() - self._start
+            self.session[key] = _now()
+            # read again each time: an import merges the archive's sessions into the file meanwhile
+            timing = json.loads(self.path.read_text()) if self.path.is_file() else {"sessions": []}
+            others = [s for s in timing["sessions"] if s.get("id") != self.session["id"]]
+            _write_json(self.path, {**timing, "sessions": [*others, self.session]})
+
+    def cell_finished(self, result: dict | None = None) -> None:
+        self.record("last_cell", finished_cell=True)
+
+    def _beat(self) -> None:
+        while not self._stop.wait(self.heartbeat_s):
+            self.record()
+
+    def __enter__(self) -> SessionTiming:
+        self.record()
+        self._thread.start()
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self._stop.set()
+        self._thread.join()
+        # an error or Ctrl-C ends the session too: its time counts, stamped "stopped" instead of "finished"
+        self.record("finished" if exc_type is None else "stopped")
+
+
+def _now() -> str:
+    return time.strftime("%Y-%m-%d %H:%M:%S")

@@ -1,0 +1,43 @@
+"""A grid session's time in timing.json: written at start, by heartbeat, after each cell, and when it ends."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import pytest
+
+from robomutual.experiments.timing import SessionTiming
+
+
+def _sessions(path):
+    return json.loads(path.read_text())["sessions"]
+
+
+def test_a_session_killed_between_cells_keeps_its_time_to_within_a_heartbeat(tmp_path):
+    path = tmp_path / "timing.json"
+    path.write_text(json.dumps({"sessions": [{"id": "earlier", "seconds": 5.0}]}))
+    with SessionTiming(path, cells=3, launcher_info=lambda: {"launcher": "local", "workers": 1},
+                       heartbeat_s=0.05) as timing:
+        time.sleep(0.4)  # a long shared stage or policy: no cell finishes
+        earlier, now = _sessions(path)  # what a SIGKILL here would leave
+        assert earlier == {"id": "earlier", "seconds": 5.0}
+        assert now["id"] == timing.session["id"] and now["cells_finished"] == 0 and now["seconds"] >= 0.25
+        assert "last_seen" in now and "finished" not in now and now["launcher"] == "local"
+        timing.cell_finished({"id": "a"})
+        assert _sessions(path)[-1]["cells_finished"] == 1 and "last_cell" in _sessions(path)[-1]
+    last = _sessions(path)[-1]
+    assert "finished" in last and last["seconds"] >= 0.4 and len(_sessions(path)) == 2
+
+
+def test_an_error_ends_the_session_stamped_stopped_and_keeps_sessions_written_meanwhile(tmp_path):
+    path = tmp_path / "timing.json"
+    with pytest.raises(RuntimeError), SessionTiming(path, 2, dict, heartbeat_s=60) as timing:
+        # an import merges the archive's sessions into the file while this session runs
+        path.write_text(json.dumps({"sessions": [*_sessions(path), {"id": "archived", "seconds": 99.0}]}))
+        timing.cell_finished()
+        raise RuntimeError("a cell failed")
+    sessions = {s["id"]: s for s in _sessions(path)}
+    mine = sessions[timing.session["id"]]
+    assert sessions["archived"]["seconds"] == 99.0 and len(sessions) == 2
+    assert "stopped" in mine and "finished" not in mine and mine["cells_finished"] == 1
