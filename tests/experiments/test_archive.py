@@ -95,17 +95,26 @@ def test_timing_sessions_merge_once_by_id(tmp_path):
                                                           {"id": "s3", "seconds": 1.0}]
 
 
-def test_archive_then_resume_on_a_fresh_machine(tmp_path, capsys):
+def test_archive_then_resume_on_a_fresh_machine(tmp_path, capsys, monkeypatch):
     grid = tmp_path / "tiny.toml"
     grid.write_text(TINY_GRID.format(data=tmp_path / "data"))
     first, archive = tmp_path / "grid", tmp_path / "results"
     run = ["experiment", str(grid), "--progress=false", "--threads=1"]
     assert main([*run, f"--output_dir={first}", "--only=ambiguous/robomutual/train-visual/eval-text/*"]) == 0
+    capsys.readouterr()
     assert main(["archive", str(first), f"--to={archive}"]) == 0
+    # each of the 2 policies has 1 of its 2 cells (eval-text, not eval-visual) archived: said, as elsewhere it
+    # would have to be retrained bit for bit
+    assert "2 policies have only some of their cells archived" in capsys.readouterr().out
     archived = _results(archive)
     assert len(archived) == 2 and archived == _results(first)
     kept = {p.relative_to(archive).as_posix() for p in archive.rglob("*") if p.is_file()}
-    assert not any(k.endswith((".safetensors", ".hdf5", ".pt")) for k in kept)  # no weights, no data
+    assert not [k for k in kept if k.endswith((".hdf5", ".pt")) or "checkpoints" in k]  # no data, no policies
+    # the stages downstream of the data travel (pretraining does not reproduce across CPU models)
+    assert {k for k in kept if k.endswith(".safetensors")} == {
+        "shared/encoders/broad/encoder/model.safetensors", "shared/encoders/broad/gap_stats_corpus.safetensors",
+        "shared/ambiguous/embeddings_broad.safetensors"}
+    assert not [k for k in kept if k.startswith("shared/") and k.split("/")[-1] in ("data.done.json", "corpus.done.json")]
     assert {"grid_source/tiny.toml", "timing.json", "report.md", "main.png"} <= kept
     assert "2 of 8 cells finished" in (archive / "report.md").read_text()
     inputs = json.loads(next(iter(archived.values())))["inputs"]
@@ -116,10 +125,19 @@ def test_archive_then_resume_on_a_fresh_machine(tmp_path, capsys):
     shutil.rmtree(tmp_path / "data")
     second = tmp_path / "grid2"
     capsys.readouterr()
-    assert main([*run, f"--output_dir={second}", f"--import_results={archive}",
-                 "--only=ambiguous/robomutual/*"]) == 0
+    from robomutual.experiments import runner as runner_module
+
+    def pretrain_again(cfg):
+        raise AssertionError("the encoder was pretrained again instead of installed from the archive")
+
+    with monkeypatch.context() as patch:  # as on another CPU: the archive's encoder is used, not a new one
+        patch.setattr(runner_module, "pretrain", pretrain_again)
+        assert main([*run, f"--output_dir={second}", f"--import_results={archive}",
+                     "--only=ambiguous/robomutual/*"]) == 0
     log = capsys.readouterr().out
     assert "imported 2 finished cells" in log and "4 cells: 2 finished, 2 to run" in log
+    assert "installed the archive's shared stages: ambiguous/embeddings_broad.done.json" in log
+    assert content_digest(second / "shared" / "encoders" / "broad" / "encoder") == inputs["encoder"]
     resumed = _results(second)
     assert len(resumed) == 4 and all(resumed[k] == v for k, v in archived.items())
     for seed in (0, 1):
@@ -130,8 +148,8 @@ def test_archive_then_resume_on_a_fresh_machine(tmp_path, capsys):
     sessions = json.loads((second / "timing.json").read_text())["sessions"]
     assert len(sessions) == 2  # the archived grid's session and this one
 
-    # a machine that regenerates other inputs (here: other gap statistics) is refused the archive whole,
-    # naming the input; so is an archive whose policy is not the one trained here
+    # a grid folder that computed other shared stages (here: other gap statistics) is refused the archive whole,
+    # naming the stage; so is an archive whose policy is not the one trained here
     third = tmp_path / "grid3"
     shutil.copytree(second / "shared", third / "shared")
     stats = third / "shared" / "encoders" / "broad" / "gap_stats_corpus.safetensors"
@@ -175,6 +193,48 @@ def test_archive_then_resume_on_a_fresh_machine(tmp_path, capsys):
     (second / "cells" / "ambiguous" / "robomutual" / "train-visual" / "eval-visual" / "seed-0" / "result.json").unlink()
     assert main([*run, f"--output_dir={second}", "--only=ambiguous/robomutual/*"]) == 1
     assert "does not reproduce the imported cells'" in capsys.readouterr().err
+
+
+def test_carried_stages_are_every_finished_stage_downstream_of_the_data(tmp_path):
+    from robomutual.experiments.archive import carried_stages, install_carried_stages
+
+    shared = tmp_path / "archive" / "shared"
+    files = {"corpus.done.json": "{}", "ambiguous/data.done.json": "{}", "ambiguous/generation_demos.json": "{}",
+             "encoders/broad/done.json": "{}", "encoders/broad/config.json": "{}",
+             "encoders/broad/encoder/config.json": "{}", "encoders/broad/checkpoints/000100/optimizer.pt": "",
+             "ambiguous/embeddings_broad.done.json": "{}", "encoders/broad/gap_stats_corpus.done.json": "{}",
+             "encoders/narrow/config.json": "{}"}  # narrow: pretraining, unfinished
+    for name, text in files.items():
+        (shared / name).parent.mkdir(parents=True, exist_ok=True)
+        (shared / name).write_text(text)
+    for name, value in (("encoders/broad/encoder/model.safetensors", 0.0),
+                        ("ambiguous/embeddings_broad.safetensors", 1.0),
+                        ("encoders/broad/gap_stats_corpus.safetensors", 2.0)):
+        save_file({"w": torch.full((3,), value)}, str(shared / name))
+    stages = carried_stages(shared)
+    assert stages == {
+        "ambiguous/embeddings_broad.done.json": ["ambiguous/embeddings_broad.safetensors"],
+        "encoders/broad/done.json": ["encoders/broad/config.json", "encoders/broad/encoder/config.json",
+                                     "encoders/broad/encoder/model.safetensors"],
+        "encoders/broad/gap_stats_corpus.done.json": ["encoders/broad/gap_stats_corpus.safetensors"]}
+
+    # a grid folder that finished the embeddings with other values is refused, and nothing is installed
+    here = tmp_path / "grid" / "shared"
+    (here / "ambiguous").mkdir(parents=True)
+    save_file({"w": torch.full((3,), 9.0)}, str(here / "ambiguous/embeddings_broad.safetensors"))
+    (here / "ambiguous/embeddings_broad.done.json").write_text("{}")
+    with pytest.raises(InputError, match=r"ambiguous/embeddings_broad\.done\.json: ambiguous/embeddings_broad"):
+        install_carried_stages(tmp_path / "archive", here)
+    assert not (here / "encoders").exists()
+    # with the same values it installs what the folder lacks, markers included, and leaves the data to it
+    save_file({"w": torch.full((3,), 1.0)}, str(here / "ambiguous/embeddings_broad.safetensors"))
+    assert install_carried_stages(tmp_path / "archive", here) == ["encoders/broad/done.json",
+                                                                  "encoders/broad/gap_stats_corpus.done.json"]
+    assert content_digest(here / "encoders/broad/encoder") == content_digest(shared / "encoders/broad/encoder")
+    assert not (here / "ambiguous/data.done.json").exists() and not (here / "encoders/broad/checkpoints").exists()
+    (shared / "encoders/broad/gap_stats_corpus.safetensors").unlink()
+    with pytest.raises(InputError, match="finished but its files are missing"):
+        carried_stages(shared)
 
 
 def test_export_refuses_to_mix_pipelines_in_one_archive(tmp_path):

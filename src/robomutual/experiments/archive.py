@@ -7,10 +7,15 @@ A grid can outlive the machine it started on: the claims grid takes 7.5-28 h on 
     robomutual archive outputs/experiment/builtin_cpu --to=results/builtin_cpu          # finished cells + report
     robomutual experiment grids/builtin_cpu.toml --import_results=results/builtin_cpu  # elsewhere: resume
 
+An archive also carries the grid's shared stages downstream of the data (``shared/``: the encoders' weights,
+their gap statistics, the embedding caches, the captions; tens of MB), because pretraining does not reproduce
+across CPU models (their kernels sum floats in other orders: an encoder pretrained on an AMD EPYC differed from
+the same grid's on an Intel Xeon, though their demos were equal). The data (GBs; it did reproduce) is regenerated.
+
 Importing is strict. Every cell records a content digest of each input it was computed from (training demos,
-prompt demos, encoder weights, embedding cache, gap statistics, policy weights). The importing run regenerates
-the shared stages and copies an archived cell in only where the digests of its shared inputs equal the
-regenerated ones; where a policy with archived cells is retrained here (for cells the archive lacks), the runner
+prompt demos, encoder weights, embedding cache, gap statistics, policy weights). The importing run installs the
+carried stages where its grid folder lacks them (refusing where it has other ones), regenerates the rest and
+copies an archived cell in only where the digests of its shared inputs equal the ones here; where a policy with archived cells is retrained here (for cells the archive lacks), the runner
 refuses to evaluate it unless its weights equal the archived cells' policy. So a grid's cells are never a silent
 mix of two pipelines (another machine's floating point, another library version); a mismatch names the input.
 """
@@ -136,6 +141,69 @@ def content_digest(path: str | Path) -> str:
     return _bytes_digest(path)
 
 
+# the shared stages an archive does not carry: the data, regenerated where it is imported
+DATA_MARKERS = ("data.done.json", "corpus.done.json")
+
+
+def carried_stages(shared: Path) -> dict[str, list[str]]:
+    """The finished shared stages an archive carries, as paths relative to ``shared``: marker -> the stage's files.
+    Every stage but the data: an encoder (``encoders/<kind>/done.json``: its folder without the pretraining
+    checkpoints), and each ``<name>.safetensors`` with its ``<name>.done.json`` (gap statistics, embeddings,
+    captions)."""
+    if not shared.is_dir():
+        return {}
+    stages = {}
+    for marker in sorted(shared.rglob("*done.json")):
+        if marker.name in DATA_MARKERS:
+            continue
+        if marker.name == "done.json":  # the folder, less its checkpoints and the stages kept inside it
+            files = [p for p in marker.parent.rglob("*") if p.is_file() and not p.name.endswith("done.json")
+                     and "checkpoints" not in p.relative_to(marker.parent).parts
+                     and not p.with_name(p.stem + ".done.json").is_file()]
+        else:
+            files = [marker.with_name(marker.name.removesuffix(".done.json") + ".safetensors")]
+        missing = [str(f) for f in files if not f.is_file()]
+        if missing:
+            raise InputError(f"the shared stage of {marker} is finished but its files are missing: {missing}")
+        stages[marker.relative_to(shared).as_posix()] = sorted(f.relative_to(shared).as_posix() for f in files)
+    return stages
+
+
+def _weights_differ(ours: Path, theirs: Path, files: list[str]) -> list[str]:
+    """Which of a stage's weight and statistics files (safetensors) hold other values in ``theirs``."""
+    return [f for f in files if f.endswith(".safetensors") and (theirs / f).is_file()
+            and content_digest(ours / f) != content_digest(theirs / f)]
+
+
+def _copy_stages(source: Path, target: Path, stages: dict[str, list[str]]) -> None:
+    """Copy shared stages, each file atomically and every marker after its files: a copy killed midway leaves
+    no stage that looks finished."""
+    for marker, files in stages.items():
+        for name in [*files, marker]:
+            destination = target / name
+            destination.parent.mkdir(parents=True, exist_ok=True)
+            tmp = destination.with_name(destination.name + ".tmp")
+            shutil.copyfile(source / name, tmp)
+            tmp.replace(destination)
+
+
+def install_carried_stages(archive: Path, shared: Path) -> list[str]:
+    """Put the archive's carried stages into a grid folder's ``shared`` where it lacks them; the markers of the
+    stages installed. A stage the folder already finished must hold the same weights and statistics, or nothing
+    is installed (a grid folder never mixes an encoder of one machine with embeddings of another)."""
+    stages = carried_stages(archive / "shared")
+    differ = [f"{marker}: {', '.join(_weights_differ(archive / 'shared', shared, files))}"
+              for marker, files in stages.items()
+              if (shared / marker).is_file() and _weights_differ(archive / "shared", shared, files)]
+    if differ:
+        raise InputError(f"this grid folder's shared stages differ from the archive's ({'; '.join(differ)}): "
+                         "nothing was imported; import into a fresh --output_dir, where the archive's stages are "
+                         "installed instead of computed")
+    missing = {m: files for m, files in stages.items() if not (shared / m).is_file()}
+    _copy_stages(archive / "shared", shared, missing)
+    return sorted(missing)
+
+
 def finished_cells(root: Path) -> list[Path]:
     """The cell folders of ``root`` (a grid folder or an archive) with a result.json."""
     return sorted(p.parent for p in (root / "cells").rglob("result.json"))
@@ -220,10 +288,26 @@ def _merge_timing(source: Path, target: Path) -> None:
     _write_json(target, {"sessions": sessions})
 
 
+def _note_partial_groups(grid_file: Path, archived: set[str]) -> None:
+    """Say which policies have only some of their cells archived: an import on another CPU model retrains such a
+    policy for the rest, and refuses it, as its weights differ from the ones the archived cells were evaluated with."""
+    from robomutual.experiments.grid import load_grid
+
+    groups: dict[str, list[str]] = {}
+    for cell in load_grid(grid_file).cells:
+        groups.setdefault(cell.training_id, []).append(cell.id)
+    partial = sorted(g for g, ids in groups.items() if 0 < len(archived & set(ids)) < len(ids))
+    if partial:
+        print(f"[archive] note: {len(partial)} policies have only some of their cells archived ({', '.join(partial)}): "
+              "elsewhere their other cells need the same policy retrained bit for bit, which another CPU model "
+              "does not do; finish their cells and archive again", flush=True)
+
+
 def export_archive(root: str | Path, dest: str | Path) -> Path:
-    """Copy a grid folder's finished cells (result + episodes), its grid file, timing and the shared stages'
-    markers into ``dest``, and write the report there (``dest`` is itself a folder `robomutual report` reads).
-    Cells ``dest`` already holds stay, if they come from the same pipeline (the digests of their inputs)."""
+    """Copy a grid folder's finished cells (result + episodes), its grid file, timing, the shared stages'
+    markers and the carried stages (``carried_stages``) into ``dest``, and write the report there (``dest`` is
+    itself a folder `robomutual report` reads). Cells ``dest`` already holds stay, if they come from the same
+    pipeline (the digests of their inputs, and the same carried stages)."""
     from robomutual.experiments.report import write_report
     from robomutual.experiments.runner import same_grid
 
@@ -248,11 +332,20 @@ def export_archive(root: str | Path, dest: str | Path) -> Path:
                              "archive into another --to, or remove those cells from it")
     for cell in ids.values():
         _check_complete(cell)
+    stages = carried_stages(root / "shared")
+    if kept:  # the archive's cells keep their carried stages: the grid folder's must be the same ones
+        differ = [m for m, files in stages.items()
+                  if (dest / "shared" / m).is_file() and _weights_differ(root / "shared", dest / "shared", files)]
+        if differ:
+            raise InputError(f"{dest} carries other shared stages than {root} ({', '.join(differ)}): archive into "
+                             "another --to, or remove its cells")
     for cell_id, cell in ids.items():
         _copy_cell(cell, dest / "cells" / cell_id)
     shutil.copytree(root / "grid_source", dest / "grid_source", dirs_exist_ok=True)
     if (root / "grid.json").is_file():
         shutil.copyfile(root / "grid.json", dest / "grid.json")
+    _copy_stages(root / "shared", dest / "shared", stages)
+    _note_partial_groups(sources[0], set(ids) | set(kept))
     _merge_timing(root / "timing.json", dest / "timing.json")
     # what the shared stages recorded (caption accuracy, what the gap statistics were fitted on, seconds)
     for marker in (root / "shared").rglob("*done.json") if (root / "shared").is_dir() else []:
@@ -265,9 +358,11 @@ def export_archive(root: str | Path, dest: str | Path) -> Path:
 
 def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], grid_file: str | Path) -> int:
     """Copy into ``runner``'s grid folder the archived cells among ``cells`` that it has not finished, after
-    checking that the archive holds this grid, that every imported cell's shared inputs have the digests this
-    machine regenerates, and that its policy is the one its siblings here (finished cells, a trained policy)
-    have. Returns how many cells were imported; imports nothing where anything differs."""
+    checking that the archive holds this grid and that the data regenerated here has the archived digests, then
+    installing the archive's carried stages where the folder lacks them, checking that every imported cell's shared
+    inputs have the digests this machine has, and that its policy is the one its siblings here (finished cells, a
+    trained policy) have. Returns how many cells were imported; imports nothing where anything differs (and
+    installs no stage where the data differs)."""
     from robomutual.experiments.runner import same_grid
 
     archive, grid_file = Path(archive), Path(grid_file)
@@ -280,13 +375,24 @@ def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], g
     archived = {c.relative_to(archive / "cells").as_posix(): c for c in finished_cells(archive)}
     chosen = [c for c in cells if c.id in archived and not (runner.cell_dir(c) / "result.json").is_file()]
     mismatches, notices = [], set()
-    here_environment = environment(runner.threads or 0)
     for cell in chosen:
         _check_complete(archived[cell.id])
-        recorded = _inputs(archived[cell.id])
-        if recorded is None:
+        if _inputs(archived[cell.id]) is None:
             raise InputError(f"{archived[cell.id]}/result.json records no input digests (an archive from before "
                              "they existed): its cells cannot be checked against this machine's, so none is imported")
+        # the data first (regenerated here where missing): where it differs, no stage of the archive is installed
+        data = runner.data(cell.suite)
+        mismatches += [f"{cell.id}: {name} {_inputs(archived[cell.id]).get(name, 'missing')[:12]} archived, "
+                       f"{runner.digest(path)[:12]} here" for name, path in
+                       (("demos", data.demos), ("prompt_demos", data.prompts))
+                       if _inputs(archived[cell.id]).get(name) != runner.digest(path)]
+    if not mismatches:
+        installed = install_carried_stages(archive, runner.shared) if chosen else []
+        if installed:
+            print(f"[experiment] installed the archive's shared stages: {', '.join(installed)}", flush=True)
+    here_environment = environment(runner.threads or 0)
+    for cell in chosen if not mismatches else []:
+        recorded = _inputs(archived[cell.id])
         runner.trained_policy(cell, shared_only=True)  # the shared stages, regenerated here where missing
         here = runner.shared_input_digests(cell)
         mismatches += [f"{cell.id}: {name} {recorded.get(name, 'missing')[:12]} archived, {digest[:12]} here"
@@ -309,8 +415,9 @@ def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], g
         shown = "\n  ".join(mismatches[:10])
         raise InputError(f"the archive's cells were computed from other inputs than this machine has "
                          f"({len(mismatches)} differences):\n  {shown}\nnothing was imported; run the grid into "
-                         "another --output_dir without --import_results to start it afresh here (the same torch "
-                         "threads on the same kind of CPU reproduce a grid's inputs; other CPUs may not)")
+                         "another --output_dir without --import_results to start it afresh here (the archive "
+                         "carries the encoders, statistics and embeddings; the data and the policies of cells it "
+                         "lacks are computed here, and other CPUs may compute them otherwise)")
     for note in sorted(notices):
         print(f"[experiment] note: the imported cells ran with other code or settings ({note}); their inputs' "
               "digests are the same", flush=True)
