@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -195,7 +196,7 @@ def test_archive_then_resume_on_a_fresh_machine(tmp_path, capsys, monkeypatch):
     assert "does not reproduce the imported cells'" in capsys.readouterr().err
 
 
-def test_carried_stages_are_every_finished_stage_downstream_of_the_data(tmp_path):
+def test_carried_stages_are_every_finished_stage_downstream_of_the_data(tmp_path, monkeypatch):
     from robomutual.experiments.archive import carried_stages, install_carried_stages
 
     shared = tmp_path / "archive" / "shared"
@@ -232,6 +233,18 @@ def test_carried_stages_are_every_finished_stage_downstream_of_the_data(tmp_path
                                                                   "encoders/broad/gap_stats_corpus.done.json"]
     assert content_digest(here / "encoders/broad/encoder") == content_digest(shared / "encoders/broad/encoder")
     assert not (here / "ambiguous/data.done.json").exists() and not (here / "encoders/broad/checkpoints").exists()
+    # the copy's order: every file before any marker, the encoder's marker before the markers computed from it
+    import robomutual.experiments.archive as archive_module
+
+    copied = []
+    real_copy = shutil.copyfile
+    monkeypatch.setattr(archive_module.shutil, "copyfile",
+                        lambda a, b: (copied.append(Path(a).relative_to(shared).as_posix()), real_copy(a, b))[1])
+    install_carried_stages(tmp_path / "archive", tmp_path / "fresh" / "shared")
+    markers = [i for i, name in enumerate(copied) if name.endswith("done.json")]
+    assert len(copied) == 8 and min(markers) == len(copied) - 3
+    assert copied[min(markers)] == "encoders/broad/done.json"
+    monkeypatch.undo()
     (shared / "encoders/broad/gap_stats_corpus.safetensors").unlink()
     with pytest.raises(InputError, match="finished but its files are missing"):
         carried_stages(shared)

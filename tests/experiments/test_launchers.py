@@ -260,6 +260,8 @@ def test_slurm_submits_one_job_per_training_group_from_the_template(tmp_path, da
     queue.write_text("4242_0 PENDING\n4242_1 COMPLETED\n999_0 RUNNING\n")
     seed0, seed1 = sorted(groups)
     again = make_launcher(ExperimentConfig(grid=str(grid_file), launcher="slurm"), grid, root)
+    with pytest.raises(InputError, match=r"still queued or running"):  # before any shared stage is computed
+        again.check_before_work([seed1, seed0])
     with pytest.raises(InputError, match=r"still queued or running") as info:
         again.submit(again.tasks(list(groups.values())))
     assert f"{seed0} (job 4242_0, PENDING)" in str(info.value) and seed1 not in str(info.value)
@@ -316,8 +318,28 @@ def test_groups_cancelled_after_a_failure_are_reported_as_not_started_not_as_fai
         launcher.dispatch(groups, lambda result: None)
     message = str(info.value)
     assert message.startswith("1 of 2 training groups failed") and "boom" in message
-    assert f"1 groups did not start, as a group had failed (a re-run runs them): {cancelled.training_id}" in message
+    assert (f"1 training group(s) did not start, as a group had failed (a re-run runs them): "
+            f"{cancelled.training_id}") in message
     assert f"cell {cancelled.cells[0].id}" not in message
+
+
+def test_a_group_counts_as_started_only_by_a_worker_record_written_after_dispatch(tmp_path, data_root):
+    # the local pool fails every pending task once a worker dies: those whose worker never wrote its
+    # worker.json in this session never started
+    from robomutual.experiments.launchers import _started_since
+
+    grid = load_grid(write_grid(tmp_path, data_root))
+    launcher = make_launcher(ExperimentConfig(grid=str(tmp_path / "g.yaml"), workers=2), grid, tmp_path / "out")
+    task = launcher.tasks([[c for c in grid.cells if c.seed == 0]])[0]
+    record = tmp_path / "out" / "cells" / task.training_id / "worker.json"
+    record.parent.mkdir(parents=True)
+    record.write_text("{}")  # an earlier session's worker
+    since = record.stat().st_mtime + 1.0
+    assert not _started_since(task, since)
+    os.utime(record, (since + 1, since + 1))  # this session's worker wrote it
+    assert _started_since(task, since)
+    record.unlink()
+    assert not _started_since(task, 0.0)
 
 
 def test_a_grid_changed_only_in_its_launcher_table_is_the_same_grid(tmp_path, data_root):

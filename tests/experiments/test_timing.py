@@ -41,3 +41,14 @@ def test_an_error_ends_the_session_stamped_stopped_and_keeps_sessions_written_me
     mine = sessions[timing.session["id"]]
     assert sessions["archived"]["seconds"] == 99.0 and len(sessions) == 2
     assert "stopped" in mine and "finished" not in mine and mine["cells_finished"] == 1
+
+
+def test_merges_beside_a_running_heartbeat_lose_no_session(tmp_path):
+    path, archived = tmp_path / "timing.json", tmp_path / "archived.json"
+    with SessionTiming(path, 1, dict, heartbeat_s=0.001) as timing:
+        for i in range(40):  # an import merging archives while the heartbeat rewrites the file
+            archived.write_text(json.dumps({"sessions": [{"id": f"a{i}", "seconds": float(i)}]}))
+            timing.merge(archived)
+    ids = [s["id"] for s in _sessions(path)]
+    assert sorted(ids) == sorted([f"a{i}" for i in range(40)] + [timing.session["id"]])
+    assert not list(tmp_path.glob("*.tmp"))

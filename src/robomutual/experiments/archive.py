@@ -25,6 +25,7 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -143,12 +144,14 @@ def content_digest(path: str | Path) -> str:
 
 # the shared stages an archive does not carry: the data, regenerated where it is imported
 DATA_MARKERS = ("data.done.json", "corpus.done.json")
+# what an encoder stage keeps beside its weights (encoder/): how it was pretrained and its loss history
+ENCODER_RECORDS = ("config.json", "history.jsonl")
 
 
 def carried_stages(shared: Path) -> dict[str, list[str]]:
     """The finished shared stages an archive carries, as paths relative to ``shared``: marker -> the stage's files.
-    Every stage but the data: an encoder (``encoders/<kind>/done.json``: its folder without the pretraining
-    checkpoints), and each ``<name>.safetensors`` with its ``<name>.done.json`` (gap statistics, embeddings,
+    Every stage but the data: an encoder (``encoders/<kind>/done.json``: its ``encoder/`` folder and its records,
+    not the pretraining checkpoints), and each ``<name>.safetensors`` with its ``<name>.done.json`` (gap statistics, embeddings,
     captions)."""
     if not shared.is_dir():
         return {}
@@ -156,10 +159,10 @@ def carried_stages(shared: Path) -> dict[str, list[str]]:
     for marker in sorted(shared.rglob("*done.json")):
         if marker.name in DATA_MARKERS:
             continue
-        if marker.name == "done.json":  # the folder, less its checkpoints and the stages kept inside it
-            files = [p for p in marker.parent.rglob("*") if p.is_file() and not p.name.endswith("done.json")
-                     and "checkpoints" not in p.relative_to(marker.parent).parts
-                     and not p.with_name(p.stem + ".done.json").is_file()]
+        if marker.name == "done.json":  # an encoder: its weights, and its pretraining config and loss history
+            folder = marker.parent
+            files = [p for p in (folder / "encoder").rglob("*") if p.is_file() and p.suffix != ".tmp"]
+            files += [folder / n for n in ENCODER_RECORDS if (folder / n).is_file()]
         else:
             files = [marker.with_name(marker.name.removesuffix(".done.json") + ".safetensors")]
         missing = [str(f) for f in files if not f.is_file()]
@@ -176,15 +179,16 @@ def _weights_differ(ours: Path, theirs: Path, files: list[str]) -> list[str]:
 
 
 def _copy_stages(source: Path, target: Path, stages: dict[str, list[str]]) -> None:
-    """Copy shared stages, each file atomically and every marker after its files: a copy killed midway leaves
-    no stage that looks finished."""
-    for marker, files in stages.items():
-        for name in [*files, marker]:
-            destination = target / name
-            destination.parent.mkdir(parents=True, exist_ok=True)
-            tmp = destination.with_name(destination.name + ".tmp")
-            shutil.copyfile(source / name, tmp)
-            tmp.replace(destination)
+    """Copy shared stages, each file atomically, every stage's files before any marker, and the encoders'
+    markers before the markers of what was computed from them: a copy killed midway never leaves a stage that
+    looks finished, nor embeddings that look finished beside an encoder still to be pretrained."""
+    upstream_first = sorted(stages, key=lambda m: (not m.startswith("encoders/") or not m.endswith("/done.json"), m))
+    for name in [f for m in upstream_first for f in stages[m]] + upstream_first:
+        destination = target / name
+        destination.parent.mkdir(parents=True, exist_ok=True)
+        tmp = destination.with_name(destination.name + ".tmp")
+        shutil.copyfile(source / name, tmp)
+        tmp.replace(destination)
 
 
 def install_carried_stages(archive: Path, shared: Path) -> list[str]:
@@ -333,6 +337,8 @@ def export_archive(root: str | Path, dest: str | Path) -> Path:
     for cell in ids.values():
         _check_complete(cell)
     stages = carried_stages(root / "shared")
+    if not kept and (dest / "shared").is_dir():
+        shutil.rmtree(dest / "shared")  # no cell of dest's stays: neither may its stages (they would mix with root's)
     if kept:  # the archive's cells keep their carried stages: the grid folder's must be the same ones
         differ = [m for m, files in stages.items()
                   if (dest / "shared" / m).is_file() and _weights_differ(root / "shared", dest / "shared", files)]
@@ -356,13 +362,15 @@ def export_archive(root: str | Path, dest: str | Path) -> Path:
     return dest
 
 
-def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], grid_file: str | Path) -> int:
+def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], grid_file: str | Path,
+                   merge_timing: Callable[[Path], None] | None = None) -> int:
     """Copy into ``runner``'s grid folder the archived cells among ``cells`` that it has not finished, after
     checking that the archive holds this grid and that the data regenerated here has the archived digests, then
     installing the archive's carried stages where the folder lacks them, checking that every imported cell's shared
     inputs have the digests this machine has, and that its policy is the one its siblings here (finished cells, a
     trained policy) have. Returns how many cells were imported; imports nothing where anything differs (and
-    installs no stage where the data differs)."""
+    installs no stage where the data differs). ``merge_timing`` merges the archive's timing.json into the
+    folder's (default: directly)."""
     from robomutual.experiments.runner import same_grid
 
     archive, grid_file = Path(archive), Path(grid_file)
@@ -386,6 +394,7 @@ def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], g
                        f"{runner.digest(path)[:12]} here" for name, path in
                        (("demos", data.demos), ("prompt_demos", data.prompts))
                        if _inputs(archived[cell.id]).get(name) != runner.digest(path)]
+    installed: list[str] = []
     if not mismatches:
         installed = install_carried_stages(archive, runner.shared) if chosen else []
         if installed:
@@ -413,8 +422,10 @@ def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], g
                     if theirs and theirs.get(k) != v}
     if mismatches:
         shown = "\n  ".join(mismatches[:10])
+        stays = (f" (the archive's shared stages installed above stay: {', '.join(installed)})" if installed
+                 else "")
         raise InputError(f"the archive's cells were computed from other inputs than this machine has "
-                         f"({len(mismatches)} differences):\n  {shown}\nnothing was imported; run the grid into "
+                         f"({len(mismatches)} differences):\n  {shown}\nno cell was imported{stays}; run the grid into "
                          "another --output_dir without --import_results to start it afresh here (the archive "
                          "carries the encoders, statistics and embeddings; the data and the policies of cells it "
                          "lacks are computed here, and other CPUs may compute them otherwise)")
@@ -423,8 +434,11 @@ def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], g
               "digests are the same", flush=True)
     for cell in chosen:
         _copy_cell(archived[cell.id], runner.cell_dir(cell))
-    if chosen:
-        _merge_timing(archive / "timing.json", runner.root / "timing.json")
+    if chosen:  # through the running session's timing where there is one (its heartbeat writes the same file)
+        if merge_timing is not None:
+            merge_timing(archive / "timing.json")
+        else:
+            _merge_timing(archive / "timing.json", runner.root / "timing.json")
     print(f"[experiment] imported {len(chosen)} finished cells from {archive}", flush=True)
     return len(chosen)
 

@@ -123,6 +123,12 @@ def _lost(task: GroupTask, why: str, not_started: bool = False) -> GroupOutcome:
                         not_started=not_started)
 
 
+def _started_since(task: GroupTask, since: float) -> bool:
+    """Whether a worker began the group after ``since`` (run_group writes worker.json first)."""
+    record = Path(task.cwd) / task.root / "cells" / task.training_id / "worker.json"
+    return record.is_file() and record.stat().st_mtime >= since
+
+
 class Launcher:
     def __init__(self, template: GroupTask) -> None:
         self.template = template  # every field but cells
@@ -133,6 +139,9 @@ class Launcher:
     def info(self) -> dict:
         """What timing.json records of the session."""
         raise NotImplementedError
+
+    def check_before_work(self, training_ids: list[str]) -> None:
+        """Refuse, before any shared stage is computed, what this launcher cannot run (default: nothing)."""
 
     def run(self, tasks: list[GroupTask]) -> Iterator[GroupOutcome]:
         """Each task's outcome, as tasks finish."""
@@ -163,8 +172,8 @@ class Launcher:
             ]
             lines += [f"cell {o.failed} (group {o.training_id}) on {_where(o)}:\n{o.error}" for o in failures]
             if not_started:
-                lines.append(f"{len(not_started)} groups did not start, as a group had failed (a re-run runs "
-                             f"them): {', '.join(sorted(not_started))}")
+                lines.append(f"{len(not_started)} training group(s) did not start, as a group had failed (a re-run "
+                             f"runs them): {', '.join(sorted(not_started))}")
             raise GridTaskError("\n".join(lines))
 
 
@@ -187,6 +196,7 @@ class LocalLauncher(Launcher):
         return {"launcher": "local", "workers": self.workers, "threads_per_worker": self.template.threads}
 
     def run(self, tasks: list[GroupTask]) -> Iterator[GroupOutcome]:
+        dispatched = time.time()
         pool = ProcessPoolExecutor(
             max_workers=min(self.workers, len(tasks)) or 1, mp_context=multiprocessing.get_context("spawn")
         )
@@ -201,10 +211,14 @@ class LocalLauncher(Launcher):
                     try:
                         outcome = future.result()
                     except Exception as exc:  # the worker process died (BrokenProcessPool)
-                        # Python's pool stops every worker once one dies: the groups running beside it stop too
-                        # (their policies resume from their last checkpoints on the re-run)
-                        outcome = _lost(task, f"its worker process died, or the pool stopped as another one "
-                                              f"died: {exc!r}")
+                        # Python's pool stops every worker once one dies and fails every pending task: the groups
+                        # running beside it stop too (their policies resume from their last checkpoints on the
+                        # re-run); the ones that never started are told apart by their worker.json
+                        if _started_since(task, dispatched):
+                            outcome = _lost(task, f"its worker process died, or the pool stopped as another one "
+                                                  f"died: {exc!r}")
+                        else:
+                            outcome = _lost(task, "not started: the pool stopped as a worker died", not_started=True)
                 if outcome.error is not None and not stopping:  # the groups not started yet never start
                     stopping = True
                     for other in futures:
@@ -319,27 +333,26 @@ class SlurmLauncher(Launcher):
         """Which SLURM job each training group was last submitted as (training id -> job id)."""
         return self.folder / "jobs.json"
 
-    def refuse_queued(self, tasks: list[GroupTask]) -> None:
-        """Refuse to submit a group whose job from an earlier run is still pending or running: a second job
-        would train the same policy at the same time, into the same folder."""
+    def check_before_work(self, training_ids: list[str]) -> None:
+        """Refuse the run while a group's job from an earlier submission is still pending or running: a second
+        job would train the same policy at the same time, into the same folder. Nothing is submitted then."""
         if not self.jobs_file.is_file():
             return
         submitted = json.loads(self.jobs_file.read_text())
         alive = queued_slurm_jobs()
-        clash = sorted((t.training_id, submitted[t.training_id]) for t in tasks
-                       if submitted.get(t.training_id) in alive)
+        clash = sorted({(g, submitted[g]) for g in training_ids if submitted.get(g) in alive})
         if clash:
             listed = ", ".join(f"{group} (job {job}, {alive[job]})" for group, job in clash)
             raise InputError(
-                f"{len(clash)} training groups are still queued or running from an earlier submission: {listed}. "
-                "Wait for them (a re-run then submits only what is left) or cancel them with scancel "
-                f"{' '.join(job for _, job in clash)}"
+                f"{len(clash)} training group(s) are still queued or running from an earlier submission: {listed}. "
+                "Nothing was submitted: wait for them (a re-run then submits only what is left) or cancel them with "
+                f"scancel {' '.join(job for _, job in clash)}"
             )
 
     def submit(self, tasks: list[GroupTask]) -> list:
         """Submit one job per task (one sbatch array); the submitit jobs."""
         submitit = import_submitit()
-        self.refuse_queued(tasks)
+        self.check_before_work([t.training_id for t in tasks])  # again: jobs may have been queued meanwhile
         try:
             executor = submitit.AutoExecutor(folder=self.folder / "%j", cluster="slurm")
         except RuntimeError as exc:  # no srun on PATH
@@ -376,7 +389,8 @@ class SlurmLauncher(Launcher):
 
 # squeue states of a job that has not ended yet (SLURM's job state codes)
 LIVE_SLURM_STATES = {"PENDING", "RUNNING", "CONFIGURING", "COMPLETING", "REQUEUED", "REQUEUE_HOLD", "REQUEUE_FED",
-                     "RESIZING", "SUSPENDED", "STOPPED", "SIGNALING", "STAGE_OUT"}
+                     "RESIZING", "SUSPENDED", "STOPPED", "SIGNALING", "STAGE_OUT", "SPECIAL_EXIT", "RESV_DEL_HOLD",
+                     "POWER_UP_NODE"}
 
 
 def queued_slurm_jobs() -> dict[str, str]:

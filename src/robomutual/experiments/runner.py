@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import fnmatch
 import json
+import os
 import shutil
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -86,7 +88,8 @@ class ExperimentConfig(RunConfig):
 
 def _write_json(path: Path, data: object) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
+    # a tmp file per process and thread: two writers of one record (a heartbeat, an import) never share one
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
     tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
     tmp.replace(path)  # atomic: a killed run never leaves a half-written marker
 
@@ -489,12 +492,14 @@ def run_experiment(cfg: ExperimentConfig) -> Path:
                                      "methods": {k: m.to_dict() for k, m in grid.methods.items()}})
     cells = select_cells(grid.cells, cfg.only)
     launcher = make_launcher(cfg, grid, root)
+    if launcher is not None:  # e.g. SLURM jobs of an earlier submission still queued: refused before any work
+        launcher.check_before_work(sorted({c.training_id for c in cells}))
     runner = GridRunner(grid, root, threads, cfg.progress)
     launcher_info = launcher.info if launcher else (lambda: {"launcher": "local", "workers": 1})
     # the session's time counts from here, the import's regenerated shared stages included
     with SessionTiming(root / "timing.json", len(cells), launcher_info) as timing:
         if cfg.import_results:
-            import_archive(runner, cfg.import_results, cells, cfg.grid)
+            import_archive(runner, cfg.import_results, cells, cfg.grid, merge_timing=timing.merge)
         runner.run(cells, launcher, on_result=timing.cell_finished)
     report = write_report(root)
     print(f"[experiment {grid.name}] report -> {report}")

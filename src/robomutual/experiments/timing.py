@@ -49,9 +49,21 @@ class SessionTiming:
     def cell_finished(self, result: dict | None = None) -> None:
         self.record("last_cell", finished_cell=True)
 
+    def merge(self, source: Path) -> None:
+        """Merge another timing.json's sessions (an archive's) into the file, under the lock the heartbeat
+        writes with: neither write loses the other's."""
+        from robomutual.experiments.archive import _merge_timing
+
+        with self._lock:
+            _merge_timing(source, self.path)
+
     def _beat(self) -> None:
         while not self._stop.wait(self.heartbeat_s):
-            self.record()
+            try:
+                self.record()
+            except Exception as exc:  # a full disk or an unreadable file must not end the heartbeat, nor the grid
+                print(f"[experiment] warning: could not record the session's time in {self.path}: {exc!r}",
+                      flush=True)
 
     def __enter__(self) -> SessionTiming:
         self.record()
@@ -62,7 +74,14 @@ class SessionTiming:
         self._stop.set()
         self._thread.join()
         # an error or Ctrl-C ends the session too: its time counts, stamped "stopped" instead of "finished"
-        self.record("finished" if exc_type is None else "stopped")
+        if exc_type is None:
+            self.record("finished")
+            return
+        try:
+            self.record("stopped")
+        except Exception as error:  # the session's own error is the one to see
+            print(f"[experiment] warning: could not record the session's time in {self.path}: {error!r}",
+                  flush=True)
 
 
 def _now() -> str:

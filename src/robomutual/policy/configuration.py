@@ -3,7 +3,7 @@
 ``paper`` matches the released recipe (ResNet34 on two 128 px views, FiLM on every residual block, residual
 MLP 3x256, DDPM with T=25 VP steps, chunk 6, Adam 3e-4, 2000 warm-up steps then cosine, batch 64).
 ``cpu`` keeps the diffusion, the FiLM conditioning and the denoiser but swaps the ResNets for a small FiLM CNN
-(``convnet``) on 64 px views with bf16 autocast, so that it trains several times more steps in the same time on
+(``convnet``) on 64 px views (bf16 autocast where the CPU computes bf16 natively), so that it trains several times more steps in the same time on
 a 2-core machine, and gives the goal more weight: a learned projection with LayerNorm before FiLM, the goal
 also fed to the denoiser, and goal dropout to a learned null goal (the "no prompt" input of the blind control).
 """
@@ -79,7 +79,7 @@ class PolicyConfig:
     # image augmentation at training: rrc (RandomResizedCrop 0.75-1 + ColorJitter, the paper's) | shift | none
     augment: str = "shift"
     # bf16 autocast when training; fp32 unless asked for (the `cpu` profiles turn it on only where the CPU
-    # computes bf16 natively: emulated, it ran at 0.06-0.47x of fp32 on two CPUs without it, README)
+    # computes bf16 natively: emulated, it ran at 0.47x of fp32 on an AVX512 Xeon without it, README)
     bf16: bool = False
     # bf16 also when acting (off: at batch 1 on a CPU, bf16 convolutions are slower than fp32)
     bf16_inference: bool = False
