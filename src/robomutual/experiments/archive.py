@@ -15,9 +15,10 @@ the same grid's on an Intel Xeon, though their demos were equal). The data (GBs;
 Importing is strict. Every cell records a content digest of each input it was computed from (training demos,
 prompt demos, encoder weights, embedding cache, gap statistics, policy weights). The importing run installs the
 carried stages where its grid folder lacks them (refusing where it has other ones), regenerates the rest and
-copies an archived cell in only where the digests of its shared inputs equal the ones here; where a policy with archived cells is retrained here (for cells the archive lacks), the runner
-refuses to evaluate it unless its weights equal the archived cells' policy. So a grid's cells are never a silent
-mix of two pipelines (another machine's floating point, another library version); a mismatch names the input.
+copies an archived cell in only where the digests of its shared inputs equal the ones here; where a policy with
+archived cells is retrained here (for cells the archive lacks), the runner refuses to evaluate it unless its
+weights equal the archived cells' policy. So a grid's cells are never a silent mix of two pipelines (another
+machine's floating point, another library version); a mismatch names the input.
 """
 
 from __future__ import annotations
@@ -151,8 +152,8 @@ ENCODER_RECORDS = ("config.json", "history.jsonl")
 def carried_stages(shared: Path) -> dict[str, list[str]]:
     """The finished shared stages an archive carries, as paths relative to ``shared``: marker -> the stage's files.
     Every stage but the data: an encoder (``encoders/<kind>/done.json``: its ``encoder/`` folder and its records,
-    not the pretraining checkpoints), and each ``<name>.safetensors`` with its ``<name>.done.json`` (gap statistics, embeddings,
-    captions)."""
+    not the pretraining checkpoints), and each ``<name>.safetensors`` with its ``<name>.done.json`` (gap
+    statistics, embeddings, captions)."""
     if not shared.is_dir():
         return {}
     stages = {}
@@ -172,6 +173,14 @@ def carried_stages(shared: Path) -> dict[str, list[str]]:
     return stages
 
 
+def _atomic_copy(source: Path, destination: Path) -> None:
+    """Copy a file through a tmp file beside its destination: a copy killed midway leaves no partial file."""
+    destination.parent.mkdir(parents=True, exist_ok=True)
+    tmp = destination.with_name(destination.name + ".tmp")
+    shutil.copyfile(source, tmp)
+    tmp.replace(destination)
+
+
 def _weights_differ(ours: Path, theirs: Path, files: list[str]) -> list[str]:
     """Which of a stage's weight and statistics files (safetensors) hold other values in ``theirs``."""
     return [f for f in files if f.endswith(".safetensors") and (theirs / f).is_file()
@@ -184,11 +193,7 @@ def _copy_stages(source: Path, target: Path, stages: dict[str, list[str]]) -> No
     looks finished, nor embeddings that look finished beside an encoder still to be pretrained."""
     upstream_first = sorted(stages, key=lambda m: (not m.startswith("encoders/") or not m.endswith("/done.json"), m))
     for name in [f for m in upstream_first for f in stages[m]] + upstream_first:
-        destination = target / name
-        destination.parent.mkdir(parents=True, exist_ok=True)
-        tmp = destination.with_name(destination.name + ".tmp")
-        shutil.copyfile(source / name, tmp)
-        tmp.replace(destination)
+        _atomic_copy(source / name, target / name)
 
 
 def install_carried_stages(archive: Path, shared: Path) -> list[str]:
@@ -196,9 +201,9 @@ def install_carried_stages(archive: Path, shared: Path) -> list[str]:
     stages installed. A stage the folder already finished must hold the same weights and statistics, or nothing
     is installed (a grid folder never mixes an encoder of one machine with embeddings of another)."""
     stages = carried_stages(archive / "shared")
-    differ = [f"{marker}: {', '.join(_weights_differ(archive / 'shared', shared, files))}"
-              for marker, files in stages.items()
-              if (shared / marker).is_file() and _weights_differ(archive / "shared", shared, files)]
+    finished_here = {m: _weights_differ(archive / "shared", shared, files) for m, files in stages.items()
+                     if (shared / m).is_file()}
+    differ = [f"{marker}: {', '.join(files)}" for marker, files in finished_here.items() if files]
     if differ:
         raise InputError(f"this grid folder's shared stages differ from the archive's ({'; '.join(differ)}): "
                          "nothing was imported; import into a fresh --output_dir, where the archive's stages are "
@@ -246,11 +251,7 @@ def _copy_cell(source: Path, target: Path) -> None:
     that looks finished."""
     _check_complete(source)
     for name in reversed(CELL_FILES):
-        destination = target / name
-        destination.parent.mkdir(parents=True, exist_ok=True)
-        tmp = destination.with_name(destination.name + ".tmp")
-        shutil.copyfile(source / name, tmp)
-        tmp.replace(destination)
+        _atomic_copy(source / name, target / name)
 
 
 def _inputs(cell_dir: Path) -> dict | None:
@@ -362,6 +363,12 @@ def export_archive(root: str | Path, dest: str | Path) -> Path:
     return dest
 
 
+def _digest_differences(cell_id: str, recorded: dict, here: dict[str, str]) -> list[str]:
+    """The inputs whose digest here is not the one the archived cell recorded, one line each."""
+    return [f"{cell_id}: {name} {recorded.get(name, 'missing')[:12]} archived, {digest[:12]} here"
+            for name, digest in here.items() if recorded.get(name) != digest]
+
+
 def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], grid_file: str | Path,
                    merge_timing: Callable[[Path], None] | None = None) -> int:
     """Copy into ``runner``'s grid folder the archived cells among ``cells`` that it has not finished, after
@@ -382,18 +389,17 @@ def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], g
                          f"{grid_file}; run without --import_results, or with the archive of this grid")
     archived = {c.relative_to(archive / "cells").as_posix(): c for c in finished_cells(archive)}
     chosen = [c for c in cells if c.id in archived and not (runner.cell_dir(c) / "result.json").is_file()]
-    mismatches, notices = [], set()
+    mismatches, notices, recorded_inputs = [], set(), {}
     for cell in chosen:
         _check_complete(archived[cell.id])
-        if _inputs(archived[cell.id]) is None:
+        recorded_inputs[cell.id] = _inputs(archived[cell.id])
+        if recorded_inputs[cell.id] is None:
             raise InputError(f"{archived[cell.id]}/result.json records no input digests (an archive from before "
                              "they existed): its cells cannot be checked against this machine's, so none is imported")
         # the data first (regenerated here where missing): where it differs, no stage of the archive is installed
         data = runner.data(cell.suite)
-        mismatches += [f"{cell.id}: {name} {_inputs(archived[cell.id]).get(name, 'missing')[:12]} archived, "
-                       f"{runner.digest(path)[:12]} here" for name, path in
-                       (("demos", data.demos), ("prompt_demos", data.prompts))
-                       if _inputs(archived[cell.id]).get(name) != runner.digest(path)]
+        here = {"demos": runner.digest(data.demos), "prompt_demos": runner.digest(data.prompts)}
+        mismatches += _digest_differences(cell.id, recorded_inputs[cell.id], here)
     installed: list[str] = []
     if not mismatches:
         installed = install_carried_stages(archive, runner.shared) if chosen else []
@@ -401,11 +407,9 @@ def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], g
             print(f"[experiment] installed the archive's shared stages: {', '.join(installed)}", flush=True)
     here_environment = environment(runner.threads or 0)
     for cell in chosen if not mismatches else []:
-        recorded = _inputs(archived[cell.id])
+        recorded = recorded_inputs[cell.id]
         runner.trained_policy(cell, shared_only=True)  # the shared stages, regenerated here where missing
-        here = runner.shared_input_digests(cell)
-        mismatches += [f"{cell.id}: {name} {recorded.get(name, 'missing')[:12]} archived, {digest[:12]} here"
-                       for name, digest in here.items() if recorded.get(name) != digest]
+        mismatches += _digest_differences(cell.id, recorded, runner.shared_input_digests(cell))
         policy = recorded.get("policy")
         siblings = runner.sibling_results(cell)
         siblings += [archived[c.id] / "result.json" for c in chosen if c.training_id == cell.training_id]

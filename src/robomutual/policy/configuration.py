@@ -3,9 +3,9 @@
 ``paper`` matches the released recipe (ResNet34 on two 128 px views, FiLM on every residual block, residual
 MLP 3x256, DDPM with T=25 VP steps, chunk 6, Adam 3e-4, 2000 warm-up steps then cosine, batch 64).
 ``cpu`` keeps the diffusion, the FiLM conditioning and the denoiser but swaps the ResNets for a small FiLM CNN
-(``convnet``) on 64 px views (bf16 autocast where the CPU computes bf16 natively), so that it trains several times more steps in the same time on
-a 2-core machine, and gives the goal more weight: a learned projection with LayerNorm before FiLM, the goal
-also fed to the denoiser, and goal dropout to a learned null goal (the "no prompt" input of the blind control).
+(``convnet``) on 64 px views (bf16 autocast where the CPU computes bf16 natively), so that it trains several
+times more steps in the same time on a 2-core machine, and gives the goal more weight: a learned projection with
+LayerNorm before FiLM, the goal also fed to the denoiser, and goal dropout to a learned null goal (the "no prompt" input of the blind control).
 """
 
 from __future__ import annotations
