@@ -49,27 +49,36 @@ def main() -> None:
     p.add_argument("--data_root", type=Path, default=Path("data"))
     p.add_argument("--out", type=Path, default=Path("outputs/benchmarks/encoder_recipe"))
     p.add_argument("--results", type=Path, default=Path("outputs/benchmarks/encoder_recipe/results.jsonl"))
+    p.add_argument("--encoder", type=Path, default=None,
+                   help="measure this pretrained encoder folder (e.g. a grid's shared/encoders/broad/encoder) "
+                        "instead of pretraining one; --steps and --extra are then only recorded")
     args = p.parse_args()
     configure_threads(2)
     corpus = args.data_root / "corpus_mt50_policycam_96px"
     run = args.out / args.name
     start = time.perf_counter()
-    cfg = dict(datasets=[str(corpus)], encoder=EncoderConfig(visual="resnet18", image_size=64), steps=args.steps,
-               batch_size=64, output_dir=run, bf16=native_bf16(), channels_last=True, preload=True, num_workers=0,
-               brightness=0.0, crop_scale_min=0.8, threads=2, progress=False)
-    pretrain(PretrainConfig(**{**cfg, **json.loads(args.extra)}))
+    if args.encoder is None:
+        cfg = dict(datasets=[str(corpus)], encoder=EncoderConfig(visual="resnet18", image_size=64),
+                   steps=args.steps, batch_size=64, output_dir=run, bf16=native_bf16(), channels_last=True,
+                   preload=True, num_workers=0, brightness=0.0, crop_scale_min=0.8, threads=2, progress=False)
+        pretrain(PretrainConfig(**{**cfg, **json.loads(args.extra)}))
     seconds = time.perf_counter() - start
-    encoder = MultimodalEncoder.load(run / "encoder")
+    folder = run / "encoder" if args.encoder is None else args.encoder
+    encoder = MultimodalEncoder.load(folder)
     m = metrics(encoder, embed_dataset(encoder, args.data_root / "ambiguous_96px"),
                 embed_dataset(encoder, args.data_root / "ambiguous_prompts_96px", paraphrases=False),
                 embed_dataset(encoder, corpus))
-    history = [json.loads(line) for line in (run / "history.jsonl").read_text().splitlines()]
-    m["final_loss"] = sum(h["loss"] for h in history[-5:]) / len(history[-5:])
-    m["pretrain_s"] = round(seconds)
+    history_file = folder.parent / "history.jsonl"
+    if history_file.is_file():
+        history = [json.loads(line) for line in history_file.read_text().splitlines()]
+        m["final_loss"] = sum(h["loss"] for h in history[-5:]) / len(history[-5:])
+    if args.encoder is None:
+        m["pretrain_s"] = round(seconds)
     print(args.name, json.dumps({k: round(v, 3) for k, v in m.items()}))
     args.results.parent.mkdir(parents=True, exist_ok=True)
     with args.results.open("a") as f:
-        f.write(json.dumps({"name": args.name, "steps": args.steps, "extra": json.loads(args.extra), **m}) + "\n")
+        f.write(json.dumps({"name": args.name, "steps": args.steps, "extra": json.loads(args.extra),
+                            "encoder": str(folder), **m}) + "\n")
 
 
 if __name__ == "__main__":

@@ -251,8 +251,8 @@ def _markdown(cfg: QuickstartConfig, report: dict, gap: dict) -> str:
               f"{checks['chance_top1']:.2f}; within a family 0.50); collapse `{checks['collapse']}` with the "
               "statistics fitted on the corpus.", "",
               "| retrieval | raw | collapsed | target |", "|---|---|---|---|"]
-    for name in ("visual_to_text_top1", "visual_to_visual_family_top1", "canonical_text_to_visual_top1",
-                 "heldout_paraphrase_to_visual_top1"):
+    for name in ("visual_to_text_top1", "visual_to_text_family_top1", "visual_to_visual_family_top1",
+                 "canonical_text_to_visual_top1", "heldout_paraphrase_to_visual_top1"):
         if f"raw/{name}" not in checks:
             continue
         target = next((f">= {v:.2f} ({k.split('/')[0]}): {'met' if checks[k] >= v else 'MISSED'}"

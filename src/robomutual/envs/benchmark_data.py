@@ -51,15 +51,19 @@ def generate(jobs, workers: int, summary_path: Path) -> dict[str, object]:
 
 def prepare(data: BenchmarkData, suite: str, num_demos: int, prompt_demos: int, corpus_demos: int, image_size: int,
             seed: int, workers: int, summary_dir: Path, tasks: list[str] | None = None,
-            corpus_tasks: list[str] | None = None) -> dict[str, dict]:
-    """Generate (or find complete) the training demos, the prompt demos and the corpus; summaries per dataset."""
+            corpus_tasks: list[str] | None = None, with_corpus: bool = True) -> dict[str, dict]:
+    """Generate (or find complete) the training demos, the prompt demos and (``with_corpus``) the corpus;
+    summaries per dataset. A caller with its own corpus stage (a grid's, or a user's corpus) passes False."""
     summary_dir.mkdir(parents=True, exist_ok=True)
     demo_seed = seed + CORPUS_SUITE_DEMO_OFFSET if suite == CORPUS_SUITE else seed
-    return {
+    out = {
         "demos": generate(make_jobs(suite, data.demos, num_demos, demo_seed, image_size, None, 2.0, tasks=tasks),
                           workers, summary_dir / "generation_demos.json"),
         "prompt_demos": generate(make_jobs(suite, data.prompts, prompt_demos, seed + PROMPT_SEED_OFFSET, image_size,
                                            None, 2.0, tasks=tasks), workers, summary_dir / "generation_prompts.json"),
-        "corpus": generate(make_jobs(CORPUS_SUITE, data.corpus, corpus_demos, seed, image_size, None, 2.0,
-                                     tasks=corpus_tasks, corpus=True), workers, summary_dir / "generation_corpus.json"),
     }
+    if with_corpus:
+        out["corpus"] = generate(make_jobs(CORPUS_SUITE, data.corpus, corpus_demos, seed, image_size, None, 2.0,
+                                           tasks=corpus_tasks, corpus=True), workers,
+                                 summary_dir / "generation_corpus.json")
+    return out

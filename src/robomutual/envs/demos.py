@@ -256,5 +256,6 @@ def write_summary(results: list[TaskResult], path: Path, wall_seconds: float) ->
     summary["wall_seconds"] = wall_seconds
     fresh_steps = summary["worker_steps"]
     summary["steps_per_second_wall"] = fresh_steps / wall_seconds if wall_seconds > 0 and fresh_steps else None
+    path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(summary, indent=2) + "\n")
     return summary

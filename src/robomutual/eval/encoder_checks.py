@@ -4,6 +4,8 @@ On held-out prompt demos of a suite (policy camera; never in the corpus, the tra
 
 - visual -> text: each demo's visual goal retrieves its task's canonical instruction among the suite's
   (N-way), raw and after the policy's collapse (centralize by default) with its gap statistics;
+- visual -> text within a family: the same, choosing only among the canonical instructions of the demo's own
+  family (2-way in `ambiguous`): the question a visual prompt puts to a policy trained on text;
 - visual -> visual within a family: each demo's goal is compared with the training goals' prototypes of the
   tasks of its own family only (2-way in `ambiguous`): the question a visual prompt puts to the policy;
 - text -> visual: each canonical instruction, and each held-out paraphrase, retrieves its task among the
@@ -60,6 +62,8 @@ def prompt_retrieval(encoder: MultimodalEncoder, train: EmbeddingSet, prompts: E
         pv, tv, ct = visual(prompts.visual), visual(train.visual), text(canon_text)
         out[f"{collapse}/visual_to_text_top1"] = retrieval_accuracy(pv, ct, prompt_task, canon_task)[
             "visual_to_text"]["top1"]
+        out[f"{collapse}/visual_to_text_family_top1"] = within_group_retrieval(pv, prompt_task, ct, canon_task,
+                                                                               family)["top1"]
         out[f"{collapse}/visual_to_visual_family_top1"] = within_group_retrieval(pv, prompt_task, tv,
                                                                                  train.visual_task, family)["top1"]
         out[f"{collapse}/canonical_text_to_visual_top1"] = retrieval_accuracy(tv, ct, train.visual_task, canon_task)[

@@ -118,10 +118,12 @@ class GridRunner:
         if suite in g.data.datasets:
             demos = Path(g.data.datasets[suite])
             return BenchmarkData(demos, Path(g.data.prompt_datasets.get(suite, demos)), self.corpus())
-        data = BenchmarkData.at(g.data_root, suite, g.data.image_size)
+        generated = BenchmarkData.at(g.data_root, suite, g.data.image_size)
+        # the corpus is its own stage (a user's, or generated once for every suite), not part of a suite's data
+        data = BenchmarkData(generated.demos, generated.prompts, self.corpus())
         once(self.shared / suite / "data.done.json", lambda: prepare(
             data, suite, g.data.num_demos, g.data.prompt_demos, g.data.corpus_demos, g.data.image_size,
-            0, g.data.workers, self.shared / suite, tasks=g.data.tasks, corpus_tasks=g.data.corpus_tasks))
+            0, g.data.workers, self.shared / suite, tasks=g.data.tasks, with_corpus=False))
         return data
 
     def corpus(self) -> Path:

@@ -1,0 +1,39 @@
+"""prompt_retrieval on hand-built embeddings whose answers are known."""
+
+import torch
+
+from robomutual.data.embeddings import EmbeddingSet
+from robomutual.encoders.identity import EncoderIdentity
+from robomutual.envs.tasks import TaskSpec
+from robomutual.eval.encoder_checks import prompt_retrieval
+from robomutual.gap.reducer import GapConfig, GapReducer
+from robomutual.gap.stats import GapStats
+
+DIM = 6
+TASKS = ["a-open", "a-close", "b-open", "b-close"]  # two families of two siblings
+
+
+def _set(visual: torch.Tensor, visual_task: list[int]) -> EmbeddingSet:
+    identity = EncoderIdentity("test", DIM, "0")
+    return EmbeddingSet(visual=visual, visual_task=torch.tensor(visual_task), text=torch.eye(DIM)[:4],
+                        text_task=torch.arange(4), task_names=TASKS, instructions=TASKS, encoder=identity,
+                        text_is_canonical=[True] * 4)
+
+
+def test_visual_to_text_within_the_family_differs_from_the_n_way_question():
+    # each prompt demo lies nearer its own instruction than its sibling's, but nearest the other family's first
+    # instruction: 10-way (here 4-way) visual -> text misses every demo, the within-family question gets each right
+    e = torch.eye(DIM)
+    prompts = torch.stack([0.5 * e[0] + 0.2 * e[1] + 0.8 * e[2], 0.2 * e[0] + 0.5 * e[1] + 0.8 * e[2],
+                           0.8 * e[0] + 0.5 * e[2] + 0.2 * e[3], 0.8 * e[0] + 0.2 * e[2] + 0.5 * e[3]])
+    # the training goals of each task look like its sibling's instruction: against them (visual -> visual) every
+    # demo picks its sibling, so a check that compared with the goals instead of the instructions would fail
+    train = _set(e[[1, 0, 3, 2]].repeat(2, 1), [0, 1, 2, 3] * 2)
+    specs = [TaskSpec(n, "test", n, (), family=n.split("-")[0]) for n in TASKS]
+    zero = torch.zeros(DIM)
+    reducer = GapReducer(GapConfig(collapse="centralize"), GapStats(zero, zero, 1, 1))
+    checks = prompt_retrieval(None, train, _set(prompts, [0, 1, 2, 3]), reducer, specs)
+    assert checks["raw/visual_to_text_top1"] == 0.0
+    assert checks["raw/visual_to_text_family_top1"] == 1.0
+    assert checks["raw/visual_to_visual_family_top1"] == 0.0
+    assert checks["collapsed/visual_to_text_family_top1"] == 1.0  # zero means: centralize changes nothing
