@@ -51,7 +51,7 @@ def main() -> None:
     p.add_argument("--results", type=Path, default=Path("outputs/benchmarks/encoder_recipe/results.jsonl"))
     p.add_argument("--encoder", type=Path, default=None,
                    help="measure this pretrained encoder folder (e.g. a grid's shared/encoders/broad/encoder) "
-                        "instead of pretraining one; --steps and --extra are then only recorded")
+                        "instead of pretraining one; its steps are read from its config.json, --extra is only recorded")
     args = p.parse_args()
     configure_threads(2)
     corpus = args.data_root / "corpus_mt50_policycam_96px"
@@ -68,6 +68,10 @@ def main() -> None:
     m = metrics(encoder, embed_dataset(encoder, args.data_root / "ambiguous_96px"),
                 embed_dataset(encoder, args.data_root / "ambiguous_prompts_96px", paraphrases=False),
                 embed_dataset(encoder, corpus))
+    # a measured encoder's own step count, from its pretraining config (--steps is then only a label)
+    config_file = folder.parent / "config.json"
+    steps = args.steps if args.encoder is None else (
+        json.loads(config_file.read_text())["config"]["steps"] if config_file.is_file() else None)
     history_file = folder.parent / "history.jsonl"
     if history_file.is_file():
         history = [json.loads(line) for line in history_file.read_text().splitlines()]
@@ -77,7 +81,7 @@ def main() -> None:
     print(args.name, json.dumps({k: round(v, 3) for k, v in m.items()}))
     args.results.parent.mkdir(parents=True, exist_ok=True)
     with args.results.open("a") as f:
-        f.write(json.dumps({"name": args.name, "steps": args.steps, "extra": json.loads(args.extra),
+        f.write(json.dumps({"name": args.name, "steps": steps, "extra": json.loads(args.extra),
                             "encoder": str(folder), **m}) + "\n")
 
 

@@ -26,7 +26,8 @@ from robomutual.gap.stats import GapStats
 
 def sibling_margins(grid_dir: Path, suite: str = "ambiguous") -> None:
     emb = EmbeddingSet.load(grid_dir / "shared" / suite / "embeddings_broad.safetensors")
-    reducer = GapReducer(GapConfig(), GapStats.load(grid_dir / "shared/encoders/broad/gap_stats_corpus.safetensors"))
+    reducer = GapReducer(GapConfig(), GapStats.load(grid_dir / "shared/encoders/broad/gap_stats_corpus.safetensors",
+                                                    expected_encoder=emb.encoder))
     reducer.eval()  # clean goals: no noise
     visual, text = reducer(emb.visual, "visual"), reducer(emb.text, "text")
     reducer.train()
@@ -35,11 +36,17 @@ def sibling_margins(grid_dir: Path, suite: str = "ambiguous") -> None:
           f"(cosine noise, alpha {reducer.config.alpha})")
     canonical = {emb.task_names[int(emb.text_task[i])]: text[i]
                  for i in range(len(emb.instructions)) if emb.text_is_canonical[i]}
-    sibling = {a.name: b.name for fam in families(suite).values() for a in fam for b in fam if a.name != b.name}
+    sibling = {a.name: b.name for fam in families(suite).values() for a in fam for b in fam
+               if a.name != b.name and b.name in emb.task_names}
+    if not sibling or not any(emb.text_is_canonical):
+        raise SystemExit(f"{grid_dir}: no task of {suite!r} has a sibling in the cache, or the cache marks no "
+                         "canonical instruction: this check needs a suite of two-task families (ambiguous)")
     print("| task | text -> own goals | text -> sibling's goals | margin | own goals nearer own text |\n"
           "|---|---|---|---|---|")
     margins = []
     for index, name in enumerate(emb.task_names):
+        if name not in sibling:
+            continue
         own = visual[emb.visual_task == index]
         other = visual[emb.visual_task == emb.task_names.index(sibling[name])]
         to_own, to_sibling = float((own @ canonical[name]).mean()), float((other @ canonical[name]).mean())

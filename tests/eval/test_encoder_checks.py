@@ -37,3 +37,21 @@ def test_visual_to_text_within_the_family_differs_from_the_n_way_question():
     assert checks["raw/visual_to_text_family_top1"] == 1.0
     assert checks["raw/visual_to_visual_family_top1"] == 0.0
     assert checks["collapsed/visual_to_text_family_top1"] == 1.0  # zero means: centralize changes nothing
+
+
+def test_visual_to_text_within_the_family_is_per_demo_and_after_the_visual_collapse():
+    e = torch.eye(DIM)
+    # the first test's prompt demos, plus a fifth a-open demo on its sibling's side: 4 of 5 demos are right (a
+    # score over the 4 instructions instead, the text -> visual direction, could not be 0.8)
+    clean = torch.stack([0.5 * e[0] + 0.2 * e[1] + 0.8 * e[2], 0.2 * e[0] + 0.5 * e[1] + 0.8 * e[2],
+                         0.8 * e[0] + 0.5 * e[2] + 0.2 * e[3], 0.8 * e[0] + 0.2 * e[2] + 0.5 * e[3],
+                         0.2 * e[0] + 0.5 * e[1] + 0.8 * e[2]])
+    # every visual embedding is offset towards the "close" instructions; the visual mean removes the offset again,
+    # so only the collapsed scores see the clean demos
+    offset = e[1] + e[3]
+    train = _set(e[[1, 0, 3, 2]].repeat(2, 1) + offset, [0, 1, 2, 3] * 2)
+    specs = [TaskSpec(n, "test", n, (), family=n.split("-")[0]) for n in TASKS]
+    reducer = GapReducer(GapConfig(collapse="centralize"), GapStats(offset, torch.zeros(DIM), 1, 1))
+    checks = prompt_retrieval(None, train, _set(clean + offset, [0, 1, 2, 3, 0]), reducer, specs)
+    assert checks["raw/visual_to_text_family_top1"] == 0.4  # the offset sends both "open" demos to "close"
+    assert abs(checks["collapsed/visual_to_text_family_top1"] - 0.8) < 1e-9
