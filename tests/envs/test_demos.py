@@ -140,12 +140,12 @@ def test_mt50_suite_demos_are_never_corpus_episodes(tmp_path, monkeypatch):
         jobs.clear()
 
 
-def test_prepare_without_corpus_generates_only_the_suites_demos(tmp_path, monkeypatch):
+def test_prepare_suite_generates_only_the_suites_demos(tmp_path, monkeypatch):
     """A grid generates its corpus as a stage of its own: a suite's data stage must not generate it again."""
     import robomutual.envs.benchmark_data as bd
 
     jobs = {}
     monkeypatch.setattr(bd, "generate", lambda js, workers, path: jobs.setdefault(path.stem, js) and {})
-    out = bd.prepare(bd.BenchmarkData.at(tmp_path, "ambiguous", 32), "ambiguous", 3, 2, 3, 32, 0, 1, tmp_path,
-                     tasks=["drawer-open"], with_corpus=False)
+    out = bd.prepare_suite(bd.BenchmarkData.at(tmp_path, "ambiguous", 32), "ambiguous", 3, 2, 32, 0, 1, tmp_path,
+                           tasks=["drawer-open"])
     assert sorted(jobs) == ["generation_demos", "generation_prompts"] and sorted(out) == ["demos", "prompt_demos"]

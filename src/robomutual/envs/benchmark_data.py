@@ -49,21 +49,31 @@ def generate(jobs, workers: int, summary_path: Path) -> dict[str, object]:
             "expert_success": {k: v["expert_success"] for k, v in summary["tasks"].items()}}
 
 
-def prepare(data: BenchmarkData, suite: str, num_demos: int, prompt_demos: int, corpus_demos: int, image_size: int,
-            seed: int, workers: int, summary_dir: Path, tasks: list[str] | None = None,
-            corpus_tasks: list[str] | None = None, with_corpus: bool = True) -> dict[str, dict]:
-    """Generate (or find complete) the training demos, the prompt demos and (``with_corpus``) the corpus;
-    summaries per dataset. A caller with its own corpus stage (a grid's, or a user's corpus) passes False."""
+def generate_corpus(folder: Path, corpus_demos: int, seed: int, image_size: int, workers: int, summary_path: Path,
+                    tasks: list[str] | None = None) -> dict[str, object]:
+    """Generate (or find complete) the out-of-domain encoder corpus: MT50 tasks in their native form."""
+    return generate(make_jobs(CORPUS_SUITE, folder, corpus_demos, seed, image_size, None, 2.0, tasks=tasks,
+                              corpus=True), workers, summary_path)
+
+
+def prepare_suite(data: BenchmarkData, suite: str, num_demos: int, prompt_demos: int, image_size: int, seed: int,
+                  workers: int, summary_dir: Path, tasks: list[str] | None = None) -> dict[str, dict]:
+    """Generate (or find complete) a suite's training demos and its held-out prompt demos; summaries per dataset."""
     summary_dir.mkdir(parents=True, exist_ok=True)
     demo_seed = seed + CORPUS_SUITE_DEMO_OFFSET if suite == CORPUS_SUITE else seed
-    out = {
+    return {
         "demos": generate(make_jobs(suite, data.demos, num_demos, demo_seed, image_size, None, 2.0, tasks=tasks),
                           workers, summary_dir / "generation_demos.json"),
         "prompt_demos": generate(make_jobs(suite, data.prompts, prompt_demos, seed + PROMPT_SEED_OFFSET, image_size,
                                            None, 2.0, tasks=tasks), workers, summary_dir / "generation_prompts.json"),
     }
-    if with_corpus:
-        out["corpus"] = generate(make_jobs(CORPUS_SUITE, data.corpus, corpus_demos, seed, image_size, None, 2.0,
-                                           tasks=corpus_tasks, corpus=True), workers,
-                                 summary_dir / "generation_corpus.json")
+
+
+def prepare(data: BenchmarkData, suite: str, num_demos: int, prompt_demos: int, corpus_demos: int, image_size: int,
+            seed: int, workers: int, summary_dir: Path, tasks: list[str] | None = None,
+            corpus_tasks: list[str] | None = None) -> dict[str, dict]:
+    """``prepare_suite`` and then the corpus: everything the quickstart needs."""
+    out = prepare_suite(data, suite, num_demos, prompt_demos, image_size, seed, workers, summary_dir, tasks=tasks)
+    out["corpus"] = generate_corpus(data.corpus, corpus_demos, seed, image_size, workers,
+                                    summary_dir / "generation_corpus.json", tasks=corpus_tasks)
     return out

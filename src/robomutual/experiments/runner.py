@@ -31,8 +31,7 @@ import torch
 from robomutual.data.embeddings import EmbeddingSet
 from robomutual.embed import embed_dataset
 from robomutual.encoders.multimodal import EncoderConfig, MultimodalEncoder
-from robomutual.envs.benchmark_data import BenchmarkData, generate, prepare
-from robomutual.envs.demos import make_jobs
+from robomutual.envs.benchmark_data import CORPUS_SUITE, BenchmarkData, generate_corpus, prepare_suite
 from robomutual.errors import InputError
 from robomutual.eval.run import EvalConfig, evaluate
 from robomutual.experiments.archive import content_digest, environment, import_archive
@@ -121,19 +120,19 @@ class GridRunner:
         generated = BenchmarkData.at(g.data_root, suite, g.data.image_size)
         # the corpus is its own stage (a user's, or generated once for every suite), not part of a suite's data
         data = BenchmarkData(generated.demos, generated.prompts, self.corpus())
-        once(self.shared / suite / "data.done.json", lambda: prepare(
-            data, suite, g.data.num_demos, g.data.prompt_demos, g.data.corpus_demos, g.data.image_size,
-            0, g.data.workers, self.shared / suite, tasks=g.data.tasks, with_corpus=False))
+        once(self.shared / suite / "data.done.json", lambda: prepare_suite(
+            data, suite, g.data.num_demos, g.data.prompt_demos, g.data.image_size, 0, g.data.workers,
+            self.shared / suite, tasks=g.data.tasks))
         return data
 
     def corpus(self) -> Path:
         g = self.grid
         if g.data.corpus:
             return Path(g.data.corpus)
-        corpus = BenchmarkData.at(g.data_root, "mt50", g.data.image_size).corpus
-        once(self.shared / "corpus.done.json", lambda: generate(
-            make_jobs("mt50", corpus, g.data.corpus_demos, 0, g.data.image_size, None, 2.0,
-                      tasks=g.data.corpus_tasks, corpus=True), g.data.workers, self.shared / "generation_corpus.json"))
+        corpus = BenchmarkData.at(g.data_root, CORPUS_SUITE, g.data.image_size).corpus
+        once(self.shared / "corpus.done.json", lambda: generate_corpus(
+            corpus, g.data.corpus_demos, 0, g.data.image_size, g.data.workers, self.shared / "generation_corpus.json",
+            tasks=g.data.corpus_tasks))
         return corpus
 
     def encoder_corpus(self, kind: str) -> list[Path]:
