@@ -1,4 +1,4 @@
-"""Process-level settings: torch threads and seeding.
+"""Process-level settings: torch threads and seeding, and the machine a run's times were measured on.
 
 Why threads are set deliberately: on a small CPU machine two torch threads give the best step rate
 only when nothing else runs; any other CPU load (a simulator, a data-generation worker) slows a
@@ -8,6 +8,7 @@ two-thread step by 4-17x. Processes that share the CPU with simulation should us
 from __future__ import annotations
 
 import os
+import platform
 import random
 
 import numpy as np
@@ -39,6 +40,28 @@ def available_cores() -> int:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
         return os.cpu_count() or 1
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo`` on Linux, else what ``platform`` knows)."""
+    try:
+        with open("/proc/cpuinfo") as cpuinfo:
+            for line in cpuinfo:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def machine_description() -> dict:
+    """What a wall time depends on: the CPU, the cores this process may use, native bf16, torch, the GPUs.
+
+    Grids resume across machines (an archive carries their cells), so each session's time is recorded with the
+    machine that spent it: the same cell took 9 min on one 2-core CPU and 33 min on another."""
+    gpus = [torch.cuda.get_device_name(i) for i in range(torch.cuda.device_count())] if torch.cuda.is_available() else []
+    return {"cpu": cpu_model(), "cores": available_cores(), "native_bf16": native_bf16(),
+            "torch": torch.__version__, "gpus": gpus}
 
 
 def configure_threads(threads: int | None = None) -> int:

@@ -199,7 +199,29 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
     trainings = {r["checkpoint"]: r["train_seconds"] for r in results}
     lines += ["", f"Compute in these cells: {sum(trainings.values()) / 60:.1f} min of training ({len(trainings)} "
               f"policies), {sum(r['eval_seconds'] for r in results) / 60:.1f} min of evaluation."]
+    lines += _sessions_table(sessions)
     return "\n".join(lines) + "\n"
+
+
+def _machine_words(machine: dict | None) -> str:
+    if not machine:
+        return "not recorded"
+    gpus = ", ".join(machine.get("gpus") or []) or "no GPU"
+    bf16 = "native bf16" if machine.get("native_bf16") else "no native bf16"
+    return f"{machine.get('cpu', '?')}, {machine.get('cores', '?')} cores ({bf16}), {gpus}, torch {machine.get('torch', '?')}"
+
+
+def _sessions_table(sessions: list[dict]) -> list[str]:
+    """Each run of the grid with the machine it ran on: a resumed grid's cells come from several machines."""
+    if not sessions:
+        return []
+    lines = ["", "## Runs of the grid", "", "Each run of `robomutual experiment` on this grid (an archive keeps them), "
+             "with the machine its driver ran on (\"not recorded\": a run by a version that did not record it).", "",
+             "| started | cells finished | min | machine |", "|---|---|---|---|"]
+    for s in sorted(sessions, key=lambda s: s.get("started", "")):
+        lines.append(f"| {s.get('started', '?')} | {s.get('cells_finished', '?')} of {s.get('cells', '?')} | "
+                     f"{s['seconds'] / 60:.1f} | {_machine_words(s.get('machine'))} |")
+    return lines
 
 
 def write_report(root: str | Path) -> Path:

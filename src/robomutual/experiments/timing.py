@@ -1,9 +1,10 @@
 """A grid session's wall time, as it happens, in the grid folder's ``timing.json``.
 
-Each run of ``robomutual experiment`` is one session: its id, when it started, its launcher, how many cells it
-finished and its seconds so far. The record is written when the session starts, after every finished cell and
-every ``HEARTBEAT_S`` seconds in between (from a background thread), so a session killed midway, in a shared stage
-or inside a policy's training, keeps its time to within a heartbeat. An archive merges sessions by id.
+Each run of ``robomutual experiment`` is one session: its id, when it started, the machine it ran on (CPU, cores,
+torch, GPUs; with Ray or SLURM the driver's: its cells run elsewhere), its launcher, how many cells it finished
+and its seconds so far. The record is written when the session starts, after every finished cell and every
+``HEARTBEAT_S`` seconds in between (from a background thread), so a session killed midway, in a shared stage or
+inside a policy's training, keeps its time to within a heartbeat. An archive merges sessions by id.
 """
 
 from __future__ import annotations
@@ -15,6 +16,8 @@ import uuid
 from collections.abc import Callable
 from pathlib import Path
 
+from robomutual.runtime import machine_description
+
 HEARTBEAT_S = 60.0
 
 
@@ -25,7 +28,8 @@ class SessionTiming:
                  heartbeat_s: float | None = None) -> None:
         self.path, self.launcher_info = Path(path), launcher_info
         self.heartbeat_s = HEARTBEAT_S if heartbeat_s is None else heartbeat_s
-        self.session = {"id": uuid.uuid4().hex, "cells": cells, "started": _now(), "cells_finished": 0}
+        self.session = {"id": uuid.uuid4().hex, "cells": cells, "started": _now(),
+                        "machine": machine_description(), "cells_finished": 0}
         self._start = time.perf_counter()
         self._lock = threading.Lock()  # the heartbeat thread and the session's own records
         self._stop = threading.Event()
