@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import platform
 import random
+import subprocess
 
 import numpy as np
 import torch
@@ -59,9 +60,25 @@ def machine_description() -> dict:
 
     Grids resume across machines (an archive carries their cells), so each session's time is recorded with the
     machine that spent it: the same cell took 9 min on one 2-core CPU and 33 min on another."""
-    gpus = [torch.cuda.get_device_name(i) for i in range(torch.cuda.device_count())] if torch.cuda.is_available() else []
     return {"cpu": cpu_model(), "cores": available_cores(), "native_bf16": native_bf16(),
-            "torch": torch.__version__, "gpus": gpus}
+            "torch": torch.__version__, "gpus": gpu_names()}
+
+
+def gpu_names() -> list[str]:
+    """The CUDA GPUs' names, read with ``nvidia-smi`` rather than ``torch.cuda.get_device_name``: that would create
+    a CUDA context in a grid's driver process, holding memory on a GPU its workers train on (or failing on a GPU
+    in exclusive-process mode)."""
+    count = torch.cuda.device_count()  # NVML's count where it can: no context
+    if count == 0:
+        return []
+    try:
+        listed = subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"], capture_output=True,
+                                text=True, timeout=20, check=True).stdout.split("\n")
+        names = [name.strip() for name in listed if name.strip()]
+    except (OSError, subprocess.SubprocessError):
+        names = []
+    # a description, not a result: where the names cannot be read, say how many GPUs there were
+    return names or [f"{count} CUDA device(s), names not readable"]
 
 
 def configure_threads(threads: int | None = None) -> int:

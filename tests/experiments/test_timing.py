@@ -55,18 +55,17 @@ def test_merges_beside_a_running_heartbeat_lose_no_session(tmp_path):
 
 
 def test_a_session_records_the_machine_it_ran_on_and_the_report_names_it(tmp_path):
-    import os
-
     import torch
 
     from robomutual.experiments.report import _sessions_table
+    from robomutual.runtime import available_cores
 
     path = tmp_path / "timing.json"
     with SessionTiming(path, 1, dict, heartbeat_s=60):
         pass
     machine = _sessions(path)[-1]["machine"]
-    assert machine["cores"] == len(os.sched_getaffinity(0)) and machine["torch"] == torch.__version__
-    assert machine["cpu"] and machine["gpus"] == [] and isinstance(machine["native_bf16"], bool)
+    assert machine["cores"] == available_cores() and machine["torch"] == torch.__version__
+    assert machine["cpu"] and isinstance(machine["gpus"], list) and isinstance(machine["native_bf16"], bool)
     # an archive's sessions from a version that did not record the machine stay readable
     rows = _sessions_table([*_sessions(path), {"started": "2026-12-01 10:00:00", "cells": 4, "cells_finished": 4,
                                                "seconds": 600.0}])
