@@ -82,7 +82,12 @@ def test_tiny_grid_killed_then_resumed(tmp_path, capsys):
     assert all(len(list(p.glob("0*"))) == 1 for p in (out / "cells").rglob("checkpoints"))  # pruned
     (out / "report.md").unlink()
     assert main(["report", str(out)]) == 0
-    assert (out / "report.md").read_text().split("## Cells")[1] == report.split("## Cells")[1]
+    rebuilt = (out / "report.md").read_text()
+    cells = [text.split("## Cells")[1].split("## Runs of the grid")[0] for text in (rebuilt, report)]
+    assert cells[0] == cells[1]
+    # each run of the grid is listed with its machine: the killed one, the resumed one and now the one that ran nothing
+    runs = [line for line in rebuilt.split("## Runs of the grid")[1].splitlines() if line.startswith("| 20")]
+    assert len(runs) == 3 and all("not recorded" not in line and "cores" in line for line in runs)
 
 
 def test_a_changed_grid_file_is_refused_for_an_existing_folder(tmp_path, capsys):
