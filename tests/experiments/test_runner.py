@@ -11,6 +11,7 @@ import time
 
 from robomutual.cli import main
 from robomutual.experiments.captions import caption_vocabulary
+from robomutual.runtime import cpu_model
 from tests.experiments.conftest import TINY_GRID
 from tests.experiments.conftest import finished_results as _results
 
@@ -44,6 +45,7 @@ def test_tiny_grid_killed_then_resumed(tmp_path, capsys):
         result = json.loads(text)
         assert result["success_any"]["n"] == 2  # 2 tasks x 1 episode
         assert "--only=" in result["command"] and result["id"] in result["command"]
+        assert result["environment"]["cpu"] == cpu_model()  # the CPU each cell ran on, named in the report
 
     # the synthetic cell trained on captions, none of which is a suite instruction
     captions = json.loads((out / "shared" / "ambiguous" / "embeddings_captioned.done.json").read_text())
@@ -68,6 +70,8 @@ def test_tiny_grid_killed_then_resumed(tmp_path, capsys):
 
     report = (out / "report.md").read_text()
     assert "# Experiment `tiny`" in report and "8 of 8 cells finished" in report
+    cell_rows = [line for line in report.split("## Cells")[1].splitlines() if line.startswith("| ambiguous/")]
+    assert len(cell_rows) == 8 and all(f"| {cpu_model()} |" in line for line in cell_rows)
     assert "| `robomutual`" in report and "ambiguous/narrow/train-text/eval-visual/seed-1" in report
     for name in ("main.png", "ablations.png"):
         assert (out / name).stat().st_size > 5000, name

@@ -219,8 +219,8 @@ def finished_cells(root: Path) -> list[Path]:
 
 
 def environment(threads: int) -> dict[str, object]:
-    """What else a cell's numbers depend on: the code and library versions, and torch's threads (the order of
-    float sums). Recorded per cell; an import lists the differences (digests decide what may be imported)."""
+    """What else a cell's numbers depend on: the code and library versions, torch's threads (the order of float
+    sums) and the CPU. Recorded per cell; an import lists the differences (digests decide what may be imported)."""
     import importlib.metadata
     import subprocess
 
@@ -235,9 +235,11 @@ def environment(threads: int) -> dict[str, object]:
                                 text=True, timeout=10).stdout.strip() or None
     except (OSError, subprocess.SubprocessError):
         commit = None
-    from robomutual.runtime import native_bf16
+    from robomutual.runtime import cpu_model, native_bf16
 
-    return {**versions, "commit": commit, "threads": threads, "native_bf16": native_bf16()}
+    # the CPU too: a float sum's order depends on its SIMD width, and a grid resumed across machines has cells
+    # from several (the report names each cell's)
+    return {**versions, "commit": commit, "threads": threads, "native_bf16": native_bf16(), "cpu": cpu_model()}
 
 
 def _check_complete(cell_dir: Path) -> None:

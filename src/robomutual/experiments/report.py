@@ -190,12 +190,15 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
     else:
         lines.append("No claim of the paper has both of its sides in this grid.")
     lines += ["", "## Cells", "", "Wall time per cell as it happened: training (shared by the cells of one policy, "
-              "counted once per policy in the total) and evaluation.", "",
-              "| cell | success % | episodes | delete k | train s | eval s | reproduce |", "|---|---|---|---|---|---|---|"]
+              "counted once per policy in the total) and evaluation, and the CPU the cell finished on (\"not recorded\": a "
+              "cell from a version that did not record it).", "",
+              "| cell | success % | episodes | delete k | train s | eval s | CPU | reproduce |",
+              "|---|---|---|---|---|---|---|---|"]
     for r in sorted(results, key=lambda r: r["id"]):
         episodes = r.get("success_any", {}).get("n", "")
         lines.append(f"| {r['id']} | {r['pc_success']:.1f} | {episodes} | {r.get('delete_k_used', '')} | "
-                     f"{r['train_seconds']:.0f} | {r['eval_seconds']:.0f} | `{r['command']}` |")
+                     f"{r['train_seconds']:.0f} | {r['eval_seconds']:.0f} | "
+                     f"{(r.get('environment') or {}).get('cpu', 'not recorded')} | `{r['command']}` |")
     trainings = {r["checkpoint"]: r["train_seconds"] for r in results}
     lines += ["", f"Compute in these cells: {sum(trainings.values()) / 60:.1f} min of training ({len(trainings)} "
               f"policies), {sum(r['eval_seconds'] for r in results) / 60:.1f} min of evaluation."]
