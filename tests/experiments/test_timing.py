@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import datetime
 import json
 import time
 
@@ -14,7 +15,18 @@ def _sessions(path):
     return json.loads(path.read_text())["sessions"]
 
 
-def test_a_session_killed_between_cells_keeps_its_time_to_within_a_heartbeat(tmp_path):
+@pytest.fixture
+def local_time_not_utc(monkeypatch):
+    """This process on a machine whose local time is 5 hours behind UTC."""
+    monkeypatch.setenv("TZ", "EST+5")
+    time.tzset()
+    yield
+    monkeypatch.undo()
+    time.tzset()
+
+
+def test_a_session_killed_between_cells_keeps_its_time_to_within_a_heartbeat(tmp_path, local_time_not_utc):
+    assert time.localtime().tm_hour != time.gmtime().tm_hour
     path = tmp_path / "timing.json"
     path.write_text(json.dumps({"sessions": [{"id": "earlier", "seconds": 5.0}]}))
     with SessionTiming(path, cells=3, launcher_info=lambda: {"launcher": "local", "workers": 1},
@@ -28,6 +40,10 @@ def test_a_session_killed_between_cells_keeps_its_time_to_within_a_heartbeat(tmp
         assert _sessions(path)[-1]["cells_finished"] == 1 and "last_cell" in _sessions(path)[-1]
     last = _sessions(path)[-1]
     assert "finished" in last and last["seconds"] >= 0.4 and len(_sessions(path)) == 2
+    # stamps in UTC, saying so, whatever the machine's zone: runs from several machines sort by them
+    for key in ("started", "finished"):
+        stamped = datetime.datetime.strptime(last[key], "%Y-%m-%d %H:%M:%S UTC").replace(tzinfo=datetime.UTC)
+        assert abs((datetime.datetime.now(datetime.UTC) - stamped).total_seconds()) < 60
 
 
 def test_an_error_ends_the_session_stamped_stopped_and_keeps_sessions_written_meanwhile(tmp_path):

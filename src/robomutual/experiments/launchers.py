@@ -36,6 +36,7 @@ from pathlib import Path
 from robomutual.errors import InputError, RobomutualError
 from robomutual.experiments.grid import Cell, Grid, LauncherSpec, parse_grid, read_grid_file
 from robomutual.experiments.runner import ExperimentConfig, GridRunner, _write_json
+from robomutual.experiments.timing import utc_stamp
 from robomutual.runtime import configure_threads
 
 LAUNCHERS = ("local", "ray", "slurm")
@@ -82,7 +83,7 @@ def worker_info(launcher: str) -> dict:
         "launcher": launcher,
         "host": socket.gethostname(),
         "pid": os.getpid(),
-        "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "started": utc_stamp(),
     }
     for key in ("SLURM_JOB_ID", "SLURM_ARRAY_JOB_ID", "SLURM_ARRAY_TASK_ID"):
         if key in os.environ:

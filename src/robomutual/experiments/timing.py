@@ -28,7 +28,7 @@ class SessionTiming:
                  heartbeat_s: float | None = None) -> None:
         self.path, self.launcher_info = Path(path), launcher_info
         self.heartbeat_s = HEARTBEAT_S if heartbeat_s is None else heartbeat_s
-        self.session = {"id": uuid.uuid4().hex, "cells": cells, "started": _now(),
+        self.session = {"id": uuid.uuid4().hex, "cells": cells, "started": utc_stamp(),
                         "machine": machine_description(), "cells_finished": 0}
         self._start = time.perf_counter()
         self._lock = threading.Lock()  # the heartbeat thread and the session's own records
@@ -44,7 +44,7 @@ class SessionTiming:
             # the launcher's account so far (Ray counts the workers it has started)
             self.session.update(self.launcher_info())
             self.session["seconds"] = time.perf_counter() - self._start
-            self.session[key] = _now()
+            self.session[key] = utc_stamp()
             # read again each time: an import merges the archive's sessions into the file meanwhile
             timing = json.loads(self.path.read_text()) if self.path.is_file() else {"sessions": []}
             others = [s for s in timing["sessions"] if s.get("id") != self.session["id"]]
@@ -88,5 +88,7 @@ class SessionTiming:
                   flush=True)
 
 
-def _now() -> str:
-    return time.strftime("%Y-%m-%d %H:%M:%S")
+def utc_stamp() -> str:
+    """Now, in UTC and saying so: a grid resumed across machines sorts its runs by these stamps, and machines'
+    local times differ (older stamps carry no zone; results/builtin_cpu's were written on UTC machines)."""
+    return time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
