@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
+
+import pytest
 
 # 8 cells (3 methods, 2 seeds) on 2 tasks with 2 demos each; `{data}` is the data_root
 TINY_GRID = """
@@ -68,3 +71,13 @@ method = "synthetic"
 def finished_results(out: Path) -> dict[str, str]:
     """Each finished cell's result.json (path under the grid folder -> text)."""
     return {str(p.relative_to(out)): p.read_text() for p in sorted((out / "cells").rglob("result.json"))}
+
+
+@pytest.fixture
+def local_time_not_utc(monkeypatch):
+    """This process on a machine whose local time is 5 hours behind UTC."""
+    monkeypatch.setenv("TZ", "EST+5")
+    time.tzset()
+    yield
+    monkeypatch.undo()
+    time.tzset()

@@ -131,12 +131,17 @@ def test_archive_then_resume_on_a_fresh_machine(tmp_path, capsys, monkeypatch):
     def pretrain_again(cfg):
         raise AssertionError("the encoder was pretrained again instead of installed from the archive")
 
+    from robomutual import runtime
+
+    archived_cpu = runtime.cpu_model()
     with monkeypatch.context() as patch:  # as on another CPU: the archive's encoder is used, not a new one
         patch.setattr(runner_module, "pretrain", pretrain_again)
+        patch.setattr(runtime, "cpu_model", lambda: "Another CPU @ 1.00GHz")
         assert main([*run, f"--output_dir={second}", f"--import_results={archive}",
                      "--only=ambiguous/robomutual/*"]) == 0
     log = capsys.readouterr().out
     assert "imported 2 finished cells" in log and "4 cells: 2 finished, 2 to run" in log
+    assert f"cpu: {archived_cpu} archived, Another CPU @ 1.00GHz here" in log  # said, not refused
     assert "installed the archive's shared stages: ambiguous/embeddings_broad.done.json" in log
     assert content_digest(second / "shared" / "encoders" / "broad" / "encoder") == inputs["encoder"]
     resumed = _results(second)

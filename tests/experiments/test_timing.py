@@ -15,18 +15,7 @@ def _sessions(path):
     return json.loads(path.read_text())["sessions"]
 
 
-@pytest.fixture
-def local_time_not_utc(monkeypatch):
-    """This process on a machine whose local time is 5 hours behind UTC."""
-    monkeypatch.setenv("TZ", "EST+5")
-    time.tzset()
-    yield
-    monkeypatch.undo()
-    time.tzset()
-
-
 def test_a_session_killed_between_cells_keeps_its_time_to_within_a_heartbeat(tmp_path, local_time_not_utc):
-    assert time.localtime().tm_hour != time.gmtime().tm_hour
     path = tmp_path / "timing.json"
     path.write_text(json.dumps({"sessions": [{"id": "earlier", "seconds": 5.0}]}))
     with SessionTiming(path, cells=3, launcher_info=lambda: {"launcher": "local", "workers": 1},
@@ -42,8 +31,19 @@ def test_a_session_killed_between_cells_keeps_its_time_to_within_a_heartbeat(tmp
     assert "finished" in last and last["seconds"] >= 0.4 and len(_sessions(path)) == 2
     # stamps in UTC, saying so, whatever the machine's zone: runs from several machines sort by them
     for key in ("started", "finished"):
-        stamped = datetime.datetime.strptime(last[key], "%Y-%m-%d %H:%M:%S UTC").replace(tzinfo=datetime.UTC)
-        assert abs((datetime.datetime.now(datetime.UTC) - stamped).total_seconds()) < 60
+        _assert_utc_now(last[key])
+
+
+def test_a_worker_stamps_its_start_in_utc(local_time_not_utc):
+    from robomutual.experiments.launchers import worker_info
+
+    _assert_utc_now(worker_info("local")["started"])
+
+
+def _assert_utc_now(stamp: str) -> None:
+    assert time.localtime().tm_hour != time.gmtime().tm_hour  # the test means something only here
+    stamped = datetime.datetime.strptime(stamp, "%Y-%m-%d %H:%M:%S UTC").replace(tzinfo=datetime.UTC)
+    assert abs((datetime.datetime.now(datetime.UTC) - stamped).total_seconds()) < 60
 
 
 def test_an_error_ends_the_session_stamped_stopped_and_keeps_sessions_written_meanwhile(tmp_path):

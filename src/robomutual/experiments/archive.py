@@ -424,8 +424,8 @@ def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], g
             if trained != policy:
                 mismatches.append(f"{cell.id}: policy {policy[:12]} archived, {trained[:12]} trained here")
         theirs = json.loads((archived[cell.id] / "result.json").read_text()).get("environment") or {}
-        notices |= {f"{k}: {theirs.get(k)} archived, {v} here" for k, v in here_environment.items()
-                    if theirs and theirs.get(k) != v}
+        notices |= {f"{k}: {theirs[k]} archived, {v} here" for k, v in here_environment.items()
+                    if k in theirs and theirs[k] != v}  # what an older version did not record goes unsaid
     if mismatches:
         shown = "\n  ".join(mismatches[:10])
         stays = (f" (the archive's shared stages installed above stay: {', '.join(installed)})" if installed
@@ -436,7 +436,7 @@ def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], g
                          "carries the encoders, statistics and embeddings; the data and the policies of cells it "
                          "lacks are computed here, and other CPUs may compute them otherwise)")
     for note in sorted(notices):
-        print(f"[experiment] note: the imported cells ran with other code or settings ({note}); their inputs' "
+        print(f"[experiment] note: the imported cells ran with other code, settings or CPU ({note}); their inputs' "
               "digests are the same", flush=True)
     for cell in chosen:
         _copy_cell(archived[cell.id], runner.cell_dir(cell))
