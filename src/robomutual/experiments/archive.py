@@ -219,8 +219,8 @@ def finished_cells(root: Path) -> list[Path]:
 
 
 def environment(threads: int) -> dict[str, object]:
-    """What else a cell's numbers depend on: the code and library versions, and torch's threads (the order of
-    float sums). Recorded per cell; an import lists the differences (digests decide what may be imported)."""
+    """What else a cell's numbers depend on: the code and library versions, torch's threads (the order of float
+    sums) and the CPU. Recorded per cell; an import lists the differences (digests decide what may be imported)."""
     import importlib.metadata
     import subprocess
 
@@ -235,9 +235,11 @@ def environment(threads: int) -> dict[str, object]:
                                 text=True, timeout=10).stdout.strip() or None
     except (OSError, subprocess.SubprocessError):
         commit = None
-    from robomutual.runtime import native_bf16
+    from robomutual.runtime import cpu_model, native_bf16
 
-    return {**versions, "commit": commit, "threads": threads, "native_bf16": native_bf16()}
+    # the CPU too: a float sum's order depends on its SIMD width, and a grid resumed across machines has cells
+    # from several (the report names each cell's)
+    return {**versions, "commit": commit, "threads": threads, "native_bf16": native_bf16(), "cpu": cpu_model()}
 
 
 def _check_complete(cell_dir: Path) -> None:
@@ -422,8 +424,8 @@ def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], g
             if trained != policy:
                 mismatches.append(f"{cell.id}: policy {policy[:12]} archived, {trained[:12]} trained here")
         theirs = json.loads((archived[cell.id] / "result.json").read_text()).get("environment") or {}
-        notices |= {f"{k}: {theirs.get(k)} archived, {v} here" for k, v in here_environment.items()
-                    if theirs and theirs.get(k) != v}
+        notices |= {f"{k}: {theirs[k]} archived, {v} here" for k, v in here_environment.items()
+                    if k in theirs and theirs[k] != v}  # what an older version did not record goes unsaid
     if mismatches:
         shown = "\n  ".join(mismatches[:10])
         stays = (f" (the archive's shared stages installed above stay: {', '.join(installed)})" if installed
@@ -434,7 +436,7 @@ def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], g
                          "carries the encoders, statistics and embeddings; the data and the policies of cells it "
                          "lacks are computed here, and other CPUs may compute them otherwise)")
     for note in sorted(notices):
-        print(f"[experiment] note: the imported cells ran with other code or settings ({note}); their inputs' "
+        print(f"[experiment] note: the imported cells ran with other code, settings or CPU ({note}); their inputs' "
               "digests are the same", flush=True)
     for cell in chosen:
         _copy_cell(archived[cell.id], runner.cell_dir(cell))
