@@ -72,6 +72,16 @@ def test_tiny_grid_killed_then_resumed(tmp_path, capsys):
     assert "# Experiment `tiny`" in report and "8 of 8 cells finished" in report
     cell_rows = [line for line in report.split("## Cells")[1].splitlines() if line.startswith("| ambiguous/")]
     assert len(cell_rows) == 8 and all(f"| {cpu_model()} |" in line for line in cell_rows)
+    # per task, pooled over seeds, recomputed here from the episodes themselves
+    per_task = report.split("## Per task")[1].split("## Cells")[0]
+    rows = {line.split(" | ")[0].lstrip("| "): line for line in per_task.splitlines() if line.startswith("| ") and
+            " / " in line and not line.startswith("| method")}
+    assert len(rows) == 4
+    episodes = [ep for f in sorted((out / "cells" / "ambiguous" / "narrow" / "train-text" / "eval-visual").glob(
+        "seed-*/eval/eval_info.json")) for ep in json.loads(f.read_text())["per_episode"]]
+    expected = [f"{100 * sum(bool(e['success_any']) for e in episodes if e['task'] == t) / sum(e['task'] == t for e in episodes):.0f}"
+                for t in ("drawer-close", "drawer-open")]
+    assert rows["narrow / text / visual"].rstrip(" |").split(" | ")[1:] == ["2", *expected]
     assert "| `robomutual`" in report and "ambiguous/narrow/train-text/eval-visual/seed-1" in report
     for name in ("main.png", "ablations.png"):
         assert (out / name).stat().st_size > 5000, name

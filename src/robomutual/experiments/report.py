@@ -20,7 +20,7 @@ import numpy as np
 
 from robomutual.errors import InputError
 from robomutual.experiments.aggregate import Aggregate, aggregate
-from robomutual.experiments.claims import check_claims, collect, condition_intervals
+from robomutual.experiments.claims import Episodes, check_claims, collect, condition_intervals
 from robomutual.runs import RunConfig
 
 CONDITIONS = ("visual->text", "visual->visual", "visual->paraphrase", "visual->blind", "text->visual", "text->text",
@@ -146,7 +146,7 @@ def _fmt(a: Aggregate | None, interval: tuple | None) -> str:
 
 
 def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str], intervals: dict,
-             claims: list[dict]) -> str:
+             claims: list[dict], episodes: dict[tuple[str, str, str, str], Episodes]) -> str:
     sources = sorted((root / "grid_source").glob("*")) if (root / "grid_source").is_dir() else []
     timing_path = root / "timing.json"
     sessions = json.loads(timing_path.read_text())["sessions"] if timing_path.is_file() else []
@@ -189,6 +189,7 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
                          f"**{c['verdict']}**{measured} | {c['test']} | {c['episodes'][0]} / {c['episodes'][1]} |")
     else:
         lines.append("No claim of the paper has both of its sides in this grid.")
+    lines += _per_task_section(episodes)
     lines += ["", "## Cells", "", "Wall time per cell as it happened: training (shared by the cells of one policy, "
               "counted once per policy in the total) and evaluation, and the CPU the cell finished on (\"not recorded\": a "
               "cell from a version that did not record it).", "",
@@ -204,6 +205,21 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
               f"policies), {sum(r['eval_seconds'] for r in results) / 60:.1f} min of evaluation."]
     lines += _sessions_table(sessions)
     return "\n".join(lines) + "\n"
+
+
+def _per_task_section(episodes: dict[tuple[str, str, str, str], Episodes]) -> list[str]:
+    """Each condition's success per task, pooled over its seeds' episodes: which tasks make a difference."""
+    lines = ["", "## Per task", "", "Success % per task, pooled over each condition's seeds (episodes per task: "
+             "the seeds' sum)."]
+    for suite in sorted({key[0] for key in episodes}):
+        tasks = sorted({t for key, e in episodes.items() if key[0] == suite for t in e.tasks})
+        lines += ["", f"### {suite}", "", f"| method / train / eval | seeds | {' | '.join(tasks)} |",
+                  "|---|---|" + "---|" * len(tasks)]
+        for (_, method, train, eval_), e in sorted((k, e) for k, e in episodes.items() if k[0] == suite):
+            pooled = dict(zip(e.tasks, 100 * e.successes.sum(axis=0) / e.n.sum(axis=0), strict=True))
+            cells = " | ".join(f"{pooled[t]:.0f}" if t in pooled else "" for t in tasks)
+            lines.append(f"| {method} / {train} / {eval_} | {len(e.seeds)} | {cells} |")
+    return lines
 
 
 def _machine_words(machine: dict | None) -> str:
@@ -241,7 +257,7 @@ def write_report(root: str | Path) -> Path:
         "aggregates": [{**a.to_dict(), "ci95": intervals[k][1]} for k, a in aggs.items()],
         "claims": claims, "cells": results}, indent=2) + "\n")
     path = root / "report.md"
-    path.write_text(markdown(root, results, aggs, figures, intervals, claims))
+    path.write_text(markdown(root, results, aggs, figures, intervals, claims, episodes))
     return path
 
 
