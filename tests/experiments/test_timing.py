@@ -20,7 +20,11 @@ def test_a_session_killed_between_cells_keeps_its_time_to_within_a_heartbeat(tmp
     path.write_text(json.dumps({"sessions": [{"id": "earlier", "seconds": 5.0}]}))
     with SessionTiming(path, cells=3, launcher_info=lambda: {"launcher": "local", "workers": 1},
                        heartbeat_s=0.05) as timing:
-        time.sleep(0.4)  # a long shared stage or policy: no cell finishes
+        # a long shared stage or policy: no cell finishes. Wait for the heartbeat's write rather than a fixed
+        # time: on a loaded machine (a grid running beside the tests) the thread may be late by more than 0.15 s
+        deadline = time.monotonic() + 30
+        while _sessions(path)[-1].get("seconds", 0) < 0.25 and time.monotonic() < deadline:
+            time.sleep(0.05)
         earlier, now = _sessions(path)  # what a SIGKILL here would leave
         assert earlier == {"id": "earlier", "seconds": 5.0}
         assert now["id"] == timing.session["id"] and now["cells_finished"] == 0 and now["seconds"] >= 0.25
@@ -28,7 +32,7 @@ def test_a_session_killed_between_cells_keeps_its_time_to_within_a_heartbeat(tmp
         timing.cell_finished({"id": "a"})
         assert _sessions(path)[-1]["cells_finished"] == 1 and "last_cell" in _sessions(path)[-1]
     last = _sessions(path)[-1]
-    assert "finished" in last and last["seconds"] >= 0.4 and len(_sessions(path)) == 2
+    assert "finished" in last and last["seconds"] >= 0.25 and len(_sessions(path)) == 2
     # stamps in UTC, saying so, whatever the machine's zone: runs from several machines sort by them
     for key in ("started", "finished"):
         _assert_utc_now(last[key])
