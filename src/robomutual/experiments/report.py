@@ -196,8 +196,8 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
               "| cell | success % | episodes | delete k | train s | eval s | CPU | reproduce |",
               "|---|---|---|---|---|---|---|---|"]
     for r in sorted(results, key=lambda r: r["id"]):
-        episodes = r.get("success_any", {}).get("n", "")
-        lines.append(f"| {r['id']} | {r['pc_success']:.1f} | {episodes} | {r.get('delete_k_used', '')} | "
+        n_episodes = r.get("success_any", {}).get("n", "")
+        lines.append(f"| {r['id']} | {r['pc_success']:.1f} | {n_episodes} | {r.get('delete_k_used', '')} | "
                      f"{r['train_seconds']:.0f} | {r['eval_seconds']:.0f} | "
                      f"{(r.get('environment') or {}).get('cpu', 'not recorded')} | `{r['command']}` |")
     trainings = {r["checkpoint"]: r["train_seconds"] for r in results}
