@@ -20,6 +20,7 @@ def test_a_session_killed_between_cells_keeps_its_time_to_within_a_heartbeat(tmp
     path.write_text(json.dumps({"sessions": [{"id": "earlier", "seconds": 5.0}]}))
     with SessionTiming(path, cells=3, launcher_info=lambda: {"launcher": "local", "workers": 1},
                        heartbeat_s=0.05) as timing:
+        entered = time.perf_counter()  # the session's clock started before this
         # a long shared stage or policy: no cell finishes. Wait for the heartbeat's write rather than a fixed
         # time: on a loaded machine (a grid running beside the tests) the thread may be late by more than 0.15 s
         deadline = time.monotonic() + 30
@@ -31,8 +32,10 @@ def test_a_session_killed_between_cells_keeps_its_time_to_within_a_heartbeat(tmp
         assert "last_seen" in now and "finished" not in now and now["launcher"] == "local"
         timing.cell_finished({"id": "a"})
         assert _sessions(path)[-1]["cells_finished"] == 1 and "last_cell" in _sessions(path)[-1]
+        inside = time.perf_counter() - entered
     last = _sessions(path)[-1]
-    assert "finished" in last and last["seconds"] >= 0.25 and len(_sessions(path)) == 2
+    # the final record covers the whole session: at least the time this block spent inside it (>= 0.25 s)
+    assert "finished" in last and last["seconds"] >= inside and len(_sessions(path)) == 2
     # stamps in UTC, saying so, whatever the machine's zone: runs from several machines sort by them
     for key in ("started", "finished"):
         _assert_utc_now(last[key])
