@@ -154,6 +154,16 @@ def test_archive_then_resume_on_a_fresh_machine(tmp_path, capsys, monkeypatch):
     sessions = json.loads((second / "timing.json").read_text())["sessions"]
     assert len(sessions) == 2  # the archived grid's session and this one
 
+    # --import_only: the archive comes in, and no cell runs (the 6 cells it lacks stay to run, no policy is trained)
+    only_import = tmp_path / "grid_import_only"
+    capsys.readouterr()
+    assert main([*run, f"--output_dir={only_import}", f"--import_results={archive}", "--import_only"]) == 0
+    assert "--import_only: 2 of 8 cells finished, 6 left to run" in capsys.readouterr().out
+    assert _results(only_import) == archived
+    assert not list((only_import / "cells").rglob("train.done.json"))
+    assert main([*run, f"--output_dir={tmp_path / 'no_archive'}", "--import_only"]) == 1
+    assert "needs --import_results" in capsys.readouterr().err
+
     # a grid folder that computed other shared stages (here: other gap statistics) is refused the archive whole,
     # naming the stage; so is an archive whose policy is not the one trained here
     third = tmp_path / "grid3"

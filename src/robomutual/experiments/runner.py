@@ -82,6 +82,9 @@ class ExperimentConfig(RunConfig):
     # An archive of this grid's finished cells (`robomutual archive`, e.g. from another machine): copied in first,
     # where this machine regenerates the same inputs (content digests), so the grid resumes from them
     import_results: str | None = None
+    # With --import_results: copy the archive in and stop, running no cell (then pick the cells to run with --only;
+    # without this flag, an import goes on to run every selected cell the archive lacks)
+    import_only: bool = False
     # (--output_dir: the grid folder; default outputs/experiment/<grid name>, fixed so that a re-run resumes)
 
 
@@ -478,6 +481,9 @@ def run_experiment(cfg: ExperimentConfig) -> Path:
 
     if not cfg.grid:
         raise InputError("a grid file is required: `robomutual experiment grids/builtin.toml`")
+    if cfg.import_only and not cfg.import_results:
+        raise InputError("--import_only copies an archive in and runs nothing: it needs --import_results=<archive> "
+                         "(written by `robomutual archive`)")
     check_launcher(cfg)
     grid = load_grid(cfg.grid)
     threads = configure_threads(cfg.threads)
@@ -501,7 +507,12 @@ def run_experiment(cfg: ExperimentConfig) -> Path:
     with SessionTiming(root / "timing.json", len(cells), launcher_info) as timing:
         if cfg.import_results:
             import_archive(runner, cfg.import_results, cells, cfg.grid, merge_timing=timing.merge)
-        runner.run(cells, launcher, on_result=timing.cell_finished)
+        if cfg.import_only:
+            left = [c.id for c in cells if not (runner.cell_dir(c) / "result.json").is_file()]
+            print(f"[experiment {grid.name}] --import_only: {len(cells) - len(left)} of {len(cells)} cells finished, "
+                  f"{len(left)} left to run (run them with --only=<pattern>, without --import_only)", flush=True)
+        else:
+            runner.run(cells, launcher, on_result=timing.cell_finished)
     report = write_report(root)
     print(f"[experiment {grid.name}] report -> {report}")
     return root
