@@ -158,11 +158,20 @@ def test_archive_then_resume_on_a_fresh_machine(tmp_path, capsys, monkeypatch):
     only_import = tmp_path / "grid_import_only"
     capsys.readouterr()
     assert main([*run, f"--output_dir={only_import}", f"--import_results={archive}", "--import_only"]) == 0
-    assert "--import_only: 2 of 8 cells finished, 6 left to run" in capsys.readouterr().out
+    log = capsys.readouterr().out
+    assert "--import_only: 2 of 8 cells finished, 6 left to run in 6 training groups" in log
+    assert "ambiguous/robomutual/train-visual/seed-0" in log.split("training groups")[-1]
     assert _results(only_import) == archived
     assert not list((only_import / "cells").rglob("train.done.json"))
+    sessions = json.loads((only_import / "timing.json").read_text())["sessions"]
+    assert len(sessions) == 2 and sessions[-1]["cells_finished"] == 0
+    # cells the archive does not hold: imported nothing, ran nothing, and no report of nothing (not an error)
+    none_archived = tmp_path / "grid_import_none"
+    assert main([*run, f"--output_dir={none_archived}", f"--import_results={archive}", "--import_only",
+                 "--only=ambiguous/narrow/*"]) == 0
+    assert "0 of 2 cells finished" in capsys.readouterr().out and not _results(none_archived)
     assert main([*run, f"--output_dir={tmp_path / 'no_archive'}", "--import_only"]) == 1
-    assert "needs --import_results" in capsys.readouterr().err
+    assert "needs --import_results" in capsys.readouterr().err and not (tmp_path / "no_archive").exists()
 
     # a grid folder that computed other shared stages (here: other gap statistics) is refused the archive whole,
     # naming the stage; so is an archive whose policy is not the one trained here

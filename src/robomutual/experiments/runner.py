@@ -482,7 +482,7 @@ def run_experiment(cfg: ExperimentConfig) -> Path:
     if not cfg.grid:
         raise InputError("a grid file is required: `robomutual experiment grids/builtin.toml`")
     if cfg.import_only and not cfg.import_results:
-        raise InputError("--import_only copies an archive in and runs nothing: it needs --import_results=<archive> "
+        raise InputError("--import_only copies an archive in and runs no cell: it needs --import_results=<archive> "
                          "(written by `robomutual archive`)")
     check_launcher(cfg)
     grid = load_grid(cfg.grid)
@@ -508,11 +508,16 @@ def run_experiment(cfg: ExperimentConfig) -> Path:
         if cfg.import_results:
             import_archive(runner, cfg.import_results, cells, cfg.grid, merge_timing=timing.merge)
         if cfg.import_only:
-            left = [c.id for c in cells if not (runner.cell_dir(c) / "result.json").is_file()]
+            left = [c for c in cells if not (runner.cell_dir(c) / "result.json").is_file()]
+            groups = sorted({c.training_id for c in left})
             print(f"[experiment {grid.name}] --import_only: {len(cells) - len(left)} of {len(cells)} cells finished, "
-                  f"{len(left)} left to run (run them with --only=<pattern>, without --import_only)", flush=True)
+                  f"{len(left)} left to run in {len(groups)} training groups (run them with --only, without "
+                  f"--import_only): {', '.join(groups) or 'none'}", flush=True)
         else:
             runner.run(cells, launcher, on_result=timing.cell_finished)
+    if cfg.import_only and not any((root / "cells").rglob("result.json")):
+        print(f"[experiment {grid.name}] no finished cell here yet, so no report", flush=True)
+        return root
     report = write_report(root)
     print(f"[experiment {grid.name}] report -> {report}")
     return root
