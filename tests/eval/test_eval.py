@@ -27,6 +27,16 @@ def test_wilson_interval_known_values(k, n, low, high):
     assert s["pc_success"] == pytest.approx(100 * k / n) and s["ci95_low"] <= s["pc_success"] <= s["ci95_high"]
 
 
+def test_wilson_interval_contains_the_estimate_at_every_count():
+    # at 6 of 6 the float bound came out one ulp below 1, a negative error bar that crashed the success plot of
+    # the ablations' 6-episodes-per-task cells
+    for n in range(1, 121):
+        for k in range(n + 1):
+            low, high = wilson_interval(k, n)
+            assert 0.0 <= low <= k / n <= high <= 1.0, (k, n, low, high)
+    assert wilson_interval(6, 6)[1] == 1.0 and wilson_interval(0, 6)[0] == 0.0
+
+
 @pytest.fixture(scope="module")
 def prompt_dataset(tmp_path_factory):
     folder = tmp_path_factory.mktemp("prompts")

@@ -14,7 +14,9 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     denom = 1 + z * z / n
     center = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return (max(0.0, center - half), min(1.0, center + half))
+    # the exact interval always contains p; in floats, center + half at p = 1 can land one ulp below 1 (n = 6:
+    # 0.9999999999999999), so the bounds are clamped to contain the estimate, which error bars rely on
+    return (max(0.0, min(p, center - half)), min(1.0, max(p, center + half)))
 
 
 def summarize(flags: Iterable[bool]) -> dict[str, float]:
