@@ -390,7 +390,7 @@ def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], g
         raise InputError(f"{archive} holds results of another version of the grid (kept in {recorded_grid}) than "
                          f"{grid_file}; run without --import_results, or with the archive of this grid")
     archived = {c.relative_to(archive / "cells").as_posix(): c for c in finished_cells(archive)}
-    chosen = [c for c in cells if c.id in archived and not (runner.cell_dir(c) / "result.json").is_file()]
+    chosen = [c for c in cells if c.id in archived and not runner.finished(c)]
     mismatches, notices, recorded_inputs = [], set(), {}
     for cell in chosen:
         _check_complete(archived[cell.id])

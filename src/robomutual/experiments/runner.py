@@ -34,7 +34,7 @@ from robomutual.encoders.multimodal import EncoderConfig, MultimodalEncoder
 from robomutual.envs.benchmark_data import CORPUS_SUITE, BenchmarkData, generate_corpus, prepare_suite
 from robomutual.errors import InputError
 from robomutual.eval.run import EvalConfig, evaluate
-from robomutual.experiments.archive import content_digest, environment, import_archive
+from robomutual.experiments.archive import content_digest, environment, finished_cells, import_archive
 from robomutual.experiments.captions import (
     OpenAICaptioner,
     caption_accuracy,
@@ -341,6 +341,9 @@ class GridRunner:
 
         return GapReducer.load(checkpoint).delete_k
 
+    def finished(self, cell: Cell) -> bool:
+        return (self.cell_dir(cell) / "result.json").is_file()
+
     def run_cell(self, cell: Cell) -> dict:
         g = self.grid
         marker = self.cell_dir(cell) / "result.json"
@@ -389,7 +392,7 @@ class GridRunner:
         policy) as one task on a worker. ``on_result`` is called with each cell finished now."""
         from tqdm import tqdm
 
-        done = [c for c in cells if (self.cell_dir(c) / "result.json").is_file()]
+        done = [c for c in cells if self.finished(c)]
         todo = [c for c in cells if c not in done]
         print(f"[experiment {self.grid.name}] {len(cells)} cells: {len(done)} finished, {len(todo)} to run "
               f"-> {self.root}", flush=True)
@@ -508,14 +511,14 @@ def run_experiment(cfg: ExperimentConfig) -> Path:
         if cfg.import_results:
             import_archive(runner, cfg.import_results, cells, cfg.grid, merge_timing=timing.merge)
         if cfg.import_only:
-            left = [c for c in cells if not (runner.cell_dir(c) / "result.json").is_file()]
+            left = [c for c in cells if not runner.finished(c)]
             groups = sorted({c.training_id for c in left})
             print(f"[experiment {grid.name}] --import_only: {len(cells) - len(left)} of {len(cells)} cells finished, "
                   f"{len(left)} left to run in {len(groups)} training groups (run them with --only, without "
                   f"--import_only): {', '.join(groups) or 'none'}", flush=True)
         else:
             runner.run(cells, launcher, on_result=timing.cell_finished)
-    if cfg.import_only and not any((root / "cells").rglob("result.json")):
+    if cfg.import_only and not finished_cells(root):
         print(f"[experiment {grid.name}] no finished cell here yet, so no report", flush=True)
         return root
     report = write_report(root)
