@@ -58,13 +58,20 @@ def _bars(ax, x, aggs: dict, keys: list, width: float, label: str, intervals: di
     ax.bar(x, means, width, yerr=[low, high], capsize=3, label=label)
 
 
-def _panel(ax, aggs: dict, suite: str, methods: list[tuple[str, str]], title: str, intervals: dict) -> bool:
-    """Bars of ``methods`` ((name, label) pairs) per condition they were measured in; False if none was."""
+def _panel(ax, aggs: dict, suite: str, methods: list[tuple[str, str]], title: str, intervals: dict,
+           reference: str | None = None) -> list[str]:
+    """Bars of ``methods`` ((name, label) pairs) per condition they were measured in; the conditions drawn.
+
+    With a ``reference`` (an ablation panel's Robo-MUTUAL), only the conditions another member was measured in
+    are drawn: the reference alone in a condition is the main figure's bar again, not a comparison. A panel
+    with nothing to draw is hidden.
+    """
     present = [(m, label) for m, label in methods if any(k[0] == suite and k[1] == m for k in aggs)]
-    conditions = [c for c in CONDITIONS if any((suite, m, *c.split("->")) in aggs for m, _ in present)]
-    if not present or not conditions:
+    compared = [m for m, _ in present if m != reference]
+    conditions = [c for c in CONDITIONS if any((suite, m, *c.split("->")) in aggs for m in compared)]
+    if not compared or not conditions:
         ax.set_visible(False)
-        return False
+        return []
     width = 0.8 / len(present)
     x = np.arange(len(conditions))
     for i, (m, label) in enumerate(present):
@@ -75,7 +82,7 @@ def _panel(ax, aggs: dict, suite: str, methods: list[tuple[str, str]], title: st
     ax.set_ylabel("success % (95% interval)")
     ax.set_title(title, fontsize=10)
     ax.legend(fontsize=7)
-    return True
+    return conditions
 
 
 def _ablation_panels(methods: set[str]) -> list[tuple[str, list[tuple[str, str]]]]:
@@ -110,7 +117,7 @@ def write_figures(aggs: dict[tuple[str, str, str, str], Aggregate], out: Path, i
                              squeeze=False)
     for row, suite in zip(axes, suites, strict=True):
         for ax, (title, members) in zip(row, panels, strict=False):
-            _panel(ax, aggs, suite, members, f"{suite} {title}", intervals)
+            _panel(ax, aggs, suite, members, f"{suite} {title}", intervals, reference="robomutual")
         # (d) unseen paraphrases: the same policy prompted with its instructions vs paraphrases
         ax = row[-1]
         trains = [t for t in ("visual", "text") if (suite, "robomutual", t, "paraphrase") in aggs]
