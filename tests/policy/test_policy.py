@@ -264,3 +264,26 @@ def test_a_profile_fills_only_the_fields_the_caller_left_unset():
     cfg = draccus.parse(TrainConfig, args=["--dataset=x", "--embeddings=y", "--policy.goal_dropout=0",
                                            "--policy.goal_proj_dim=0"])
     assert (cfg.policy.goal_dropout, cfg.policy.goal_proj_dim, cfg.policy.backbone) == (0.0, 0, "convnet")
+
+
+def test_noise_samples_average_k_draws_per_observation(tiny_data):
+    """noise_samples=K gives each observation the mean loss of K (noise, t) draws: the same numbers as the batch
+    with every row repeated K times and one draw each (eval mode: no dropout, BatchNorm on running statistics)."""
+    torch.manual_seed(0)
+    data = _data(tiny_data)
+    k = 3
+    model = build_policy(_train_cfg(tiny_data, None, policy=tiny_policy_config(noise_samples=k)), data).eval()
+    batch = data.batch(torch.arange(0, 40, 8), "visual")
+    goal = model.goal_vectors(batch["goal"], "visual")
+    pooled = model.per_sample_loss(batch, torch.Generator().manual_seed(5), goal=goal)
+    assert pooled.shape == (5,)
+    model.cfg.noise_samples = 1
+    repeated = {key: v.repeat_interleave(k, 0) for key, v in batch.items()}
+    each = model.per_sample_loss(repeated, torch.Generator().manual_seed(5), goal=goal.repeat_interleave(k, 0))
+    torch.testing.assert_close(pooled, each.view(5, k).mean(1))
+    assert not torch.allclose(each.view(5, k)[:, 0], each.view(5, k)[:, 1])  # the K draws differ
+
+
+def test_noise_samples_must_be_positive():
+    with pytest.raises(InputError, match="noise_samples=0"):
+        tiny_policy_config(noise_samples=0)

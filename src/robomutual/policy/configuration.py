@@ -60,6 +60,8 @@ class PolicyConfig:
     time_fourier_std: float = 0.2
     time_dim: int = 256
     diffusion_steps: int = 25
+    # noise draws per training sample: the denoiser sees `noise_samples` (noise, t) pairs per image encoding
+    noise_samples: int = 1
     beta_min: float = 0.1
     beta_max: float = 10.0
     # ddpm (ancestral, all T steps) | ddim (with `ddim_steps`)
@@ -112,7 +114,7 @@ class PolicyConfig:
                                  f"for a convnet of {len(self.conv_widths)} stages")
         if not 1 <= self.ddim_steps <= self.diffusion_steps:
             raise InputError(f"ddim_steps={self.ddim_steps} must be in [1, diffusion_steps={self.diffusion_steps}]")
-        for name in ("chunk", "diffusion_steps", "mlp_blocks", "image_size"):
+        for name in ("chunk", "diffusion_steps", "mlp_blocks", "image_size", "noise_samples"):
             if int(getattr(self, name)) < 1:
                 raise InputError(f"{name}={getattr(self, name)} must be >= 1")
 

@@ -109,9 +109,15 @@ class RoboMutualPolicy(nn.Module):
         cond = self.project_goal(goal)
         feats = self.features(self.prepare_images(batch["agent"]), self.prepare_images(batch["wrist"]), cond)
         x0 = self.action_norm.normalize(batch["actions"])
+        state = self.state_norm.normalize(batch["state"])
+        k = self.cfg.noise_samples
+        if k > 1:
+            # K noise draws per observation: the denoiser learns from K x the samples per image encoding (the costly
+            # part of a step), and the encoder's gradient averages over K noise levels
+            feats, state, cond, x0 = (x.repeat_interleave(k, 0) for x in (feats, state, cond, x0))
         noisy, noise, t = add_noise(self.train_scheduler, x0, generator)
-        eps = self.denoise(feats, t, noisy, self.state_norm.normalize(batch["state"]), cond)
-        return (eps - noise).pow(2).flatten(1).mean(1)
+        eps = self.denoise(feats, t, noisy, state, cond)
+        return (eps - noise).pow(2).flatten(1).mean(1).view(-1, k).mean(1)
 
     def forward(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
         return self.compute_loss(batch, generator)

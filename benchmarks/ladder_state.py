@@ -1,0 +1,218 @@
+"""Diagnostic ladder, rung 0: the privileged-state policy, the ceiling of imitation with these demos.
+
+    python benchmarks/ladder_state.py --name rung0                      # the quickstart's policy budget
+    python benchmarks/ladder_state.py --name rung0_c16x8 --chunk 16 --execute 8
+
+Replays the scripted experts from the seeds the training demos are generated with (episode_seed(seed, task,
+attempt), keeping the first ``--demos`` successful episodes of each task: the same demos as the image dataset,
+without rendering), and trains the quickstart's diffusion denoiser (residual MLP, DDPM T=25, chunk, min-max
+actions, the same steps, batch, learning-rate schedule and early-frame oversampling) on Meta-World's 39-d
+observation (hand, gripper, object poses, the goal position) plus the task as a one-hot vector (an oracle
+prompt: the observation alone does not tell reach from pick-place or faucet-open from faucet-close at the
+start). No images and no encoder: where this policy fails, the demos, the action representation, the chunking or
+the episode length are at fault, not vision or prompting.
+
+Evaluation runs every episode of every task in lockstep without rendering, on the evaluation seeds of
+``robomutual eval`` (never a demo seed), ``--max_steps`` 120 with early stop at the first success (the
+quickstart's protocol); the chunk is executed for ``--execute`` steps, then re-predicted. Prints a JSON line with
+success per task and the 95% Wilson interval, and appends it to --results.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from robomutual.envs.demos import episode_seed
+from robomutual.envs.experts import make_expert
+from robomutual.envs.metaworld_env import MetaWorldTaskEnv
+from robomutual.envs.tasks import suite_tasks
+from robomutual.eval.metrics import wilson_interval
+from robomutual.eval.run import eval_seed
+from robomutual.policy.configuration import PolicyConfig
+from robomutual.policy.diffusion import add_noise, make_scheduler
+from robomutual.policy.networks import ResidualMLPDenoiser
+from robomutual.policy.normalization import MinMax
+from robomutual.runtime import configure_threads
+from robomutual.training import warmup_cosine
+
+
+def expert_demos(specs, num_demos: int, seed: int) -> list[dict]:
+    """The first ``num_demos`` successful expert episodes of each task, as (39-d obs, action) per step."""
+    demos = []
+    for task_id, spec in enumerate(tqdm(specs, desc="expert demos (no rendering)", mininterval=10)):
+        env = MetaWorldTaskEnv(spec, render_images=False)
+        attempt = kept = 0
+        while kept < num_demos:
+            expert = make_expert(spec.name)
+            _, info = env.reset(seed=episode_seed(seed, spec.key, attempt))
+            attempt += 1
+            obs, actions, success = [], [], False
+            for _ in range(env.max_steps):
+                obs.append(info["expert_obs"].astype(np.float32))
+                action = np.clip(expert.get_action(info["expert_obs"]), -1.0, 1.0).astype(np.float32)
+                _, _, terminated, truncated, info = env.step(action)
+                actions.append(action)
+                if info["is_success"]:
+                    success = True
+                    break
+                if terminated or truncated:
+                    break
+            if success:
+                demos.append({"task": task_id, "obs": np.stack(obs), "actions": np.stack(actions)})
+                kept += 1
+        env.close()
+    return demos
+
+
+class StatePolicy(torch.nn.Module):
+    """The quickstart's denoiser on (normalised 39-d observation ++ one-hot task) instead of image features."""
+
+    def __init__(self, cfg: PolicyConfig, obs_dim: int, num_tasks: int, obs_norm: MinMax, action_norm: MinMax):
+        super().__init__()
+        self.cfg, self.num_tasks, self.obs_norm, self.action_norm = cfg, num_tasks, obs_norm, action_norm
+        self.denoiser = ResidualMLPDenoiser(cfg, obs_dim + num_tasks)
+        self.scheduler = make_scheduler("ddpm", cfg.diffusion_steps, cfg.beta_min, cfg.beta_max)
+
+    def inputs(self, obs: torch.Tensor, task: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = self.obs_norm.normalize(obs)
+        return torch.cat([x, torch.nn.functional.one_hot(task, self.num_tasks).float()], -1), x[:, :4]
+
+    def loss(self, obs, task, actions, generator, noise_samples: int = 1) -> torch.Tensor:
+        feats, state = self.inputs(obs, task)
+        # several noise draws per observation: the denoiser sees K x the samples per (costly) observation encoding
+        feats, state, actions = (x.repeat_interleave(noise_samples, 0) for x in (feats, state, actions))
+        noisy, noise, t = add_noise(self.scheduler, self.action_norm.normalize(actions), generator)
+        return (self.denoiser(feats, t, noisy, state) - noise).pow(2).mean()
+
+    @torch.no_grad()
+    def sample(self, obs, task, generator) -> torch.Tensor:
+        feats, state = self.inputs(obs, task)
+        scheduler = make_scheduler("ddpm", self.cfg.diffusion_steps, self.cfg.beta_min, self.cfg.beta_max)
+        scheduler.set_timesteps(self.cfg.diffusion_steps)
+        x = torch.randn(obs.shape[0], self.cfg.chunk, self.cfg.action_dim, generator=generator)
+        for t in scheduler.timesteps:
+            eps = self.denoiser(feats, torch.full((x.shape[0],), int(t)), x, state)
+            x = scheduler.step(eps, int(t), x, generator=generator).prev_sample
+        return self.action_norm.unnormalize(x.clamp(-1, 1))
+
+
+def train_policy(demos, num_tasks, args) -> StatePolicy:
+    obs = torch.from_numpy(np.concatenate([d["obs"] for d in demos]))
+    actions = torch.from_numpy(np.concatenate([d["actions"] for d in demos]))
+    task = torch.cat([torch.full((len(d["actions"]),), d["task"]) for d in demos])
+    chunk_rows, early, offset = [], [], 0
+    for d in demos:
+        n = len(d["actions"])
+        chunk_rows.append(offset + np.minimum(np.arange(n)[:, None] + np.arange(args.chunk)[None], n - 1))
+        early.append(offset + np.arange(min(n, 12)))
+        offset += n
+    chunk_rows, early = torch.from_numpy(np.concatenate(chunk_rows)), torch.from_numpy(np.concatenate(early))
+    cfg = PolicyConfig(profile="custom", chunk=args.chunk, action_dim=4, state_dim=4)
+    model = StatePolicy(cfg, obs.shape[1], num_tasks, MinMax.fit(obs, "obs"), MinMax.fit(actions, "action"))
+    ema = copy.deepcopy(model) if args.ema > 0 else None
+    opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=0.0)
+    warmup = min(500, args.steps // 10)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: warmup_cosine(s, args.steps, warmup, 1e-6 / args.lr))
+    num_early = round(args.batch * 0.25)
+    model.train()
+    for step in tqdm(range(args.steps), desc="train (state)", mininterval=10):
+        g = torch.Generator().manual_seed(args.seed * 1_000_003 + step * 131)
+        idx = torch.randint(0, len(actions), (args.batch,), generator=g)
+        idx[:num_early] = early[torch.randint(0, len(early), (num_early,), generator=g)]
+        loss = model.loss(obs[idx], task[idx], actions[chunk_rows[idx]], g, args.noise_samples)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        if ema is not None:
+            with torch.no_grad():
+                for e, p in zip(ema.parameters(), model.parameters(), strict=True):
+                    e.lerp_(p, 1 - args.ema)
+    return (ema if ema is not None else model).eval()
+
+
+def evaluate(model: StatePolicy, specs, args) -> dict:
+    envs, tasks, seeds = [], [], []
+    for task_id, spec in enumerate(specs):
+        for ep in range(args.episodes):
+            envs.append(MetaWorldTaskEnv(spec, render_images=False, max_steps=args.max_steps))
+            tasks.append(task_id)
+            seeds.append(eval_seed(args.seed, spec.key, ep))
+    obs = [env.reset(seed=s)[1]["expert_obs"].astype(np.float32) for env, s in zip(envs, seeds, strict=True)]
+    done = np.zeros(len(envs), bool)
+    success = np.zeros(len(envs), bool)
+    queue: list[list[np.ndarray]] = [[] for _ in envs]
+    g = torch.Generator().manual_seed(args.seed + 7)
+    task_t = torch.tensor(tasks)
+    for _ in range(args.max_steps):
+        need = [i for i in range(len(envs)) if not done[i] and not queue[i]]
+        if need:
+            chunks = model.sample(torch.from_numpy(np.stack([obs[i] for i in need])), task_t[need], g).numpy()
+            for i, c in zip(need, chunks, strict=True):
+                queue[i] = list(c[:args.execute])
+        for i, env in enumerate(envs):
+            if done[i]:
+                continue
+            _, _, terminated, truncated, info = env.step(queue[i].pop(0))
+            obs[i] = info["expert_obs"].astype(np.float32)
+            if info["is_success"]:
+                success[i] = done[i] = True
+            elif terminated or truncated:
+                done[i] = True
+        if done.all():
+            break
+    for env in envs:
+        env.close()
+    per_task = {spec.name: 100.0 * float(success[np.array(tasks) == t].mean()) for t, spec in enumerate(specs)}
+    k, n = int(success.sum()), len(success)
+    low, high = wilson_interval(k, n)
+    return {"pc_success": 100.0 * k / n, "ci95": [100 * low, 100 * high], "n": n, "per_task": per_task}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--name", required=True)
+    p.add_argument("--suite", default="ambiguous")
+    p.add_argument("--demos", type=int, default=50, help="per task (the quickstart's num_demos)")
+    p.add_argument("--steps", type=int, default=2500, help="the quickstart's policy steps")
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--noise_samples", type=int, default=1, help="noise draws per observation in a batch")
+    p.add_argument("--chunk", type=int, default=6)
+    p.add_argument("--execute", type=int, default=0, help="steps executed per chunk (0: the whole chunk)")
+    p.add_argument("--ema", type=float, default=0.0, help="EMA decay of the evaluated weights (0: off)")
+    p.add_argument("--episodes", type=int, default=20, help="per task")
+    p.add_argument("--max_steps", type=int, default=120)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--results", type=Path, default=Path("outputs/benchmarks/ladder_state/results.jsonl"))
+    args = p.parse_args()
+    args.execute = args.execute or args.chunk
+    if not 1 <= args.execute <= args.chunk:
+        p.error(f"--execute={args.execute} must be in [1, --chunk={args.chunk}]")
+    configure_threads(2)
+    torch.manual_seed(args.seed)
+    specs = list(suite_tasks(args.suite))
+    start = time.perf_counter()
+    demos = expert_demos(specs, args.demos, args.seed)
+    t_demos = time.perf_counter() - start
+    model = train_policy(demos, len(specs), args)
+    t_train = time.perf_counter() - start - t_demos
+    result = {"name": args.name, **evaluate(model, specs, args), "seconds": {
+        "demos": round(t_demos), "train": round(t_train), "eval": round(time.perf_counter() - start - t_demos - t_train)},
+        "args": {k: str(v) for k, v in vars(args).items()}}
+    print(json.dumps(result), flush=True)
+    args.results.parent.mkdir(parents=True, exist_ok=True)
+    with args.results.open("a") as f:
+        f.write(json.dumps(result) + "\n")
+
+
+if __name__ == "__main__":
+    main()
