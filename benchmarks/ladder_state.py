@@ -41,7 +41,7 @@ from robomutual.policy.diffusion import add_noise, make_scheduler
 from robomutual.policy.networks import ResidualMLPDenoiser
 from robomutual.policy.normalization import MinMax
 from robomutual.runtime import configure_threads
-from robomutual.training import warmup_cosine
+from robomutual.training import ema_decay, warmup_cosine
 
 
 def expert_demos(specs, num_demos: int, seed: int) -> list[dict]:
@@ -75,15 +75,19 @@ def expert_demos(specs, num_demos: int, seed: int) -> list[dict]:
 class StatePolicy(torch.nn.Module):
     """The quickstart's denoiser on (normalised 39-d observation ++ one-hot task) instead of image features."""
 
-    def __init__(self, cfg: PolicyConfig, obs_dim: int, num_tasks: int, obs_norm: MinMax, action_norm: MinMax):
+    def __init__(self, cfg: PolicyConfig, obs_dim: int, num_tasks: int, obs_norm, action_norm: MinMax,
+                 head: torch.nn.Module | None = None, head_dim: int = 0):
+        """``obs_norm`` has ``normalize``; the first 4 entries of an observation are the robot state (hand, gripper).
+        ``head`` (optional) maps the normalised observation to ``head_dim`` features before the denoiser."""
         super().__init__()
         self.cfg, self.num_tasks, self.obs_norm, self.action_norm = cfg, num_tasks, obs_norm, action_norm
-        self.denoiser = ResidualMLPDenoiser(cfg, obs_dim + num_tasks)
+        self.head = head if head is not None else torch.nn.Identity()
+        self.denoiser = ResidualMLPDenoiser(cfg, (head_dim or obs_dim) + num_tasks)
         self.scheduler = make_scheduler("ddpm", cfg.diffusion_steps, cfg.beta_min, cfg.beta_max)
 
     def inputs(self, obs: torch.Tensor, task: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = self.obs_norm.normalize(obs)
-        return torch.cat([x, torch.nn.functional.one_hot(task, self.num_tasks).float()], -1), x[:, :4]
+        return torch.cat([self.head(x), torch.nn.functional.one_hot(task, self.num_tasks).float()], -1), x[:, :4]
 
     def loss(self, obs, task, actions, generator, noise_samples: int = 1) -> torch.Tensor:
         feats, state = self.inputs(obs, task)
@@ -104,7 +108,8 @@ class StatePolicy(torch.nn.Module):
         return self.action_norm.unnormalize(x.clamp(-1, 1))
 
 
-def train_policy(demos, num_tasks, args) -> StatePolicy:
+def train_policy(demos, num_tasks, args, make_model=None) -> StatePolicy:
+    """``make_model(cfg, obs, actions)`` builds the policy (default: the state policy with min-max inputs)."""
     obs = torch.from_numpy(np.concatenate([d["obs"] for d in demos]))
     actions = torch.from_numpy(np.concatenate([d["actions"] for d in demos]))
     task = torch.cat([torch.full((len(d["actions"]),), d["task"]) for d in demos])
@@ -116,7 +121,10 @@ def train_policy(demos, num_tasks, args) -> StatePolicy:
         offset += n
     chunk_rows, early = torch.from_numpy(np.concatenate(chunk_rows)), torch.from_numpy(np.concatenate(early))
     cfg = PolicyConfig(profile="custom", chunk=args.chunk, action_dim=4, state_dim=4)
-    model = StatePolicy(cfg, obs.shape[1], num_tasks, MinMax.fit(obs, "obs"), MinMax.fit(actions, "action"))
+    model = (make_model(cfg, obs, actions) if make_model is not None else
+             StatePolicy(cfg, obs.shape[1], num_tasks, MinMax.fit(obs, "obs"), MinMax.fit(actions, "action")))
+    # the demos' distinct gripper commands (the experts' are a few levels: -1, 0, 1), for --snap_gripper
+    model.gripper_levels = torch.unique(actions[:, 3])
     ema = copy.deepcopy(model) if args.ema > 0 else None
     opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=0.0)
     warmup = min(500, args.steps // 10)
@@ -134,51 +142,61 @@ def train_policy(demos, num_tasks, args) -> StatePolicy:
         sched.step()
         if ema is not None:
             with torch.no_grad():
+                decay = ema_decay(step, args.ema, args.ema_power)
                 for e, p in zip(ema.parameters(), model.parameters(), strict=True):
-                    e.lerp_(p, 1 - args.ema)
+                    e.lerp_(p, 1 - decay)
     return (ema if ema is not None else model).eval()
 
 
-def evaluate(model: StatePolicy, specs, args) -> dict:
-    envs, tasks, seeds = [], [], []
-    for task_id, spec in enumerate(specs):
-        for ep in range(args.episodes):
-            envs.append(MetaWorldTaskEnv(spec, render_images=False, max_steps=args.max_steps))
-            tasks.append(task_id)
-            seeds.append(eval_seed(args.seed, spec.key, ep))
-    obs = [env.reset(seed=s)[1]["expert_obs"].astype(np.float32) for env, s in zip(envs, seeds, strict=True)]
-    done = np.zeros(len(envs), bool)
-    success = np.zeros(len(envs), bool)
-    queue: list[list[np.ndarray]] = [[] for _ in envs]
+def privileged(steps: list[tuple[dict, dict]]) -> torch.Tensor:
+    return torch.from_numpy(np.stack([info["expert_obs"] for _, info in steps]).astype(np.float32))
+
+
+def evaluate(model: StatePolicy, specs, args, observe=privileged, render: bool = False) -> dict:
+    """Each task's episodes in lockstep; ``observe([(observation, info), ...]) -> (B, obs_dim)`` is what the policy
+    sees, called only for the environments whose chunk is used up (and only those steps render their cameras)."""
     g = torch.Generator().manual_seed(args.seed + 7)
-    task_t = torch.tensor(tasks)
-    for _ in range(args.max_steps):
-        need = [i for i in range(len(envs)) if not done[i] and not queue[i]]
-        if need:
-            chunks = model.sample(torch.from_numpy(np.stack([obs[i] for i in need])), task_t[need], g).numpy()
-            for i, c in zip(need, chunks, strict=True):
-                queue[i] = list(c[:args.execute])
-        for i, env in enumerate(envs):
-            if done[i]:
-                continue
-            _, _, terminated, truncated, info = env.step(queue[i].pop(0))
-            obs[i] = info["expert_obs"].astype(np.float32)
-            if info["is_success"]:
-                success[i] = done[i] = True
-            elif terminated or truncated:
-                done[i] = True
-        if done.all():
-            break
-    for env in envs:
-        env.close()
+    tasks, success = [], []
+    for task_id, spec in enumerate(tqdm(specs, desc="evaluate", mininterval=10)):
+        envs = [MetaWorldTaskEnv(spec, render_images=render, max_steps=args.max_steps) for _ in range(args.episodes)]
+        obs = [env.reset(seed=eval_seed(args.seed, spec.key, ep)) for ep, env in enumerate(envs)]
+        done, won = np.zeros(len(envs), bool), np.zeros(len(envs), bool)
+        queue: list[list[np.ndarray]] = [[] for _ in envs]
+        for _ in range(args.max_steps):
+            need = [i for i in range(len(envs)) if not done[i] and not queue[i]]
+            if need:
+                chunks = model.sample(observe([obs[i] for i in need]), torch.full((len(need),), task_id), g).numpy()
+                if args.snap_gripper and len(model.gripper_levels) <= 3:
+                    levels = model.gripper_levels.numpy()
+                    chunks[..., 3] = levels[np.abs(chunks[..., 3:4] - levels).argmin(-1)]
+                for i, c in zip(need, chunks, strict=True):
+                    queue[i] = list(c[:args.execute])
+            for i, env in enumerate(envs):
+                if done[i]:
+                    continue
+                env.render_images = render and len(queue[i]) == 1  # the next observation is the one predicted from
+                observation, _, terminated, truncated, info = env.step(queue[i].pop(0))
+                obs[i] = (observation, info)
+                if info["is_success"]:
+                    won[i] = done[i] = True
+                elif terminated or truncated:
+                    done[i] = True
+            if done.all():
+                break
+        for env in envs:
+            env.close()
+        tasks += [task_id] * len(envs)
+        success += won.tolist()
+    tasks, success = np.array(tasks), np.array(success)
     per_task = {spec.name: 100.0 * float(success[np.array(tasks) == t].mean()) for t, spec in enumerate(specs)}
     k, n = int(success.sum()), len(success)
     low, high = wilson_interval(k, n)
     return {"pc_success": 100.0 * k / n, "ci95": [100 * low, 100 * high], "n": n, "per_task": per_task}
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def common_parser(doc: str) -> argparse.ArgumentParser:
+    """The options every ladder rung benchmark shares: the policy's budget and the evaluation protocol."""
+    p = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--name", required=True)
     p.add_argument("--suite", default="ambiguous")
     p.add_argument("--demos", type=int, default=50, help="per task (the quickstart's num_demos)")
@@ -189,16 +207,36 @@ def main() -> None:
     p.add_argument("--chunk", type=int, default=6)
     p.add_argument("--execute", type=int, default=0, help="steps executed per chunk (0: the whole chunk)")
     p.add_argument("--ema", type=float, default=0.0, help="EMA decay of the evaluated weights (0: off)")
+    p.add_argument("--snap_gripper", action="store_true",
+                   help="snap the gripper command to the nearest of the demos' levels (when they have <= 3)")
+    p.add_argument("--ema_power", type=float, default=0.0, help="EMA warm-up power (0: fixed decay --ema)")
     p.add_argument("--episodes", type=int, default=20, help="per task")
     p.add_argument("--max_steps", type=int, default=120)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--results", type=Path, default=Path("outputs/benchmarks/ladder_state/results.jsonl"))
+    return p
+
+
+def parse(p: argparse.ArgumentParser) -> argparse.Namespace:
     args = p.parse_args()
     args.execute = args.execute or args.chunk
     if not 1 <= args.execute <= args.chunk:
         p.error(f"--execute={args.execute} must be in [1, --chunk={args.chunk}]")
     configure_threads(2)
     torch.manual_seed(args.seed)
+    return args
+
+
+def record(result: dict, path: Path) -> None:
+    print(json.dumps(result), flush=True)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a") as f:
+        f.write(json.dumps(result) + "\n")
+
+
+def main() -> None:
+    p = common_parser(__doc__)
+    p.add_argument("--results", type=Path, default=Path("outputs/benchmarks/ladder_state/results.jsonl"))
+    args = parse(p)
     specs = list(suite_tasks(args.suite))
     start = time.perf_counter()
     demos = expert_demos(specs, args.demos, args.seed)
@@ -208,10 +246,7 @@ def main() -> None:
     result = {"name": args.name, **evaluate(model, specs, args), "seconds": {
         "demos": round(t_demos), "train": round(t_train), "eval": round(time.perf_counter() - start - t_demos - t_train)},
         "args": {k: str(v) for k, v in vars(args).items()}}
-    print(json.dumps(result), flush=True)
-    args.results.parent.mkdir(parents=True, exist_ok=True)
-    with args.results.open("a") as f:
-        f.write(json.dumps(result) + "\n")
+    record(result, args.results)
 
 
 if __name__ == "__main__":

@@ -20,6 +20,15 @@ def warmup_cosine(step: int, total: int, warmup: int, min_ratio: float, start_ra
     return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
 
 
+def ema_decay(step: int, max_decay: float, power: float = 0.0) -> float:
+    """EMA decay after ``step`` optimizer steps: ``max_decay`` itself when ``power`` is 0, else diffusion_policy's
+    warm-up 1 - (1 + step)^-power capped at ``max_decay``, so early averages forget the random init quickly
+    (power 0.75 averages over ~the last 180 steps at step 1,000 and ~600 at step 5,000)."""
+    if power <= 0:
+        return max_decay
+    return min(max_decay, max(0.0, 1.0 - (1.0 + step) ** -power))
+
+
 class Loggers:
     """Optional TensorBoard and wandb (``WANDB_MODE=offline`` works) on the main process only."""
 

@@ -18,6 +18,7 @@ from robomutual.policy.checkpoint import load_policy
 from robomutual.policy.data import ChunkDataset
 from robomutual.policy.diffusion import vp_betas
 from robomutual.policy.train import TrainConfig, build_policy, train
+from robomutual.training import ema_decay
 from tests.conftest import tiny_policy_config
 
 
@@ -168,6 +169,31 @@ def test_ema_checkpoint_serves_averaged_weights_and_live_batchnorm_stats(tiny_da
     assert torch.equal(served[bn], raw[bn])  # running statistics follow the trained model
     weight = "agent_encoder.stem.0.weight"
     assert not torch.equal(served[weight], raw[weight])  # parameters are averaged
+
+
+def test_ema_warmup_follows_diffusion_policy_formula_and_cap():
+    for step in (0, 1, 10, 1000, 10**6):
+        assert ema_decay(step, 0.9999, 0.75) == pytest.approx(min(0.9999, 1 - (1 + step) ** -0.75))
+    assert ema_decay(0, 0.999, 0.75) == 0.0  # the first update copies the weights
+    assert ema_decay(10**9, 0.999, 0.75) == 0.999  # capped at the largest decay
+    assert ema_decay(5, 0.9, 0.0) == 0.9  # no warm-up: the fixed decay
+
+
+def test_ema_warmup_starts_from_the_trained_weights_not_the_init(tiny_data, tmp_path):
+    """With warm-up the first EMA update has decay 0, so after one step the served weights are the trained ones;
+    a fixed decay keeps 90% of the random init instead."""
+    served = {}
+    for power in (0.75, 0.0):
+        run = train(_train_cfg(tiny_data, tmp_path / f"ema{power}", steps=1, save_every=1, ema=0.9, ema_power=power))
+        weights = load_policy(run / "checkpoints" / "last")[0].state_dict()
+        raw = torch.load(run / "checkpoints" / "last" / "training_state" / "state.pt", weights_only=True)["raw_model"]
+        served[power] = torch.equal(weights["agent_encoder.stem.0.weight"], raw["agent_encoder.stem.0.weight"])
+    assert served == {0.75: True, 0.0: False}
+
+
+def test_ema_power_needs_an_ema(tiny_data, tmp_path):
+    with pytest.raises(InputError, match="ema_power"):
+        _train_cfg(tiny_data, tmp_path, ema_power=0.75)
 
 
 def test_overfit_policy_follows_its_goal(tiny_data):

@@ -41,7 +41,7 @@ from robomutual.policy.modeling import RoboMutualPolicy
 from robomutual.policy.normalization import MinMax
 from robomutual.runs import RunConfig, make_run_dir
 from robomutual.runtime import configure_threads, seed_everything, warn_if_emulated_bf16
-from robomutual.training import Loggers, TrainingProgress, warmup_cosine
+from robomutual.training import Loggers, TrainingProgress, ema_decay, warmup_cosine
 
 
 @dataclass
@@ -61,6 +61,8 @@ class TrainConfig(RunConfig):
     min_lr: float = 1e-6
     # Exponential moving average of the weights (0 = off); the EMA weights are what the checkpoint serves.
     ema: float = 0.0
+    # > 0: the EMA decay warms up as 1 - (1 + step)^-ema_power, capped at `ema` (diffusion_policy: 0.75)
+    ema_power: float = 0.0
     # Gap statistics file (`robomutual gap fit`); default: fitted on --embeddings.
     gap_stats: str | None = None
     # Oversample the first `early_frames` steps of each demo: `early_fraction` of every batch is drawn there.
@@ -80,6 +82,8 @@ class TrainConfig(RunConfig):
             raise InputError(f"steps={self.steps} and batch_size={self.batch_size} must be >= 1")
         if not 0.0 <= self.ema < 1.0:
             raise InputError(f"ema={self.ema} must be in [0, 1)")
+        if self.ema_power < 0 or (self.ema_power > 0 and self.ema == 0):
+            raise InputError(f"ema_power={self.ema_power} must be >= 0, and needs ema > 0 (the largest decay)")
         if not 0.0 <= self.early_fraction < 1.0 or self.early_frames < 1:
             raise InputError(f"early_fraction={self.early_fraction} must be in [0, 1) and early_frames="
                              f"{self.early_frames} >= 1")
@@ -178,8 +182,9 @@ def train(cfg: TrainConfig) -> Path:
         scheduler.step()
         if ema is not None:
             with torch.no_grad():
+                decay = ema_decay(step, cfg.ema, cfg.ema_power)  # `step` optimizer steps taken before this one
                 for e, p in zip(ema.parameters(), model.parameters(), strict=True):
-                    e.lerp_(p, 1 - cfg.ema)
+                    e.lerp_(p, 1 - decay)
                 # buffers (BatchNorm running statistics) are not averaged: the EMA model uses the live ones
                 for e, b in zip(ema.buffers(), model.buffers(), strict=True):
                     e.copy_(b)
