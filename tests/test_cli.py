@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 import draccus
 import pytest
 
+from robomutual import cli
 from robomutual.cli import bool_flags, expand_bare_bools, main
 from robomutual.eval.run import EvalConfig
 from robomutual.quickstart import QuickstartConfig
@@ -64,3 +65,15 @@ def test_main_parses_a_bare_flag(monkeypatch):
     monkeypatch.setattr(eval_run, "evaluate", seen.append)  # the verb table imports it at call time
     assert main(["eval", "--early_stop", "--episodes=3"]) == 0
     assert seen[0].early_stop is True and seen[0].episodes == 3
+
+
+@pytest.mark.parametrize("verb", sorted(cli._verbs()))
+def test_every_verb_prints_its_help(verb, capsys):
+    """`--help` of every verb and sub-verb prints the flags and exits 0 (a '%' in a field's comment made argparse's
+    %-formatting crash `quickstart --help`)."""
+    with pytest.raises(SystemExit) as exc:
+        cli.main([*verb.split(), "--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"usage: robomutual {verb}"), out[:200]
+    assert "options:" in out and "(default:" in out

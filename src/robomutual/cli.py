@@ -9,15 +9,25 @@ A bare boolean flag means true: ``--tiny`` is ``--tiny=true`` (draccus alone wou
 from __future__ import annotations
 
 import dataclasses
+import re
 import sys
 import types
 import typing
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-import draccus
+from draccus.argparsing import ArgumentParser
+from draccus.help_formatter import SimpleHelpFormatter
 
 from robomutual.errors import RobomutualError
+
+
+class _HelpFormatter(SimpleHelpFormatter):
+    """draccus's help formatter, with a literal '%' in a field's comment escaped: argparse %-formats every help
+    string, so "37% top-1" in a comment made `--help` crash (ValueError: unsupported format character)."""
+
+    def _get_help_string(self, action) -> str:
+        return re.sub(r"%(?!\(\w+\)s)", "%%", super()._get_help_string(action) or "")
 
 
 @dataclass(frozen=True)
@@ -128,7 +138,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if verb.positional and rest and not rest[0].startswith("-"):
         rest = [f"--{verb.positional}={rest[0]}", *rest[1:]]
     rest = expand_bare_bools(rest, verb.config_class)
-    cfg = draccus.parse(verb.config_class, args=rest, prog=f"robomutual {name}")
+    cfg = ArgumentParser(verb.config_class, formatter_class=_HelpFormatter, prog=f"robomutual {name}").parse_args(rest)
     try:
         verb.run(cfg)
     except (RobomutualError, FileNotFoundError) as exc:
