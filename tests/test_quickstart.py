@@ -32,7 +32,12 @@ def test_quickstart_tiny_end_to_end(tiny_run):
     assert set(report["eval"]) == {"visual", "text", "paraphrase", "wrong (visual)", "blind"}
     for label, result in report["eval"].items():
         assert result["success_any"]["n"] == 2, label
+    gain = report["prompt_gain"]["visual_minus_blind"]  # estimate, low, high: the paired episodes' difference
+    visual, blind = (report["eval"][c]["success_any"]["pc_success"] for c in ("visual", "blind"))
+    assert gain[0] == pytest.approx(visual - blind) and gain[1] <= gain[0] <= gain[2]
+    assert set(report["prompt_gain"]) == {"visual_minus_blind", "kept_text", "kept_paraphrase"}
     markdown = (run_dir / "report.md").read_text()
+    assert "What the prompt buys" in markdown and "Lowest task with visual prompts" in markdown
     assert "| visual |" in markdown and "| blind |" in markdown and "| centralize |" in markdown
     assert "95% interval" in markdown and "Encoder checks" in markdown
     for name in ("success.png", "gap/heatmap_raw.png", "gap/heatmap_collapsed.png",

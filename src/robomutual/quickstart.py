@@ -26,6 +26,7 @@ from robomutual.encoders.multimodal import EncoderConfig, MultimodalEncoder
 from robomutual.envs.benchmark_data import BenchmarkData, prepare
 from robomutual.envs.tasks import suite_tasks
 from robomutual.eval.encoder_checks import prompt_retrieval
+from robomutual.eval.metrics import kept_fraction, paired_bootstrap
 from robomutual.eval.plots import plot_success
 from robomutual.eval.run import EvalConfig, evaluate
 from robomutual.gap.reducer import GapConfig, GapReducer
@@ -43,9 +44,11 @@ CONDITIONS = {  # label -> (prompt kind, control, output folder)
     "wrong (visual)": ("visual", "wrong", "wrong_visual"),
     "blind": ("visual", "blind", "blind"),
 }
-# The issue's targets, checked in the report: condition -> (what, threshold as a share of visual or absolute)
-TARGETS = {"visual": (">=", 70.0), "text": (">= x visual", 0.85), "paraphrase": (">= x visual", 0.75),
-           "wrong (visual)": ("<= x visual", 0.3)}
+# The targets (issue 27), checked in the report: condition -> (what, threshold as a share of visual or absolute)
+TARGETS = {"visual": (">=", 80.0), "text": (">= x visual", 0.9), "paraphrase": (">= x visual", 0.8),
+           "wrong (visual)": ("<= x visual", 0.2)}
+VISUAL_MINUS_BLIND_TARGET = 35.0  # points: what the prompt buys over no prompt
+TASK_TARGET = 50.0  # every task's success with visual prompts
 ENCODER_TARGETS = {"collapsed/visual_to_text_top1": 0.80, "raw/visual_to_visual_family_top1": 0.95}
 
 
@@ -73,9 +76,15 @@ class QuickstartConfig(RunConfig):
     pretrain_logit_scale: float = 14.3
     pretrain_endpoint_prob: float = 1.0
     gap: GapConfig = field(default_factory=GapConfig)
-    policy: PolicyConfig = field(default_factory=lambda: PolicyConfig(profile="cpu"))
+    # 8 noise draws per observation: the image encoders run once per sample, the denoiser learns from 8x the
+    # (noise, action) pairs; at rung 0 of the ladder this alone lifted 65.5% to 81.5% (docs/ladder.md)
+    policy: PolicyConfig = field(default_factory=lambda: PolicyConfig(profile="cpu", noise_samples=8))
     policy_steps: int = 2500
     policy_batch: int = 64
+    # EMA of the weights with diffusion_policy's warm-up (decay 1 - (1 + step)^-0.75, at most 0.9999); the EMA
+    # weights are what the checkpoint serves
+    policy_ema: float = 0.9999
+    policy_ema_power: float = 0.75
     # a quarter of every batch from the first 12 steps of the demos, where the two tasks of a family differ
     # only in their goal
     policy_early_frames: int = 12
@@ -161,6 +170,7 @@ def quickstart(cfg: QuickstartConfig) -> Path:
     train_dir = train(TrainConfig(dataset=str(demos_dir), embeddings=str(embeddings_path), encoder_dir=str(encoder_dir),
                                   gap_stats=str(stats_path), policy=cfg.policy, steps=cfg.policy_steps,
                                   batch_size=cfg.policy_batch, warmup_steps=min(500, cfg.policy_steps // 10),
+                                  ema=cfg.policy_ema, ema_power=cfg.policy_ema_power,
                                   save_every=cfg.policy_steps, early_frames=cfg.policy_early_frames,
                                   early_fraction=cfg.policy_early_fraction, output_dir=run_dir / "train",
                                   threads=threads, seed=cfg.seed))
@@ -185,6 +195,7 @@ def quickstart(cfg: QuickstartConfig) -> Path:
                               "prompt_task_success_any": info["aggregated"].get("prompt_task_success_any"),
                               "per_task": {k: v["success_any"]["pc_success"] for k, v in info["per_task"].items()}}
                       for label, info in results.items()}
+    report["prompt_gain"] = prompt_gain(results, cfg.seed)
     seconds["eval"] = time.perf_counter() - t
     seconds["total"] = time.perf_counter() - started
     _stage(6, "report")
@@ -192,6 +203,21 @@ def quickstart(cfg: QuickstartConfig) -> Path:
     (run_dir / "report.md").write_text(_markdown(cfg, report, gap))
     print(f"[quickstart] done in {seconds['total'] / 60:.1f} min: {run_dir / 'report.md'}")
     return run_dir
+
+
+def prompt_gain(results: dict[str, dict], seed: int) -> dict[str, list[float]]:
+    """What the prompt buys over the blind control, with 95% paired bootstrap intervals over the episodes (every
+    condition runs the same (task, episode) initial states): visual minus blind in points, and the kept fraction
+    (cross - blind) / (visual - blind) of text prompts and held-out paraphrases."""
+    outcomes = {label: {(e["task"], e["episode"]): bool(e["success_any"]) for e in info["per_episode"]}
+                for label, info in results.items() if label in ("visual", "text", "paraphrase", "blind")}
+    if "visual" not in outcomes or "blind" not in outcomes:
+        return {}
+    out = {"visual_minus_blind": list(paired_bootstrap(outcomes, lambda r: r["visual"] - r["blind"], seed=seed))}
+    for label in ("text", "paraphrase"):
+        if label in outcomes:
+            out[f"kept_{label}"] = list(paired_bootstrap(outcomes, kept_fraction(label, "visual", "blind"), seed=seed))
+    return out
 
 
 def _last_goal_check(train_dir: Path) -> dict[str, float] | None:
@@ -237,6 +263,21 @@ def _markdown(cfg: QuickstartConfig, report: dict, gap: dict) -> str:
     if not cfg.eval_early_stop:
         lines += ["", "Success at the last step: " + ", ".join(
             f"{k} {e['success_last']['pc_success']:.1f}%" for k, e in ev.items() if e.get("success_last"))]
+    gain = report.get("prompt_gain") or {}
+    if gain:
+        lines += ["", "## What the prompt buys (95% paired bootstrap over episodes)", "",
+                  "| statistic | value | 95% interval | target |", "|---|---|---|---|"]
+        est, low, high = gain["visual_minus_blind"]
+        lines.append(f"| visual minus blind (points) | {est:+.1f} | {low:+.1f} to {high:+.1f} | >= "
+                     f"{VISUAL_MINUS_BLIND_TARGET:.0f}: {'met' if est >= VISUAL_MINUS_BLIND_TARGET else 'MISSED'} |")
+        for label in ("text", "paraphrase"):
+            if f"kept_{label}" in gain:
+                est, low, high = gain[f"kept_{label}"]
+                lines.append(f"| kept fraction, {label}: ({label} - blind) / (visual - blind) | {est:.2f} | "
+                             f"{low:.2f} to {high:.2f} | |")
+    worst = min(ev["visual"]["per_task"].items(), key=lambda kv: kv[1])
+    lines += ["", f"Lowest task with visual prompts: {worst[0]} {worst[1]:.0f}% (target: every task >= "
+                  f"{TASK_TARGET:.0f}%: {'met' if worst[1] >= TASK_TARGET else 'MISSED'})."]
     tasks = sorted(ev["visual"]["per_task"])
     lines += ["", "## Per task (success at any step, %)", "", "| task | " + " | ".join(ev) + " |",
               "|---|" + "---|" * len(ev)]
