@@ -80,8 +80,11 @@ def main() -> None:
     encoder = MultimodalEncoder.load(args.encoder).eval()
     specs = list(suite_tasks(args.suite))
     task_ids = {s.name: i for i, s in enumerate(specs)}
-    demos = []
+    demos, kept = [], dict.fromkeys(task_ids, 0)
     for ref in tqdm(index_episodes(args.data_root / f"{args.suite}_96px"), desc="cache features", mininterval=10):
+        if kept[ref.task] >= args.demos:  # a task file's demos are in generation order: its first --demos
+            continue
+        kept[ref.task] += 1
         demo = demo_for(ref)
         obs = [torch.from_numpy(demo.robot_states()).float()]
         obs += [tower_features(encoder, demo.frames(view), args.layer) for view in ("agent", "wrist")]

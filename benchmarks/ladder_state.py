@@ -1,6 +1,7 @@
 """Diagnostic ladder, rung 0: the privileged-state policy, the ceiling of imitation with these demos.
 
-    python benchmarks/ladder_state.py --name rung0                      # the quickstart's policy budget
+    python benchmarks/ladder_state.py --name rung0                      # the quickstart's budget before 2026-12-18
+    python benchmarks/ladder_state.py --name rung0_k8_emaw --noise_samples 8 --ema 0.9999 --ema_power 0.75  # today's
     python benchmarks/ladder_state.py --name rung0_c16x8 --chunk 16 --execute 8
 
 Replays the scripted experts from the seeds the training demos are generated with (episode_seed(seed, task,
@@ -12,7 +13,7 @@ prompt: the observation alone does not tell reach from pick-place or faucet-open
 start). No images and no encoder: where this policy fails, the demos, the action representation, the chunking or
 the episode length are at fault, not vision or prompting.
 
-Evaluation runs every episode of every task in lockstep without rendering, on the evaluation seeds of
+Evaluation runs each task's episodes in lockstep (one batched policy call) without rendering, on the evaluation seeds of
 ``robomutual eval`` (never a demo seed), ``--max_steps`` 120 with early stop at the first success (the
 quickstart's protocol); the chunk is executed for ``--execute`` steps, then re-predicted. Prints a JSON line with
 success per task and the 95% Wilson interval, and appends it to --results.
@@ -166,7 +167,10 @@ def evaluate(model: StatePolicy, specs, args, observe=privileged, render: bool =
             need = [i for i in range(len(envs)) if not done[i] and not queue[i]]
             if need:
                 chunks = model.sample(observe([obs[i] for i in need]), torch.full((len(need),), task_id), g).numpy()
-                if args.snap_gripper and len(model.gripper_levels) <= 3:
+                if args.snap_gripper and len(model.gripper_levels) > 3:
+                    raise SystemExit(f"--snap_gripper: the demos have {len(model.gripper_levels)} gripper levels, "
+                                     "not a few discrete ones; leave the flag out")
+                if args.snap_gripper:
                     levels = model.gripper_levels.numpy()
                     chunks[..., 3] = levels[np.abs(chunks[..., 3:4] - levels).argmin(-1)]
                 for i, c in zip(need, chunks, strict=True):
@@ -219,6 +223,8 @@ def common_parser(doc: str) -> argparse.ArgumentParser:
 def parse(p: argparse.ArgumentParser) -> argparse.Namespace:
     args = p.parse_args()
     args.execute = args.execute or args.chunk
+    if args.ema_power > 0 and args.ema == 0:
+        p.error("--ema_power needs --ema > 0 (the largest decay)")
     if not 1 <= args.execute <= args.chunk:
         p.error(f"--execute={args.execute} must be in [1, --chunk={args.chunk}]")
     configure_threads(2)

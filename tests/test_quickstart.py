@@ -81,3 +81,20 @@ def test_no_evaluation_text_reaches_the_corpus_statistics_or_policy(tiny_run):
     model, _ = load_policy(run_dir / "train" / "checkpoints" / "last")
     torch.testing.assert_close(model.reducer.text_mean, stats.text_mean)
     torch.testing.assert_close(model.reducer.visual_mean, stats.visual_mean)
+
+
+def test_policy_flags_keep_the_quickstart_noise_draws():
+    """draccus rebuilds the policy config from the --policy.* flags alone; the quickstart's noise draws must
+    survive an unrelated policy flag, and an explicit value must win."""
+    from draccus.argparsing import ArgumentParser
+
+    from robomutual.quickstart import NOISE_SAMPLES, QuickstartConfig
+
+    def parse(*flags: str) -> QuickstartConfig:
+        return ArgumentParser(QuickstartConfig).parse_args(list(flags))
+
+    assert NOISE_SAMPLES > 1
+    assert parse().policy.noise_samples == NOISE_SAMPLES
+    flagged = parse("--policy.bf16=false")
+    assert flagged.policy.noise_samples == NOISE_SAMPLES and flagged.policy.bf16 is False
+    assert parse("--policy.noise_samples=2").policy.noise_samples == 2

@@ -50,6 +50,9 @@ TARGETS = {"visual": (">=", 80.0), "text": (">= x visual", 0.9), "paraphrase": (
 VISUAL_MINUS_BLIND_TARGET = 35.0  # points: what the prompt buys over no prompt
 TASK_TARGET = 50.0  # every task's success with visual prompts
 ENCODER_TARGETS = {"collapsed/visual_to_text_top1": 0.80, "raw/visual_to_visual_family_top1": 0.95}
+# Noise draws per observation in the policy's loss: the image encoders run once per sample, the denoiser learns from
+# 8x the (noise, action) pairs; at rung 0 of the ladder this alone lifted 65.5% to 81.5% (docs/ladder.md)
+NOISE_SAMPLES = 8
 
 
 @dataclass
@@ -76,9 +79,8 @@ class QuickstartConfig(RunConfig):
     pretrain_logit_scale: float = 14.3
     pretrain_endpoint_prob: float = 1.0
     gap: GapConfig = field(default_factory=GapConfig)
-    # 8 noise draws per observation: the image encoders run once per sample, the denoiser learns from 8x the
-    # (noise, action) pairs; at rung 0 of the ladder this alone lifted 65.5% to 81.5% (docs/ladder.md)
-    policy: PolicyConfig = field(default_factory=lambda: PolicyConfig(profile="cpu", noise_samples=8))
+    # `noise_samples` defaults to NOISE_SAMPLES here (see __post_init__)
+    policy: PolicyConfig = field(default_factory=lambda: PolicyConfig(profile="cpu", noise_samples=NOISE_SAMPLES))
     policy_steps: int = 2500
     policy_batch: int = 64
     # EMA of the weights with diffusion_policy's warm-up (decay 1 - (1 + step)^-0.75, at most 0.9999); the EMA
@@ -100,6 +102,10 @@ class QuickstartConfig(RunConfig):
     data_root: Path = Path("data")
 
     def __post_init__(self) -> None:
+        # draccus rebuilds `policy` from the --policy.* flags alone, so a flag such as --policy.bf16=false would
+        # drop the default factory's noise_samples: restore it unless the caller set it
+        if "noise_samples" not in getattr(self.policy, "_explicit", frozenset()):
+            self.policy.noise_samples = NOISE_SAMPLES
         if self.tiny:
             self.num_demos, self.prompt_demos, self.corpus_demos, self.image_size = 2, 1, 2, 32
             self.encoder = EncoderConfig(visual="small-cnn", image_size=32, small_cnn_width=8)
@@ -170,7 +176,7 @@ def quickstart(cfg: QuickstartConfig) -> Path:
     train_dir = train(TrainConfig(dataset=str(demos_dir), embeddings=str(embeddings_path), encoder_dir=str(encoder_dir),
                                   gap_stats=str(stats_path), policy=cfg.policy, steps=cfg.policy_steps,
                                   batch_size=cfg.policy_batch, warmup_steps=min(500, cfg.policy_steps // 10),
-                                  ema=cfg.policy_ema, ema_power=cfg.policy_ema_power,
+                                  ema=cfg.policy_ema, ema_power=cfg.policy_ema_power if cfg.policy_ema > 0 else 0.0,
                                   save_every=cfg.policy_steps, early_frames=cfg.policy_early_frames,
                                   early_fraction=cfg.policy_early_fraction, output_dir=run_dir / "train",
                                   threads=threads, seed=cfg.seed))
@@ -199,24 +205,38 @@ def quickstart(cfg: QuickstartConfig) -> Path:
     seconds["eval"] = time.perf_counter() - t
     seconds["total"] = time.perf_counter() - started
     _stage(6, "report")
-    (run_dir / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    (run_dir / "report.json").write_text(json.dumps(_nan_to_none(report), indent=2) + "\n")
     (run_dir / "report.md").write_text(_markdown(cfg, report, gap))
     print(f"[quickstart] done in {seconds['total'] / 60:.1f} min: {run_dir / 'report.md'}")
     return run_dir
 
 
+def _nan_to_none(value: object) -> object:
+    """NaN as JSON null (strict JSON readers refuse NaN): an undefined kept fraction, for one."""
+    if isinstance(value, float) and value != value:
+        return None
+    if isinstance(value, dict):
+        return {k: _nan_to_none(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_nan_to_none(v) for v in value]
+    return value
+
+
 def prompt_gain(results: dict[str, dict], seed: int) -> dict[str, list[float]]:
     """What the prompt buys over the blind control, with 95% paired bootstrap intervals over the episodes (every
     condition runs the same (task, episode) initial states): visual minus blind in points, and the kept fraction
-    (cross - blind) / (visual - blind) of text prompts and held-out paraphrases."""
+    (cross - blind) / (visual - blind) of text prompts and held-out paraphrases. A kept fraction is NaN (undefined)
+    unless the gain's interval lies above 0: a ratio over a gain that may be 0 has no meaningful interval."""
     outcomes = {label: {(e["task"], e["episode"]): bool(e["success_any"]) for e in info["per_episode"]}
                 for label, info in results.items() if label in ("visual", "text", "paraphrase", "blind")}
     if "visual" not in outcomes or "blind" not in outcomes:
         return {}
     out = {"visual_minus_blind": list(paired_bootstrap(outcomes, lambda r: r["visual"] - r["blind"], seed=seed))}
+    gain_above_zero = out["visual_minus_blind"][1] > 0
     for label in ("text", "paraphrase"):
         if label in outcomes:
-            out[f"kept_{label}"] = list(paired_bootstrap(outcomes, kept_fraction(label, "visual", "blind"), seed=seed))
+            out[f"kept_{label}"] = (list(paired_bootstrap(outcomes, kept_fraction(label, "visual", "blind"), seed=seed))
+                                    if gain_above_zero else [float("nan")] * 3)
     return out
 
 
@@ -273,8 +293,9 @@ def _markdown(cfg: QuickstartConfig, report: dict, gap: dict) -> str:
         for label in ("text", "paraphrase"):
             if f"kept_{label}" in gain:
                 est, low, high = gain[f"kept_{label}"]
-                lines.append(f"| kept fraction, {label}: ({label} - blind) / (visual - blind) | {est:.2f} | "
-                             f"{low:.2f} to {high:.2f} | |")
+                shown = (f"{est:.2f} | {low:.2f} to {high:.2f}" if high == high
+                         else "undefined | (visual minus blind is not above 0)")
+                lines.append(f"| kept fraction, {label}: ({label} - blind) / (visual - blind) | {shown} | |")
     worst = min(ev["visual"]["per_task"].items(), key=lambda kv: kv[1])
     lines += ["", f"Lowest task with visual prompts: {worst[0]} {worst[1]:.0f}% (target: every task >= "
                   f"{TASK_TARGET:.0f}%: {'met' if worst[1] >= TASK_TARGET else 'MISSED'})."]

@@ -54,7 +54,10 @@ def paired_bootstrap(conditions: dict[str, Outcomes], statistic: Callable[[dict[
         rates = 100.0 * table[rows].mean(0)
         return statistic(dict(zip(names, rates.tolist(), strict=True)))
 
-    estimate = value(np.arange(len(keys)))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        estimate = value(np.arange(len(keys)))
+    if not np.isfinite(estimate):
+        return float("nan"), float("nan"), float("nan")
     rng = np.random.default_rng(seed)
     draws = []
     with np.errstate(divide="ignore", invalid="ignore"):
