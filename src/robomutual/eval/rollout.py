@@ -171,9 +171,19 @@ class Outcome:
 
 def play_episode(env: Any, act: Callable[[dict, dict], np.ndarray], seed: int, init_state: int,
                  probe: Probe | None = None, early_stop: bool = False,
-                 on_frame: Callable[[dict], None] | None = None, revokes: bool = True) -> Outcome:
+                 on_frame: Callable[[dict], None] | None = None, revokes: bool = True,
+                 reads_next: Callable[[], bool] | None = None) -> Outcome:
     """One episode of ``env`` with actions ``act(obs, info)``; ``probe`` tracks the prompted task's success,
-    which revokes the episode task's when ``revokes``."""
+    which revokes the episode task's when ``revokes``.
+
+    ``reads_next()`` (the policy's ``will_predict``) says whether the next ``act`` reads its observation; where
+    it does not, an environment that can (``render_images``: Meta-World) skips rendering that step's cameras.
+    Physics never depends on rendering, so outcomes are the same; with a receding horizon of 6 this renders a
+    sixth of the steps, rendering being most of an evaluation step's cost. Never while recording frames.
+    """
+    lazy = reads_next is not None and on_frame is None and hasattr(env, "render_images")
+    if lazy:
+        env.render_images = True  # every episode starts from a rendered observation
     # LIBERO: episode i starts from the task's i-th fixed initial state; Meta-World draws it from the seed
     obs, info = env.reset(seed=seed, options={"init_state": init_state})
     if probe is not None:
@@ -183,12 +193,16 @@ def play_episode(env: Any, act: Callable[[dict, dict], np.ndarray], seed: int, i
     outcome = Outcome(guarded=probe is not None, revokes=probe is not None and revokes)
     for _ in range(env.max_steps):
         action = act(obs, info)
+        if lazy:
+            env.render_images = reads_next()
         obs, _, terminated, truncated, info = env.step(action)
         outcome.update(bool(info["is_success"]), probe is not None and probe.success(action))
         if on_frame is not None:
             on_frame(obs)
         if (early_stop and outcome.settled) or terminated or truncated:
             break
+    if lazy:
+        env.render_images = True
     return outcome
 
 
@@ -242,7 +256,7 @@ def run_episode(job: EpisodeJob) -> EpisodeResult:
     frames: list | None = [] if job.record_video else None
     outcome = play_episode(env, lambda obs, _info: policy.select_action(obs, goal), job.seed, job.episode, probe,
                            settings.early_stop, None if frames is None else lambda obs: frames.append(obs["agentview"]),
-                           revokes)
+                           revokes, reads_next=lambda: policy.will_predict)
     return episode_result(job, outcome, settings.early_stop, frames)
 
 

@@ -34,6 +34,12 @@ class ChunkExecutor:
         self._queue: deque[np.ndarray] = deque()
         self._t = 0
 
+    @property
+    def will_predict(self) -> bool:
+        """Whether the next ``step`` predicts a chunk, i.e. reads its observation (receding: once the queue is
+        empty; ensembling: every step). A simulator may skip rendering the observations no step will read."""
+        return self.execution != "receding" or not self._queue
+
     def step(self, predict: Callable[[], torch.Tensor]) -> np.ndarray:
         """This step's action; ``predict()`` returns a (chunk, action_dim) float32 tensor and runs only when needed."""
         if self.execution == "receding" and self._queue:

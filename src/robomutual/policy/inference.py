@@ -100,10 +100,19 @@ class Policy:
             if prompt is not self._prompt:
                 self._prompt, self._goal = prompt, self.goal_vector(prompt)
             goal = self._goal
-        for key in ("agentview", "wrist", "state"):
-            if key not in observation:
-                raise InputError(f"observation lacks {key!r}; it has {sorted(observation)}")
-        return self.executor.step(lambda: self.model.sample_chunk(
-            torch.as_tensor(observation["agentview"])[None], torch.as_tensor(observation["wrist"])[None],
-            torch.as_tensor(observation["state"], dtype=torch.float32)[None], goal, sampler=self.sampler,
-            generator=self.generator)[0])
+        def predict() -> torch.Tensor:
+            # checked only where the observation is read: a step that plays a queued action needs none
+            for key in ("agentview", "wrist", "state"):
+                if key not in observation:
+                    raise InputError(f"observation lacks {key!r}; it has {sorted(observation)}")
+            return self.model.sample_chunk(
+                torch.as_tensor(observation["agentview"])[None], torch.as_tensor(observation["wrist"])[None],
+                torch.as_tensor(observation["state"], dtype=torch.float32)[None], goal, sampler=self.sampler,
+                generator=self.generator)[0]
+
+        return self.executor.step(predict)
+
+    @property
+    def will_predict(self) -> bool:
+        """Whether the next ``select_action`` reads its observation (see ``ChunkExecutor.will_predict``)."""
+        return self.executor.will_predict

@@ -37,5 +37,10 @@ class RemotePolicy:
         """One action for this step; ``prompt`` as ``PolicyClient.infer`` takes it."""
         return self.executor.step(lambda: torch.from_numpy(self.client.infer(observation, prompt)["actions"]))
 
+    @property
+    def will_predict(self) -> bool:
+        """Whether the next ``select_action`` sends its observation (see ``ChunkExecutor.will_predict``)."""
+        return self.executor.will_predict
+
     def close(self) -> None:
         self.client.close()
