@@ -14,12 +14,12 @@ from robomutual.policy.execution import ChunkExecutor
 
 class ExpertChunks:
     """A receding-horizon actor: every `chunk` steps it reads the observation (its image and the expert's view of the
-    state) and queues the expert's action `chunk` times, as a chunked policy would."""
+    state) and queues drawer-close's expert action `chunk` times, as a chunked policy would."""
 
     def __init__(self, env: MetaWorldTaskEnv, chunk: int = 4) -> None:
         self.env, self.chunk = env, chunk
         self.executor = ChunkExecutor("receding")
-        self.expert = make_expert("drawer-open")
+        self.expert = make_expert("drawer-close")
         self.read: list[np.ndarray] = []  # the images the actor read, in order
 
     @property
@@ -36,7 +36,7 @@ class ExpertChunks:
 
 @pytest.fixture
 def env():
-    env = MetaWorldTaskEnv("drawer-open", image_size=32, max_steps=40)
+    env = MetaWorldTaskEnv("drawer-close", image_size=32, max_steps=40)
     yield env
     env.close()
 
@@ -53,6 +53,7 @@ def test_lazy_rendering_reads_the_same_observations_and_renders_a_chunk_fewer(en
                                if lazy else None)
         runs[lazy] = (outcome, actor.read, len(renders))
     (eager, eager_read, eager_renders), (lazy, lazy_read, lazy_renders) = runs[False], runs[True]
+    assert eager.first_success is not None  # the episode has an outcome to compare (the expert closes the drawer)
     assert (lazy.steps, lazy.first_success, lazy.last_success) == (eager.steps, eager.first_success, eager.last_success)
     assert len(lazy_read) == len(eager_read) == -(-eager.steps // 4)  # one read per chunk of 4
     for a, b in zip(eager_read, lazy_read, strict=True):

@@ -181,9 +181,16 @@ def play_episode(env: Any, act: Callable[[dict, dict], np.ndarray], seed: int, i
     Physics never depends on rendering, so outcomes are the same; with a receding horizon of 6 this renders a
     sixth of the steps, rendering being most of an evaluation step's cost. Never while recording frames.
     """
-    lazy = reads_next is not None and on_frame is None and hasattr(env, "render_images")
-    if lazy:
-        env.render_images = True  # every episode starts from a rendered observation
+    lazy = reads_next is not None and on_frame is None and getattr(env, "render_images", False)
+    if not lazy:
+        return _play(env, act, seed, init_state, probe, early_stop, on_frame, revokes, None)
+    try:
+        return _play(env, act, seed, init_state, probe, early_stop, on_frame, revokes, reads_next)
+    finally:
+        env.render_images = True  # the next user of the env (a video, another episode) gets images
+
+
+def _play(env, act, seed, init_state, probe, early_stop, on_frame, revokes, reads_next) -> Outcome:
     # LIBERO: episode i starts from the task's i-th fixed initial state; Meta-World draws it from the seed
     obs, info = env.reset(seed=seed, options={"init_state": init_state})
     if probe is not None:
@@ -193,7 +200,7 @@ def play_episode(env: Any, act: Callable[[dict, dict], np.ndarray], seed: int, i
     outcome = Outcome(guarded=probe is not None, revokes=probe is not None and revokes)
     for _ in range(env.max_steps):
         action = act(obs, info)
-        if lazy:
+        if reads_next is not None:
             env.render_images = reads_next()
         obs, _, terminated, truncated, info = env.step(action)
         outcome.update(bool(info["is_success"]), probe is not None and probe.success(action))
@@ -201,8 +208,6 @@ def play_episode(env: Any, act: Callable[[dict, dict], np.ndarray], seed: int, i
             on_frame(obs)
         if (early_stop and outcome.settled) or terminated or truncated:
             break
-    if lazy:
-        env.render_images = True
     return outcome
 
 
