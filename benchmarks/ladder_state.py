@@ -42,7 +42,7 @@ from robomutual.policy.diffusion import add_noise, make_scheduler
 from robomutual.policy.networks import ResidualMLPDenoiser
 from robomutual.policy.normalization import MinMax
 from robomutual.runtime import configure_threads
-from robomutual.training import ema_decay, warmup_cosine
+from robomutual.training import ema_decay, update_ema, warmup_cosine
 
 
 def expert_demos(specs, num_demos: int, seed: int) -> list[dict]:
@@ -142,10 +142,7 @@ def train_policy(demos, num_tasks, args, make_model=None) -> StatePolicy:
         opt.step()
         sched.step()
         if ema is not None:
-            with torch.no_grad():
-                decay = ema_decay(step, args.ema, args.ema_power)
-                for e, p in zip(ema.parameters(), model.parameters(), strict=True):
-                    e.lerp_(p, 1 - decay)
+            update_ema(ema, model, ema_decay(step, args.ema, args.ema_power))
     return (ema if ema is not None else model).eval()
 
 

@@ -29,6 +29,16 @@ def ema_decay(step: int, max_decay: float, power: float = 0.0) -> float:
     return min(max_decay, max(0.0, 1.0 - (1.0 + step) ** -power))
 
 
+@torch.no_grad()
+def update_ema(ema: torch.nn.Module, model: torch.nn.Module, decay: float) -> None:
+    """ema <- decay * ema + (1 - decay) * model for the parameters; buffers (BatchNorm running statistics) are
+    copied, not averaged: the EMA model uses the live ones."""
+    for e, p in zip(ema.parameters(), model.parameters(), strict=True):
+        e.lerp_(p, 1 - decay)
+    for e, b in zip(ema.buffers(), model.buffers(), strict=True):
+        e.copy_(b)
+
+
 class Loggers:
     """Optional TensorBoard and wandb (``WANDB_MODE=offline`` works) on the main process only."""
 

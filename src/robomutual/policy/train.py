@@ -41,7 +41,7 @@ from robomutual.policy.modeling import RoboMutualPolicy
 from robomutual.policy.normalization import MinMax
 from robomutual.runs import RunConfig, make_run_dir
 from robomutual.runtime import configure_threads, seed_everything, warn_if_emulated_bf16
-from robomutual.training import Loggers, TrainingProgress, ema_decay, warmup_cosine
+from robomutual.training import Loggers, TrainingProgress, ema_decay, update_ema, warmup_cosine
 
 
 @dataclass
@@ -180,14 +180,8 @@ def train(cfg: TrainConfig) -> Path:
         loss.backward()
         optimizer.step()
         scheduler.step()
-        if ema is not None:
-            with torch.no_grad():
-                decay = ema_decay(step, cfg.ema, cfg.ema_power)  # `step` optimizer steps taken before this one
-                for e, p in zip(ema.parameters(), model.parameters(), strict=True):
-                    e.lerp_(p, 1 - decay)
-                # buffers (BatchNorm running statistics) are not averaged: the EMA model uses the live ones
-                for e, b in zip(ema.buffers(), model.buffers(), strict=True):
-                    e.copy_(b)
+        if ema is not None:  # `step` optimizer steps were taken before this one
+            update_ema(ema, model, ema_decay(step, cfg.ema, cfg.ema_power))
         step += 1
         extra = None
         if check is not None and progress.due(step) and (step % cfg.goal_check_every == 0 or step == cfg.steps):
