@@ -182,12 +182,11 @@ def play_episode(env: Any, act: Callable[[dict, dict], np.ndarray], seed: int, i
     sixth of the steps, rendering being most of an evaluation step's cost. Never while recording frames.
     """
     lazy = reads_next is not None and on_frame is None and getattr(env, "render_images", False)
-    if not lazy:
-        return _play(env, act, seed, init_state, probe, early_stop, on_frame, revokes, None)
     try:
-        return _play(env, act, seed, init_state, probe, early_stop, on_frame, revokes, reads_next)
+        return _play(env, act, seed, init_state, probe, early_stop, on_frame, revokes, reads_next if lazy else None)
     finally:
-        env.render_images = True  # the next user of the env (a video, another episode) gets images
+        if lazy:
+            env.render_images = True  # the next user of the env (a video, another episode) gets images
 
 
 def _play(env, act, seed, init_state, probe, early_stop, on_frame, revokes, reads_next) -> Outcome:
