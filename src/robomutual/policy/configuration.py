@@ -6,6 +6,9 @@ MLP 3x256, DDPM with T=25 VP steps, chunk 6, Adam 3e-4, 2000 warm-up steps then 
 (``convnet``) on 64 px views (bf16 autocast where the CPU computes bf16 natively), so that it trains several
 times more steps in the same time on a 2-core machine, and gives the goal more weight: a learned projection with
 LayerNorm before FiLM, the goal also fed to the denoiser, and goal dropout to a learned null goal (the "no prompt" input of the blind control).
+``cpu_frozen`` keeps that goal path but sees the views through the pretrained encoder's own ResNet, frozen and cut
+after layer3 (its spatial map kept), with a trainable head per view: the tower's features are computed once per
+training frame, so a training step costs an MLP step (docs/ladder.md: frozen features).
 """
 
 from __future__ import annotations
@@ -17,7 +20,9 @@ from robomutual.errors import InputError
 from robomutual.gap.reducer import GapConfig
 from robomutual.runtime import native_bf16
 
-BACKBONES = ("resnet18", "resnet34", "convnet")
+BACKBONES = ("resnet18", "resnet34", "convnet", "frozen")
+FROZEN_ARCHS = ("resnet18", "resnet34", "resnet50")
+FROZEN_LAYERS = ("layer2", "layer3", "layer4")
 MODALITIES = ("visual", "text", "both")
 
 
@@ -43,8 +48,12 @@ class PolicyConfig:
     # (--policy.goal_dropout=0 with the cpu profile is 0). dataclasses.replace passes every field, so replacing
     # `profile` alone applies nothing: build a new PolicyConfig(profile=...) instead.
     profile: str = "cpu"
-    # resnet18 | resnet34 (FiLM after every block, average pooled) | convnet (FiLMConvNet, spatial layout kept)
+    # resnet18 | resnet34 (FiLM after every block, average pooled) | convnet (FiLMConvNet, spatial layout kept) |
+    # frozen (the encoder's own torchvision ResNet, frozen, cut after `frozen_layer`, + a FiLM head per view)
     backbone: str = "resnet18"
+    # frozen backbone: the encoder tower's architecture (set from the encoder when training) and where it is cut
+    frozen_arch: str = "resnet18"
+    frozen_layer: str = "layer3"
     image_size: int = 64
     feature_dim: int = 512  # per view (ResNet18/34 width; convnet projects its flattened map to this)
     conv_widths: tuple[int, ...] = (32, 64, 128, 256)  # convnet stage widths
@@ -106,6 +115,13 @@ class PolicyConfig:
             raise InputError(f"goal_dropout={self.goal_dropout} must be in [0, 1)")
         if int(self.goal_proj_dim) < 0:
             raise InputError(f"goal_proj_dim={self.goal_proj_dim} must be >= 0 (0: no projection)")
+        if self.backbone == "frozen":
+            if self.frozen_arch not in FROZEN_ARCHS or self.frozen_layer not in FROZEN_LAYERS:
+                raise InputError(f"frozen_arch={self.frozen_arch!r} / frozen_layer={self.frozen_layer!r} must be one of "
+                                 f"{FROZEN_ARCHS} / {FROZEN_LAYERS}")
+            if self.augment != "none":
+                raise InputError(f"backbone='frozen' caches the tower's features once per training frame, so it cannot "
+                                 f"augment images: set augment='none' (got {self.augment!r})")
         if self.backbone == "convnet":
             if not self.conv_widths or any(int(w) < 1 for w in self.conv_widths):
                 raise InputError(f"conv_widths={list(self.conv_widths)} must be a non-empty list of positive widths")
@@ -142,6 +158,11 @@ PROFILES: dict[str, dict] = {
     # bf16 only where the CPU has it natively (runtime.native_bf16): emulated, it is 0.4x fp32
     "cpu": {"backbone": "convnet", "image_size": 64, "augment": "shift", "bf16": native_bf16(), "channels_last": True,
             "goal_proj_dim": 256, "goal_to_denoiser": True, "goal_dropout": 0.1},
+    # the cpu profile's goal path on the encoder's frozen ResNet (layer3 map, cached features): bf16 is not needed for
+    # MLP-sized heads
+    "cpu_frozen": {"backbone": "frozen", "frozen_layer": "layer3", "image_size": 64, "augment": "none",
+                   "feature_dim": 256, "bf16": False, "channels_last": True, "goal_proj_dim": 256,
+                   "goal_to_denoiser": True, "goal_dropout": 0.1},
     # the previous CPU profile (ResNet18 @ 64, the paper's goal path), kept for comparison
     "cpu_resnet": {"backbone": "resnet18", "image_size": 64, "augment": "shift", "bf16": native_bf16(),
                    "channels_last": True},

@@ -3,17 +3,21 @@
 
 The whole dataset is loaded into memory once, resized to the policy's image size (the default benchmark is
 about 0.6 GB at 64 px), so a batch is a gather, not a decode; batches are drawn with a generator seeded by
-(seed, step), which makes a resumed run see exactly the batches an uninterrupted one would have.
+(seed, step), which makes a resumed run see exactly the batches an uninterrupted one would have. A policy with a
+frozen image tower caches the tower's features of every frame once (``cache_view_features``); batches then carry
+those features instead of the images.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+from tqdm import tqdm
 
 from robomutual.data.embeddings import EmbeddingSet, demo_fingerprint
 from robomutual.data.episodes import demo_for, index_episodes
@@ -43,6 +47,9 @@ class ChunkDataset:
     demo_text_row: torch.Tensor  # (num_demos,) row of the demo's instruction in the embedding file
     demo_task: list[str]
     embeddings: EmbeddingSet
+    # (N, F) float16 frozen-tower features of every frame per view, once cache_view_features ran
+    agent_features: torch.Tensor | None = None
+    wrist_features: torch.Tensor | None = None
 
     @classmethod
     def load(cls, dataset: str | Path, embeddings: EmbeddingSet, chunk: int, image_size: int) -> ChunkDataset:
@@ -96,6 +103,22 @@ class ChunkDataset:
                    torch.from_numpy(np.concatenate(frame_demo)), torch.tensor(goal_rows), torch.tensor(text_rows),
                    tasks, embeddings)
 
+    @torch.no_grad()
+    def cache_view_features(self, compute: Callable[[torch.Tensor], torch.Tensor], batch: int = 256,
+                            progress: bool = True) -> None:
+        """Store ``compute(uint8 frames (B, S, S, 3)) -> (B, F)`` for every frame of both views, as float16 (half
+        the memory; the rounding, about 1e-3 of a feature, is far below what the heads resolve)."""
+        for view in ("agent", "wrist"):
+            frames = getattr(self, view)
+            out = None
+            for start in tqdm(range(0, len(frames), batch), desc=f"frozen features ({view} view)", mininterval=10,
+                              disable=not progress):
+                feats = compute(torch.from_numpy(frames[start:start + batch]))
+                if out is None:
+                    out = torch.empty(len(frames), feats.shape[1], dtype=torch.float16)
+                out[start:start + len(feats)] = feats.to(torch.float16)
+            setattr(self, f"{view}_features", out)
+
     def __len__(self) -> int:
         return len(self.actions)
 
@@ -127,7 +150,12 @@ class ChunkDataset:
         else:
             is_text = torch.rand(len(indices), generator=generator) < 0.5
         goal = torch.where(is_text[:, None], self.goal_embeddings(demos, "text"), self.goal_embeddings(demos, "visual"))
-        idx = indices.numpy()
-        return {"agent": torch.from_numpy(self.agent[idx]), "wrist": torch.from_numpy(self.wrist[idx]),
-                "state": self.state[indices], "actions": self.actions[self.chunk_index[indices]],
-                "goal": goal, "goal_is_text": is_text}
+        out = {"state": self.state[indices], "actions": self.actions[self.chunk_index[indices]], "goal": goal,
+               "goal_is_text": is_text}
+        if self.agent_features is not None:
+            out.update(agent_features=self.agent_features[indices].float(),
+                       wrist_features=self.wrist_features[indices].float())
+        else:
+            idx = indices.numpy()
+            out.update(agent=torch.from_numpy(self.agent[idx]), wrist=torch.from_numpy(self.wrist[idx]))
+        return out

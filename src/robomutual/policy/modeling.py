@@ -3,6 +3,10 @@
 goal embedding (cache or encoder) -> GapReducer (collapse; corrupt when training; normalise) -> [goal dropout to
 a learned null goal] -> [projection + LayerNorm] -> FiLM in both view encoders -> features ++ state [++ goal] ->
 residual-MLP denoiser -> DDPM / DDIM over a chunk of normalised actions.
+
+With ``backbone='frozen'`` each view first passes through ``tower`` (the encoder's ResNet, frozen), whose output a
+training run computes once per frame (``view_inputs``; batches then carry ``agent_features`` / ``wrist_features``
+instead of images), and the view encoders are FiLM heads on those features.
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ from robomutual.errors import InputError
 from robomutual.gap.reducer import GapReducer
 from robomutual.policy.configuration import PolicyConfig
 from robomutual.policy.diffusion import add_noise, make_scheduler
-from robomutual.policy.networks import GoalProjection, ResidualMLPDenoiser, image_encoder
+from robomutual.policy.networks import FrozenTower, GoalProjection, ResidualMLPDenoiser, image_encoder
 from robomutual.policy.normalization import MinMax
 
 
@@ -36,8 +40,10 @@ class RoboMutualPolicy(nn.Module):
         cond = cfg.goal_proj_dim or cond
         # the "no prompt" goal (a unit vector in the reduced space, learned through goal dropout)
         self.null_goal = nn.Parameter(F.normalize(torch.randn(reducer.output_dim), dim=0)) if cfg.goal_dropout > 0 else None
-        self.agent_encoder = image_encoder(cfg, cond)
-        self.wrist_encoder = image_encoder(cfg, cond)
+        self.tower = FrozenTower(cfg.frozen_arch, cfg.frozen_layer) if cfg.backbone == "frozen" else None
+        frozen_dim = self.tower.output_dim(cfg.image_size) if self.tower is not None else 0
+        self.agent_encoder = image_encoder(cfg, cond, frozen_dim)
+        self.wrist_encoder = image_encoder(cfg, cond, frozen_dim)
         self.denoiser = ResidualMLPDenoiser(cfg, 2 * self.agent_encoder.out_dim, cond if cfg.goal_to_denoiser else 0)
         self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
@@ -54,6 +60,17 @@ class RoboMutualPolicy(nn.Module):
             x = F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
         x = (x - self.pixel_mean) / self.pixel_std
         return x.contiguous(memory_format=torch.channels_last) if self.cfg.channels_last else x
+
+    def view_inputs(self, images: torch.Tensor) -> torch.Tensor:
+        """uint8 (B, H, W, 3) -> what a view encoder takes: the normalised image, or the frozen tower's features."""
+        x = self.prepare_images(images)
+        return self.tower(x) if self.tower is not None else x
+
+    def batch_views(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """A training batch's view inputs: its cached frozen features where it has them, else from its images."""
+        if "agent_features" in batch:
+            return batch["agent_features"], batch["wrist_features"]
+        return self.view_inputs(batch["agent"]), self.view_inputs(batch["wrist"])
 
     def goal_vectors(self, embeddings: torch.Tensor, modality: torch.Tensor | str,
                      generator: torch.Generator | None = None) -> torch.Tensor:
@@ -82,7 +99,7 @@ class RoboMutualPolicy(nn.Module):
         return torch.where(drop[:, None], self.null_goal.to(goal.dtype)[None], goal)
 
     def features(self, agent: torch.Tensor, wrist: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        """Both views' FiLM features; ``cond`` is the projected goal (``project_goal``)."""
+        """Both views' FiLM features from their ``view_inputs``; ``cond`` is the projected goal (``project_goal``)."""
         # bf16 autocast speeds training up 2x on AMX CPUs, but at batch 1 (acting) it is 2.6x slower than fp32
         bf16 = self.cfg.bf16 and (self.training or self.cfg.bf16_inference)
         with torch.autocast(agent.device.type, dtype=torch.bfloat16, enabled=bf16):
@@ -107,7 +124,7 @@ class RoboMutualPolicy(nn.Module):
         if goal is None:
             goal = self.drop_goals(self.goal_vectors(batch["goal"], batch["goal_is_text"], generator), generator)
         cond = self.project_goal(goal)
-        feats = self.features(self.prepare_images(batch["agent"]), self.prepare_images(batch["wrist"]), cond)
+        feats = self.features(*self.batch_views(batch), cond)
         x0 = self.action_norm.normalize(batch["actions"])
         state = self.state_norm.normalize(batch["state"])
         k = self.cfg.noise_samples
@@ -140,7 +157,7 @@ class RoboMutualPolicy(nn.Module):
         scheduler = make_scheduler(sampler, self.cfg.diffusion_steps, self.cfg.beta_min, self.cfg.beta_max)
         scheduler.set_timesteps(self.cfg.ddim_steps if sampler == "ddim" else self.cfg.diffusion_steps)
         cond = self.project_goal(goal)
-        feats = self.features(self.prepare_images(agent), self.prepare_images(wrist), cond)
+        feats = self.features(self.view_inputs(agent), self.view_inputs(wrist), cond)
         state = self.state_norm.normalize(state)
         shape = (self.cfg.chunk, self.cfg.action_dim)
         if rows is None:

@@ -2,7 +2,9 @@
 
 Image encoders: torchvision ResNet18/34 with FiLM after every block (the official recipe), or ``FiLMConvNet``,
 a four-stage CNN for CPUs that keeps the spatial layout of its last feature map (flattened, not pooled), since
-where a small goal marker is in the image is what reach and pick-place need.
+where a small goal marker is in the image is what reach and pick-place need; or ``FrozenTower`` +
+``FrozenViewHead``: the pretrained encoder's own ResNet, frozen and cut after a stage (its features computed once
+per training frame and cached), with a trainable head per view.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ import torchvision
 from torch import nn
 from torchvision.models.resnet import BasicBlock
 
-from robomutual.policy.configuration import PolicyConfig
+from robomutual.policy.configuration import FROZEN_LAYERS, PolicyConfig
 
 
 class FiLM(nn.Module):
@@ -87,8 +89,81 @@ class FiLMConvNet(nn.Module):
         return self.head(h)
 
 
-def image_encoder(cfg: PolicyConfig, cond_dim: int) -> nn.Module:
-    """The per-view encoder the config names (``backbone``)."""
+class FrozenTower(nn.Module):
+    """A torchvision ResNet (the encoder's visual tower) cut after ``layer``, frozen, its map flattened.
+
+    Always in eval mode (BatchNorm keeps the encoder's running statistics) and without gradients, so that features
+    computed once per training frame are exactly what the tower computes when the policy acts.
+    """
+
+    def __init__(self, arch: str, layer: str) -> None:
+        super().__init__()
+        if layer not in FROZEN_LAYERS:
+            raise ValueError(f"frozen_layer={layer!r} is not one of {FROZEN_LAYERS}")
+        net = getattr(torchvision.models, arch)(weights=None)
+        stages = [net.layer1, net.layer2, net.layer3, net.layer4][:FROZEN_LAYERS.index(layer) + 2]
+        self.net = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool, *stages)
+        self.requires_grad_(False)
+        self.train(False)
+
+    def train(self, mode: bool = True) -> FrozenTower:
+        return super().train(False)
+
+    def load_backbone(self, backbone: nn.Module) -> None:
+        """Copy the weights of a torchvision ResNet of the same architecture (the encoder's tower backbone)."""
+        names = ["conv1", "bn1", "relu", "maxpool", "layer1", "layer2", "layer3", "layer4"]
+        for target, name in zip(self.net, names, strict=False):
+            target.load_state_dict(getattr(backbone, name).state_dict())
+
+    @torch.no_grad()
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        return self.net(image).flatten(1).float()
+
+    def output_dim(self, image_size: int) -> int:
+        with torch.no_grad():
+            return int(self.net(torch.zeros(1, 3, image_size, image_size)).numel())
+
+
+class FrozenViewHead(nn.Module):
+    """Cached frozen features -> standardise (statistics of the training frames) -> Linear -> LayerNorm -> FiLM by the
+    goal -> ReLU. The FiLM layer starts at zero (the identity), like the convolutional encoders'."""
+
+    def __init__(self, in_dim: int, cond_dim: int, hidden_mult: int, out_dim: int) -> None:
+        super().__init__()
+        self.register_buffer("feature_mean", torch.zeros(in_dim))
+        self.register_buffer("feature_std", torch.ones(in_dim))
+        self.proj = nn.Sequential(nn.Linear(in_dim, out_dim), nn.LayerNorm(out_dim))
+        self.film = nn.Sequential(nn.Linear(cond_dim, hidden_mult * out_dim), nn.Mish(),
+                                  nn.Linear(hidden_mult * out_dim, 2 * out_dim))
+        nn.init.zeros_(self.film[-1].weight)
+        nn.init.zeros_(self.film[-1].bias)
+        self.out_dim = out_dim
+
+    @torch.no_grad()
+    def fit_standardization(self, features: torch.Tensor, batch: int = 4096) -> None:
+        """Per-feature mean and std (+1e-3, for features that are 0 on every frame) of ``features`` (N, in_dim)."""
+        total = torch.zeros_like(self.feature_mean, dtype=torch.float64)
+        squares = torch.zeros_like(total)
+        for start in range(0, len(features), batch):
+            x = features[start:start + batch].to(total.device).double()
+            total += x.sum(0)
+            squares += x.pow(2).sum(0)
+        mean = total / len(features)
+        var = (squares / len(features) - mean.pow(2)).clamp_min(0) * len(features) / max(1, len(features) - 1)
+        self.feature_mean.copy_(mean.float())
+        self.feature_std.copy_(var.sqrt().float() + 1e-3)
+
+    def forward(self, features: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        x = (features.float() - self.feature_mean) / self.feature_std
+        h = self.proj(x)
+        gamma, beta = self.film(cond).to(h.dtype).chunk(2, dim=-1)
+        return torch.relu(h * (1 + gamma) + beta)
+
+
+def image_encoder(cfg: PolicyConfig, cond_dim: int, frozen_dim: int = 0) -> nn.Module:
+    """The per-view encoder the config names (``backbone``); ``frozen_dim``: the frozen tower's feature count."""
+    if cfg.backbone == "frozen":
+        return FrozenViewHead(frozen_dim, cond_dim, cfg.film_hidden_mult, cfg.feature_dim)
     if cfg.backbone == "convnet":
         return FiLMConvNet(cond_dim, cfg.image_size, tuple(cfg.conv_widths), cfg.film_hidden_mult, cfg.feature_dim)
     return FiLMResNet(cfg.backbone, cond_dim, cfg.film_hidden_mult)

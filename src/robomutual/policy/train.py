@@ -8,7 +8,9 @@ The gap statistics come from ``--gap_stats`` (a file of `robomutual gap fit`, e.
 corpus, the paper's D_O), else they are fitted on the embedding file (every demo's visual goal, every
 instruction); either way they are saved with the policy. Each step draws its batch from a generator seeded by
 (seed, step, rank); with ``early_fraction`` > 0 that share of every batch comes from the first
-``early_frames`` steps of the demos, where two tasks that start alike differ only in their goal.
+``early_frames`` steps of the demos, where two tasks that start alike differ only in their goal. A policy with a
+frozen image tower (``--policy.profile=cpu_frozen``) takes the tower from ``--encoder_dir`` and computes its
+features of every training frame once, before the first step.
 """
 
 from __future__ import annotations
@@ -29,15 +31,16 @@ from robomutual.checkpointing import (
 from robomutual.data.embeddings import EmbeddingSet
 from robomutual.distributed import init_distributed, print0, shared_run_dir
 from robomutual.encoders.multimodal import MultimodalEncoder
-from robomutual.errors import InputError
+from robomutual.errors import IncompatibleError, InputError
 from robomutual.gap.reducer import GapReducer
 from robomutual.gap.stats import GapStats
 from robomutual.policy.augment import augment
 from robomutual.policy.checkpoint import load_policy, save_policy
-from robomutual.policy.configuration import PolicyConfig
+from robomutual.policy.configuration import FROZEN_ARCHS, PolicyConfig
 from robomutual.policy.data import ChunkDataset
 from robomutual.policy.goal_check import GoalCheck
 from robomutual.policy.modeling import RoboMutualPolicy
+from robomutual.policy.networks import FrozenViewHead
 from robomutual.policy.normalization import MinMax
 from robomutual.runs import RunConfig, make_run_dir
 from robomutual.runtime import configure_threads, seed_everything, warn_if_emulated_bf16
@@ -89,7 +92,37 @@ class TrainConfig(RunConfig):
                              f"{self.early_frames} >= 1")
 
 
-def build_policy(cfg: TrainConfig, data: ChunkDataset) -> RoboMutualPolicy:
+def configure_frozen_tower(pcfg: PolicyConfig, encoder: MultimodalEncoder | None) -> None:
+    """A frozen backbone is the encoder's own tower: take its architecture and input size from ``encoder``."""
+    if pcfg.backbone != "frozen":
+        return
+    if encoder is None:
+        raise InputError("backbone='frozen' uses the encoder's visual tower: pass --encoder_dir=<pretrain run>/encoder")
+    arch, size = encoder.config.visual, int(encoder.config.image_size)
+    if arch not in FROZEN_ARCHS:
+        raise IncompatibleError(f"backbone='frozen' needs a torchvision ResNet tower {FROZEN_ARCHS}; the encoder's is "
+                                f"{arch!r}: pick another --policy.backbone")
+    if "image_size" in getattr(pcfg, "_explicit", frozenset()) and pcfg.image_size != size:
+        raise InputError(f"--policy.image_size={pcfg.image_size}, but the frozen tower was trained at the encoder's "
+                         f"image_size={size}: leave --policy.image_size unset (it follows the encoder)")
+    pcfg.frozen_arch, pcfg.image_size = arch, size
+
+
+def cache_frozen_features(model: RoboMutualPolicy, data: ChunkDataset, fit_standardization: bool,
+                          device: torch.device | str = "cpu", progress: bool = True) -> None:
+    """The frozen tower's features of every training frame, computed once into ``data``; on a fresh policy also the
+    heads' per-feature standardisation (a resumed policy keeps the statistics its checkpoint saved)."""
+    data.cache_view_features(lambda frames: model.view_inputs(frames.to(device)), progress=progress)
+    if fit_standardization:
+        for head, feats in ((model.agent_encoder, data.agent_features), (model.wrist_encoder, data.wrist_features)):
+            if not isinstance(head, FrozenViewHead):
+                raise InputError(f"a frozen tower needs frozen view heads, got {type(head).__name__}")
+            head.fit_standardization(feats)
+
+
+def build_policy(cfg: TrainConfig, data: ChunkDataset, encoder: MultimodalEncoder | None = None) -> RoboMutualPolicy:
+    """A fresh policy for ``data``; a frozen backbone copies ``encoder``'s tower (loaded from cfg.encoder_dir if None).
+    Run ``cache_frozen_features`` on a frozen-backbone policy before its first step."""
     emb = data.embeddings
     if cfg.gap_stats:
         stats = GapStats.load(cfg.gap_stats, expected_encoder=emb.encoder)
@@ -99,7 +132,13 @@ def build_policy(cfg: TrainConfig, data: ChunkDataset) -> RoboMutualPolicy:
     state_norm = MinMax.fit(data.state, "state")
     pcfg = cfg.policy
     pcfg.action_dim, pcfg.state_dim = data.actions.shape[1], data.state.shape[1]
-    return RoboMutualPolicy(pcfg, GapReducer(pcfg.gap, stats), action_norm, state_norm)
+    if pcfg.backbone == "frozen" and encoder is None:
+        encoder = MultimodalEncoder.load(cfg.encoder_dir) if cfg.encoder_dir else None
+        configure_frozen_tower(pcfg, encoder)
+    model = RoboMutualPolicy(pcfg, GapReducer(pcfg.gap, stats), action_norm, state_norm)
+    if model.tower is not None:
+        model.tower.load_backbone(encoder.visual_tower.backbone)
+    return model
 
 
 def train(cfg: TrainConfig) -> Path:
@@ -109,9 +148,12 @@ def train(cfg: TrainConfig) -> Path:
     if not cfg.dataset or not cfg.embeddings:
         raise InputError("--dataset and --embeddings are required (episode folder and its `robomutual embed` file)")
     embeddings = EmbeddingSet.load(cfg.embeddings)
+    encoder = None
     if cfg.encoder_dir:
         encoder = MultimodalEncoder.load(cfg.encoder_dir)
         embeddings.encoder.require_same(encoder.identity, f"the encoder in {cfg.encoder_dir}")
+    if not cfg.resume:
+        configure_frozen_tower(cfg.policy, encoder)
     run_dir = shared_run_dir(lambda: make_run_dir("train", cfg), info)
 
     start_step, state = 0, None
@@ -125,13 +167,15 @@ def train(cfg: TrainConfig) -> Path:
     data = ChunkDataset.load(cfg.dataset, embeddings, cfg.policy.chunk, cfg.policy.image_size)
     served = None  # the checkpoint's served weights: the EMA's, when it trained with EMA
     if state is None:
-        model = build_policy(cfg, data)
+        model = build_policy(cfg, data, encoder)
     elif state.get("raw_model") is not None:
         served = {k: v.clone() for k, v in model.state_dict().items()}
         model.load_state_dict(state["raw_model"])
     model.to(info.device).train()
     if cfg.policy.channels_last:
         model.to(memory_format=torch.channels_last)
+    if model.tower is not None:
+        cache_frozen_features(model, data, state is None, info.device, cfg.progress and info.is_main)
     ema = copy.deepcopy(model).eval() if cfg.ema > 0 else None
     if ema is not None and served is not None:
         ema.load_state_dict(served)
@@ -172,8 +216,9 @@ def train(cfg: TrainConfig) -> Path:
         if num_early:
             indices[:num_early] = early_rows[torch.randint(0, len(early_rows), (num_early,), generator=g)]
         batch = data.batch(indices, cfg.policy.train_modality, generator=g)
-        batch["agent"] = augment(batch["agent"], cfg.policy.augment, g)
-        batch["wrist"] = augment(batch["wrist"], cfg.policy.augment, g)
+        if "agent" in batch:  # (a frozen tower's batches carry cached features, never augmented)
+            batch["agent"] = augment(batch["agent"], cfg.policy.augment, g)
+            batch["wrist"] = augment(batch["wrist"], cfg.policy.augment, g)
         batch = {k: v.to(info.device) for k, v in batch.items()}
         loss = net(batch, g)  # forward() is compute_loss: DDP's gradient hooks need the call to go through it
         optimizer.zero_grad(set_to_none=True)
