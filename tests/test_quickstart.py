@@ -83,12 +83,12 @@ def test_no_evaluation_text_reaches_the_corpus_statistics_or_policy(tiny_run):
     torch.testing.assert_close(model.reducer.visual_mean, stats.visual_mean)
 
 
-def test_policy_flags_keep_the_quickstart_noise_draws():
+def test_policy_flags_keep_the_quickstart_profile_and_noise_draws():
     """draccus rebuilds the policy config from the --policy.* flags alone; the quickstart's noise draws must
     survive an unrelated policy flag, and an explicit value must win."""
     from draccus.argparsing import ArgumentParser
 
-    from robomutual.quickstart import NOISE_SAMPLES, QuickstartConfig
+    from robomutual.quickstart import NOISE_SAMPLES, POLICY_PROFILE, QuickstartConfig
 
     def parse(*flags: str) -> QuickstartConfig:
         return ArgumentParser(QuickstartConfig).parse_args(list(flags))
@@ -97,4 +97,8 @@ def test_policy_flags_keep_the_quickstart_noise_draws():
     assert parse().policy.noise_samples == NOISE_SAMPLES
     flagged = parse("--policy.bf16=false")
     assert flagged.policy.noise_samples == NOISE_SAMPLES and flagged.policy.bf16 is False
+    # ... and its profile: the frozen tower, not PolicyConfig's own default profile
+    assert parse().policy.backbone == flagged.policy.backbone == "frozen"
+    assert flagged.policy.profile == POLICY_PROFILE
+    assert parse("--policy.profile=cpu").policy.backbone == "convnet"
     assert parse("--policy.noise_samples=2").policy.noise_samples == 2

@@ -53,6 +53,9 @@ ENCODER_TARGETS = {"collapsed/visual_to_text_top1": 0.80, "raw/visual_to_visual_
 # Noise draws per observation in the policy's loss: the image encoders run once per sample, the denoiser learns from
 # 8x the (noise, action) pairs; at rung 0 of the ladder this alone lifted 65.5% to 81.5% (docs/ladder.md)
 NOISE_SAMPLES = 8
+# The encoder's own ResNet, frozen, with FiLM heads (features cached once per frame): a training step costs an MLP
+# step, 389 s instead of 1192 s for the convnet's 2500 steps, at the same success with visual prompts (docs/ladder.md)
+POLICY_PROFILE = "cpu_frozen"
 
 
 @dataclass
@@ -79,8 +82,9 @@ class QuickstartConfig(RunConfig):
     pretrain_logit_scale: float = 14.3
     pretrain_endpoint_prob: float = 1.0
     gap: GapConfig = field(default_factory=GapConfig)
-    # `noise_samples` defaults to NOISE_SAMPLES here (see __post_init__)
-    policy: PolicyConfig = field(default_factory=lambda: PolicyConfig(profile="cpu", noise_samples=NOISE_SAMPLES))
+    # `profile` defaults to POLICY_PROFILE and `noise_samples` to NOISE_SAMPLES here (see __post_init__)
+    policy: PolicyConfig = field(default_factory=lambda: PolicyConfig(profile=POLICY_PROFILE,
+                                                                      noise_samples=NOISE_SAMPLES))
     policy_steps: int = 2500
     policy_batch: int = 64
     # EMA of the weights with diffusion_policy's warm-up (decay 1 - (1 + step)^-0.75, at most 0.9999); the EMA
@@ -103,18 +107,20 @@ class QuickstartConfig(RunConfig):
 
     def __post_init__(self) -> None:
         # draccus rebuilds `policy` from the --policy.* flags alone, so a flag such as --policy.bf16=false would
-        # drop the default factory's noise_samples: restore it unless the caller set it
-        if "noise_samples" not in getattr(self.policy, "_explicit", frozenset()):
-            self.policy.noise_samples = NOISE_SAMPLES
+        # drop the default factory's profile and noise draws: rebuild with them unless the caller set them
+        explicit = getattr(self.policy, "_explicit", frozenset())
+        if not {"profile", "noise_samples"} <= explicit:
+            given = {name: getattr(self.policy, name) for name in explicit}
+            self.policy = PolicyConfig(**{"profile": POLICY_PROFILE, "noise_samples": NOISE_SAMPLES, **given})
         if self.tiny:
             self.num_demos, self.prompt_demos, self.corpus_demos, self.image_size = 2, 1, 2, 32
-            self.encoder = EncoderConfig(visual="small-cnn", image_size=32, small_cnn_width=8)
+            self.encoder = EncoderConfig(visual="resnet18", image_size=32)
             self.pretrain_steps, self.pretrain_batch = 3, 4
             self.gap = GapConfig(delete_k=16)
-            self.policy = PolicyConfig(profile="custom", backbone="convnet", conv_widths=(8, 16), image_size=32,
-                                       chunk=4, mlp_width=64, mlp_blocks=1, diffusion_steps=5, ddim_steps=3,
-                                       time_dim=32, bf16=False, channels_last=False, goal_proj_dim=16,
-                                       goal_to_denoiser=True, goal_dropout=0.1)
+            self.policy = PolicyConfig(profile="custom", backbone="frozen", frozen_map_film=True, augment="none",
+                                       image_size=32, feature_dim=32, chunk=4, mlp_width=64, mlp_blocks=1,
+                                       diffusion_steps=5, ddim_steps=3, time_dim=32, bf16=False, channels_last=False,
+                                       goal_proj_dim=16, goal_to_denoiser=True, goal_dropout=0.1)
             self.policy_steps, self.policy_batch = 2, 4
             self.eval_episodes, self.eval_max_steps = 1, 3
 

@@ -19,7 +19,13 @@ from robomutual.policy import Policy, TextPrompt
 from robomutual.policy.checkpoint import load_policy
 from robomutual.policy.configuration import PolicyConfig
 from robomutual.policy.data import ChunkDataset
-from robomutual.policy.train import TrainConfig, build_policy, cache_frozen_features, configure_frozen_tower, train
+from robomutual.policy.train import (
+    TrainConfig,
+    build_policy,
+    cache_frozen_features,
+    configure_frozen_tower,
+    train,
+)
 from tests.conftest import tiny_policy_config, write_square_episodes
 
 

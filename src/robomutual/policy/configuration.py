@@ -54,6 +54,8 @@ class PolicyConfig:
     # frozen backbone: the encoder tower's architecture (set from the encoder when training) and where it is cut
     frozen_arch: str = "resnet18"
     frozen_layer: str = "layer3"
+    # frozen backbone: FiLM the map's channels by the goal before the head's projection (besides the head's FiLM)
+    frozen_map_film: bool = False
     image_size: int = 64
     feature_dim: int = 512  # per view (ResNet18/34 width; convnet projects its flattened map to this)
     conv_widths: tuple[int, ...] = (32, 64, 128, 256)  # convnet stage widths
@@ -158,9 +160,11 @@ PROFILES: dict[str, dict] = {
     # bf16 only where the CPU has it natively (runtime.native_bf16): emulated, it is 0.4x fp32
     "cpu": {"backbone": "convnet", "image_size": 64, "augment": "shift", "bf16": native_bf16(), "channels_last": True,
             "goal_proj_dim": 256, "goal_to_denoiser": True, "goal_dropout": 0.1},
-    # the cpu profile's goal path on the encoder's frozen ResNet (layer3 map, cached features): bf16 is not needed for
-    # MLP-sized heads
-    "cpu_frozen": {"backbone": "frozen", "frozen_layer": "layer3", "image_size": 64, "augment": "none",
+    # the cpu profile's goal path on the encoder's frozen ResNet (layer3 map, cached features, FiLM of the map's
+    # channels: without it the goal check's sibling/own gap halved and visual prompts scored 62 vs 68%, docs/ladder.md);
+    # bf16 is not needed for MLP-sized heads
+    "cpu_frozen": {"backbone": "frozen", "frozen_layer": "layer3", "frozen_map_film": True, "image_size": 64,
+                   "augment": "none",
                    "feature_dim": 256, "bf16": False, "channels_last": True, "goal_proj_dim": 256,
                    "goal_to_denoiser": True, "goal_dropout": 0.1},
     # the previous CPU profile (ResNet18 @ 64, the paper's goal path), kept for comparison

@@ -41,9 +41,9 @@ class RoboMutualPolicy(nn.Module):
         # the "no prompt" goal (a unit vector in the reduced space, learned through goal dropout)
         self.null_goal = nn.Parameter(F.normalize(torch.randn(reducer.output_dim), dim=0)) if cfg.goal_dropout > 0 else None
         self.tower = FrozenTower(cfg.frozen_arch, cfg.frozen_layer) if cfg.backbone == "frozen" else None
-        frozen_dim = self.tower.output_dim(cfg.image_size) if self.tower is not None else 0
-        self.agent_encoder = image_encoder(cfg, cond, frozen_dim)
-        self.wrist_encoder = image_encoder(cfg, cond, frozen_dim)
+        frozen_shape = self.tower.output_shape(cfg.image_size) if self.tower is not None else None
+        self.agent_encoder = image_encoder(cfg, cond, frozen_shape)
+        self.wrist_encoder = image_encoder(cfg, cond, frozen_shape)
         self.denoiser = ResidualMLPDenoiser(cfg, 2 * self.agent_encoder.out_dim, cond if cfg.goal_to_denoiser else 0)
         self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)

@@ -119,17 +119,23 @@ class FrozenTower(nn.Module):
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         return self.net(image).flatten(1).float()
 
-    def output_dim(self, image_size: int) -> int:
+    def output_shape(self, image_size: int) -> tuple[int, int, int]:
+        """(channels, height, width) of the map at ``image_size`` (flattened channel-major by ``forward``)."""
         with torch.no_grad():
-            return int(self.net(torch.zeros(1, 3, image_size, image_size)).numel())
+            return tuple(self.net(torch.zeros(1, 3, image_size, image_size)).shape[1:])
 
 
 class FrozenViewHead(nn.Module):
-    """Cached frozen features -> standardise (statistics of the training frames) -> Linear -> LayerNorm -> FiLM by the
-    goal -> ReLU. The FiLM layer starts at zero (the identity), like the convolutional encoders'."""
+    """Cached frozen features -> standardise (statistics of the training frames) -> [FiLM of the map's channels by the
+    goal] -> Linear -> LayerNorm -> FiLM by the goal -> ReLU. FiLM layers start at zero (the identity), like the
+    convolutional encoders'."""
 
-    def __init__(self, in_dim: int, cond_dim: int, hidden_mult: int, out_dim: int) -> None:
+    def __init__(self, map_shape: tuple[int, int, int], cond_dim: int, hidden_mult: int, out_dim: int,
+                 map_film: bool = False) -> None:
         super().__init__()
+        in_dim = map_shape[0] * map_shape[1] * map_shape[2]
+        self.channels = map_shape[0]
+        self.map_film = FiLM(cond_dim, self.channels, hidden_mult) if map_film else None
         self.register_buffer("feature_mean", torch.zeros(in_dim))
         self.register_buffer("feature_std", torch.ones(in_dim))
         self.proj = nn.Sequential(nn.Linear(in_dim, out_dim), nn.LayerNorm(out_dim))
@@ -155,15 +161,17 @@ class FrozenViewHead(nn.Module):
 
     def forward(self, features: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         x = (features.float() - self.feature_mean) / self.feature_std
+        if self.map_film is not None:  # per channel, at every position of the map (flattened channel-major)
+            x = self.map_film(x.view(len(x), self.channels, -1, 1), cond).flatten(1)
         h = self.proj(x)
         gamma, beta = self.film(cond).to(h.dtype).chunk(2, dim=-1)
         return torch.relu(h * (1 + gamma) + beta)
 
 
-def image_encoder(cfg: PolicyConfig, cond_dim: int, frozen_dim: int = 0) -> nn.Module:
-    """The per-view encoder the config names (``backbone``); ``frozen_dim``: the frozen tower's feature count."""
+def image_encoder(cfg: PolicyConfig, cond_dim: int, frozen_shape: tuple[int, int, int] | None = None) -> nn.Module:
+    """The per-view encoder the config names (``backbone``); ``frozen_shape``: the frozen tower's map shape."""
     if cfg.backbone == "frozen":
-        return FrozenViewHead(frozen_dim, cond_dim, cfg.film_hidden_mult, cfg.feature_dim)
+        return FrozenViewHead(frozen_shape, cond_dim, cfg.film_hidden_mult, cfg.feature_dim, cfg.frozen_map_film)
     if cfg.backbone == "convnet":
         return FiLMConvNet(cond_dim, cfg.image_size, tuple(cfg.conv_widths), cfg.film_hidden_mult, cfg.feature_dim)
     return FiLMResNet(cfg.backbone, cond_dim, cfg.film_hidden_mult)
