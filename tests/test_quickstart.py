@@ -29,6 +29,7 @@ def test_quickstart_tiny_end_to_end(tiny_run):
     checks = report["encoder_checks"]
     assert checks["num_prompt_demos"] == 2 and 0 <= checks["collapsed/visual_to_text_top1"] <= 1
     assert 0 <= checks["raw/visual_to_visual_family_top1"] <= 1
+    assert set(checks["collapsed/visual_to_visual_family_top1_per_task"]) == {"drawer-open", "drawer-close"}
     assert set(report["eval"]) == {"visual", "text", "paraphrase", "wrong (visual)", "blind"}
     for label, result in report["eval"].items():
         assert result["success_any"]["n"] == 2, label
@@ -39,7 +40,7 @@ def test_quickstart_tiny_end_to_end(tiny_run):
     markdown = (run_dir / "report.md").read_text()
     assert "What the prompt buys" in markdown and "Lowest task with visual prompts" in markdown
     assert "| visual |" in markdown and "| blind |" in markdown and "| centralize |" in markdown
-    assert "95% interval" in markdown and "Encoder checks" in markdown
+    assert "95% interval" in markdown and "Encoder checks" in markdown and "within the family, per task" in markdown
     for name in ("success.png", "gap/heatmap_raw.png", "gap/heatmap_collapsed.png",
                  "gap/tsne.png", "gap/mean_difference.png"):
         assert (run_dir / name).stat().st_size > 2000, name

@@ -327,6 +327,11 @@ def _markdown(cfg: QuickstartConfig, report: dict, gap: dict) -> str:
                        for k, v in ENCODER_TARGETS.items() if k.endswith(name)), "")
         lines.append(f"| {name.replace('_top1', '').replace('_', ' ')} | {checks[f'raw/{name}']:.3f} | "
                      f"{checks[f'collapsed/{name}']:.3f} | {target} |")
+    per_task = checks.get("collapsed/visual_to_visual_family_top1_per_task") or {}
+    if per_task:
+        lines += ["", "Visual -> visual within the family, per task (collapsed; a task whose held-out goals look like "
+                      "its sibling's cannot be prompted by them): " + ", ".join(
+                          f"{task} {value:.2f}" for task, value in sorted(per_task.items(), key=lambda kv: kv[1])) + "."]
     check = report.get("goal_check")
     if check:
         null = f", null goal {check['goal_check/null']:.4f}" if "goal_check/null" in check else ""

@@ -36,6 +36,7 @@ def test_visual_to_text_within_the_family_differs_from_the_n_way_question():
     assert checks["raw/visual_to_text_top1"] == 0.0
     assert checks["raw/visual_to_text_family_top1"] == 1.0
     assert checks["raw/visual_to_visual_family_top1"] == 0.0
+    assert checks["raw/visual_to_visual_family_top1_per_task"] == dict.fromkeys(TASKS, 0.0)
     assert checks["collapsed/visual_to_text_family_top1"] == 1.0  # zero means: centralize changes nothing
 
 
@@ -55,3 +56,8 @@ def test_visual_to_text_within_the_family_is_per_demo_and_after_the_visual_colla
     checks = prompt_retrieval(None, train, _set(clean + offset, [0, 1, 2, 3, 0]), reducer, specs)
     assert checks["raw/visual_to_text_family_top1"] == 0.4  # the offset sends both "open" demos to "close"
     assert abs(checks["collapsed/visual_to_text_family_top1"] - 0.8) < 1e-9
+    # against the collapsed training goals (a-open's are e1, a-close's e0, b-open's e3, b-close's e2) only the fifth
+    # demo (a-open, nearer e1 than e0) is right: a-open 1 of 2, every other task 0 of 1
+    per_task = checks["collapsed/visual_to_visual_family_top1_per_task"]
+    assert per_task == {"a-open": 0.5, "a-close": 0.0, "b-open": 0.0, "b-close": 0.0}
+    assert abs(checks["collapsed/visual_to_visual_family_top1"] - 0.2) < 1e-9

@@ -437,3 +437,42 @@ def test_concurrent_clients_are_batched_and_a_full_queue_answers_overloaded():
         assert "queue of 1 requests is full" in str(errors[0])
     finally:
         server.stop()
+
+
+def test_a_repeated_authorization_header_is_refused_and_logged_without_the_token():
+    import socket
+
+    server = stub_server("--token=s3cret").wait_ready()
+    try:
+        request = (f"GET /metadata HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\nAuthorization: Api-Key s3cret\r\n"
+                   "Authorization: Api-Key s3cret\r\nConnection: close\r\n\r\n").encode()
+        with socket.create_connection(("127.0.0.1", server.port), timeout=10) as sock:
+            sock.sendall(request)
+            status_line = sock.recv(4096).split(b"\r\n", 1)[0]
+        assert status_line.startswith(b"HTTP/1.1 401"), status_line  # ambiguous credentials: refused, not a 500
+        assert server.get("/metadata", {"Authorization": "Api-Key wr0ng"})[0] == 401
+        server.wait_for_line(r"refused /metadata from 127\.0\.0\.1")
+        assert "s3cret" not in server.log and "wr0ng" not in server.log
+        assert server.get("/healthz")[0] == 200  # the server is still up
+    finally:
+        server.stop()
+
+
+def test_the_token_comes_from_a_file_or_the_environment(tmp_path, monkeypatch):
+    monkeypatch.delenv("ROBOMUTUAL_TOKEN", raising=False)
+    secret = tmp_path / "token"
+    secret.write_text("  f1le-secret \nignored second line\n")
+    assert ServeConfig(policy="x", host="0.0.0.0", token_file=str(secret)).token == "f1le-secret"
+    monkeypatch.setenv("ROBOMUTUAL_TOKEN", "env-secret")
+    assert ServeConfig(policy="x", host="0.0.0.0").token == "env-secret"
+    assert ServeConfig(policy="x", token="flag").token == "flag"  # an explicit flag wins over the environment
+    with pytest.raises(InputError, match="either --token or --token_file"):
+        ServeConfig(policy="x", token="a", token_file=str(secret))
+    with pytest.raises(InputError, match="is not a file"):
+        ServeConfig(policy="x", token_file=str(tmp_path / "missing"))
+    (tmp_path / "empty").write_text("\n")
+    with pytest.raises(InputError, match="empty token"):
+        ServeConfig(policy="x", token_file=str(tmp_path / "empty"))
+    monkeypatch.setenv("ROBOMUTUAL_TOKEN", " ")
+    with pytest.raises(InputError, match=r"\$ROBOMUTUAL_TOKEN gives an empty token"):
+        ServeConfig(policy="x")

@@ -7,7 +7,8 @@ On held-out prompt demos of a suite (policy camera; never in the corpus, the tra
 - visual -> text within a family: the same, choosing only among the canonical instructions of the demo's own
   family (2-way in `ambiguous`): the question a visual prompt puts to a policy trained on text;
 - visual -> visual within a family: each demo's goal is compared with the training goals' prototypes of the
-  tasks of its own family only (2-way in `ambiguous`): the question a visual prompt puts to the policy;
+  tasks of its own family only (2-way in `ambiguous`): the question a visual prompt puts to the policy; also per
+  task (``..._per_task``), since a family whose two tasks' goals look alike fails for every policy prompted by them;
 - text -> visual: each canonical instruction, and each held-out paraphrase, retrieves its task among the
   training goals' prototypes after collapse: where a text prompt lands for a policy trained on visual goals.
 """
@@ -33,7 +34,7 @@ def _task_rows(names: list[str], reference: list[str], what: str) -> dict[int, i
 
 @torch.no_grad()
 def prompt_retrieval(encoder: MultimodalEncoder, train: EmbeddingSet, prompts: EmbeddingSet, reducer: GapReducer,
-                     specs: list[TaskSpec]) -> dict[str, float]:
+                     specs: list[TaskSpec]) -> dict[str, object]:
     """The numbers above, for ``prompts`` (held-out demos) against ``train`` (the policy's embedding file);
     "collapsed" is the policy's own collapse (``reducer``, no noise), "raw" the encoder's embeddings."""
     reducer.stats.check_compatible(train.dim, train.encoder)
@@ -50,7 +51,7 @@ def prompt_retrieval(encoder: MultimodalEncoder, train: EmbeddingSet, prompts: E
     family_names = sorted({by_name[n].family or n for n in train.task_names})
     family = {i: family_names.index(by_name[n].family or n) for i, n in enumerate(train.task_names)}
     held_out = [(i, p) for i, n in enumerate(train.task_names) for p in by_name[n].eval_paraphrases]
-    out: dict[str, float] = {"num_prompt_demos": int(prompts.visual.shape[0]), "num_tasks": len(train.task_names)}
+    out: dict[str, object] = {"num_prompt_demos": int(prompts.visual.shape[0]), "num_tasks": len(train.task_names)}
     out["collapse"] = reducer.config.collapse
     for collapse in ("raw", "collapsed"):
         def visual(x: torch.Tensor, collapse: str = collapse) -> torch.Tensor:
@@ -66,6 +67,10 @@ def prompt_retrieval(encoder: MultimodalEncoder, train: EmbeddingSet, prompts: E
                                                                                family)["top1"]
         out[f"{collapse}/visual_to_visual_family_top1"] = within_group_retrieval(pv, prompt_task, tv,
                                                                                  train.visual_task, family)["top1"]
+        out[f"{collapse}/visual_to_visual_family_top1_per_task"] = {
+            name: within_group_retrieval(pv[prompt_task == i], prompt_task[prompt_task == i], tv, train.visual_task,
+                                         family)["top1"]
+            for i, name in enumerate(train.task_names) if bool((prompt_task == i).any())}
         out[f"{collapse}/canonical_text_to_visual_top1"] = retrieval_accuracy(tv, ct, train.visual_task, canon_task)[
             "text_to_visual"]["top1"]
         if held_out:

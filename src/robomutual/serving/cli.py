@@ -5,7 +5,9 @@ from __future__ import annotations
 import asyncio
 import ipaddress
 import json
+import os
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 from robomutual.errors import InputError
 from robomutual.runs import RunConfig, make_run_dir
@@ -22,8 +24,11 @@ class ServeConfig(RunConfig):
     host: str = "127.0.0.1"
     # 0 picks a free port (printed on the "listening on" line).
     port: int = 8000
-    # Clients must send `Authorization: Api-Key <token>`; required when --host is not a loopback address.
+    # Clients must send `Authorization: Api-Key <token>`; required when --host is not a loopback address. Prefer
+    # --token_file or the ROBOMUTUAL_TOKEN environment variable: a --token on the command line shows in `ps`.
     token: str | None = None
+    # A file whose first line is the token (read at start; the token is never logged or saved).
+    token_file: str | None = None
     # Larger frames close the connection with code 1009 (message too big).
     max_message_mb: float = 64.0
     # Requests that arrive together run as one batch of at most this many rows.
@@ -48,11 +53,31 @@ class ServeConfig(RunConfig):
             raise InputError(f"--sampler={self.sampler} must be ddpm or ddim (or left out: the policy's own)")
         if not 0 <= self.port < 65536:
             raise InputError(f"--port={self.port} must be in [0, 65535]")
-        if self.token is not None and not self.token.strip():
-            raise InputError("--token is empty; pass a secret (for example `openssl rand -hex 16`) or leave it out")
+        self.token = resolve_token(self.token, self.token_file)
         if not is_loopback(self.host) and not self.token:
             raise InputError(f"--host={self.host} exposes the policy beyond this machine: pass --token=<secret> "
                              "(clients send `Authorization: Api-Key <secret>`), or keep --host=127.0.0.1")
+
+
+TOKEN_ENV = "ROBOMUTUAL_TOKEN"
+
+
+def resolve_token(token: str | None, token_file: str | None) -> str | None:
+    """The server's token: --token, else the first line of --token_file, else $ROBOMUTUAL_TOKEN, else None."""
+    if token is not None and token_file is not None:
+        raise InputError("pass either --token or --token_file, not both")
+    source = "--token"
+    if token_file is not None:
+        path = Path(token_file).expanduser()
+        if not path.is_file():
+            raise InputError(f"--token_file={token_file} is not a file")
+        lines = path.read_text().splitlines()
+        token, source = (lines[0] if lines else ""), f"--token_file={token_file}"
+    elif token is None and os.environ.get(TOKEN_ENV) is not None:
+        token, source = os.environ[TOKEN_ENV], f"${TOKEN_ENV}"
+    if token is not None and not token.strip():
+        raise InputError(f"{source} gives an empty token; use a secret (for example `openssl rand -hex 16`) or none")
+    return token.strip() if token is not None else None
 
 
 def is_loopback(host: str) -> bool:
@@ -76,7 +101,7 @@ def serve(cfg: ServeConfig) -> None:
         raise InputError("--policy is required: a checkpoint folder of `robomutual train`")
     engine = PolicyEngine(cfg.policy, cfg.encoder_dir, cfg.sampler, cfg.seed, cfg.threads, cfg.prompt_cache)
     # the saved config must not leak the secret
-    run_dir = make_run_dir("serve", replace(cfg, token="<redacted>") if cfg.token else cfg)
+    run_dir = make_run_dir("serve", replace(cfg, token="<redacted>", token_file=None) if cfg.token else cfg)
     server = PolicyServer(engine, cfg)
     asyncio.run(server.run(on_ready=lambda: (run_dir / "metadata.json").write_text(
         json.dumps(server.metadata(), indent=2) + "\n")))

@@ -1,7 +1,8 @@
 """``robomutual serve``: a trained policy behind a WebSocket, on openpi's wire protocol.
 
     robomutual serve --policy=<train run>/checkpoints/last                     # ws://127.0.0.1:8000
-    robomutual serve --policy=... --host=0.0.0.0 --port=8000 --token=$(openssl rand -hex 16)
+    openssl rand -hex 16 > ~/.robomutual_token
+    robomutual serve --policy=... --host=0.0.0.0 --port=8000 --token_file=~/.robomutual_token
     curl localhost:8000/readyz; curl localhost:8000/metadata
 
 On connect the server sends its metadata (also ``GET /metadata``, JSON); then each binary frame is one request
@@ -11,9 +12,10 @@ event loop); ``GET /readyz`` once the model has loaded and run once. Connections
 loads wait for the metadata; if loading fails they are closed with code 1011 and the reason, and the server
 exits with the error. A request whose client disconnects while it waits in the queue is dropped unrun.
 
-Security: the server binds 127.0.0.1 unless told otherwise, and any other address needs ``--token``: the
-handshake must carry ``Authorization: Api-Key <token>`` (what openpi's client sends), checked before any model
-work. Frames larger than ``--max_message_mb`` close the connection with code 1009. Frames are msgpack with
+Security: the server binds 127.0.0.1 unless told otherwise, and any other address needs a token (``--token_file``,
+``$ROBOMUTUAL_TOKEN``, or ``--token``, which shows in ``ps``): the handshake must carry exactly one
+``Authorization: Api-Key <token>`` header (what openpi's client sends), checked before any model work; refusals
+are logged with the client's address, never with what it sent. Frames larger than ``--max_message_mb`` close the connection with code 1009. Frames are msgpack with
 numeric arrays only: nothing is ever unpickled. The server speaks plain ws://; for a network you do not trust,
 put a TLS proxy in front (for example Caddy ``reverse_proxy 127.0.0.1:8000`` or nginx ``proxy_pass`` with
 ``proxy_http_version 1.1`` and the Upgrade/Connection headers) and connect to wss://.
@@ -67,6 +69,11 @@ def _json_response(status: int, body: dict[str, Any]) -> Response:
     headers = Headers([("Content-Type", "application/json"), ("Content-Length", str(len(data))),
                        ("Connection", "close")])
     return Response(status_.value, status_.phrase, headers, data)
+
+
+def _peer(connection: ServerConnection) -> str:
+    address = connection.remote_address
+    return f"{address[0]}:{address[1]}" if address else "an unknown address"
 
 
 def _close_reason(text: str) -> str:
@@ -125,8 +132,8 @@ class PolicyServer:
     def _authorized(self, request: HttpRequest) -> bool:
         if self.cfg.token is None:
             return True
-        given = request.headers.get("Authorization", "")
-        return hmac.compare_digest(given.encode(), f"Api-Key {self.cfg.token}".encode())
+        given = request.headers.get_all("Authorization")  # (get() raises on a repeated header)
+        return len(given) == 1 and hmac.compare_digest(given[0].encode(), f"Api-Key {self.cfg.token}".encode())
 
     def _process_request(self, connection: ServerConnection, request: HttpRequest) -> Response | None:
         path = request.path.split("?", 1)[0]
@@ -139,6 +146,9 @@ class PolicyServer:
                 return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "failed: the policy did not load\n")
             return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "loading\n")
         if not self._authorized(request):
+            # logged without what the client sent: a near-miss token must not reach the log
+            log.warning("refused %s from %s: missing, repeated or wrong Authorization header", request.path,
+                        _peer(connection))
             return connection.respond(HTTPStatus.UNAUTHORIZED, "missing or wrong token: send the header "
                                       "`Authorization: Api-Key <token>` with the server's --token\n")
         if path == "/metadata":
