@@ -165,3 +165,17 @@ def test_a_bad_row_fails_only_its_own_request(tiny_checkpoint, sampler):
     # and the failed row's session goes on as if the failure had not happened
     retry = engine.run_batch([_job(engine, sessions[1], good, "go left")])[0]
     assert np.array_equal(retry.actions, results[0].actions)
+
+
+def test_no_non_finite_action_leaves_the_engine(tiny_checkpoint):
+    engine = PolicyEngine(tiny_checkpoint, threads=1)
+    engine.load()
+    good = observation(0)
+    extreme = {**observation(1), "state": np.array([3e38, -3e38, 0, 0], np.float32)}  # finite, but overflows
+    sessions = [engine.new_session(), engine.new_session()]
+    results = engine.run_batch([_job(engine, sessions[0], good, "go left"), _job(engine, sessions[1], extreme, "go left")])
+    assert np.isfinite(results[0].actions).all()
+    assert isinstance(results[1], RequestError) and "non-finite actions" in str(results[1])
+    assert not sessions[1].started  # the refused row changes nothing in its session
+    alone = engine.run_batch([_job(engine, engine.new_session(), good, "go left")])[0]
+    np.testing.assert_allclose(results[0].actions, alone.actions, atol=1e-5)  # the other row is unaffected

@@ -6,7 +6,8 @@ start frame), per distinct prompt one goal vector (``PromptCache``), per batch o
 
 A bad row fails only its own request: an error while computing a row's goal is that row's result, and if the
 batch's sampling fails the rows run again one by one (each from its generator's state before the batch), so
-each error stays with the request that caused it and the others get the chunks they would have got.
+each error stays with the request that caused it and the others get the chunks they would have got. A chunk with
+a non-finite action (a finite but extreme state overflows in normalisation) is that row's error, never a reply.
 """
 
 from __future__ import annotations
@@ -180,6 +181,10 @@ class PolicyEngine:
                     except Exception as exc:
                         chunks.append(exc)
         for (i, _, cached, before), chunk in zip(rows, chunks, strict=True):
+            if not isinstance(chunk, Exception) and not bool(torch.isfinite(chunk).all()):
+                chunk = RequestError(f"the policy computed non-finite actions for this observation (its state "
+                                     f"{np.array(jobs[i].request.state).tolist()} may lie far outside the range "
+                                     "the policy was trained on); no action was sent")
             if isinstance(chunk, Exception):
                 self._undo(jobs[i].session, before)  # a failed request changes nothing in its session
                 results[i] = _row_error(chunk)
