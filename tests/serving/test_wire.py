@@ -135,6 +135,7 @@ def _good(**over):
     (_good(**{OBS_STATE: np.zeros(4, np.int32)}), "'observation/state' must be a float32"),
     (_good(**{PROMPT: None}), "no prompt"),
     (_good(**{PROMPT: ""}), "'prompt' must be a non-empty string"),
+    (_good(**{PROMPT: "open the drawer " * 63}), "'prompt' has 1008 characters; at most 1000"),
     (_good(**{GOAL_FIRST: np.zeros((8, 8, 3), np.uint8)}), "several prompts"),
     (_good(**{PROMPT: None, GOAL_FIRST: np.zeros((8, 8, 3), np.uint8)}), "missing key 'goal/last_image'"),
     (_good(seed=3), "'seed' is read only when a request starts an episode"),

@@ -42,6 +42,10 @@ RESET, SEED = "reset", "seed"
 KEYS = (OBS_IMAGE, OBS_WRIST, OBS_STATE, PROMPT, GOAL_FIRST, GOAL_LAST, GOAL_IMAGE, RESET, SEED)
 PROMPT_KINDS = {"text": (PROMPT,), "visual": (GOAL_FIRST, GOAL_LAST), "goal_image": (GOAL_IMAGE,)}
 
+# The text towers read at most 64 (MiniLM) or 77 (CLIP) tokens, a few hundred characters; a longer prompt is refused
+# before the pure-Python tokenizer spends the inference thread on it (and before the prompt cache keeps it)
+MAX_PROMPT_CHARS = 1000
+
 # text-frame prefixes: how a client tells a bad request from a full server from a bug on the server
 BAD_REQUEST, OVERLOADED, SERVER_ERROR = "bad request: ", "overloaded: ", "server error: "
 
@@ -138,6 +142,9 @@ def parse_request(msg: dict[str, Any], state_dim: int) -> Request:
         text = msg[PROMPT]
         if not isinstance(text, str) or not text.strip():
             raise RequestError(f"{PROMPT!r} must be a non-empty string, got {type(text).__name__} {text!r}")
+        if len(text) > MAX_PROMPT_CHARS:
+            raise RequestError(f"{PROMPT!r} has {len(text)} characters; at most {MAX_PROMPT_CHARS} are accepted (the "
+                               "text tower reads only the first 64-77 tokens): send the instruction alone")
         return Request(**common, text=text)
     if kind == "visual":
         missing = [k for k in (GOAL_FIRST, GOAL_LAST) if k not in msg]
