@@ -189,6 +189,7 @@ def test_a_bug_on_the_server_answers_server_error_and_the_connection_goes_on():
         ws.send(frame)
         reply = ws.recv(timeout=10)
         assert isinstance(reply, str) and reply.startswith("server error: ") and "KeyError: 'a bug'" in reply
+        assert "Traceback" not in reply and ".py" not in reply  # the traceback stays in the server's log
         assert not engine.armed  # (it was the bug that answered)
         ws.send(frame)
         assert unpackb(ws.recv(timeout=10))["actions"].shape == (4, 10)

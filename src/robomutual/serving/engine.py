@@ -196,5 +196,5 @@ class PolicyEngine:
 def _row_error(exc: Exception) -> Exception:
     """A row's failure as its request's result: what the request got wrong is a RequestError (bad request)."""
     if isinstance(exc, RequestError) or not isinstance(exc, InputError):
-        return exc  # anything else is the server's fault; the client gets its traceback
+        return exc  # anything else is the server's fault: the client gets a short error, the log its traceback
     return RequestError(str(exc))

@@ -28,6 +28,7 @@ import contextlib
 import hmac
 import json
 import logging
+import secrets
 import signal
 import time
 import traceback
@@ -69,6 +70,15 @@ def _json_response(status: int, body: dict[str, Any]) -> Response:
     headers = Headers([("Content-Type", "application/json"), ("Content-Length", str(len(data))),
                        ("Connection", "close")])
     return Response(status_.value, status_.phrase, headers, data)
+
+
+def _server_error(what: str, exc: Exception) -> str:
+    """A short reply for a failure on the server's side; the traceback goes to the log only (it names files and
+    code the client has no business seeing), under a reference the reply quotes."""
+    reference = secrets.token_hex(4)
+    log.error("%s [error %s]\n%s", what, reference, "".join(traceback.format_exception(exc)))
+    return SERVER_ERROR + f"{type(exc).__name__}: {_close_reason(str(exc))} [error {reference}: the traceback is in " \
+                          "the server's log]"
 
 
 def _peer(connection: ServerConnection) -> str:
@@ -163,9 +173,8 @@ class PolicyServer:
         a SERVER_ERROR text frame and the connection goes on."""
         try:
             return await self._answer(session, frame, pending)
-        except Exception:
-            log.exception("request failed")
-            return SERVER_ERROR + traceback.format_exc()
+        except Exception as exc:
+            return _server_error("request failed", exc)
 
     async def _answer(self, session: Any, frame: bytes | str, pending: _Pending) -> bytes | str | None:
         if isinstance(frame, str):
@@ -198,9 +207,8 @@ class PolicyServer:
             result = future.result()
         except RequestError as exc:
             return BAD_REQUEST + str(exc)
-        except Exception:
-            log.exception("inference failed for one request")
-            return SERVER_ERROR + traceback.format_exc()
+        except Exception as exc:
+            return _server_error("inference failed for one request", exc)
         timing = {"infer_ms": 1000 * (job.finished_at - job.started_at),
                   "queue_ms": 1000 * (job.started_at - job.queued_at), "batch_size": job.batch_size}
         return packb({"actions": result.actions, "server_timing": timing, "prompt_cached": result.prompt_cached})
