@@ -104,7 +104,11 @@ def _deep(depth):
     (_array_frame("observation/state", "<f4", data=b"\x00" * 6, shape=(2,)), "observation/state: 6 bytes .* needs 8"),
     (_array_frame("observation/state", "not-a-dtype"), "observation/state: 'not-a-dtype' is not a numpy dtype"),
     (_array_frame("observation/state", "<f4", shape=(-1,)), "observation/state: array shape"),
-    (msgpack.packb({"x": msgpack.ExtType(1, b"p")}), "x: msgpack extension types are refused"),
+    (msgpack.packb({"x": msgpack.ExtType(1, b"p")}), "x: msgpack extension types .* are refused"),
+    (msgpack.packb({"x": msgpack.Timestamp(1)}), "x: msgpack extension types .timestamps included. are refused"),
+    (msgpack.packb({"x": [[]] * 65}), "not valid msgpack .*65 exceeds max_array_len"),
+    (msgpack.packb({"x": [{}] * 65}), "not valid msgpack .*exceeds max_array_len"),
+    (msgpack.packb({"prompt": "x" * 16385}), "not valid msgpack .*exceeds max_str_len"),
     (_array_frame("observation/state", "|S0", data=b""), "observation/state: dtype '|S0' has no size"),
     (_array_frame("observation/state", "f4,,"), "observation/state: 'f4,,' is not a numpy dtype"),
     (_array_frame("observation/state", "<f4", data=b"\x00" * 4, shape=(True,)), "observation/state: array shape"),
@@ -156,3 +160,12 @@ def test_a_good_request_survives_the_wire():
     assert request.kind == "text" and request.text == "go" and request.reset and request.seed == 9
     assert request.state.dtype == np.float32 and np.array_equal(request.state, obs["state"])
     assert np.array_equal(request.agent, obs["agentview"]) and request.wrist.shape == (4, 4, 3)
+
+
+def test_a_frame_of_millions_of_empty_lists_is_refused_without_decoding_them():
+    frame = msgpack.packb({"x": [[]] * 3_000_000})  # 3 MB that msgpack's default limits would build 3 M lists from
+    with pytest.raises(WireError, match="exceeds max_array_len"):
+        unpackb(frame)
+    frame = msgpack.packb({f"k{i}": 0 for i in range(100_000)})
+    with pytest.raises(WireError, match="exceeds max_map_len"):
+        unpackb(frame)

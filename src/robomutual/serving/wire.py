@@ -22,6 +22,11 @@ from robomutual.errors import InputError
 _REFUSED_KINDS = {"O": "object", "V": "void/structured", "c": "complex", "M": "datetime", "m": "timedelta"}
 MAX_DEPTH = 16  # maps/lists inside the request map; deeper frames are refused before Python's recursion limit
 MAX_NDIM = 32  # numpy's own limit is 64
+# msgpack's element limits default to the frame's length: a frame of millions of empty lists or maps then costs
+# seconds and GBs to decode. A request is a map of <= 9 keys whose arrays are maps of 4 and whose only lists are
+# shapes (<= MAX_NDIM); strings are keys, dtypes and a prompt (protocol.MAX_PROMPT_CHARS characters)
+MAX_CONTAINER_LEN = 64
+MAX_STR_BYTES = 16384
 
 
 class WireError(InputError):
@@ -110,15 +115,17 @@ def _decode(value: Any, where: str, depth: int = 1) -> Any:
         return {k: _decode(v, f"{where}/{k}" if isinstance(k, str) else where, depth + 1) for k, v in value.items()}
     if isinstance(value, list):
         return [_decode(v, f"{where}[{i}]", depth + 1) for i, v in enumerate(value)]
-    if isinstance(value, msgpack.ExtType):
-        raise WireError(f"{where}: msgpack extension types are refused")
+    if isinstance(value, msgpack.ExtType | msgpack.Timestamp):  # msgpack decodes extension -1 as a Timestamp
+        raise WireError(f"{where}: msgpack extension types (timestamps included) are refused")
     return value
 
 
 def unpackb(frame: bytes) -> dict[str, Any]:
     """Decode one request frame: a msgpack map with string keys; arrays become read-only numpy arrays."""
     try:
-        raw = msgpack.unpackb(frame, raw=False, strict_map_key=True)
+        raw = msgpack.unpackb(frame, raw=False, strict_map_key=True, max_map_len=MAX_CONTAINER_LEN,
+                              max_array_len=MAX_CONTAINER_LEN, max_str_len=MAX_STR_BYTES, max_bin_len=len(frame),
+                              max_ext_len=len(frame))
     except (ValueError, msgpack.UnpackException) as exc:  # ExtraData, FormatError and StackError are ValueErrors
         raise WireError(f"the frame is not valid msgpack ({type(exc).__name__}: {exc})") from exc
     if not isinstance(raw, dict):
