@@ -39,7 +39,8 @@ def test_eval_through_a_server_equals_eval_in_process(tiny_checkpoint, tmp_path)
     # every frame of every episode is the same, so every action was (the videos are the rollouts' frames)
     assert len(local_videos) == 4 and remote_videos == local_videos
     meta = json.loads((tmp_path / "remote" / "server_metadata.json").read_text())
-    assert meta["policy"]["checkpoint"] == str(tiny_checkpoint)
+    assert meta["policy"]["checkpoint"] == "/".join(tiny_checkpoint.resolve().parts[-3:])  # no absolute path
+    assert str(tiny_checkpoint.parent.parent.parent) not in json.dumps(meta)
     # the frames do follow the actions: another chunk execution gives other videos
     _, receding_videos = _eval(tmp_path / "receding", f"--policy={tiny_checkpoint}", "--execution=receding")
     assert receding_videos != local_videos

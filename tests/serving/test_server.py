@@ -477,3 +477,57 @@ def test_the_token_comes_from_a_file_or_the_environment(tmp_path, monkeypatch):
     monkeypatch.setenv("ROBOMUTUAL_TOKEN", " ")
     with pytest.raises(InputError, match=r"\$ROBOMUTUAL_TOKEN gives an empty token"):
         ServeConfig(policy="x")
+
+
+def test_browser_origins_are_refused_unless_allowed():
+    server = stub_server("--allowed_origins", "https://ok.example").wait_ready()
+    try:
+        with pytest.raises(InvalidStatus) as info:  # a web page in a local browser: refused at the handshake
+            connect(server.url, origin="http://evil.example")
+        assert info.value.response.status_code == 403
+        assert server.get("/metadata", {"Origin": "http://evil.example"})[0] == 403
+        server.wait_for_line(r"refused / from .*browser origin 'http://evil\.example'")
+        with connect(server.url, origin="https://ok.example") as ws:  # a listed origin connects
+            assert unpackb(ws.recv(timeout=10))["protocol_version"] == 1
+        with PolicyClient(server.url) as client:  # robots and scripts send no Origin header
+            client.infer(_stub_obs(), "go")
+        assert server.get("/healthz", {"Origin": "http://evil.example"})[0] == 200  # probes reveal nothing
+    finally:
+        server.stop()
+
+
+def test_an_idle_connection_does_not_make_a_lone_client_wait():
+    server = stub_server("--max_wait_ms=500").wait_ready()
+    try:
+        idle = _raw(server.url)  # connected (a dashboard, a robot between episodes) but sends nothing
+        with PolicyClient(server.url) as client:
+            waits = [client.infer(_stub_obs(), "go")["server_timing"]["queue_ms"] for _ in range(3)]
+        # counting the idle socket as a client that may send, each request waited the whole 500 ms for it
+        assert max(waits) < 250, waits
+        idle.close()
+    finally:
+        server.stop()
+
+
+def test_connections_beyond_the_limit_are_refused_at_the_handshake():
+    server = stub_server("--max_connections=1").wait_ready()
+    try:
+        first = _raw(server.url)
+        with pytest.raises(InvalidStatus) as info:
+            connect(server.url)
+        assert info.value.response.status_code == 503
+        assert "max_connections" in info.value.response.body.decode()
+        assert server.get("/healthz")[0] == 200  # probes are still answered
+        first.close()
+        deadline = time.monotonic() + 10
+        while True:  # the server counts the first connection out once its handler has ended
+            try:
+                with PolicyClient(server.url, retry_for=0) as client:
+                    client.infer(_stub_obs(), "go")
+                break
+            except Exception:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.05)
+    finally:
+        server.stop()

@@ -6,7 +6,7 @@ import asyncio
 import ipaddress
 import json
 import os
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from robomutual.errors import InputError
@@ -29,8 +29,15 @@ class ServeConfig(RunConfig):
     token: str | None = None
     # A file whose first line is the token (read at start; the token is never logged or saved).
     token_file: str | None = None
-    # Larger frames close the connection with code 1009 (message too big).
-    max_message_mb: float = 64.0
+    # Browser origins (e.g. https://dashboard.example) allowed to connect; requests carrying any other Origin header
+    # are refused, so a web page open in a local browser cannot drive a token-less loopback server. Robots and
+    # scripts send no Origin header and are not affected.
+    allowed_origins: list[str] = field(default_factory=list)
+    # Larger frames close the connection with code 1009 (message too big). A request holds 2-4 uint8 images: four
+    # 640 x 480 camera frames are 3.5 MB; raise it for larger cameras (the server resizes to the policy's size).
+    max_message_mb: float = 8.0
+    # Connections beyond this many are refused at the handshake (HTTP 503).
+    max_connections: int = 64
     # Requests that arrive together run as one batch of at most this many rows.
     max_batch: int = 16
     # How long a batch waits for more requests while other connections may still send.
@@ -43,7 +50,7 @@ class ServeConfig(RunConfig):
     prompt_cache: int = 1024
 
     def __post_init__(self) -> None:
-        for name in ("max_batch", "max_queue", "prompt_cache"):
+        for name in ("max_batch", "max_queue", "prompt_cache", "max_connections"):
             if getattr(self, name) < 1:
                 raise InputError(f"--{name}={getattr(self, name)} must be >= 1")
         if self.max_wait_ms < 0 or self.max_message_mb <= 0:

@@ -15,7 +15,9 @@ exits with the error. A request whose client disconnects while it waits in the q
 Security: the server binds 127.0.0.1 unless told otherwise, and any other address needs a token (``--token_file``,
 ``$ROBOMUTUAL_TOKEN``, or ``--token``, which shows in ``ps``): the handshake must carry exactly one
 ``Authorization: Api-Key <token>`` header (what openpi's client sends), checked before any model work; refusals
-are logged with the client's address, never with what it sent. Frames larger than ``--max_message_mb`` close the connection with code 1009. Frames are msgpack with
+are logged with the client's address, never with what it sent. Frames larger than ``--max_message_mb`` (8) close
+the connection with code 1009; at most 4 frames are buffered per connection and ``--max_connections`` (64) are
+accepted. Frames are msgpack with
 numeric arrays only: nothing is ever unpickled. The server speaks plain ws://; for a network you do not trust,
 put a TLS proxy in front (for example Caddy ``reverse_proxy 127.0.0.1:8000`` or nginx ``proxy_pass`` with
 ``proxy_http_version 1.1`` and the Upgrade/Connection headers) and connect to wss://.
@@ -30,6 +32,7 @@ import json
 import logging
 import secrets
 import signal
+import threading
 import time
 import traceback
 from collections.abc import Callable
@@ -62,6 +65,9 @@ from robomutual.serving.spec import Engine
 from robomutual.serving.wire import packb, unpackb
 
 log = logging.getLogger(__name__)
+# a connection counts as a client that may send soon for this long after its last request (a robot asks for a chunk
+# every chunk of control steps: 0.6 s at 10 Hz with chunks of 6)
+ACTIVE_WINDOW_S = 2.0
 
 
 def _json_response(status: int, body: dict[str, Any]) -> Response:
@@ -115,10 +121,25 @@ class PolicyServer:
         self.ready = asyncio.Event()  # the model loaded and ran once
         self._settled = asyncio.Event()  # loading ended (ready or failed) or the server is stopping
         self.load_error: BaseException | None = None
+        # connection -> when it last sent a request (time.monotonic); written on the event loop, read by the
+        # inference thread under the lock
+        self._last_request: dict[int, float] = {}
+        self._activity = threading.Lock()
         self.batcher = Batcher(engine.run_batch, cfg.max_batch, cfg.max_wait_ms, cfg.max_queue,
-                               active_clients=lambda: self.connections, initializer=engine.load)
+                               active_clients=self.active_clients, initializer=engine.load)
         self._metadata: dict[str, Any] | None = None
         self.port: int | None = None
+
+    def active_clients(self) -> int:
+        """Connections that sent a request in the last ACTIVE_WINDOW_S: the ones a batch may wait for. (An idle
+        connection, a dashboard or a robot between episodes, must not make every other request wait max_wait_ms.)"""
+        since = time.monotonic() - ACTIVE_WINDOW_S
+        with self._activity:
+            return sum(1 for t in self._last_request.values() if t >= since)
+
+    def _mark_request(self, ws: ServerConnection) -> None:
+        with self._activity:
+            self._last_request[id(ws)] = time.monotonic()
 
     def metadata(self) -> dict[str, Any]:
         if self._metadata is None:
@@ -155,6 +176,17 @@ class PolicyServer:
             if self.load_error is not None:
                 return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "failed: the policy did not load\n")
             return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "loading\n")
+        if self.connections >= self.cfg.max_connections:
+            log.warning("refused %s from %s: %d connections are open (--max_connections)", request.path,
+                        _peer(connection), self.connections)
+            return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, f"the server has its {self.cfg.max_connections} "
+                                      "connections (--max_connections): try again later\n")
+        origins = request.headers.get_all("Origin")
+        if origins and (len(origins) > 1 or origins[0] not in self.cfg.allowed_origins):
+            log.warning("refused %s from %s: browser origin %r is not in --allowed_origins", request.path,
+                        _peer(connection), origins[0][:100])
+            return connection.respond(HTTPStatus.FORBIDDEN, "browser origins are refused unless listed in "
+                                      "--allowed_origins (robot clients send no Origin header)\n")
         if not self._authorized(request):
             # logged without what the client sent: a near-miss token must not reach the log
             log.warning("refused %s from %s: missing, repeated or wrong Authorization header", request.path,
@@ -239,6 +271,7 @@ class PolicyServer:
             watcher = asyncio.ensure_future(self._watch(ws, pending))
             await ws.send(packb(self.metadata()))
             async for frame in ws:
+                self._mark_request(ws)
                 reply = await self._reply(ws, session, frame, pending)
                 if reply is None:
                     return
@@ -248,6 +281,8 @@ class PolicyServer:
         finally:
             if watcher is not None:
                 watcher.cancel()
+            with self._activity:
+                self._last_request.pop(id(ws), None)
             self.connections -= 1
 
     async def _drain(self, timeout: float = 5.0) -> None:
@@ -267,7 +302,8 @@ class PolicyServer:
                 loop.add_signal_handler(sig, stop.set)
         stopping = asyncio.ensure_future(stop.wait())
         try:
-            async with ws_serve(self._handle, self.cfg.host, self.cfg.port, compression=None,
+            # max_queue: frames buffered per connection before reading stops (websockets' default 16 x max_size)
+            async with ws_serve(self._handle, self.cfg.host, self.cfg.port, compression=None, max_queue=4,
                                 max_size=self.max_size, process_request=self._process_request) as server:
                 self.port = server.sockets[0].getsockname()[1]
                 try:
