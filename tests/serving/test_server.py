@@ -531,3 +531,56 @@ def test_connections_beyond_the_limit_are_refused_at_the_handshake():
                 time.sleep(0.05)
     finally:
         server.stop()
+
+
+def _readyz_turns_503(server, timeout=5.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            if server.get("/readyz", timeout=1.0)[0] == 503:
+                return True
+        except OSError:  # the server is already gone
+            return False
+        time.sleep(0.02)
+    return False
+
+
+def test_sigterm_finishes_requests_in_flight_then_exits():
+    import signal
+
+    server = stub_server("--delay_ms=1500", "--drain_s=10", "--log_batches").wait_ready()
+    client = PolicyClient(server.url, retry_for=0)
+    try:
+        worker = Worker(client.infer, _stub_obs(), "go")
+        worker.start()
+        server.wait_for_line(r"stub: batch")  # the request is running
+        server.proc.send_signal(signal.SIGTERM)
+        assert _readyz_turns_503(server)  # load balancers stop sending at once
+        reply = worker.result(timeout=20)  # ... while the request in flight still gets its chunk
+        assert reply["actions"].shape == (4, 10)
+        assert server.proc.wait(timeout=20) == 0
+    finally:
+        client.close()
+        server.stop()
+
+
+def test_a_second_signal_stops_without_waiting_for_the_drain():
+    import signal
+
+    server = stub_server("--delay_ms=20000", "--drain_s=60", "--log_batches").wait_ready()
+    client = PolicyClient(server.url, retry_for=0)
+    try:
+        worker = Worker(client.infer, _stub_obs(), "go")
+        worker.start()
+        server.wait_for_line(r"stub: batch")
+        server.proc.send_signal(signal.SIGTERM)
+        assert _readyz_turns_503(server)
+        started = time.monotonic()
+        server.proc.send_signal(signal.SIGTERM)
+        server.proc.wait(timeout=15)  # not the 20 s request, not the 60 s drain
+        assert time.monotonic() - started < 5
+        with pytest.raises(Exception):  # noqa: B017 (the connection went away: which error depends on timing)
+            worker.result(timeout=10)
+    finally:
+        client.close()
+        server.stop()

@@ -38,6 +38,9 @@ class ServeConfig(RunConfig):
     max_message_mb: float = 8.0
     # Connections beyond this many are refused at the handshake (HTTP 503).
     max_connections: int = 64
+    # On SIGTERM / SIGINT: /readyz turns 503 and new connections are refused at once, requests in flight get this
+    # long to finish, then connections close with 1001 (going away). A second signal skips the wait.
+    drain_s: float = 10.0
     # Requests that arrive together run as one batch of at most this many rows.
     max_batch: int = 16
     # How long a batch waits for more requests while other connections may still send.
@@ -53,6 +56,8 @@ class ServeConfig(RunConfig):
         for name in ("max_batch", "max_queue", "prompt_cache", "max_connections"):
             if getattr(self, name) < 1:
                 raise InputError(f"--{name}={getattr(self, name)} must be >= 1")
+        if self.drain_s < 0:
+            raise InputError(f"--drain_s={self.drain_s} must be >= 0")
         if self.max_wait_ms < 0 or self.max_message_mb <= 0:
             raise InputError(f"--max_wait_ms={self.max_wait_ms} must be >= 0 and --max_message_mb="
                              f"{self.max_message_mb} > 0")

@@ -118,6 +118,8 @@ class PolicyServer:
     def __init__(self, engine: Engine, cfg: ServeConfig) -> None:
         self.engine, self.cfg = engine, cfg
         self.connections = 0
+        self.in_flight = 0  # requests being answered (parsed, queued or running)
+        self.draining = False  # a stop signal came: finish what is in flight, accept nothing new
         self.ready = asyncio.Event()  # the model loaded and ran once
         self._settled = asyncio.Event()  # loading ended (ready or failed) or the server is stopping
         self.load_error: BaseException | None = None
@@ -171,11 +173,15 @@ class PolicyServer:
         if path == "/healthz":  # probes carry no token: they reveal nothing about the policy
             return connection.respond(HTTPStatus.OK, "ok\n")
         if path == "/readyz":
+            if self.draining:
+                return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "draining: the server is stopping\n")
             if self.ready.is_set():
                 return connection.respond(HTTPStatus.OK, "ready\n")
             if self.load_error is not None:
                 return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "failed: the policy did not load\n")
             return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "loading\n")
+        if self.draining:
+            return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "the server is stopping\n")
         if self.connections >= self.cfg.max_connections:
             log.warning("refused %s from %s: %d connections are open (--max_connections)", request.path,
                         _peer(connection), self.connections)
@@ -203,10 +209,15 @@ class PolicyServer:
                      pending: _Pending) -> bytes | str | None:
         """The reply frame; None if the client left before its reply was ready. Never raises: a bug answers
         a SERVER_ERROR text frame and the connection goes on."""
+        if self.draining:
+            return OVERLOADED + "the server is stopping; connect again (to its replacement) and resend"
+        self.in_flight += 1
         try:
             return await self._answer(session, frame, pending)
         except Exception as exc:
             return _server_error("request failed", exc)
+        finally:
+            self.in_flight -= 1
 
     async def _answer(self, session: Any, frame: bytes | str, pending: _Pending) -> bytes | str | None:
         if isinstance(frame, str):
@@ -296,10 +307,15 @@ class PolicyServer:
         """Serve until ``stop`` is set (SIGINT / SIGTERM set it in the main thread); raises the load's error
         if the model fails to load. Stopping while the model loads returns at once."""
         stop = stop or asyncio.Event()
+        self._force_stop = asyncio.Event()
         loop = asyncio.get_running_loop()
+
+        def on_signal() -> None:  # the first signal drains, a second one skips the drain
+            (self._force_stop if stop.is_set() else stop).set()
+
         for sig in (signal.SIGTERM, signal.SIGINT):
             with contextlib.suppress(NotImplementedError, RuntimeError):  # not on Windows / not the main thread
-                loop.add_signal_handler(sig, stop.set)
+                loop.add_signal_handler(sig, on_signal)
         stopping = asyncio.ensure_future(stop.wait())
         try:
             # max_queue: frames buffered per connection before reading stops (websockets' default 16 x max_size)
@@ -312,8 +328,8 @@ class PolicyServer:
                     self._settled.set()
         finally:
             stopping.cancel()
-            # a worker still loading cannot be interrupted (it is a daemon thread): do not wait for it
-            self.batcher.stop(timeout=10.0 if self.batcher.loaded.is_set() else 0.0)
+            # a worker still loading, or still running after a second signal, is not waited for (a daemon thread)
+            self.batcher.stop(timeout=10.0 if self.batcher.loaded.is_set() and not self._force_stop.is_set() else 0.0)
 
     async def _serve(self, stopping: asyncio.Future, announce: bool, on_ready: Callable[[], None] | None) -> None:
         loop = asyncio.get_running_loop()
@@ -350,3 +366,19 @@ class PolicyServer:
             print(f"robomutual serve: ready after {time.perf_counter() - start:.1f} s: "
                   f"{json.dumps(self.metadata().get('policy', {}))}", flush=True)
         await stopping
+        await self._drain_requests(announce)
+
+    async def _drain_requests(self, announce: bool) -> None:
+        """After a stop signal: readiness off, nothing new accepted, requests in flight finish within drain_s
+        (or until a second signal); the connections then close with 1001 as the server shuts down."""
+        self.draining = True
+        self.ready.clear()
+        if announce and self.in_flight:
+            print(f"robomutual serve: stopping; {self.in_flight} request(s) in flight get {self.cfg.drain_s:.0f} s",
+                  flush=True)
+        deadline = time.monotonic() + self.cfg.drain_s
+        while self.in_flight and time.monotonic() < deadline and not self._force_stop.is_set():
+            await asyncio.sleep(0.01)
+        if self.in_flight:
+            log.warning("stopping with %d request(s) unanswered (drain_s=%.1f%s)", self.in_flight, self.cfg.drain_s,
+                        ", second signal" if self._force_stop.is_set() else "")

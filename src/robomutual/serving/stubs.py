@@ -84,11 +84,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--max_queue", type=int, default=64)
     parser.add_argument("--max_message_mb", type=float, default=8.0)
     parser.add_argument("--max_connections", type=int, default=64)
+    parser.add_argument("--drain_s", type=float, default=10.0)
     parser.add_argument("--allowed_origins", nargs="*", default=[])
     args = parser.parse_args(argv)
     cfg = ServeConfig(host=args.host, port=args.port, token=args.token, max_batch=args.max_batch,
                       max_wait_ms=args.max_wait_ms, max_queue=args.max_queue, max_message_mb=args.max_message_mb,
-                      allowed_origins=args.allowed_origins, max_connections=args.max_connections)
+                      allowed_origins=args.allowed_origins, max_connections=args.max_connections, drain_s=args.drain_s)
     engine = StubEngine(args.delay_ms, state_dim=args.state_dim, load_s=args.load_s, busy_ms=args.busy_ms,
                         log_batches=args.log_batches, fail_load=args.fail_load)
     asyncio.run(PolicyServer(engine, cfg).run())
