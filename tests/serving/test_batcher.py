@@ -112,3 +112,25 @@ def test_a_failed_load_is_reported_not_hidden(batchers):
     batchers.append(batcher)
     assert batcher.loaded.wait(30)
     assert isinstance(batcher.load_error, FileNotFoundError) and reported == [batcher.load_error]
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # the thread dies, as meant
+def test_a_dead_worker_fails_every_waiting_request_and_refuses_new_ones():
+    gate = threading.Event()
+
+    def dies(jobs):
+        assert gate.wait(30)
+        raise SystemExit("a BaseException escapes the batch path")  # (an Exception would fail only the batch)
+
+    batcher = Batcher(dies, max_batch=1)
+    batcher.start()
+    running = batcher.submit(None, 1)
+    queued = batcher.submit(None, 2)  # waits in the queue behind the dying batch
+    gate.set()
+    for job in (running, queued):
+        with pytest.raises(RuntimeError, match="inference thread died"):
+            job.future.result(timeout=10)
+    batcher.thread.join(10)
+    assert not batcher.alive and isinstance(batcher.died, SystemExit)
+    with pytest.raises(RuntimeError, match="not running"):
+        batcher.submit(None, 3)

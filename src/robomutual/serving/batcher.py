@@ -56,6 +56,12 @@ class Batcher:
         self.loaded = threading.Event()
         self.load_error: BaseException | None = None
         self._on_loaded: Callable[[BaseException | None], None] | None = None
+        self.died: BaseException | None = None  # why the worker thread ended, if it died
+
+    @property
+    def alive(self) -> bool:
+        """The worker runs (or loads) and has not died."""
+        return self.died is None and self.thread.is_alive()
 
     def start(self, on_loaded: Callable[[BaseException | None], None] | None = None) -> None:
         """Start the worker; ``on_loaded(None or the load's exception)`` is called from it once loading ends."""
@@ -80,6 +86,8 @@ class Batcher:
     def submit(self, session: Any, request: Any, on_done: Callable[[Future], None] | None = None) -> Job:
         """Queue a request; its ``job.future`` gets the engine's result (or exception). ``on_done(future)`` is
         attached before the job is queued, so it runs (on the worker thread) however fast the job finishes."""
+        if self.died is not None or (self.loaded.is_set() and not self.thread.is_alive()):
+            raise RuntimeError(f"the inference thread is not running ({self.died!r}); restart the server")
         job = Job(session, request)
         if on_done is not None:
             job.future.add_done_callback(on_done)
@@ -122,26 +130,50 @@ class Batcher:
             self.loaded.set()
             if self._on_loaded is not None:
                 self._on_loaded(self.load_error)
+        batch: list[Job] = []
+        try:
+            while True:
+                batch = []
+                first = self.queue.get()
+                if first is None:
+                    return
+                # a job whose client disconnected while it was queued was cancelled by the server: skip its work
+                batch = [j for j in self._collect(first) if j.future.set_running_or_notify_cancel()]
+                if not batch:
+                    continue
+                self._run(batch)
+        except BaseException as exc:  # the thread dies: no job may wait for it forever
+            log.critical("the inference thread died (%s: %s); failing every waiting request", type(exc).__name__, exc)
+            self.died = exc
+            dead = RuntimeError(f"the inference thread died ({type(exc).__name__}: {exc}); restart the server")
+            for job in batch:
+                if not job.future.done():
+                    job.future.set_exception(dead)
+            self._fail_queued(dead)
+            raise
+
+    def _fail_queued(self, error: Exception) -> None:
         while True:
-            first = self.queue.get()
-            if first is None:
-                return
-            # a job whose client disconnected while it was queued was cancelled by the server: skip its work
-            batch = [j for j in self._collect(first) if j.future.set_running_or_notify_cancel()]
-            if not batch:
-                continue
-            started = time.perf_counter()
             try:
-                results = self.run_batch(batch)
-                if len(results) != len(batch):
-                    raise RuntimeError(f"run_batch returned {len(results)} results for {len(batch)} jobs")
-            except Exception as exc:  # a bug in the batch path fails every job of the batch, loudly
-                log.exception("inference batch failed")
-                results = [exc] * len(batch)
-            finished = time.perf_counter()
-            for job, result in zip(batch, results, strict=True):
-                job.started_at, job.finished_at, job.batch_size = started, finished, len(batch)
-                if isinstance(result, Exception):
-                    job.future.set_exception(result)
-                else:
-                    job.future.set_result(result)
+                job = self.queue.get_nowait()
+            except queue.Empty:
+                return
+            if job is not None and job.future.set_running_or_notify_cancel():
+                job.future.set_exception(error)
+
+    def _run(self, batch: list[Job]) -> None:
+        started = time.perf_counter()
+        try:
+            results = self.run_batch(batch)
+            if len(results) != len(batch):
+                raise RuntimeError(f"run_batch returned {len(results)} results for {len(batch)} jobs")
+        except Exception as exc:  # a bug in the batch path fails every job of the batch, loudly
+            log.exception("inference batch failed")
+            results = [exc] * len(batch)
+        finished = time.perf_counter()
+        for job, result in zip(batch, results, strict=True):
+            job.started_at, job.finished_at, job.batch_size = started, finished, len(batch)
+            if isinstance(result, Exception):
+                job.future.set_exception(result)
+            else:
+                job.future.set_result(result)

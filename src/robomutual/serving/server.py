@@ -175,6 +175,8 @@ class PolicyServer:
         if path == "/readyz":
             if self.draining:
                 return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "draining: the server is stopping\n")
+            if self.ready.is_set() and not self.batcher.alive:
+                return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "failed: the inference thread died\n")
             if self.ready.is_set():
                 return connection.respond(HTTPStatus.OK, "ready\n")
             if self.load_error is not None:
