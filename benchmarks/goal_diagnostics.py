@@ -11,6 +11,10 @@
    denoising losses on early frames (steps < 8) per task, with the demo's own goal, another demo's goal of the
    task, the sibling's goal and the learned null goal. ``sibling`` well above ``own`` means the policy acts on
    the goal; ``null`` near ``own`` means it acts the same without one.
+3. Cross-modal reliance on the same held-out frames: the goal check with the canonical instructions as goals
+   (``own`` = the task's, ``sibling`` = the sibling's, through the text collapse) beside the visual one. The ratio
+   of the text gap to the visual gap (sibling - own) is the offline signal of the kept fraction: it ranked the convnet
+   and the frozen policy as their rollouts did (docs/ladder.md).
 
 Prints one table per part; no rollouts, a minute or two on a CPU.
 """
@@ -82,13 +86,23 @@ def main() -> None:
     if model.tower is not None:
         cache_frozen_features(model, heldout, fit_standardization=False, progress=False)
     sep, rel = separability(model, train), reliance(model, heldout, args.samples, args.seed)
+    checks = {modality: {k.split("/")[1]: v for k, v in GoalCheck(heldout, modality, samples=args.samples,
+                                                                  seed=args.seed)(model).items()}
+              for modality in ("visual", "text")}
     print("| task | sibling | goal cosine within | across | held-out loss own | task | sibling | null |")
     print("|---|---|---|---|---|---|---|---|")
     for task in sorted(sep):
         s, r = sep[task], rel.get(task, {})
         print(f"| {task} | {s['sibling']} | {s['within']:.3f} | {s['across']:.3f} | "
               + " | ".join(f"{r[k]:.3f}" if k in r else "" for k in ("own", "task", "sibling", "null")) + " |")
-    print(json.dumps({"separability": sep, "reliance": rel}))
+    print()
+    print("| held-out goals | own | sibling | null | gap (sibling - own) |")
+    print("|---|---|---|---|---|")
+    for modality, c in checks.items():
+        print(f"| {modality} | {c['own']:.3f} | {c['sibling']:.3f} | {c.get('null', float('nan')):.3f} | {c['gap']:.3f} |")
+    ratio = checks["text"]["gap"] / checks["visual"]["gap"] if checks["visual"]["gap"] > 0 else float("nan")
+    print(f"text gap / visual gap: {ratio:.2f}")
+    print(json.dumps({"separability": sep, "reliance": rel, "goal_checks": checks, "text_over_visual_gap": ratio}))
 
 
 if __name__ == "__main__":

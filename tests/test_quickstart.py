@@ -98,8 +98,8 @@ def test_policy_flags_keep_the_quickstart_profile_and_noise_draws():
     assert parse().policy.noise_samples == NOISE_SAMPLES
     flagged = parse("--policy.bf16=false")
     assert flagged.policy.noise_samples == NOISE_SAMPLES and flagged.policy.bf16 is False
-    # ... and its profile: the frozen tower, not PolicyConfig's own default profile
-    assert parse().policy.backbone == flagged.policy.backbone == "frozen"
-    assert flagged.policy.profile == POLICY_PROFILE
-    assert parse("--policy.profile=cpu").policy.backbone == "convnet"
+    # ... and its profile, and another profile when the caller names one
+    assert parse().policy.profile == flagged.policy.profile == POLICY_PROFILE
+    frozen = parse("--policy.profile=cpu_frozen", "--policy.bf16=false")
+    assert frozen.policy.backbone == "frozen" and frozen.policy.noise_samples == NOISE_SAMPLES
     assert parse("--policy.noise_samples=2").policy.noise_samples == 2

@@ -53,9 +53,10 @@ ENCODER_TARGETS = {"collapsed/visual_to_text_top1": 0.80, "raw/visual_to_visual_
 # Noise draws per observation in the policy's loss: the image encoders run once per sample, the denoiser learns from
 # 8x the (noise, action) pairs; at rung 0 of the ladder this alone lifted 65.5% to 81.5% (docs/ladder.md)
 NOISE_SAMPLES = 8
-# The encoder's own ResNet, frozen, with FiLM heads (features cached once per frame): a training step costs an MLP
-# step, 389 s instead of 1192 s for the convnet's 2500 steps, at the same success with visual prompts (docs/ladder.md)
-POLICY_PROFILE = "cpu_frozen"
+# The trained FiLM convnet. `cpu_frozen` (the encoder's own ResNet, frozen, features cached: 403 s of training instead
+# of 1192 s) matched it with visual prompts (68%) and bought more over blind (+37 vs +26 points), but kept half as
+# much of it with text prompts (kept fraction 0.35 vs 0.69; docs/ladder.md), and cross-modal transfer is the point
+POLICY_PROFILE = "cpu"
 
 
 @dataclass
@@ -114,13 +115,13 @@ class QuickstartConfig(RunConfig):
             self.policy = PolicyConfig(**{"profile": POLICY_PROFILE, "noise_samples": NOISE_SAMPLES, **given})
         if self.tiny:
             self.num_demos, self.prompt_demos, self.corpus_demos, self.image_size = 2, 1, 2, 32
-            self.encoder = EncoderConfig(visual="resnet18", image_size=32)
+            self.encoder = EncoderConfig(visual="small-cnn", image_size=32, small_cnn_width=8)
             self.pretrain_steps, self.pretrain_batch = 3, 4
             self.gap = GapConfig(delete_k=16)
-            self.policy = PolicyConfig(profile="custom", backbone="frozen", frozen_map_film=True, augment="none",
-                                       image_size=32, feature_dim=32, chunk=4, mlp_width=64, mlp_blocks=1,
-                                       diffusion_steps=5, ddim_steps=3, time_dim=32, bf16=False, channels_last=False,
-                                       goal_proj_dim=16, goal_to_denoiser=True, goal_dropout=0.1)
+            self.policy = PolicyConfig(profile="custom", backbone="convnet", conv_widths=(8, 16), image_size=32,
+                                       chunk=4, mlp_width=64, mlp_blocks=1, diffusion_steps=5, ddim_steps=3,
+                                       time_dim=32, bf16=False, channels_last=False, goal_proj_dim=16,
+                                       goal_to_denoiser=True, goal_dropout=0.1)
             self.policy_steps, self.policy_batch = 2, 4
             self.eval_episodes, self.eval_max_steps = 1, 3
 

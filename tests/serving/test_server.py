@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 
@@ -545,10 +546,13 @@ def _readyz_turns_503(server, timeout=5.0):
     return False
 
 
-def test_sigterm_finishes_requests_in_flight_then_exits():
+@contextlib.contextmanager
+def _sigterm_during_a_request(delay_ms: int, drain_s: int):
+    """A stub server whose one request runs ``delay_ms``; SIGTERM once it runs, and /readyz must turn 503 at once.
+    Yields the server and the worker thread waiting for the request's reply."""
     import signal
 
-    server = stub_server("--delay_ms=1500", "--drain_s=10", "--log_batches").wait_ready()
+    server = stub_server(f"--delay_ms={delay_ms}", f"--drain_s={drain_s}", "--log_batches").wait_ready()
     client = PolicyClient(server.url, retry_for=0)
     try:
         worker = Worker(client.infer, _stub_obs(), "go")
@@ -556,31 +560,55 @@ def test_sigterm_finishes_requests_in_flight_then_exits():
         server.wait_for_line(r"stub: batch")  # the request is running
         server.proc.send_signal(signal.SIGTERM)
         assert _readyz_turns_503(server)  # load balancers stop sending at once
-        reply = worker.result(timeout=20)  # ... while the request in flight still gets its chunk
-        assert reply["actions"].shape == (4, 10)
-        assert server.proc.wait(timeout=20) == 0
+        yield server, worker
     finally:
         client.close()
         server.stop()
 
 
+def test_sigterm_finishes_requests_in_flight_then_exits():
+    with _sigterm_during_a_request(delay_ms=1500, drain_s=10) as (server, worker):
+        reply = worker.result(timeout=20)  # the request in flight still gets its chunk
+        assert reply["actions"].shape == (4, 10)
+        assert server.proc.wait(timeout=20) == 0
+
+
 def test_a_second_signal_stops_without_waiting_for_the_drain():
     import signal
 
-    server = stub_server("--delay_ms=20000", "--drain_s=60", "--log_batches").wait_ready()
-    client = PolicyClient(server.url, retry_for=0)
-    try:
-        worker = Worker(client.infer, _stub_obs(), "go")
-        worker.start()
-        server.wait_for_line(r"stub: batch")
-        server.proc.send_signal(signal.SIGTERM)
-        assert _readyz_turns_503(server)
+    with _sigterm_during_a_request(delay_ms=20000, drain_s=60) as (server, worker):
         started = time.monotonic()
         server.proc.send_signal(signal.SIGTERM)
         server.proc.wait(timeout=15)  # not the 20 s request, not the 60 s drain
         assert time.monotonic() - started < 5
         with pytest.raises(Exception):  # noqa: B017 (the connection went away: which error depends on timing)
             worker.result(timeout=10)
+
+
+def test_a_large_frame_decodes_off_the_event_loop():
+    import urllib.request
+
+    server = InProcessServer(StubEngine())
+    real_parse = server.server._parse
+    decoding = threading.Event()
+
+    def slow_parse(frame):  # a decode that takes a while (a large frame on a slow machine)
+        decoding.set()
+        time.sleep(1.5)
+        return real_parse(frame)
+
+    server.server._parse = slow_parse
+    try:
+        ws = _raw(server.url)
+        big = {"agentview": np.zeros((300, 300, 3), np.uint8), "wrist": np.zeros((300, 300, 3), np.uint8),
+               "state": np.zeros(10, np.float32)}
+        ws.send(packb(build_request(big, "go")))  # 0.54 MB: above the inline-decoding size
+        assert decoding.wait(10)
+        started = time.monotonic()
+        with urllib.request.urlopen(server.url.replace("ws://", "http://") + "/healthz", timeout=10) as response:
+            assert response.status == 200
+        assert time.monotonic() - started < 1.0  # answered while the frame was still being decoded
+        assert unpackb(ws.recv(timeout=10))["actions"].shape == (4, 10)
+        ws.close()
     finally:
-        client.close()
         server.stop()

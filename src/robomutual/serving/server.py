@@ -36,7 +36,7 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
-from concurrent.futures import Future
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from http import HTTPStatus
 from typing import Any
@@ -68,6 +68,8 @@ log = logging.getLogger(__name__)
 # a connection counts as a client that may send soon for this long after its last request (a robot asks for a chunk
 # every chunk of control steps: 0.6 s at 10 Hz with chunks of 6)
 ACTIVE_WINDOW_S = 2.0
+# frames above this size are decoded off the event loop (two 224 x 224 RGB views are 0.3 MB, 640 x 480 ones 1.8 MB)
+INLINE_DECODE_BYTES = 256 * 1024
 
 
 def _json_response(status: int, body: dict[str, Any]) -> Response:
@@ -119,6 +121,7 @@ class PolicyServer:
         self.engine, self.cfg = engine, cfg
         self.connections = 0
         self.in_flight = 0  # requests being answered (parsed, queued or running)
+        self._decoder = ThreadPoolExecutor(max_workers=1, thread_name_prefix="robomutual-decode")
         self.draining = False  # a stop signal came: finish what is in flight, accept nothing new
         self.ready = asyncio.Event()  # the model loaded and ran once
         self._settled = asyncio.Event()  # loading ended (ready or failed) or the server is stopping
@@ -221,14 +224,20 @@ class PolicyServer:
         finally:
             self.in_flight -= 1
 
+    def _parse(self, frame: bytes) -> Any:
+        return parse_request(unpackb(frame), self.engine.state_dim)
+
     async def _answer(self, session: Any, frame: bytes | str, pending: _Pending) -> bytes | str | None:
         if isinstance(frame, str):
             return BAD_REQUEST + "requests are binary msgpack frames; this was a text frame"
+        loop = asyncio.get_running_loop()
         try:
-            request = parse_request(unpackb(frame), self.engine.state_dim)
+            if len(frame) > INLINE_DECODE_BYTES:  # large frames decode on a thread: the loop keeps answering
+                request = await loop.run_in_executor(self._decoder, self._parse, frame)
+            else:  # (a thread handoff would cost a small frame more than its decoding)
+                request = self._parse(frame)
         except InputError as exc:
             return BAD_REQUEST + str(exc)
-        loop = asyncio.get_running_loop()
         reply: asyncio.Future[Future | None] = loop.create_future()
 
         def done(future: Future) -> None:  # on the worker thread
@@ -330,6 +339,7 @@ class PolicyServer:
                     self._settled.set()
         finally:
             stopping.cancel()
+            self._decoder.shutdown(wait=False, cancel_futures=True)
             # a worker still loading, or still running after a second signal, is not waited for (a daemon thread)
             self.batcher.stop(timeout=10.0 if self.batcher.loaded.is_set() and not self._force_stop.is_set() else 0.0)
 
