@@ -98,7 +98,7 @@ def _deep(depth):
 @pytest.mark.parametrize(("frame", "message"), [
     (b"\xc1\x00", "not valid msgpack"),
     (msgpack.packb([1, 2]), "must be a msgpack map"),
-    (msgpack.packb({1: 2}), "int is not allowed for map key"),
+    (msgpack.packb({1: 2}), "request keys must be strings, got 1"),
     (msgpack.packb({b"observation": 2}), "keys must be strings"),
     (msgpack.packb({"a": 1}) + b"\x01", "not valid msgpack"),
     (_array_frame("observation/state", "<f4", data=b"\x00" * 6, shape=(2,)), "observation/state: 6 bytes .* needs 8"),
@@ -160,6 +160,14 @@ def test_a_good_request_survives_the_wire():
     assert request.kind == "text" and request.text == "go" and request.reset and request.seed == 9
     assert request.state.dtype == np.float32 and np.array_equal(request.state, obs["state"])
     assert np.array_equal(request.agent, obs["agentview"]) and request.wrist.shape == (4, 4, 3)
+
+
+def test_an_unknown_key_is_refused_before_its_value_is_decoded():
+    frame = msgpack.packb({"nonsense": {b"__ndarray__": True, b"dtype": "not-a-dtype"}})  # a bad array's value
+    with pytest.raises(WireError, match="unknown key 'nonsense'"):
+        unpackb(frame, keys=("observation/image",))
+    with pytest.raises(WireError, match="nonsense: 'not-a-dtype' is not a numpy dtype"):
+        unpackb(frame)  # without keys the value is decoded, and is bad: so above it was never decoded
 
 
 def test_a_frame_of_millions_of_empty_lists_is_refused_without_decoding_them():

@@ -55,6 +55,7 @@ from robomutual.serving.batcher import Batcher, Job, Overloaded
 from robomutual.serving.cli import ServeConfig
 from robomutual.serving.protocol import (
     BAD_REQUEST,
+    KEYS,
     OVERLOADED,
     PROTOCOL_VERSION,
     SERVER_ERROR,
@@ -225,7 +226,7 @@ class PolicyServer:
             self.in_flight -= 1
 
     def _parse(self, frame: bytes) -> Any:
-        return parse_request(unpackb(frame), self.engine.state_dim)
+        return parse_request(unpackb(frame, KEYS), self.engine.state_dim)  # unknown keys: refused undecoded
 
     async def _answer(self, session: Any, frame: bytes | str, pending: _Pending) -> bytes | str | None:
         if isinstance(frame, str):

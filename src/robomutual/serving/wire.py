@@ -12,6 +12,7 @@ error can name the key whose array is bad ("'observation/image': ...") rather th
 from __future__ import annotations
 
 import math
+from collections.abc import Collection
 from typing import Any
 
 import msgpack
@@ -120,18 +121,42 @@ def _decode(value: Any, where: str, depth: int = 1) -> Any:
     return value
 
 
-def unpackb(frame: bytes) -> dict[str, Any]:
-    """Decode one request frame: a msgpack map with string keys; arrays become read-only numpy arrays."""
+def unpackb(frame: bytes, keys: Collection[str] | None = None) -> dict[str, Any]:
+    """Decode one request frame: a msgpack map with string keys; arrays become read-only numpy arrays.
+
+    The map is read key by key: with ``keys``, a key outside them is refused before its value is decoded.
+    """
+    unpacker = msgpack.Unpacker(raw=False, strict_map_key=True, max_buffer_size=max(len(frame), 1),
+                                max_map_len=MAX_CONTAINER_LEN, max_array_len=MAX_CONTAINER_LEN,
+                                max_str_len=MAX_STR_BYTES, max_bin_len=len(frame), max_ext_len=len(frame))
+    unpacker.feed(frame)
+    raw: dict[str, Any] = {}
     try:
-        raw = msgpack.unpackb(frame, raw=False, strict_map_key=True, max_map_len=MAX_CONTAINER_LEN,
-                              max_array_len=MAX_CONTAINER_LEN, max_str_len=MAX_STR_BYTES, max_bin_len=len(frame),
-                              max_ext_len=len(frame))
-    except (ValueError, msgpack.UnpackException) as exc:  # ExtraData, FormatError and StackError are ValueErrors
+        try:
+            size = unpacker.read_map_header()
+        except msgpack.UnpackValueError:  # a valid value that is not a map
+            unpacker = msgpack.Unpacker(raw=False)
+            unpacker.feed(frame)
+            got = type(unpacker.unpack()).__name__
+            raise WireError(f"a request must be a msgpack map of named arrays, got a {got}") from None
+        if size > MAX_CONTAINER_LEN:  # (the header is read raw: the unpacker's own limit does not apply to it)
+            raise WireError(f"the frame is not valid msgpack (a map of {size} keys exceeds max_map_len "
+                            f"{MAX_CONTAINER_LEN})")
+        for _ in range(size):
+            key = unpacker.unpack()
+            if not isinstance(key, str):
+                raise WireError(f"request keys must be strings, got {key!r:.40}")
+            if keys is not None and key not in keys:
+                raise WireError(f"unknown key {key!r:.60}; a request has {list(keys)}")
+            raw[key] = unpacker.unpack()
+        unpacker.unpack()  # must run out of data: anything after the map is not one request
+        raise WireError("the frame is not valid msgpack (extra data after the request map)")
+    except msgpack.OutOfData:
+        if len(raw) < size:
+            raise WireError("the frame is not valid msgpack (it ends inside the request map)") from None
+    except WireError:
+        raise
+    except (ValueError, msgpack.UnpackException) as exc:  # FormatError, StackError and the limits are ValueErrors
         raise WireError(f"the frame is not valid msgpack ({type(exc).__name__}: {exc})") from exc
-    if not isinstance(raw, dict):
-        raise WireError(f"a request must be a msgpack map of named arrays, got a {type(raw).__name__}")
-    bad = [k for k in raw if not isinstance(k, str)]
-    if bad:
-        raise WireError(f"request keys must be strings, got {bad[:3]!r}")
     return {k: _decode(v, k) for k, v in raw.items()}  # depth 1: values of the request map
 
