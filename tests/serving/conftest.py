@@ -23,6 +23,10 @@ from tests.conftest import tiny_policy_config
 REPO = Path(__file__).resolve().parents[2]
 LISTENING = re.compile(r"listening on (ws://[^\s]+)")
 
+# a token exported in the developer's shell would make every token-less server of these tests refuse its clients
+# (ServeConfig reads $ROBOMUTUAL_TOKEN); removed before any server, session-scoped ones included, starts
+os.environ.pop("ROBOMUTUAL_TOKEN", None)
+
 
 def server_env() -> dict[str, str]:
     # one torch thread per server: the test machine is small and shared

@@ -128,7 +128,7 @@ def _good_frame(seed=0):
 
 
 @pytest.mark.parametrize(("frame", "names"), [
-    (b"\xc1\x00\x00", "not valid msgpack"),
+    (b"\xc1\x00\x00", "must be a msgpack map"),
     (packb({k: v for k, v in build_request(observation(0), "go").items() if k != "observation/wrist_image"}),
      "missing key 'observation/wrist_image'"),
     (packb({**build_request(observation(0), "go"), "observation/image": np.zeros((32, 32), np.uint8)}),
@@ -144,7 +144,7 @@ def _good_frame(seed=0):
     (_raw_array_frame("observation/state", "|S0", b"", [1]), "observation/state: dtype '|S0' has no size"),
     (_raw_array_frame("observation/state", "f4,,", b"\x00" * 16, [4]), "observation/state: 'f4,,' is not a numpy dtype"),
     (_raw_array_frame("observation/state", "<f4", b"\x00" * 4, [True]), "observation/state: array shape"),
-    (msgpack.packb({**_plain_request(), "prompt": _deep(500)}), "nested deeper than 16"),
+    (msgpack.packb({**_plain_request(), "prompt": _deep(500)}), "more than 256 maps/lists"),
 ])
 def test_a_bad_request_gets_an_error_naming_the_key_and_the_connection_goes_on(served, frame, names):
     ws = _raw(served.url)
@@ -460,6 +460,14 @@ def test_a_repeated_authorization_header_is_refused_and_logged_without_the_token
         server.stop()
 
 
+def test_allowed_origins_parse_from_the_command_line():
+    from draccus.argparsing import ArgumentParser
+
+    cfg = ArgumentParser(ServeConfig).parse_args(["--policy=x", "--allowed_origins=https://a.example, http://b:3000"])
+    assert cfg.origins == ("https://a.example", "http://b:3000")
+    assert ArgumentParser(ServeConfig).parse_args(["--policy=x"]).origins == ()
+
+
 def test_the_token_comes_from_a_file_or_the_environment(tmp_path, monkeypatch):
     monkeypatch.delenv("ROBOMUTUAL_TOKEN", raising=False)
     secret = tmp_path / "token"
@@ -481,7 +489,7 @@ def test_the_token_comes_from_a_file_or_the_environment(tmp_path, monkeypatch):
 
 
 def test_browser_origins_are_refused_unless_allowed():
-    server = stub_server("--allowed_origins", "https://ok.example").wait_ready()
+    server = stub_server("--allowed_origins=https://ok.example,http://localhost:3000").wait_ready()
     try:
         with pytest.raises(InvalidStatus) as info:  # a web page in a local browser: refused at the handshake
             connect(server.url, origin="http://evil.example")
@@ -567,7 +575,7 @@ def _sigterm_during_a_request(delay_ms: int, drain_s: int):
 
 
 def test_sigterm_finishes_requests_in_flight_then_exits():
-    with _sigterm_during_a_request(delay_ms=1500, drain_s=10) as (server, worker):
+    with _sigterm_during_a_request(delay_ms=4000, drain_s=20) as (server, worker):
         reply = worker.result(timeout=20)  # the request in flight still gets its chunk
         assert reply["actions"].shape == (4, 10)
         assert server.proc.wait(timeout=20) == 0

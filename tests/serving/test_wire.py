@@ -96,7 +96,7 @@ def _deep(depth):
 
 
 @pytest.mark.parametrize(("frame", "message"), [
-    (b"\xc1\x00", "not valid msgpack"),
+    (b"\xc1\x00", "must be a msgpack map"),
     (msgpack.packb([1, 2]), "must be a msgpack map"),
     (msgpack.packb({1: 2}), "request keys must be strings, got 1"),
     (msgpack.packb({b"observation": 2}), "keys must be strings"),
@@ -106,6 +106,12 @@ def _deep(depth):
     (_array_frame("observation/state", "<f4", shape=(-1,)), "observation/state: array shape"),
     (msgpack.packb({"x": msgpack.ExtType(1, b"p")}), "x: msgpack extension types .* are refused"),
     (msgpack.packb({"x": msgpack.Timestamp(1)}), "x: msgpack extension types .timestamps included. are refused"),
+    (b"", "ends inside the request map"),
+    (b"\xde", "ends inside the request map"),
+    (b"\x92\x01", "must be a msgpack map"),
+    (msgpack.packb({"a": 1}) + b"\x92", "1 bytes after the request map"),  # truncated trailing data too
+    (b"\x82\xa1a\x01\xa1a\x01", "key 'a' appears twice"),
+    (msgpack.packb({"observation/state": [[[[]] * 60] * 60] * 2}), "more than 256 maps/lists"),  # nested: 7k lists
     (msgpack.packb({"x": [[]] * 65}), "not valid msgpack .*65 exceeds max_array_len"),
     (msgpack.packb({"x": [{}] * 65}), "not valid msgpack .*exceeds max_array_len"),
     (msgpack.packb({"prompt": "x" * 16385}), "not valid msgpack .*exceeds max_str_len"),
@@ -116,7 +122,7 @@ def _deep(depth):
     (msgpack.packb({"seed": {b"__npgeneric__": True, b"data": 1000, b"dtype": "|u1"}}),
      "seed: 1000 is not a |u1 scalar"),
     (msgpack.packb({"nested": _deep(40)}), "nested.*: nested deeper than 16"),
-    (msgpack.packb({"nested": _deep(1000)}), "nested deeper than 16"),  # beyond Python's recursion limit
+    (msgpack.packb({"nested": _deep(1000)}), "more than 256 maps/lists"),  # beyond Python's recursion limit
 ])
 def test_malformed_frames_say_what_is_wrong(frame, message):
     with pytest.raises(WireError, match=message):
@@ -163,11 +169,11 @@ def test_a_good_request_survives_the_wire():
 
 
 def test_an_unknown_key_is_refused_before_its_value_is_decoded():
-    frame = msgpack.packb({"nonsense": {b"__ndarray__": True, b"dtype": "not-a-dtype"}})  # a bad array's value
+    frame = b"\x81" + msgpack.packb("nonsense") + b"\xc1"  # the value is not even msgpack (0xc1 is never used)
     with pytest.raises(WireError, match="unknown key 'nonsense'"):
         unpackb(frame, keys=("observation/image",))
-    with pytest.raises(WireError, match="nonsense: 'not-a-dtype' is not a numpy dtype"):
-        unpackb(frame)  # without keys the value is decoded, and is bad: so above it was never decoded
+    with pytest.raises(WireError, match="not valid msgpack"):
+        unpackb(frame)  # decoding the value fails: so above it was never decoded
 
 
 def test_a_frame_of_millions_of_empty_lists_is_refused_without_decoding_them():

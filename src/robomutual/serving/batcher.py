@@ -96,10 +96,13 @@ class Batcher:
         except queue.Full:
             raise Overloaded(f"the server's queue of {self.queue.maxsize} requests is full; retry after a short "
                              "wait, or start the server with a larger --max_queue / --max_batch") from None
+        if self.died is not None:  # the worker died after the check above: nobody will take the job
+            self._fail_queued(RuntimeError(f"the inference thread died ({self.died!r}); restart the server"))
         return job
 
-    def _collect(self, first: Job) -> list[Job]:
-        batch = [first]
+    def _collect(self, batch: list[Job]) -> None:
+        """Add to ``batch`` (holding the first job) what arrives within max_wait; in place, so that the jobs taken
+        so far stay visible to the worker's failure handler whatever raises here."""
         deadline = time.perf_counter() + self.max_wait
         while len(batch) < self.max_batch:
             try:
@@ -117,7 +120,6 @@ class Batcher:
                 self.queue.put(None)  # let the loop see the stop sentinel after this batch
                 break
             batch.append(job)
-        return batch
 
     def _loop(self) -> None:
         try:
@@ -137,11 +139,12 @@ class Batcher:
                 first = self.queue.get()
                 if first is None:
                     return
+                batch.append(first)
+                self._collect(batch)
                 # a job whose client disconnected while it was queued was cancelled by the server: skip its work
-                batch = [j for j in self._collect(first) if j.future.set_running_or_notify_cancel()]
-                if not batch:
-                    continue
-                self._run(batch)
+                running = [j for j in batch if j.future.set_running_or_notify_cancel()]
+                if running:
+                    self._run(running)
         except BaseException as exc:  # the thread dies: no job may wait for it forever
             log.critical("the inference thread died (%s: %s); failing every waiting request", type(exc).__name__, exc)
             self.died = exc

@@ -6,7 +6,7 @@ import asyncio
 import ipaddress
 import json
 import os
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from robomutual.errors import InputError
@@ -29,10 +29,10 @@ class ServeConfig(RunConfig):
     token: str | None = None
     # A file whose first line is the token (read at start; the token is never logged or saved).
     token_file: str | None = None
-    # Browser origins (e.g. https://dashboard.example) allowed to connect; requests carrying any other Origin header
-    # are refused, so a web page open in a local browser cannot drive a token-less loopback server. Robots and
-    # scripts send no Origin header and are not affected.
-    allowed_origins: list[str] = field(default_factory=list)
+    # Browser origins allowed to connect, comma-separated (e.g. https://dashboard.example,http://localhost:3000);
+    # requests carrying any other Origin header are refused, so a web page open in a local browser cannot drive a
+    # token-less loopback server. Robots and scripts send no Origin header and are not affected.
+    allowed_origins: str = ""
     # Larger frames close the connection with code 1009 (message too big). A request holds 2-4 uint8 images: four
     # 640 x 480 camera frames are 3.5 MB; raise it for larger cameras (the server resizes to the policy's size).
     max_message_mb: float = 8.0
@@ -51,6 +51,11 @@ class ServeConfig(RunConfig):
     sampler: str | None = None
     # Distinct prompts whose goal vectors are kept.
     prompt_cache: int = 1024
+
+    @property
+    def origins(self) -> tuple[str, ...]:
+        """--allowed_origins as a tuple."""
+        return tuple(o.strip() for o in self.allowed_origins.split(",") if o.strip())
 
     def __post_init__(self) -> None:
         for name in ("max_batch", "max_queue", "prompt_cache", "max_connections"):
@@ -83,7 +88,10 @@ def resolve_token(token: str | None, token_file: str | None) -> str | None:
         path = Path(token_file).expanduser()
         if not path.is_file():
             raise InputError(f"--token_file={token_file} is not a file")
-        lines = path.read_text().splitlines()
+        try:
+            lines = path.read_text().splitlines()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise InputError(f"--token_file={token_file} cannot be read as text ({type(exc).__name__})") from None
         token, source = (lines[0] if lines else ""), f"--token_file={token_file}"
     elif token is None and os.environ.get(TOKEN_ENV) is not None:
         token, source = os.environ[TOKEN_ENV], f"${TOKEN_ENV}"

@@ -93,7 +93,7 @@ class PolicyEngine:
         sampler = self.policy.sampler or cfg.sampler
         return {
             # the checkpoint's last folders only: an absolute path tells a client about the server's file system
-            "policy": {"checkpoint": "/".join(self.checkpoint.resolve().parts[-3:]), "checkpoint_id": self._id,
+            "policy": {"checkpoint": "/".join(self.checkpoint.resolve().parts[1:][-3:]), "checkpoint_id": self._id,
                        "encoder": self.policy.encoder.identity.to_dict(), "sampler": sampler,
                        "denoising_steps": cfg.ddim_steps if sampler == "ddim" else cfg.diffusion_steps,
                        "default_seed": self.seed},

@@ -107,6 +107,7 @@ class _Pending:
 
     job: Job | None = None
     reply: asyncio.Future | None = None
+    closed: bool = False  # the client left (set by the connection's watcher)
 
 
 def _settle(reply: asyncio.Future, future: Future) -> None:
@@ -194,7 +195,7 @@ class PolicyServer:
             return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, f"the server has its {self.cfg.max_connections} "
                                       "connections (--max_connections): try again later\n")
         origins = request.headers.get_all("Origin")
-        if origins and (len(origins) > 1 or origins[0] not in self.cfg.allowed_origins):
+        if origins and (len(origins) > 1 or origins[0] not in self.cfg.origins):
             log.warning("refused %s from %s: browser origin %r is not in --allowed_origins", request.path,
                         _peer(connection), origins[0][:100])
             return connection.respond(HTTPStatus.FORBIDDEN, "browser origins are refused unless listed in "
@@ -245,6 +246,8 @@ class PolicyServer:
             with contextlib.suppress(RuntimeError):  # the loop is gone: the server stopped
                 loop.call_soon_threadsafe(_settle, reply, future)
 
+        if pending.closed:  # the client left while its frame was decoded off the loop
+            return None
         try:
             # submitting is the last step before awaiting: the sooner the event loop sleeps, the sooner the
             # worker thread gets the GIL (each thread handoff is most of an echo request's server time)
@@ -273,6 +276,7 @@ class PolicyServer:
         """One per connection: when the client leaves, cancel its job (if still queued) and wake its handler.
         (A watcher per request would cost a task per request on the hot path.)"""
         await ws.wait_closed()
+        pending.closed = True  # a request still decoding is then never submitted
         if pending.job is not None:
             pending.job.future.cancel()
         if pending.reply is not None and not pending.reply.done():
@@ -395,3 +399,8 @@ class PolicyServer:
         if self.in_flight:
             log.warning("stopping with %d request(s) unanswered (drain_s=%.1f%s)", self.in_flight, self.cfg.drain_s,
                         ", second signal" if self._force_stop.is_set() else "")
+            self._force_stop.set()  # nothing more is waited for: not the worker's batch either
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):  # from here a further signal acts at once (its default)
+            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+                loop.remove_signal_handler(sig)

@@ -85,7 +85,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--max_message_mb", type=float, default=8.0)
     parser.add_argument("--max_connections", type=int, default=64)
     parser.add_argument("--drain_s", type=float, default=10.0)
-    parser.add_argument("--allowed_origins", nargs="*", default=[])
+    parser.add_argument("--allowed_origins", default="")
     args = parser.parse_args(argv)
     cfg = ServeConfig(host=args.host, port=args.port, token=args.token, max_batch=args.max_batch,
                       max_wait_ms=args.max_wait_ms, max_queue=args.max_queue, max_message_mb=args.max_message_mb,

@@ -28,6 +28,7 @@ MAX_NDIM = 32  # numpy's own limit is 64
 # shapes (<= MAX_NDIM); strings are keys, dtypes and a prompt (protocol.MAX_PROMPT_CHARS characters)
 MAX_CONTAINER_LEN = 64
 MAX_STR_BYTES = 16384
+MAX_CONTAINERS = 256  # maps and lists in one frame: a request has about 2 per array
 
 
 class WireError(InputError):
@@ -126,19 +127,27 @@ def unpackb(frame: bytes, keys: Collection[str] | None = None) -> dict[str, Any]
 
     The map is read key by key: with ``keys``, a key outside them is refused before its value is decoded.
     """
+    containers = 0
+
+    def count(value: Any) -> Any:  # msgpack calls this for every map and list it builds: a total budget
+        nonlocal containers
+        containers += 1
+        if containers > MAX_CONTAINERS:
+            raise WireError(f"the frame holds more than {MAX_CONTAINERS} maps/lists; a request is a flat map of "
+                            "named arrays")
+        return value
+
     unpacker = msgpack.Unpacker(raw=False, strict_map_key=True, max_buffer_size=max(len(frame), 1),
                                 max_map_len=MAX_CONTAINER_LEN, max_array_len=MAX_CONTAINER_LEN,
-                                max_str_len=MAX_STR_BYTES, max_bin_len=len(frame), max_ext_len=len(frame))
+                                max_str_len=MAX_STR_BYTES, max_bin_len=len(frame), max_ext_len=len(frame),
+                                object_hook=count, list_hook=count)
     unpacker.feed(frame)
     raw: dict[str, Any] = {}
     try:
         try:
             size = unpacker.read_map_header()
-        except msgpack.UnpackValueError:  # a valid value that is not a map
-            unpacker = msgpack.Unpacker(raw=False)
-            unpacker.feed(frame)
-            got = type(unpacker.unpack()).__name__
-            raise WireError(f"a request must be a msgpack map of named arrays, got a {got}") from None
+        except msgpack.UnpackValueError:  # the header of a value that is not a map
+            raise WireError("a request must be a msgpack map of named arrays") from None
         if size > MAX_CONTAINER_LEN:  # (the header is read raw: the unpacker's own limit does not apply to it)
             raise WireError(f"the frame is not valid msgpack (a map of {size} keys exceeds max_map_len "
                             f"{MAX_CONTAINER_LEN})")
@@ -148,15 +157,16 @@ def unpackb(frame: bytes, keys: Collection[str] | None = None) -> dict[str, Any]
                 raise WireError(f"request keys must be strings, got {key!r:.40}")
             if keys is not None and key not in keys:
                 raise WireError(f"unknown key {key!r:.60}; a request has {list(keys)}")
+            if key in raw:
+                raise WireError(f"key {key!r:.60} appears twice in the request map")
             raw[key] = unpacker.unpack()
-        unpacker.unpack()  # must run out of data: anything after the map is not one request
-        raise WireError("the frame is not valid msgpack (extra data after the request map)")
     except msgpack.OutOfData:
-        if len(raw) < size:
-            raise WireError("the frame is not valid msgpack (it ends inside the request map)") from None
+        raise WireError("the frame is not valid msgpack (it ends inside the request map)") from None
     except WireError:
         raise
     except (ValueError, msgpack.UnpackException) as exc:  # FormatError, StackError and the limits are ValueErrors
         raise WireError(f"the frame is not valid msgpack ({type(exc).__name__}: {exc})") from exc
+    if unpacker.tell() != len(frame):  # anything after the map (complete or not) is not one request
+        raise WireError(f"the frame is not valid msgpack ({len(frame) - unpacker.tell()} bytes after the request map)")
     return {k: _decode(v, k) for k, v in raw.items()}  # depth 1: values of the request map
 
