@@ -608,9 +608,9 @@ def test_a_large_frame_decodes_off_the_event_loop():
     server.server._parse = slow_parse
     try:
         ws = _raw(server.url)
-        big = {"agentview": np.zeros((300, 300, 3), np.uint8), "wrist": np.zeros((300, 300, 3), np.uint8),
+        big = {"agentview": np.zeros((480, 640, 3), np.uint8), "wrist": np.zeros((480, 640, 3), np.uint8),
                "state": np.zeros(10, np.float32)}
-        ws.send(packb(build_request(big, "go")))  # 0.54 MB: above the inline-decoding size
+        ws.send(packb(build_request(big, "go")))  # 1.8 MB: above the inline-decoding size
         assert decoding.wait(10)
         started = time.monotonic()
         with urllib.request.urlopen(server.url.replace("ws://", "http://") + "/healthz", timeout=10) as response:

@@ -69,8 +69,9 @@ log = logging.getLogger(__name__)
 # a connection counts as a client that may send soon for this long after its last request (a robot asks for a chunk
 # every chunk of control steps: 0.6 s at 10 Hz with chunks of 6)
 ACTIVE_WINDOW_S = 2.0
-# frames above this size are decoded off the event loop (two 224 x 224 RGB views are 0.3 MB, 640 x 480 ones 1.8 MB)
-INLINE_DECODE_BYTES = 256 * 1024
+# frames above this size are decoded off the event loop (two 224 x 224 RGB views are 0.3 MB and decode inline, in
+# well under a millisecond; 640 x 480 ones are 1.8 MB); the thread handoff would cost a small frame more than decoding
+INLINE_DECODE_BYTES = 1024 * 1024
 
 
 def _json_response(status: int, body: dict[str, Any]) -> Response:
