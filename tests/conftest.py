@@ -105,3 +105,20 @@ def tiny_data(tmp_path_factory):
     encoder.save(root / "encoder")
     embed_dataset(encoder, root / "episodes").save(root / "embeddings.safetensors")
     return {"episodes": root / "episodes", "encoder": root / "encoder", "embeddings": root / "embeddings.safetensors"}
+
+
+def run_killed_after_checkpoint(run, module, monkeypatch, step: int) -> None:
+    """``run()`` with ``module.save_checkpoint`` raising KeyboardInterrupt right after it saved ``step``: a run
+    killed there, whose checkpoint a resumed run starts from. ``save_checkpoint`` is restored afterwards."""
+    real_save = module.save_checkpoint
+
+    def save_then_die(run_dir, at, write):
+        path = real_save(run_dir, at, write)
+        if at == step:
+            raise KeyboardInterrupt
+        return path
+
+    monkeypatch.setattr(module, "save_checkpoint", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        run()
+    monkeypatch.setattr(module, "save_checkpoint", real_save)

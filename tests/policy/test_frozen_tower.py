@@ -26,7 +26,7 @@ from robomutual.policy.train import (
     configure_frozen_tower,
     train,
 )
-from tests.conftest import tiny_policy_config, write_square_episodes
+from tests.conftest import run_killed_after_checkpoint, tiny_policy_config, write_square_episodes
 
 
 @pytest.fixture(scope="module")
@@ -147,3 +147,17 @@ def test_frozen_set_ups_that_cannot_work_are_refused(resnet_data, tiny_data, tmp
     profile = PolicyConfig(profile="cpu_frozen")  # the profile's 64 px is not explicit: the encoder's size wins
     configure_frozen_tower(profile, MultimodalEncoder.load(resnet_data["encoder"]))
     assert profile.image_size == 32
+
+
+def test_a_resumed_frozen_run_matches_an_uninterrupted_one(resnet_data, tmp_path, monkeypatch):
+    import robomutual.policy.train as train_module
+
+    straight = train(_cfg(resnet_data, tmp_path / "straight", steps=4, save_every=2))
+    run_killed_after_checkpoint(lambda: train(_cfg(resnet_data, tmp_path / "killed", steps=4, save_every=2)),
+                                train_module, monkeypatch, step=2)
+    # the resumed run keeps the saved standardisation and tower, and re-caches the same features
+    resumed = train(_cfg(resnet_data, tmp_path / "resumed", steps=4, save_every=2, resume=str(tmp_path / "killed")))
+    a = load_policy(straight / "checkpoints" / "last")[0].state_dict()
+    b = load_policy(resumed / "checkpoints" / "last")[0].state_dict()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key

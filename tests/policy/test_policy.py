@@ -19,7 +19,7 @@ from robomutual.policy.data import ChunkDataset
 from robomutual.policy.diffusion import vp_betas
 from robomutual.policy.train import TrainConfig, build_policy, train
 from robomutual.training import ema_decay
-from tests.conftest import tiny_policy_config
+from tests.conftest import run_killed_after_checkpoint, tiny_policy_config
 
 
 def _train_cfg(tiny_data, out, **kw):
@@ -99,18 +99,8 @@ def test_train_save_load_gives_identical_actions(tiny_data, tmp_path):
 
 def test_resume_matches_an_uninterrupted_run(tiny_data, tmp_path, monkeypatch):
     straight = train(_train_cfg(tiny_data, tmp_path / "straight"))
-    real_save = train_module.save_checkpoint
-
-    def save_then_die(run_dir, step, write):
-        path = real_save(run_dir, step, write)
-        if step == 2:
-            raise KeyboardInterrupt
-        return path
-
-    monkeypatch.setattr(train_module, "save_checkpoint", save_then_die)
-    with pytest.raises(KeyboardInterrupt):
-        train(_train_cfg(tiny_data, tmp_path / "killed"))
-    monkeypatch.setattr(train_module, "save_checkpoint", real_save)
+    run_killed_after_checkpoint(lambda: train(_train_cfg(tiny_data, tmp_path / "killed")), train_module, monkeypatch,
+                                step=2)
     resumed = train(_train_cfg(tiny_data, tmp_path / "resumed", resume=str(tmp_path / "killed")))
     a = load_policy(straight / "checkpoints" / "last")[0].state_dict()
     b = load_policy(resumed / "checkpoints" / "last")[0].state_dict()

@@ -13,7 +13,7 @@ from robomutual.encoders import EncoderConfig, MultimodalEncoder
 from robomutual.encoders.text import TextTower
 from robomutual.encoders.visual import small_cnn_tower
 from robomutual.pretrain.train import PretrainConfig, contrastive_loss, pretrain
-from tests.conftest import write_square_episodes
+from tests.conftest import run_killed_after_checkpoint, write_square_episodes
 
 
 @pytest.fixture(scope="module")
@@ -46,18 +46,9 @@ def test_loss_falls_on_a_tiny_corpus(corpus, tmp_path):
 
 def test_resume_continues_exactly(corpus, tmp_path, monkeypatch):
     straight = pretrain(_cfg(corpus, tmp_path / "straight", steps=6, save_every=3))
-    real_save = train_module.save_checkpoint
-
-    def save_then_die(run_dir, step, write):
-        path = real_save(run_dir, step, write)
-        if step == 3:
-            raise KeyboardInterrupt  # killed right after the checkpoint at step 3
-        return path
-
-    monkeypatch.setattr(train_module, "save_checkpoint", save_then_die)
-    with pytest.raises(KeyboardInterrupt):
-        pretrain(_cfg(corpus, tmp_path / "killed", steps=6, save_every=3))
-    monkeypatch.setattr(train_module, "save_checkpoint", real_save)
+    # killed right after the checkpoint at step 3
+    run_killed_after_checkpoint(lambda: pretrain(_cfg(corpus, tmp_path / "killed", steps=6, save_every=3)),
+                                train_module, monkeypatch, step=3)
     resumed = pretrain(_cfg(corpus, tmp_path / "resumed", steps=6, save_every=3, resume=str(tmp_path / "killed")))
     a = MultimodalEncoder.load(straight / "encoder").visual_tower.state_dict()
     b = MultimodalEncoder.load(resumed / "encoder").visual_tower.state_dict()
