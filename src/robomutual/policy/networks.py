@@ -101,8 +101,9 @@ class FrozenTower(nn.Module):
         if layer not in FROZEN_LAYERS:
             raise ValueError(f"frozen_layer={layer!r} is not one of {FROZEN_LAYERS}")
         net = getattr(torchvision.models, arch)(weights=None)
-        stages = [net.layer1, net.layer2, net.layer3, net.layer4][:FROZEN_LAYERS.index(layer) + 2]
-        self.net = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool, *stages)
+        # torchvision's ResNet children in forward order, up to the cut (layer2 | layer3 | layer4)
+        self.parts = ["conv1", "bn1", "relu", "maxpool", "layer1", *FROZEN_LAYERS[:FROZEN_LAYERS.index(layer) + 1]]
+        self.net = nn.Sequential(*(getattr(net, name) for name in self.parts))
         self.requires_grad_(False)
         self.train(False)
 
@@ -111,8 +112,7 @@ class FrozenTower(nn.Module):
 
     def load_backbone(self, backbone: nn.Module) -> None:
         """Copy the weights of a torchvision ResNet of the same architecture (the encoder's tower backbone)."""
-        names = ["conv1", "bn1", "relu", "maxpool", "layer1", "layer2", "layer3", "layer4"]
-        for target, name in zip(self.net, names, strict=False):
+        for target, name in zip(self.net, self.parts, strict=True):
             target.load_state_dict(getattr(backbone, name).state_dict())
 
     @torch.no_grad()
@@ -139,10 +139,7 @@ class FrozenViewHead(nn.Module):
         self.register_buffer("feature_mean", torch.zeros(in_dim))
         self.register_buffer("feature_std", torch.ones(in_dim))
         self.proj = nn.Sequential(nn.Linear(in_dim, out_dim), nn.LayerNorm(out_dim))
-        self.film = nn.Sequential(nn.Linear(cond_dim, hidden_mult * out_dim), nn.Mish(),
-                                  nn.Linear(hidden_mult * out_dim, 2 * out_dim))
-        nn.init.zeros_(self.film[-1].weight)
-        nn.init.zeros_(self.film[-1].bias)
+        self.film = FiLM(cond_dim, out_dim, hidden_mult)  # on the projected vector, as a (B, out_dim, 1, 1) map
         self.out_dim = out_dim
 
     @torch.no_grad()
@@ -163,9 +160,8 @@ class FrozenViewHead(nn.Module):
         x = (features.float() - self.feature_mean) / self.feature_std
         if self.map_film is not None:  # per channel, at every position of the map (flattened channel-major)
             x = self.map_film(x.view(len(x), self.channels, -1, 1), cond).flatten(1)
-        h = self.proj(x)
-        gamma, beta = self.film(cond).to(h.dtype).chunk(2, dim=-1)
-        return torch.relu(h * (1 + gamma) + beta)
+        h = self.film(self.proj(x)[:, :, None, None], cond).flatten(1)
+        return torch.relu(h)
 
 
 def image_encoder(cfg: PolicyConfig, cond_dim: int, frozen_shape: tuple[int, int, int] | None = None) -> nn.Module:
