@@ -77,7 +77,7 @@ class QuickstartConfig(RunConfig):
     pretrain_brightness: float = 0.0
     pretrain_crop_scale_min: float = 0.8
     # From random init: same-instruction masking, a learned temperature (CLIP's 1/0.07 start) and pairs that
-    # are always the clip's (first, last) frames, the pairs goals are made of (README: encoder recipe).
+    # are always the clip's (first, last) frames, the pairs goals are made of (docs/results.md: encoder recipe).
     pretrain_mask_same_instruction: bool = True
     pretrain_learn_logit_scale: bool = True
     pretrain_logit_scale: float = 14.3

@@ -21,7 +21,7 @@ THREADS_ENV = "ROBOMUTUAL_THREADS"
 def native_bf16() -> bool:
     """Whether this CPU computes bfloat16 natively (AVX512-BF16 or AMX). Without it, bf16 autocast is emulated
     and slower than fp32: a `cpu`-profile policy step ran at 0.4x and a resnet18 pretraining step at 0.5x of
-    fp32 on an AVX512 Xeon without BF16 (README, results), where it is 2x faster on a CPU that has it. The
+    fp32 on an AVX512 Xeon without BF16 (docs/results.md), where it is 2x faster on a CPU that has it. The
     CPU defaults (policy `cpu` profiles, grids' and the quickstart's pretraining) use bf16 only where native."""
     cpu = getattr(torch, "cpu", None)
     checks = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")

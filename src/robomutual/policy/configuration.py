@@ -92,7 +92,7 @@ class PolicyConfig:
     # image augmentation at training: rrc (RandomResizedCrop 0.75-1 + ColorJitter, the paper's) | shift | none
     augment: str = "shift"
     # bf16 autocast when training; fp32 unless asked for (the `cpu` profiles turn it on only where the CPU
-    # computes bf16 natively: emulated, it ran at 0.47x of fp32 on an AVX512 Xeon without it, README)
+    # computes bf16 natively: emulated, it ran at 0.47x of fp32 on an AVX512 Xeon without it, docs/results.md)
     bf16: bool = False
     # bf16 also when acting (off: at batch 1 on a CPU, bf16 convolutions are slower than fp32)
     bf16_inference: bool = False
