@@ -13,7 +13,7 @@ APT_PACKAGES := libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libglvnd0 libosmesa6
 export HF_HUB_OFFLINE := 1
 export MUJOCO_GL ?= egl
 
-.PHONY: quickstart test lint system-deps venv clean
+.PHONY: quickstart test lint docs system-deps venv clean
 
 system-deps: $(VENV)/.system-deps
 $(VENV)/.system-deps:
@@ -34,8 +34,13 @@ quickstart: system-deps venv
 test: system-deps venv
 	$(PY) -m pytest $(PYTEST_ARGS)
 
+# the docs site into site/ (the CLI reference regenerated from the configs first); `mkdocs serve` previews it
+docs: venv
+	$(PY) -m robomutual.cli_reference
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict
+
 lint: venv
-	$(VENV)/bin/ruff check src tests benchmarks
+	$(VENV)/bin/ruff check src tests benchmarks examples
 
 clean:
 	rm -rf $(VENV) outputs .pytest_cache .ruff_cache .hypothesis

@@ -60,7 +60,8 @@ def main() -> None:
     if args.encoder is None:
         cfg = dict(datasets=[str(corpus)], encoder=EncoderConfig(visual="resnet18", image_size=64),
                    steps=args.steps, batch_size=64, output_dir=run, bf16=native_bf16(), channels_last=True,
-                   preload=True, num_workers=0, brightness=0.0, crop_scale_min=0.8, threads=2, progress=False)
+                   preload=True, num_workers=0, brightness=0.0, crop_scale_min=0.8, threads=2, progress=False,
+                   recipe="decisionnce")  # the rows' base: DecisionNCE's loss settings + the mild augmentation
         pretrain(PretrainConfig(**{**cfg, **json.loads(args.extra)}))
     seconds = time.perf_counter() - start
     folder = run / "encoder" if args.encoder is None else args.encoder

@@ -80,7 +80,7 @@ def main() -> None:
             start = time.perf_counter()
             pretrain(PretrainConfig(datasets=datasets, encoder=enc_cfg, steps=args.steps, batch_size=args.batch_size,
                                     bf16=args.bf16, channels_last=args.bf16, output_dir=run, name=name, threads=2,
-                                    preload=True, num_workers=0))
+                                    preload=True, num_workers=0, recipe="decisionnce"))  # its rows: DecisionNCE's settings
             timing[name] = time.perf_counter() - start
         encoders[name] = MultimodalEncoder.load(run / "encoder")
     torch.manual_seed(0)

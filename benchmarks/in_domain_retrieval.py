@@ -1,8 +1,8 @@
 """Held-in retrieval of saved encoders on the demos of a dataset (statistics and retrieval on the same demos).
 
     robomutual pretrain --datasets='[data/ambiguous_96px]' --steps=300 --bf16=true --channels_last=true \\
-        --preload=true --num_workers=0 --output_dir=/tmp/pt_paper_aug
-    robomutual pretrain ... --steps=200 --brightness=0.0 --crop_scale_min=0.8 --output_dir=/tmp/pt_mild_aug
+        --preload=true --num_workers=0 --recipe=decisionnce --output_dir=/tmp/pt_paper_aug
+    robomutual pretrain ... --steps=200 --recipe=decisionnce --brightness=0.0 --crop_scale_min=0.8 --output_dir=/tmp/pt_mild_aug
     python benchmarks/in_domain_retrieval.py /tmp/pt_paper_aug/encoder /tmp/pt_mild_aug/encoder
 
 Prints visual->text top-1 raw and after centralize, and text->visual top-1 after centralize, per encoder.

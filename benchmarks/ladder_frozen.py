@@ -20,12 +20,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from ladder_state import StatePolicy, common_parser, evaluate, parse, record, train_policy
+from ladder_state import StatePolicy, common_parser, evaluate, parse, record, select_tasks, train_policy
 from tqdm import tqdm
 
 from robomutual.data.episodes import demo_for, index_episodes
 from robomutual.encoders import MultimodalEncoder
-from robomutual.envs.tasks import suite_tasks
 from robomutual.policy.normalization import MinMax
 
 LAYERS = ("pooled", "layer3", "layer4")
@@ -78,11 +77,11 @@ def main() -> None:
     args = parse(p)
     start = time.perf_counter()
     encoder = MultimodalEncoder.load(args.encoder).eval()
-    specs = list(suite_tasks(args.suite))
+    specs = select_tasks(args)
     task_ids = {s.name: i for i, s in enumerate(specs)}
     demos, kept = [], dict.fromkeys(task_ids, 0)
     for ref in tqdm(index_episodes(args.data_root / f"{args.suite}_96px"), desc="cache features", mininterval=10):
-        if kept[ref.task] >= args.demos:  # a task file's demos are in generation order: its first --demos
+        if ref.task not in kept or kept[ref.task] >= args.demos:  # demos in generation order: the first --demos
             continue
         kept[ref.task] += 1
         demo = demo_for(ref)

@@ -200,6 +200,9 @@ def common_parser(doc: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--name", required=True)
     p.add_argument("--suite", default="ambiguous")
+    p.add_argument("--tasks", default=None,
+                   help="comma-separated tasks of the suite to train and evaluate alone (default: all; the one-hot "
+                        "then has only these)")
     p.add_argument("--demos", type=int, default=50, help="per task (the quickstart's num_demos)")
     p.add_argument("--steps", type=int, default=2500, help="the quickstart's policy steps")
     p.add_argument("--batch", type=int, default=64)
@@ -215,6 +218,18 @@ def common_parser(doc: str) -> argparse.ArgumentParser:
     p.add_argument("--max_steps", type=int, default=120)
     p.add_argument("--seed", type=int, default=0)
     return p
+
+
+def select_tasks(args: argparse.Namespace) -> list:
+    """The suite's tasks, or the --tasks among them (refusing a name the suite lacks)."""
+    specs = list(suite_tasks(args.suite))
+    if args.tasks is None:
+        return specs
+    wanted = args.tasks.split(",")
+    unknown = sorted(set(wanted) - {s.name for s in specs})
+    if unknown:
+        raise SystemExit(f"--tasks: {unknown} are not tasks of {args.suite} ({', '.join(s.name for s in specs)})")
+    return [s for s in specs if s.name in wanted]
 
 
 def parse(p: argparse.ArgumentParser) -> argparse.Namespace:
@@ -240,7 +255,7 @@ def main() -> None:
     p = common_parser(__doc__)
     p.add_argument("--results", type=Path, default=Path("outputs/benchmarks/ladder_state/results.jsonl"))
     args = parse(p)
-    specs = list(suite_tasks(args.suite))
+    specs = select_tasks(args)
     start = time.perf_counter()
     demos = expert_demos(specs, args.demos, args.seed)
     t_demos = time.perf_counter() - start

@@ -6,7 +6,7 @@ LIBERO ships no scripted experts and its datasets cannot be downloaded here, so 
 from the LIBERO env itself with random actions: real LIBERO scenes, cameras, robot states and file layout
 (read back through the same reader as the official files), but not demonstrations of the task. The point is
 that every stage runs on LIBERO and how long each takes; success is expected to be 0. With the official
-datasets, point `robomutual embed/train --dataset` at them instead (docs/guide.md, LIBERO section).
+datasets, point `robomutual embed/train --dataset` at them instead (docs/data.md, LIBERO section).
 """
 
 from __future__ import annotations

@@ -25,6 +25,9 @@ from robomutual.gap.stats import GapStats
 
 
 def sibling_margins(grid_dir: Path, suite: str = "ambiguous") -> None:
+    if not (grid_dir / "shared").is_dir():
+        raise SystemExit(f"{grid_dir} has no shared/ stages (git keeps an archive's text only): restore them, e.g. "
+                         "`git restore --source=1434202 results/builtin_cpu/shared`, or point at a grid folder")
     emb = EmbeddingSet.load(grid_dir / "shared" / suite / "embeddings_broad.safetensors")
     reducer = GapReducer(GapConfig(), GapStats.load(grid_dir / "shared/encoders/broad/gap_stats_corpus.safetensors",
                                                     expected_encoder=emb.encoder))

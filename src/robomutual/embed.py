@@ -24,6 +24,7 @@ from robomutual.runtime import configure_threads
 
 @dataclass
 class EmbedConfig(RunConfig):
+    # Short name for the run; part of the output folder's name.
     name: str = "embed"
     # Folder (or files) of episode HDF5 files.
     dataset: str | None = None
@@ -32,6 +33,7 @@ class EmbedConfig(RunConfig):
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     # Add the built-in TRAINING paraphrases of known tasks to the texts (never the held-out evaluation ones).
     paraphrases: bool = True
+    # Frames per forward pass of the visual tower.
     batch_size: int = 64
     # Output file; default <run folder>/embeddings.safetensors.
     out: str | None = None

@@ -25,6 +25,7 @@ from robomutual.embed import embed_dataset
 from robomutual.encoders.multimodal import EncoderConfig, MultimodalEncoder
 from robomutual.envs.benchmark_data import BenchmarkData, prepare
 from robomutual.envs.tasks import suite_tasks
+from robomutual.errors import InputError
 from robomutual.eval.encoder_checks import prompt_retrieval
 from robomutual.eval.metrics import kept_fraction, paired_bootstrap
 from robomutual.eval.plots import plot_success
@@ -33,7 +34,14 @@ from robomutual.gap.reducer import GapConfig, GapReducer
 from robomutual.gap.report import fit_stats, write_report
 from robomutual.policy.configuration import PolicyConfig
 from robomutual.policy.train import TrainConfig, train
-from robomutual.pretrain.train import PretrainConfig, pretrain
+from robomutual.presets import explicit_fields
+from robomutual.pretrain.train import (
+    PRETRAIN_IMAGE_SIZE,
+    PRETRAIN_RECIPES,
+    PretrainConfig,
+    keep_encoder_size,
+    pretrain,
+)
 from robomutual.runs import RunConfig, make_run_dir
 from robomutual.runtime import configure_threads, native_bf16
 
@@ -61,41 +69,48 @@ POLICY_PROFILE = "cpu"
 
 @dataclass
 class QuickstartConfig(RunConfig):
+    # Short name for the run; part of the output folder's name.
     name: str = "quickstart"
     # Toy sizes (2 tasks, 2 demos, 32 px, a few steps) to check the whole path quickly.
     tiny: bool = False
+    # Training demos per task (scripted experts).
     num_demos: int = 50
+    # Held-out demos per task whose goals are the visual prompts of evaluation (never trained on).
     prompt_demos: int = 10
+    # Demos per MT50 task in the encoder corpus.
     corpus_demos: int = 10
+    # Size the demos are rendered at (px, square).
     image_size: int = 96
+    # Processes that render demos and run evaluation episodes.
     workers: int = 2
-    encoder: EncoderConfig = field(default_factory=lambda: EncoderConfig(visual="resnet18", image_size=64))
+    encoder: EncoderConfig = field(default_factory=lambda: EncoderConfig(visual="resnet18", image_size=PRETRAIN_IMAGE_SIZE))
+    # DecisionNCE pretraining steps of the visual tower.
     pretrain_steps: int = 400
+    # Frame pairs per pretraining step.
     pretrain_batch: int = 64
-    # Milder augmentation than DecisionNCE's (brightness 0.5, crop scale 0.2-1): from random init on this
-    # machine, those settings left held-in retrieval at 37% top-1 after 300 steps, these at 74%.
-    pretrain_brightness: float = 0.0
-    pretrain_crop_scale_min: float = 0.8
-    # From random init: same-instruction masking, a learned temperature (CLIP's 1/0.07 start) and pairs that
-    # are always the clip's (first, last) frames, the pairs goals are made of (docs/results.md: encoder recipe).
-    pretrain_mask_same_instruction: bool = True
-    pretrain_learn_logit_scale: bool = True
-    pretrain_logit_scale: float = 14.3
-    pretrain_endpoint_prob: float = 1.0
+    # The pretraining recipe (robomutual.pretrain.train.PRETRAIN_RECIPES): scratch is what works from random init
+    # (same-instruction masking, a learned temperature, (first, last) frame pairs, mild augmentation: docs/results.md,
+    # "Encoder recipe"); decisionnce is DecisionNCE's settings.
+    pretrain_recipe: str = "scratch"
     gap: GapConfig = field(default_factory=GapConfig)
     # `profile` defaults to POLICY_PROFILE and `noise_samples` to NOISE_SAMPLES here (see __post_init__)
     policy: PolicyConfig = field(default_factory=lambda: PolicyConfig(profile=POLICY_PROFILE,
                                                                       noise_samples=NOISE_SAMPLES))
+    # Policy training steps.
     policy_steps: int = 2500
+    # Observations per policy training step (each with policy.noise_samples noise draws).
     policy_batch: int = 64
     # EMA of the weights with diffusion_policy's warm-up (decay 1 - (1 + step)^-0.75, at most 0.9999); the EMA
     # weights are what the checkpoint serves
     policy_ema: float = 0.9999
+    # EMA warm-up power: the decay is 1 - (1 + step)^-power, capped at policy_ema.
     policy_ema_power: float = 0.75
     # a quarter of every batch from the first 12 steps of the demos, where the two tasks of a family differ
     # only in their goal
     policy_early_frames: int = 12
+    # Share of every batch drawn from the first policy_early_frames steps of the demos.
     policy_early_fraction: float = 0.25
+    # Evaluation episodes per task and condition.
     eval_episodes: int = 10
     # the scripted experts take ~55 steps; every success of the policies measured while tuning came by step 80
     eval_max_steps: int = 120
@@ -109,10 +124,13 @@ class QuickstartConfig(RunConfig):
     def __post_init__(self) -> None:
         # draccus rebuilds `policy` from the --policy.* flags alone, so a flag such as --policy.bf16=false would
         # drop the default factory's profile and noise draws: rebuild with them unless the caller set them
-        explicit = getattr(self.policy, "_explicit", frozenset())
+        explicit = explicit_fields(self.policy)
         if not {"profile", "noise_samples"} <= explicit:
             given = {name: getattr(self.policy, name) for name in explicit}
             self.policy = PolicyConfig(**{"profile": POLICY_PROFILE, "noise_samples": NOISE_SAMPLES, **given})
+        keep_encoder_size(self.encoder)
+        if self.pretrain_recipe not in PRETRAIN_RECIPES:  # refused now, not after the data stage
+            raise InputError(f"pretrain_recipe={self.pretrain_recipe!r} is not one of {tuple(PRETRAIN_RECIPES)}")
         if self.tiny:
             self.num_demos, self.prompt_demos, self.corpus_demos, self.image_size = 2, 1, 2, 32
             self.encoder = EncoderConfig(visual="small-cnn", image_size=32, small_cnn_width=8)
@@ -154,13 +172,7 @@ def quickstart(cfg: QuickstartConfig) -> Path:
                                            batch_size=cfg.pretrain_batch, output_dir=run_dir / "pretrain",
                                            bf16=not cfg.tiny and native_bf16(), channels_last=not cfg.tiny,
                                            threads=threads,
-                                           seed=cfg.seed, preload=True, num_workers=0,
-                                           brightness=cfg.pretrain_brightness,
-                                           crop_scale_min=cfg.pretrain_crop_scale_min,
-                                           mask_same_instruction=cfg.pretrain_mask_same_instruction,
-                                           learn_logit_scale=cfg.pretrain_learn_logit_scale,
-                                           logit_scale=cfg.pretrain_logit_scale,
-                                           endpoint_prob=cfg.pretrain_endpoint_prob))
+                                           seed=cfg.seed, preload=True, num_workers=0, recipe=cfg.pretrain_recipe))
     seconds["pretrain"] = time.perf_counter() - t
 
     t = _stage(3, "gap statistics on the corpus, embedding cache, encoder checks on held-out demos, figures")

@@ -28,6 +28,7 @@ class RunConfig:
     output_dir: Path | None = None
     # torch intra-op threads; default: the ROBOMUTUAL_THREADS variable, else every available core.
     threads: int | None = None
+    # Seed of every random draw of the run; the same seed and flags reproduce it.
     seed: int = 0
 
 

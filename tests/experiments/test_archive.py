@@ -249,11 +249,11 @@ def test_carried_stages_are_every_finished_stage_downstream_of_the_data(tmp_path
     save_file({"w": torch.full((3,), 9.0)}, str(here / "ambiguous/embeddings_broad.safetensors"))
     (here / "ambiguous/embeddings_broad.done.json").write_text("{}")
     with pytest.raises(InputError, match=r"ambiguous/embeddings_broad\.done\.json: ambiguous/embeddings_broad"):
-        install_carried_stages(tmp_path / "archive", here)
+        install_carried_stages(tmp_path / "archive" / "shared", here)
     assert not (here / "encoders").exists()
     # with the same values it installs what the folder lacks, markers included, and leaves the data to it
     save_file({"w": torch.full((3,), 1.0)}, str(here / "ambiguous/embeddings_broad.safetensors"))
-    assert install_carried_stages(tmp_path / "archive", here) == ["encoders/broad/done.json",
+    assert install_carried_stages(tmp_path / "archive" / "shared", here) == ["encoders/broad/done.json",
                                                                   "encoders/broad/gap_stats_corpus.done.json"]
     assert content_digest(here / "encoders/broad/encoder") == content_digest(shared / "encoders/broad/encoder")
     assert not (here / "ambiguous/data.done.json").exists() and not (here / "encoders/broad/checkpoints").exists()
@@ -264,7 +264,7 @@ def test_carried_stages_are_every_finished_stage_downstream_of_the_data(tmp_path
     real_copy = shutil.copyfile
     monkeypatch.setattr(archive_module.shutil, "copyfile",
                         lambda a, b: (copied.append(Path(a).relative_to(shared).as_posix()), real_copy(a, b))[1])
-    install_carried_stages(tmp_path / "archive", tmp_path / "fresh" / "shared")
+    install_carried_stages(tmp_path / "archive" / "shared", tmp_path / "fresh" / "shared")
     markers = [i for i, name in enumerate(copied) if name.endswith("done.json")]
     assert len(copied) == 8 and min(markers) == len(copied) - 3
     assert copied[min(markers)] == "encoders/broad/done.json"
@@ -304,3 +304,44 @@ def test_an_archive_of_another_grid_is_refused(tmp_path, capsys):
         "steps = 2\n", "steps = 3\n"))
     assert main(["experiment", str(grid), f"--output_dir={tmp_path / 'grid'}", f"--import_results={archive}"]) == 1
     assert "another version of the grid" in capsys.readouterr().err
+
+
+def test_stages_kept_apart_from_the_cells_import_with_import_stages(tmp_path, capsys, monkeypatch):
+    """An archive as git keeps it (text only: results/*/shared/ is ignored) plus its `shared/` folder elsewhere:
+    --import_stages installs that folder's encoder instead of pretraining one; without it the import says that
+    the stages are computed here; a folder with no finished stage is refused."""
+    grid = tmp_path / "tiny.toml"
+    grid.write_text(TINY_GRID.format(data=tmp_path / "data"))
+    first, archive, elsewhere = tmp_path / "grid", tmp_path / "results", tmp_path / "stages"
+    run = ["experiment", str(grid), "--progress=false", "--threads=1"]
+    assert main([*run, f"--output_dir={first}", "--only=ambiguous/robomutual/train-visual/eval-text/seed-0"]) == 0
+    assert main(["archive", str(first), f"--to={archive}"]) == 0
+    shutil.move(archive / "shared", elsewhere)  # what a clone of the repository holds: the text alone
+    assert (archive / "report.md").is_file() and not (archive / "shared").exists()
+
+    from robomutual.experiments import runner as runner_module
+
+    def pretrain_again(cfg):
+        raise AssertionError("the encoder was pretrained again instead of installed from --import_stages")
+
+    capsys.readouterr()
+    with monkeypatch.context() as patch:
+        patch.setattr(runner_module, "pretrain", pretrain_again)
+        assert main([*run, f"--output_dir={tmp_path / 'g2'}", f"--import_results={archive}",
+                     f"--import_stages={elsewhere}", "--import_only"]) == 0
+    log = capsys.readouterr().out
+    assert "imported 1 finished cells" in log and "installed the archive's shared stages" in log
+    assert content_digest(tmp_path / "g2" / "shared" / "encoders" / "broad" / "encoder") == \
+        content_digest(first / "shared" / "encoders" / "broad" / "encoder")
+
+    # without the stages: said before anything is computed (here the same CPU pretrains the same encoder)
+    assert main([*run, f"--output_dir={tmp_path / 'g3'}", f"--import_results={archive}", "--import_only"]) == 0
+    log = capsys.readouterr().out
+    assert "carries no shared stages" in log and "--import_stages" in log
+
+    (tmp_path / "empty").mkdir()
+    assert main([*run, f"--output_dir={tmp_path / 'g4'}", f"--import_results={archive}",
+                 f"--import_stages={tmp_path / 'empty'}", "--import_only"]) == 1
+    assert "holds no finished shared stage" in capsys.readouterr().err
+    assert main([*run, f"--output_dir={tmp_path / 'g5'}", f"--import_stages={elsewhere}"]) == 1
+    assert "needs --import_results" in capsys.readouterr().err

@@ -112,20 +112,22 @@ def test_steps_zero_uses_the_configured_encoder_without_pretraining(tmp_path):
 
 
 def test_builtin_grids_pretrain_with_the_quickstarts_encoder_recipe():
+    """The grids' resolved pretraining settings equal the quickstart's recipe in every field a recipe sets (the
+    grids spell them out so that their archived encoders stay reproducible whatever the defaults become)."""
     from dataclasses import fields
 
-    from robomutual.pretrain.train import PretrainConfig
+    from robomutual.pretrain.train import PRETRAIN_RECIPES, PretrainConfig
     from robomutual.quickstart import QuickstartConfig
 
-    qs = QuickstartConfig()
+    quickstart = PretrainConfig(recipe=QuickstartConfig().pretrain_recipe)
     names = {f.name for f in fields(PretrainConfig)}
     for path in ("grids/builtin.toml", "grids/builtin_cpu.toml"):
         pretrain = load_grid(path).encoder.pretrain
         assert set(pretrain) <= names, path  # every key is a PretrainConfig field
-        assert pretrain["mask_same_instruction"] == qs.pretrain_mask_same_instruction
-        assert pretrain["learn_logit_scale"] == qs.pretrain_learn_logit_scale
-        assert pretrain["endpoint_prob"] == qs.pretrain_endpoint_prob
-        assert pretrain["logit_scale"] == qs.pretrain_logit_scale
+        assert set(PRETRAIN_RECIPES["scratch"]) <= set(pretrain), path
+        resolved = PretrainConfig(**pretrain)
+        for key in PRETRAIN_RECIPES["scratch"]:
+            assert getattr(resolved, key) == getattr(quickstart, key), (path, key)
 
 
 def test_a_block_may_set_its_own_seeds_and_episodes():

@@ -83,3 +83,34 @@ def test_embedding_set_validates_labels():
     with pytest.raises(InputError, match="encoder identity says 8"):
         EmbeddingSet(torch.randn(2, 4), torch.tensor([0, 0]), torch.randn(1, 4), torch.tensor([0]), ["a"], ["do a"],
                      EncoderIdentity("x", 8, "c"))
+
+
+def test_gap_fit_embeds_a_dataset_in_one_command(tmp_path):
+    """`gap fit --dataset --encoder_dir` (the corpus statistics in one command) gives the statistics `embed` then
+    `gap fit --embeddings` give; a half-given pair of flags is refused, naming them."""
+    from robomutual.encoders import EncoderConfig, MultimodalEncoder
+    from tests.conftest import write_square_episodes
+
+    write_square_episodes(tmp_path / "corpus", num_tasks=2, demos=2, length=5, size=32)
+    torch.manual_seed(0)
+    MultimodalEncoder(EncoderConfig(visual="small-cnn", image_size=32, small_cnn_width=8)).save(tmp_path / "encoder")
+    common = ["--threads=1"]
+    assert main(["embed", f"--dataset={tmp_path / 'corpus'}", f"--encoder_dir={tmp_path / 'encoder'}",
+                 f"--out={tmp_path / 'emb.safetensors'}", f"--output_dir={tmp_path / 'embed'}", *common]) == 0
+    assert main(["gap", "fit", f"--embeddings={tmp_path / 'emb.safetensors'}", f"--output_dir={tmp_path / 'two'}",
+                 *common]) == 0
+    assert main(["gap", "fit", f"--dataset={tmp_path / 'corpus'}", f"--encoder_dir={tmp_path / 'encoder'}",
+                 f"--output_dir={tmp_path / 'one'}", *common]) == 0
+    encoder = MultimodalEncoder.load(tmp_path / "encoder").identity
+    two = GapStats.load(tmp_path / "two" / "gap_stats.safetensors", expected_encoder=encoder)
+    one = GapStats.load(tmp_path / "one" / "gap_stats.safetensors", expected_encoder=encoder)
+    for name in ("visual_mean", "text_mean"):
+        torch.testing.assert_close(getattr(one, name), getattr(two, name), rtol=0, atol=0)
+    for bad in ([f"--dataset={tmp_path / 'corpus'}"], [f"--encoder_dir={tmp_path / 'encoder'}"],
+                [f"--dataset={tmp_path / 'corpus'}", f"--encoder_dir={tmp_path / 'encoder'}",
+                 f"--embeddings={tmp_path / 'emb.safetensors'}"]):
+        with pytest.raises(InputError, match="--dataset"):
+            from robomutual.gap.cli import GapFitConfig, gap_fit
+
+            gap_fit(GapFitConfig(**{a.split("=")[0][2:]: a.split("=", 1)[1] for a in bad},
+                                 output_dir=tmp_path / "bad"))

@@ -12,6 +12,7 @@ from robomutual.distributed import DistInfo
 from robomutual.encoders import EncoderConfig, MultimodalEncoder
 from robomutual.encoders.text import TextTower
 from robomutual.encoders.visual import small_cnn_tower
+from robomutual.errors import InputError
 from robomutual.pretrain.train import PretrainConfig, contrastive_loss, pretrain
 from tests.conftest import run_killed_after_checkpoint, write_square_episodes
 
@@ -35,8 +36,9 @@ def _history(run_dir):
     return [json.loads(line) for line in (run_dir / "history.jsonl").read_text().splitlines()]
 
 
-def test_loss_falls_on_a_tiny_corpus(corpus, tmp_path):
-    run = pretrain(_cfg(corpus, tmp_path / "run"))
+@pytest.mark.parametrize("recipe", ["scratch", "decisionnce"])
+def test_loss_falls_on_a_tiny_corpus(corpus, tmp_path, recipe):
+    run = pretrain(_cfg(corpus, tmp_path / "run", recipe=recipe))
     losses = [h["loss"] for h in _history(run)]
     assert len(losses) == 40
     first, last = sum(losses[:8]) / 8, sum(losses[-8:]) / 8
@@ -110,3 +112,31 @@ def test_config_errors():
         PretrainConfig(loss="x")
     with pytest.raises(ValueError, match="batch_size=1"):
         PretrainConfig(batch_size=1)
+
+
+def test_recipe_presets_fill_only_the_fields_not_given():
+    """The default recipe is the one that works from random init; `decisionnce` sets DecisionNCE's settings, and a
+    flag given explicitly wins over the recipe, through the constructor and through the command line."""
+    from draccus.argparsing import ArgumentParser
+
+    from robomutual.pretrain.train import PRETRAIN_RECIPES
+
+    default = PretrainConfig()
+    for key, value in PRETRAIN_RECIPES["scratch"].items():
+        assert getattr(default, key) == value, key
+    dnce = PretrainConfig(recipe="decisionnce", brightness=0.1)
+    assert (dnce.logit_scale, dnce.learn_logit_scale, dnce.mask_same_instruction, dnce.endpoint_prob,
+            dnce.crop_scale_min) == (100.0, False, False, 0.0, 0.2)
+    assert dnce.brightness == 0.1
+    parsed = ArgumentParser(PretrainConfig).parse_args(["--recipe=decisionnce", "--endpoint_prob=0.5"])
+    assert (parsed.logit_scale, parsed.endpoint_prob, parsed.brightness) == (100.0, 0.5, 0.5)
+    with pytest.raises(InputError, match="recipe='clip'"):
+        PretrainConfig(recipe="clip")
+
+
+def test_resume_refuses_other_loss_or_data_settings(corpus, tmp_path):
+    """Resuming with another recipe (here: DecisionNCE's random frame pairs instead of (first, last)) is refused,
+    naming the setting, instead of continuing another recipe from the checkpoint's weights."""
+    pretrain(_cfg(corpus, tmp_path / "first", steps=2, save_every=1))
+    with pytest.raises(InputError, match=r"endpoint_prob=1\.0 there, 0\.0 here"):
+        pretrain(_cfg(corpus, tmp_path / "again", steps=4, resume=str(tmp_path / "first"), recipe="decisionnce"))

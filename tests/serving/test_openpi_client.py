@@ -90,3 +90,21 @@ def test_openpi_websocket_client_gets_metadata_and_actions(openpi_python, tiny_c
         assert np.array_equal(np.load(tmp_path / "actions.npy"), expected)
     finally:
         server.stop()
+
+
+def test_the_openpi_example_replays_an_episode_through_the_server(openpi_python, tiny_checkpoint, tmp_path):
+    """examples/openpi_robot_client.py in openpi-client's own environment: a recorded episode of 6 frames, chunks of 4,
+    so two requests (the first with reset) and 6 actions executed."""
+    frames = [observation(seed) for seed in range(6)]
+    np.savez(tmp_path / "episode.npz", agentview=np.stack([f["agentview"] for f in frames]),
+             wrist=np.stack([f["wrist"] for f in frames]), state=np.stack([f["state"] for f in frames]))
+    server = policy_server(tiny_checkpoint, tmp_path / "serve", "--token=tok3n").wait_ready()
+    try:
+        done = subprocess.run([str(openpi_python), str(Path(__file__).resolve().parents[2] / "examples" / "openpi_robot_client.py"),
+                               f"--host={server.url}", "--token=tok3n", f"--replay={tmp_path / 'episode.npz'}",
+                               "--prompt=move the square to the left"], capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0, done.stderr
+        assert "episode 0: 6 steps" in done.stdout and "'chunk': 4" in done.stdout
+        assert sum(line.startswith("step ") for line in done.stdout.splitlines()) == 6
+    finally:
+        server.stop()

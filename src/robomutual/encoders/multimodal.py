@@ -29,11 +29,13 @@ from robomutual.encoders.visual import (
     small_cnn_tower,
 )
 from robomutual.errors import IncompatibleError, InputError
+from robomutual.presets import records_explicit_fields
 
 TEXT_TOWERS = ("minilm", "clip")
 CLIP_INPUT_SIZE = 224  # CLIP's attention pool has positional embeddings for 7x7 features only
 
 
+@records_explicit_fields
 @dataclass
 class EncoderConfig:
     """Which towers, at which input size, with which weights."""
@@ -48,9 +50,11 @@ class EncoderConfig:
     clip_checkpoint: str | None = None
     # open_clip model config name for the clip towers; OpenAI and DecisionNCE RN50 weights use QuickGELU.
     clip_model: str = "RN50"
+    # QuickGELU activations in the clip towers (what OpenAI's and DecisionNCE's RN50 weights were trained with).
     quick_gelu: bool = True
     # torchvision state dict for the resnet backbones (random init when empty).
     visual_weights: str | None = None
+    # Channels of the first stage of `small-cnn` (a multiple of 8; the tests' toy tower).
     small_cnn_width: int = 32
 
     def __post_init__(self) -> None:

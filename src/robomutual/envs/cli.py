@@ -17,7 +17,9 @@ class DemosConfig(RunConfig):
     suite: str = "ambiguous"
     # Only these tasks of the suite (comma-free list: --tasks='[faucet-open,faucet-close]'); default all.
     tasks: list[str] | None = None
+    # Successful demos kept per task.
     num_demos: int = 50
+    # Size the cameras render at (px, square).
     image_size: int = 96
     # Episode step budget; default: each task's own (300, or more for slow experts).
     max_steps: int | None = None

@@ -185,7 +185,7 @@ def make_jobs(suite: str, out_dir: Path, num_demos: int, seed: int, image_size: 
     """One job per task; ``max_steps=None`` uses each task's own episode budget."""
     if suite not in SUITES:
         raise InputError(f"demos are generated for the built-in suites {SUITES}, not {suite!r}: LIBERO has no "
-                         "scripted experts, so use its official datasets (see docs/guide.md, section LIBERO environments)")
+                         "scripted experts, so use its official datasets (see docs/data.md, section LIBERO environments)")
     check_image_size(image_size)
     if num_demos < 1:
         raise InputError(f"num_demos={num_demos} must be >= 1")

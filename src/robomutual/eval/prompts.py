@@ -4,7 +4,8 @@
   training data, chosen per episode), or a user's JSON file mapping task names to lists of instructions.
 - visual: the first and last agent-view frame of a HELD-OUT demo of the task (a demo from a separate prompt
   dataset, generated with another seed, so never the evaluated episode's own initial state).
-- controls: ``wrong`` gives each episode the prompt of another task of the same family; ``blind`` a zero goal.
+- controls: ``wrong`` gives each episode the prompt of another task of the same family; ``blind`` no prompt (the policy's learned null goal;
+  a zero goal for a policy trained without goal dropout).
 """
 
 from __future__ import annotations

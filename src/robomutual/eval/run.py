@@ -38,30 +38,43 @@ from robomutual.runs import RunConfig, make_run_dir
 
 @dataclass
 class EvalConfig(RunConfig):
+    # Short name for the run; part of the output folder's name.
     name: str = "eval"
     # Policy checkpoint folder (a `checkpoints/<step>` or `checkpoints/last` of `robomutual train`).
     policy: str | None = None
     # Encoder folder; default: the one the policy records.
     encoder_dir: str | None = None
+    # Built-in suite (ambiguous | mt10 | mt50) or LIBERO suite (libero_goal, ...) to roll out in.
     suite: str = "ambiguous"
+    # Only these tasks of the suite (--tasks='[faucet-open,faucet-close]'); default: all.
     tasks: list[str] | None = None
     # visual | text | paraphrase | custom_text
     prompt: str = "visual"
-    # matched | wrong (another task of the same family) | blind (zero goal vector)
+    # matched | wrong (another task of the same family) | blind (no prompt: the policy's learned null goal, or a
+    # zero goal for a policy trained without goal dropout)
     control: str = "matched"
     # Held-out demos for visual prompts (generated with another seed than the training demos).
     prompt_dataset: str | None = None
     # JSON file {task: [instructions...]} for prompt=custom_text.
     instructions: str | None = None
+    # Episodes per task.
     episodes: int = 10
     # Steps per episode; default: each task's budget.
     max_steps: int | None = None
+    # End an episode once its any-step outcome is fixed (its first success; for the wrong control, the prompted
+    # task's first success); only the any-step success is then reported.
     early_stop: bool = False
+    # Size the cameras render at (px, square); the policy resizes to its own input size.
     image_size: int = 96
+    # ddpm | ddim; default: the sampler the checkpoint's config names (training is the same for both).
     sampler: str | None = None
+    # ensemble (temporal ensembling of overlapping chunks, a prediction every step) | receding (execute a whole chunk, then predict).
     execution: str = "ensemble"
+    # Processes running episodes (each renders with one thread).
     workers: int = 2
+    # Episodes per task saved as video.
     videos_per_task: int = 1
+    # mp4 | gif.
     video_format: str = "mp4"
     # ws://host:port of a `robomutual serve` (instead of --policy): the rollouts ask it for action chunks.
     # Success equals in-process eval's exactly because the server runs each request alone: with --workers > 1

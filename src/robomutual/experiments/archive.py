@@ -50,6 +50,7 @@ DIGESTED_SUFFIXES = (".safetensors", ".hdf5")
 
 @dataclass
 class ArchiveConfig(RunConfig):
+    # Short name for the run; part of the output folder's name.
     name: str = "archive"
     # A grid folder of `robomutual experiment` (also accepted as the first positional argument).
     grid_dir: str | None = None
@@ -196,12 +197,13 @@ def _copy_stages(source: Path, target: Path, stages: dict[str, list[str]]) -> No
         _atomic_copy(source / name, target / name)
 
 
-def install_carried_stages(archive: Path, shared: Path) -> list[str]:
-    """Put the archive's carried stages into a grid folder's ``shared`` where it lacks them; the markers of the
-    stages installed. A stage the folder already finished must hold the same weights and statistics, or nothing
-    is installed (a grid folder never mixes an encoder of one machine with embeddings of another)."""
-    stages = carried_stages(archive / "shared")
-    finished_here = {m: _weights_differ(archive / "shared", shared, files) for m, files in stages.items()
+def install_carried_stages(stages_dir: Path, shared: Path) -> list[str]:
+    """Put the carried stages of an archive (its ``shared/`` folder, ``stages_dir``) into a grid folder's ``shared``
+    where it lacks them; the markers of the stages installed. A stage the folder already finished must hold the
+    same weights and statistics, or nothing is installed (a grid folder never mixes an encoder of one machine with
+    embeddings of another)."""
+    stages = carried_stages(stages_dir)
+    finished_here = {m: _weights_differ(stages_dir, shared, files) for m, files in stages.items()
                      if (shared / m).is_file()}
     differ = [f"{marker}: {', '.join(files)}" for marker, files in finished_here.items() if files]
     if differ:
@@ -209,7 +211,7 @@ def install_carried_stages(archive: Path, shared: Path) -> list[str]:
                          "nothing was imported; import into a fresh --output_dir, where the archive's stages are "
                          "installed instead of computed")
     missing = {m: files for m, files in stages.items() if not (shared / m).is_file()}
-    _copy_stages(archive / "shared", shared, missing)
+    _copy_stages(stages_dir, shared, missing)
     return sorted(missing)
 
 
@@ -372,7 +374,7 @@ def _digest_differences(cell_id: str, recorded: dict, here: dict[str, str]) -> l
 
 
 def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], grid_file: str | Path,
-                   merge_timing: Callable[[Path], None] | None = None) -> int:
+                   merge_timing: Callable[[Path], None] | None = None, stages: str | Path | None = None) -> int:
     """Copy into ``runner``'s grid folder the archived cells among ``cells`` that it has not finished, after
     checking that the archive holds this grid and that the data regenerated here has the archived digests, then
     installing the archive's carried stages where the folder lacks them, checking that every imported cell's shared
@@ -391,6 +393,17 @@ def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], g
                          f"{grid_file}; run without --import_results, or with the archive of this grid")
     archived = {c.relative_to(archive / "cells").as_posix(): c for c in finished_cells(archive)}
     chosen = [c for c in cells if c.id in archived and not runner.finished(c)]
+    stages_dir = Path(stages) if stages is not None else archive / "shared"
+    if stages is not None and not carried_stages(stages_dir):
+        raise InputError(f"--import_stages={stages} holds no finished shared stage (no *done.json with its files): "
+                         "pass the `shared/` folder `robomutual archive` wrote beside the cells")
+    if chosen and not carried_stages(stages_dir):
+        # git keeps an archive's text only (results/*/shared/ is ignored): from a clone the stages are computed here
+        print(f"[experiment] note: {archive} carries no shared stages (encoders, statistics, embeddings: git keeps "
+              "only an archive's text), so those this grid folder lacks are computed here, and its cells are imported "
+              "only where their digests match this machine's; on another CPU model the encoder will differ and the import will be "
+              "refused. To resume elsewhere, bring the `shared/` folder `robomutual archive` wrote and pass "
+              "--import_stages=<it>", flush=True)
     mismatches, notices, recorded_inputs = [], set(), {}
     for cell in chosen:
         _check_complete(archived[cell.id])
@@ -404,7 +417,7 @@ def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], g
         mismatches += _digest_differences(cell.id, recorded_inputs[cell.id], here)
     installed: list[str] = []
     if not mismatches:
-        installed = install_carried_stages(archive, runner.shared) if chosen else []
+        installed = install_carried_stages(stages_dir, runner.shared) if chosen else []
         if installed:
             print(f"[experiment] installed the archive's shared stages: {', '.join(installed)}", flush=True)
     here_environment = environment(runner.threads or 0)

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import itertools
 import tomllib
-from dataclasses import dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 from robomutual.encoders.multimodal import EncoderConfig
@@ -46,7 +46,7 @@ EVAL_MODALITIES = ("visual", "text", "paraphrase", "blind")
 NARROW_TASKS = ("button-press", "coffee-button", "dial-turn", "hammer", "lever-pull", "plate-slide", "sweep",
                 "shelf-place")
 PRETRAIN_KEYS = ("steps", "batch_size", "brightness", "crop_scale_min", "bf16", "channels_last", "logit_scale",
-                 "lr", "loss", "mask_same_instruction", "learn_logit_scale", "endpoint_prob", "center_text")
+                 "lr", "loss", "mask_same_instruction", "learn_logit_scale", "endpoint_prob", "center_text", "recipe")
 
 
 @dataclass(frozen=True)
@@ -270,7 +270,7 @@ def parse_grid(data: dict, source: Path | None = None) -> Grid:
                                      f"{where} [encoder]")
     encoder = EncoderSpec(encoder_config, pretrain, narrow, narrow_overrides)
     if encoder.pretrained:
-        _dataclass_from(EncoderConfig, {**vars(encoder_config), **narrow_overrides}, f"{where} [encoder] narrow_overrides")
+        _dataclass_from(EncoderConfig, {**asdict(encoder_config), **narrow_overrides}, f"{where} [encoder] narrow_overrides")
 
     pol = dict(data.get("policy", {}))
     loop_keys = ("steps", "batch_size", "warmup_steps", "steps_by_train", "early_frames", "early_fraction")

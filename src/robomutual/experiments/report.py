@@ -30,6 +30,7 @@ MAIN_METHODS = ("robomutual", "narrow", "synthetic", "no_collapse")
 
 @dataclass
 class ReportConfig(RunConfig):
+    # Short name for the run; part of the output folder's name.
     name: str = "report"
     # A grid folder of `robomutual experiment` (also accepted as the first positional argument).
     grid_dir: str | None = None

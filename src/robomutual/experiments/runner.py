@@ -63,12 +63,14 @@ PROMPT_OF_EVAL = {"visual": ("visual", "matched"), "text": ("text", "matched"),
 
 @dataclass
 class ExperimentConfig(RunConfig):
+    # Short name for the run; part of the output folder's name.
     name: str = "experiment"
     # The grid file (TOML or YAML); also accepted as the first positional argument.
     grid: str | None = None
     # Run only the cells whose id matches one of these comma-separated shell-style patterns
     # (ids: suite/method/train-x/eval-y/seed-n).
     only: str | None = None
+    # Show progress bars.
     progress: bool = True
     # Where the cells run (robomutual.experiments.launchers): local (this machine) | ray | slurm.
     launcher: str = "local"
@@ -78,10 +80,15 @@ class ExperimentConfig(RunConfig):
     ray_address: str | None = None
     # CPUs / GPUs one training group needs on Ray or SLURM; default: the grid's [launcher] table (1 CPU, 0 GPU)
     num_cpus: float | None = None
+    # GPUs one training group needs on Ray or SLURM (fractions share a GPU on Ray); default: the grid's [launcher] table
     num_gpus: float | None = None
     # An archive of this grid's finished cells (`robomutual archive`, e.g. from another machine): copied in first,
     # where this machine regenerates the same inputs (content digests), so the grid resumes from them
     import_results: str | None = None
+    # With --import_results: the archive's shared stages (the `shared/` folder `robomutual archive` wrote beside the
+    # cells: encoder weights, gap statistics, embedding caches), when they are not inside the archive (a git clone
+    # of one holds its text only); default: <import_results>/shared
+    import_stages: str | None = None
     # With --import_results: copy the archive in and stop, running no cell (then pick the cells to run with --only;
     # without this flag, an import goes on to run every selected cell the archive lacks)
     import_only: bool = False
@@ -163,9 +170,9 @@ class GridRunner:
                     if not g.encoder.narrow_overrides:
                         raise InputError("encoder.steps = 0 with the narrow method needs encoder.narrow_overrides "
                                          "(e.g. the narrow checkpoint): otherwise narrow == broad")
-                    config = EncoderConfig(**{**vars(config), **g.encoder.narrow_overrides})
+                    config = EncoderConfig(**{**asdict(config), **g.encoder.narrow_overrides})
                 MultimodalEncoder(config).save(out / "encoder")
-                return {"encoder": str(out / "encoder"), "pretrained": False, "config": vars(config)}
+                return {"encoder": str(out / "encoder"), "pretrained": False, "config": asdict(config)}
             resume = str(out) if (out / "checkpoints" / "last").exists() else None
             p = g.encoder.pretrain
             pretrain(PretrainConfig(datasets=datasets, encoder=g.encoder.config, output_dir=out, threads=self.threads,
@@ -484,6 +491,8 @@ def run_experiment(cfg: ExperimentConfig) -> Path:
 
     if not cfg.grid:
         raise InputError("a grid file is required: `robomutual experiment grids/builtin.toml`")
+    if cfg.import_stages and not cfg.import_results:
+        raise InputError("--import_stages names an archive's shared stages: it needs --import_results=<archive>")
     if cfg.import_only and not cfg.import_results:
         raise InputError("--import_only copies an archive in and runs no cell: it needs --import_results=<archive> "
                          "(written by `robomutual archive`)")
@@ -509,7 +518,8 @@ def run_experiment(cfg: ExperimentConfig) -> Path:
     # the session's time counts from here, the import's regenerated shared stages included
     with SessionTiming(root / "timing.json", len(cells), launcher_info) as timing:
         if cfg.import_results:
-            import_archive(runner, cfg.import_results, cells, cfg.grid, merge_timing=timing.merge)
+            import_archive(runner, cfg.import_results, cells, cfg.grid, merge_timing=timing.merge,
+                           stages=cfg.import_stages)
         if cfg.import_only:
             left = [c for c in cells if not runner.finished(c)]
             groups = sorted({c.training_id for c in left})

@@ -18,8 +18,13 @@ from robomutual.runtime import configure_threads
 
 @dataclass
 class GapFitConfig(RunConfig):
-    # Embedding file written by `robomutual embed` (safetensors).
+    # Embedding file written by `robomutual embed` (safetensors); or --dataset with --encoder_dir instead.
     embeddings: Path | None = None
+    # Instead of --embeddings: a folder of episode files to embed first (the paper's D_O: the encoder's pretraining
+    # corpus, e.g. data/corpus_mt50_policycam_96px), with the encoder of --encoder_dir. Never the evaluation prompts.
+    dataset: str | None = None
+    # The encoder folder (`<pretrain run>/encoder`) that embeds --dataset; the statistics record its identity.
+    encoder_dir: str | None = None
     gap: GapConfig = field(default_factory=GapConfig)
 
 
@@ -40,9 +45,25 @@ def _require_embeddings(path: Path | None) -> EmbeddingSet:
     return EmbeddingSet.load(path)
 
 
+def _fit_embeddings(cfg: GapFitConfig) -> EmbeddingSet:
+    """The embeddings to fit on: --embeddings, or --dataset embedded by --encoder_dir's encoder (one command for the
+    corpus statistics instead of `embed` then `gap fit`)."""
+    if cfg.dataset is None:
+        if cfg.encoder_dir is not None:
+            raise InputError("--encoder_dir embeds --dataset: pass --dataset=<episode folder> too, or only --embeddings")
+        return _require_embeddings(cfg.embeddings)
+    if cfg.embeddings is not None or cfg.encoder_dir is None:
+        raise InputError("pass either --embeddings=<file>, or --dataset=<episode folder> with --encoder_dir=<encoder "
+                         f"folder> (got embeddings={cfg.embeddings}, dataset={cfg.dataset}, encoder_dir={cfg.encoder_dir})")
+    from robomutual.embed import embed_dataset
+    from robomutual.encoders.multimodal import MultimodalEncoder
+
+    return embed_dataset(MultimodalEncoder.load(cfg.encoder_dir), cfg.dataset)
+
+
 def gap_fit(cfg: GapFitConfig) -> Path:
     configure_threads(cfg.threads)
-    embeddings = _require_embeddings(cfg.embeddings)
+    embeddings = _fit_embeddings(cfg)
     stats = fit_stats(embeddings)
     run_dir = make_run_dir("gap fit", cfg)
     stats.save(run_dir / "gap_stats.safetensors")

@@ -32,19 +32,24 @@ MODALITIES = ("visual", "text")
 
 @dataclass
 class GapConfig:
-    """How to close the modality gap.
+    """How to close the modality gap: collapse both modalities' embeddings, corrupt the training goals.
 
-    collapse: none | centralize (subtract each modality's mean) | delete (drop the dimensions with the largest
-        mean difference: ``delete_k`` of them if it is set, else ``delete_fraction`` of the embedding's dimension,
-        rounded, at least one; the paper deletes 80 of 1024 = 0.078) | both (centralize, then delete).
-    corrupt: none | cosine (cosine-similarity noise, ``alpha``) | gaussian (``gaussian_std``); training only.
+    (Each field's comment is its --help line; the field names are kept out of this docstring because draccus
+    reads a line starting with a field's name as that field's definition.)
     """
 
+    # none | centralize (subtract each modality's mean) | delete (drop the dimensions with the largest mean
+    # difference: delete_k of them if set, else delete_fraction of the dimension) | both (centralize, then delete)
     collapse: str = "centralize"
+    # delete / both: how many dimensions to drop; default: delete_fraction of the embedding's dimension.
     delete_k: int | None = None
+    # delete / both without delete_k: this share of the dimensions, rounded, at least one (the paper: 80 / 1024).
     delete_fraction: float = 80 / 1024
+    # Noise on training goals only: none | cosine (cosine-similarity noise, alpha) | gaussian (gaussian_std).
     corrupt: str = "cosine"
+    # cosine noise: each noisy goal's cosine with its clean self is drawn from U[alpha, 1].
     alpha: float = 0.2
+    # gaussian noise: standard deviation of the noise added to each dimension of the unit goal (then renormalised).
     gaussian_std: float = 0.1
 
     def __post_init__(self) -> None:

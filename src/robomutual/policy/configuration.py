@@ -13,11 +13,11 @@ training frame, so a training step costs an MLP step (docs/ladder.md: frozen fea
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass, field, fields
 
 from robomutual.errors import InputError
 from robomutual.gap.reducer import GapConfig
+from robomutual.presets import apply_preset, records_explicit_fields
 from robomutual.runtime import native_bf16
 
 BACKBONES = ("resnet18", "resnet34", "convnet", "frozen")
@@ -26,25 +26,10 @@ FROZEN_LAYERS = ("layer2", "layer3", "layer4")
 MODALITIES = ("visual", "text", "both")
 
 
-def _records_explicit_fields(cls: type) -> type:
-    """Wrap the dataclass ``__init__`` so an instance knows which fields its caller set (``_explicit``): a
-    profile then fills only the others. (draccus, grid files and ``from_dict`` pass only the fields they have.)"""
-    generated = cls.__init__
-    names = [f.name for f in fields(cls)]
-
-    @functools.wraps(generated)
-    def __init__(self, *args, **kwargs) -> None:
-        self._explicit = frozenset(names[:len(args)]) | frozenset(kwargs)
-        generated(self, *args, **kwargs)
-
-    cls.__init__ = __init__
-    return cls
-
-
-@_records_explicit_fields
+@records_explicit_fields
 @dataclass
 class PolicyConfig:
-    # paper | cpu | custom: a named profile sets the fields it lists (see PROFILES) that the caller did not set
+    # cpu | cpu_frozen | cpu_resnet | paper | custom: a named profile sets the fields it lists (see PROFILES) that the caller did not set
     # (--policy.goal_dropout=0 with the cpu profile is 0). dataclasses.replace passes every field, so replacing
     # `profile` alone applies nothing: build a new PolicyConfig(profile=...) instead.
     profile: str = "cpu"
@@ -53,30 +38,46 @@ class PolicyConfig:
     backbone: str = "resnet18"
     # frozen backbone: the encoder tower's architecture (set from the encoder when training) and where it is cut
     frozen_arch: str = "resnet18"
+    # frozen backbone: the last ResNet stage kept (layer2 | layer3 | layer4); its map is what the heads read.
     frozen_layer: str = "layer3"
     # frozen backbone: FiLM the map's channels by the goal before the head's projection (besides the head's FiLM)
     frozen_map_film: bool = False
+    # Square size the camera views are resized to before the image encoder.
     image_size: int = 64
     feature_dim: int = 512  # per view (ResNet18/34 width; convnet projects its flattened map to this)
     conv_widths: tuple[int, ...] = (32, 64, 128, 256)  # convnet stage widths
     film_hidden_mult: int = 4  # FiLM MLP: cond -> mult*C -> 2C
+    # Robot state entries the policy reads; `train` sets it from the dataset (built-in suites: hand xyz + gripper = 4).
     state_dim: int = 4
+    # Action entries per step; `train` sets it from the dataset (built-in suites: delta xyz + gripper = 4; LIBERO: 7).
     action_dim: int = 4
+    # Actions predicted per call (the action chunk).
     chunk: int = 6
+    # Width of the residual-MLP denoiser.
     mlp_width: int = 256
+    # Residual blocks of the denoiser.
     mlp_blocks: int = 3
+    # Hidden width of a residual block, as a multiple of mlp_width.
     mlp_expansion: int = 4
+    # Dropout at the start of every residual block.
     dropout: float = 0.1
+    # Random Fourier features of the diffusion step (IDQL's time embedding).
     time_fourier_dim: int = 32
+    # Standard deviation of those features' frequencies.
     time_fourier_std: float = 0.2
+    # Width of the time embedding after its MLP.
     time_dim: int = 256
+    # DDPM training steps T (and the steps the ddpm sampler takes).
     diffusion_steps: int = 25
     # noise draws per training sample: the denoiser sees `noise_samples` (noise, t) pairs per image encoding
     noise_samples: int = 1
+    # Noise schedule: the continuous VP-SDE's beta at normalised time 0 (IDQL's; the discrete betas are ~beta / T).
     beta_min: float = 0.1
+    # Noise schedule: the continuous VP-SDE's beta at normalised time 1.
     beta_max: float = 10.0
     # ddpm (ancestral, all T steps) | ddim (with `ddim_steps`)
     sampler: str = "ddpm"
+    # Steps the ddim sampler takes (at most diffusion_steps).
     ddim_steps: int = 10
     # goal conditioning: which prompt modality the policy trains on, and how the gap is closed
     train_modality: str = "visual"
@@ -96,15 +97,11 @@ class PolicyConfig:
     bf16: bool = False
     # bf16 also when acting (off: at batch 1 on a CPU, bf16 convolutions are slower than fp32)
     bf16_inference: bool = False
+    # channels_last memory format for the convolutions (faster on CPUs with bf16).
     channels_last: bool = True
 
     def __post_init__(self) -> None:
-        if self.profile not in PROFILES:
-            raise InputError(f"profile={self.profile!r} is not one of {tuple(PROFILES)}")
-        explicit = getattr(self, "_explicit", frozenset())
-        for key, value in PROFILES[self.profile].items():
-            if key not in explicit:
-                setattr(self, key, value)
+        apply_preset(self, PROFILES, self.profile, "profile")
         if self.backbone not in BACKBONES:
             raise InputError(f"backbone={self.backbone!r} is not one of {BACKBONES}")
         if self.train_modality not in MODALITIES:

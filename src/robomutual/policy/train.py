@@ -42,6 +42,7 @@ from robomutual.policy.goal_check import GoalCheck
 from robomutual.policy.modeling import RoboMutualPolicy
 from robomutual.policy.networks import FrozenViewHead
 from robomutual.policy.normalization import MinMax
+from robomutual.presets import explicit_fields
 from robomutual.runs import RunConfig, make_run_dir
 from robomutual.runtime import configure_threads, seed_everything, warn_if_emulated_bf16
 from robomutual.training import Loggers, TrainingProgress, ema_decay, update_ema, warmup_cosine
@@ -49,18 +50,26 @@ from robomutual.training import Loggers, TrainingProgress, ema_decay, update_ema
 
 @dataclass
 class TrainConfig(RunConfig):
+    # Short name for the run; part of the output folder's name.
     name: str = "policy"
     # Folder of episode HDF5 files, and its embedding file from `robomutual embed`.
     dataset: str | None = None
+    # The embedding file of --dataset (from `robomutual embed`).
     embeddings: str | None = None
     # The encoder that produced the embeddings (recorded for inference; its identity must match).
     encoder_dir: str | None = None
     policy: PolicyConfig = field(default_factory=PolicyConfig)
+    # Optimiser steps.
     steps: int = 20000
+    # Observations per step (each with policy.noise_samples noise draws).
     batch_size: int = 64
+    # Peak learning rate (AdamW), after a linear warm-up, then cosine decay to min_lr.
     lr: float = 3e-4
+    # AdamW weight decay.
     weight_decay: float = 0.0
+    # Linear learning-rate warm-up steps.
     warmup_steps: int = 500
+    # Learning rate at the last step.
     min_lr: float = 1e-6
     # Exponential moving average of the weights (0 = off); the EMA weights are what the checkpoint serves.
     ema: float = 0.0
@@ -70,14 +79,21 @@ class TrainConfig(RunConfig):
     gap_stats: str | None = None
     # Oversample the first `early_frames` steps of each demo: `early_fraction` of every batch is drawn there.
     early_frames: int = 12
+    # Share of every batch drawn from the first early_frames steps of the demos (0: uniform).
     early_fraction: float = 0.0
     # Own-goal vs sibling-goal loss on early frames (see policy.goal_check), every this many steps (0 = off).
     goal_check_every: int = 250
+    # Write a resumable checkpoint every this many steps (and at the last).
     save_every: int = 5000
+    # Log loss, learning rate and throughput every this many steps.
     log_every: int = 50
+    # Checkpoint folder, or a run folder whose checkpoints/last is used: continue exactly from there.
     resume: str | None = None
+    # Also log to TensorBoard (the `logging` extra).
     tensorboard: bool = False
+    # Also log to Weights & Biases (the `logging` extra).
     wandb: bool = False
+    # Show a progress bar.
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -102,7 +118,7 @@ def configure_frozen_tower(pcfg: PolicyConfig, encoder: MultimodalEncoder | None
     if arch not in FROZEN_ARCHS:
         raise IncompatibleError(f"backbone='frozen' needs a torchvision ResNet tower {FROZEN_ARCHS}; the encoder's is "
                                 f"{arch!r}: pick another --policy.backbone")
-    if "image_size" in getattr(pcfg, "_explicit", frozenset()) and pcfg.image_size != size:
+    if "image_size" in explicit_fields(pcfg) and pcfg.image_size != size:
         raise InputError(f"--policy.image_size={pcfg.image_size}, but the frozen tower was trained at the encoder's "
                          f"image_size={size}: leave --policy.image_size unset (it follows the encoder)")
     pcfg.frozen_arch, pcfg.image_size = arch, size

@@ -1,12 +1,18 @@
 """``robomutual pretrain``: DecisionNCE on episode files; only the visual tower trains.
 
     robomutual pretrain --datasets='[data/corpus_mt50_policycam_96px]' --steps=1500 --batch_size=64
+    robomutual pretrain --recipe=decisionnce ...   # DecisionNCE's own settings (for a CLIP initialisation)
     torchrun --nproc_per_node=2 -m robomutual.cli pretrain ...     # DDP: gloo on CPU, NCCL on GPUs
 
 Per step: every rank embeds its share of frame pairs, the pairs and instruction embeddings of all ranks are
 gathered (with gradients), and each rank computes the loss over the global batch, so B per rank x world
 processes behaves like one batch of B x world. Instruction embeddings come from the frozen text tower once,
 at start-up, for every distinct instruction of the data.
+
+``--recipe`` names a preset of six loss and augmentation fields; a flag given explicitly wins over it. ``scratch``
+(the default, and the fields' defaults) is what works from a random initialisation on this project's data (the
+quickstart's encoder: docs/results.md, "Encoder recipe"); ``decisionnce`` is DecisionNCE's released settings, which
+stayed at chance from random init here and suit a CLIP initialisation.
 """
 
 from __future__ import annotations
@@ -28,30 +34,61 @@ from robomutual.data.episodes import index_episodes
 from robomutual.distributed import DistInfo, gather_with_grad, init_distributed, print0, shared_run_dir
 from robomutual.encoders.multimodal import EncoderConfig, MultimodalEncoder
 from robomutual.errors import InputError
+from robomutual.presets import apply_preset, explicit_fields, records_explicit_fields
 from robomutual.pretrain.losses import decisionnce_p_loss, decisionnce_t_loss
 from robomutual.pretrain.pairs import FramePairDataset, StepBatchSampler
 from robomutual.runs import RunConfig, make_run_dir
 from robomutual.runtime import configure_threads, seed_everything, warn_if_emulated_bf16
 from robomutual.training import Loggers, TrainingProgress, warmup_cosine
 
+# The visual tower's input size when pretraining from scratch on a CPU (the quickstart's and the grids' encoder).
+PRETRAIN_IMAGE_SIZE = 64
 
+
+def keep_encoder_size(encoder: EncoderConfig, size: int = PRETRAIN_IMAGE_SIZE) -> None:
+    """draccus rebuilds a nested ``encoder`` from its --encoder.* flags alone, so ``--encoder.visual=resnet34`` would
+    drop a verb's 64 px default for EncoderConfig's own 96: put it back unless --encoder.image_size was given."""
+    if "image_size" not in explicit_fields(encoder):
+        encoder.image_size = size
+
+
+# The loss and augmentation fields each --recipe sets (unless the flag is given).
+PRETRAIN_RECIPES: dict[str, dict[str, object]] = {
+    # from random init: same-instruction masking, a learned temperature from CLIP's 1/0.07, pairs that are always
+    # the clip's (first, last) frames, mild augmentation (held-out retrieval 0.65-0.68 V->T at 400 steps, against
+    # chance with DecisionNCE's settings: docs/results.md, "Encoder recipe")
+    "scratch": {"mask_same_instruction": True, "learn_logit_scale": True, "logit_scale": 14.3, "endpoint_prob": 1.0,
+                "crop_scale_min": 0.8, "brightness": 0.0},
+    # DecisionNCE's released settings (a fixed logit scale of 100 suits its CLIP initialisation)
+    "decisionnce": {"mask_same_instruction": False, "learn_logit_scale": False, "logit_scale": 100.0,
+                    "endpoint_prob": 0.0, "crop_scale_min": 0.2, "brightness": 0.5},
+}
+
+
+@records_explicit_fields
 @dataclass
 class PretrainConfig(RunConfig):
+    # Short name for the run; part of the output folder's name.
     name: str = "pretrain"
     # Folders (or files) of episode HDF5 files, ours or LIBERO's; mixed with `weights` (default: equal).
     datasets: list[str] = field(default_factory=lambda: ["data/corpus_mt50_policycam_96px"])
+    # Mixture weights of the datasets, one per entry (default: equal).
     weights: list[float] | None = None
-    encoder: EncoderConfig = field(default_factory=lambda: EncoderConfig(visual="resnet18", image_size=64))
+    # scratch (what works from random init) | decisionnce (DecisionNCE's settings): sets the six fields marked
+    # "recipe" below unless their flag is given; the defaults shown are scratch's
+    recipe: str = "scratch"
+    encoder: EncoderConfig = field(default_factory=lambda: EncoderConfig(visual="resnet18", image_size=PRETRAIN_IMAGE_SIZE))
     # t: DecisionNCE-T (embedding difference vs instruction) | p: DecisionNCE-P (difference of cosines)
     loss: str = "t"
-    # DecisionNCE's fixed 100 suits a CLIP initialisation; from random init a learned temperature starting at
-    # CLIP's 1/0.07 (learn_logit_scale, capped at 100) trains faster
-    logit_scale: float = 100.0
-    learn_logit_scale: bool = False
-    # Leave the other samples of the same instruction out of each row and column (they are not negatives).
-    mask_same_instruction: bool = False
-    # Probability that a pair is the clip's (first, last) frame, the pair a visual goal is made of.
-    endpoint_prob: float = 0.0
+    # recipe. The (initial) logit scale: DecisionNCE's fixed 100 suits a CLIP initialisation; from random init a
+    # learned temperature starting at CLIP's 1/0.07 trains faster
+    logit_scale: float = 14.3
+    # recipe. Learn the temperature (CLIP-style, capped at 100) instead of keeping logit_scale fixed.
+    learn_logit_scale: bool = True
+    # recipe. Leave the other samples of the same instruction out of each row and column (they are not negatives).
+    mask_same_instruction: bool = True
+    # recipe. Probability that a pair is the clip's (first, last) frame, the pair a visual goal is made of.
+    endpoint_prob: float = 1.0
     # Contrast with the instructions' embeddings minus their mean (over the corpus's distinct instructions).
     # The frozen text tower puts opposite instructions close together (MiniLM: cos("open the drawer", "close the
     # drawer") = 0.905); their shared component is what centralize removes later, so the visual goals learn
@@ -59,29 +96,45 @@ class PretrainConfig(RunConfig):
     center_text: bool = False
     # Global batch (frame pairs per step over all processes).
     batch_size: int = 64
+    # Optimiser steps.
     steps: int = 1500
+    # Peak learning rate (AdamW), after a linear warm-up, then cosine decay.
     lr: float = 3e-4
+    # AdamW weight decay of the weight matrices (not of norms and biases).
     weight_decay: float = 1e-4
+    # Linear learning-rate warm-up steps.
     warmup_steps: int = 100
+    # Final learning rate as a share of lr.
     min_lr_ratio: float = 0.01
-    crop_scale_min: float = 0.2
-    brightness: float = 0.5
+    # recipe. Smallest crop (share of the frame's area) of the random resized crop both frames of a pair share.
+    crop_scale_min: float = 0.8
+    # recipe. Brightness jitter per frame: a factor drawn from [1 - brightness, 1 + brightness].
+    brightness: float = 0.0
+    # bf16 autocast (fast only where the CPU or GPU computes bf16 natively).
     bf16: bool = False
     # channels_last memory format for the visual tower (faster convolutions on CPU with bf16)
     channels_last: bool = False
     # Read every corpus frame into memory first (about 2 GB for the built-in corpus at 96 px); then
     # num_workers=0 is fastest, since loader processes compete with the model for the CPU.
     preload: bool = False
+    # DataLoader processes reading frames (0: in this process).
     num_workers: int = 1
+    # Write a resumable checkpoint every this many steps.
     save_every: int = 500
+    # Log loss, learning rate and throughput every this many steps.
     log_every: int = 20
     # Checkpoint folder, or a run folder whose checkpoints/last is used: continue exactly from there.
     resume: str | None = None
+    # Also log to TensorBoard (the `logging` extra).
     tensorboard: bool = False
+    # Also log to Weights & Biases (the `logging` extra).
     wandb: bool = False
+    # Show a progress bar.
     progress: bool = True
 
     def __post_init__(self) -> None:
+        apply_preset(self, PRETRAIN_RECIPES, self.recipe, "recipe")
+        keep_encoder_size(self.encoder)
         if self.loss not in ("t", "p"):
             raise InputError(f"loss={self.loss!r} must be 't' (DecisionNCE-T) or 'p' (DecisionNCE-P)")
         if not 0 < self.logit_scale <= 100:
@@ -121,6 +174,24 @@ def contrastive_loss(model: torch.nn.Module, encoder: MultimodalEncoder, frames:
     return decisionnce_p_loss(first, last, text_all, logit_scale, ids)
 
 
+# the settings that define a pretraining run's data and loss: a resumed run must keep them
+RESUME_KEYS = ("loss", "batch_size", "center_text", *PRETRAIN_RECIPES["scratch"])
+
+
+def check_resume_settings(cfg: PretrainConfig, saved_json: str | None) -> None:
+    """Refuse to resume with other loss or data settings than the checkpoint's run (a silent change of, say, the
+    frame pairs would continue another recipe from the old weights)."""
+    if saved_json is None:
+        return
+    saved = json.loads(saved_json)
+    changed = [f"{key}={saved[key]!r} there, {getattr(cfg, key)!r} here" for key in RESUME_KEYS
+               if key in saved and saved[key] != getattr(cfg, key)]
+    if changed:
+        raise InputError(f"--resume={cfg.resume}: the run was started with other settings ({'; '.join(changed)}); "
+                         "pass the checkpoint's values as flags (a run started before 2026-12-18 without recipe flags "
+                         "used DecisionNCE's: --recipe=decisionnce)")
+
+
 class LogitScale(torch.nn.Module):
     """A learned temperature kept as log(scale), clamped to at most ``cap`` (CLIP's parameterisation)."""
 
@@ -147,6 +218,7 @@ def pretrain(cfg: PretrainConfig) -> Path:
         encoder = MultimodalEncoder.load(ckpt / "encoder")
         state = load_training_state(ckpt)
         start_step = int(state["step"])
+        check_resume_settings(cfg, state.get("config"))
     else:
         encoder = MultimodalEncoder(cfg.encoder)
     encoder.to(info.device)

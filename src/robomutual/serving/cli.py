@@ -15,6 +15,7 @@ from robomutual.runs import RunConfig, make_run_dir
 
 @dataclass
 class ServeConfig(RunConfig):
+    # Short name for the run; part of the output folder's name.
     name: str = "serve"
     # Policy checkpoint folder (a `checkpoints/last` of `robomutual train`).
     policy: str | None = None

@@ -1,0 +1,54 @@
+"""The docs: the CLI reference is what the configs give, every flag has a help line, the site builds strictly."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from robomutual import cli_reference
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_cli_reference_is_current():
+    """docs/cli.md equals what the verbs' configs render now: a flag added, renamed or re-documented without
+    regenerating the page fails here."""
+    assert (ROOT / "docs" / "cli.md").read_text() == cli_reference.render(), \
+        "docs/cli.md is stale: run `python -m robomutual.cli_reference`"
+
+
+def test_check_mode_detects_a_stale_reference(tmp_path):
+    out = tmp_path / "cli.md"
+    assert cli_reference.main(["--out", str(out)]) == 0
+    assert cli_reference.main(["--check", "--out", str(out)]) == 0
+    out.write_text(out.read_text().replace("| `--seed` |", "| `--sead` |", 1))
+    assert cli_reference.main(["--check", "--out", str(out)]) == 1
+
+
+def test_every_flag_has_a_help_line():
+    assert cli_reference.undocumented_flags() == {}
+
+
+def test_reference_lists_every_flag_of_every_verb():
+    """Each flag argparse knows for a verb appears in that verb's section (none dropped by the renderer)."""
+    text = cli_reference.render()
+    for name, verb in cli_reference.cli._verbs().items():
+        section = text.split(f"## robomutual {name}\n", 1)[1].split("\n## ", 1)[0]
+        _, actions = cli_reference._options(verb.config_class, name)
+        for action in actions:
+            assert f"| `{action.option_strings[0]}` |" in section, (name, action.option_strings[0])
+
+
+@pytest.mark.skipif(importlib.util.find_spec("mkdocs") is None, reason="the `docs` extra (mkdocs-material) is not installed")
+def test_docs_site_builds_strictly(tmp_path):
+    """`mkdocs build --strict`: a broken link or anchor, or a page left out of the nav, fails the build."""
+    env = {**os.environ, "NO_MKDOCS_2_WARNING": "1"}
+    run = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(tmp_path / "site")],
+                         cwd=ROOT, capture_output=True, text=True, env=env, timeout=300)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert (tmp_path / "site" / "cli" / "index.html").exists()
