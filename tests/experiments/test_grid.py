@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import yaml
 
 from robomutual.errors import InputError
-from robomutual.experiments.grid import load_grid, parse_grid
+from robomutual.experiments.grid import load_grid, parse_grid, read_grid_file
 from robomutual.experiments.methods import BUILTIN_METHODS
+from tests.experiments.conftest import TINY_GRID
 
 
 def _grid(**extra):
@@ -148,3 +151,36 @@ def test_a_block_may_set_its_own_seeds_and_episodes():
         parse_grid({"name": "g", "eval": {"early_stop": True, "success": "last"}, "cells": [{"eval": "text"}]})
     with pytest.raises(InputError, match=r"early_fraction=1\.5"):
         parse_grid({"name": "g", "policy": {"early_fraction": 1.5}, "cells": [{"eval": "text"}]})
+
+
+SHIPPED_GRIDS = sorted(Path(__file__).resolve().parents[2].glob("grids/*.toml")) + \
+    sorted(Path(__file__).resolve().parents[2].glob("examples/grids/*.toml"))
+
+
+@pytest.mark.parametrize("path", SHIPPED_GRIDS, ids=lambda p: f"{p.parent.name}/{p.name}")
+def test_every_shipped_grid_plans(path):
+    """Every grid file in grids/ and examples/grids/ plans: each stage's and cell's configs build (the LIBERO
+    grid's synthetic cells once failed only when run: the offline captioner cannot name LIBERO's tasks)."""
+    from robomutual.experiments.plan import plan_grid
+
+    grid = load_grid(path)
+    plan = plan_grid(grid)
+    assert sorted(c for cells in plan.groups.values() for c in cells) == sorted(c.id for c in grid.cells)
+    assert plan.stages
+
+
+def test_plan_refuses_cells_that_cannot_run_and_prints_without_working(tmp_path, capsys):
+    from robomutual.cli import main
+    from robomutual.experiments.plan import plan_grid
+
+    libero = load_grid("grids/libero_paper.toml")
+    offline = parse_grid({**read_grid_file("grids/libero_paper.toml"), "captions": {"captioner": "retrieval"}})
+    with pytest.raises(InputError, match="no caption phrasings"):
+        plan_grid(offline)
+    assert plan_grid(libero).inputs["weights/DecisionNCE-T.pth"] is False  # listed, not required, on this machine
+    grid = tmp_path / "g.toml"
+    grid.write_text(TINY_GRID.format(data=tmp_path / "data"))
+    assert main(["experiment", str(grid), "--plan", f"--output_dir={tmp_path / 'out'}"]) == 0
+    out = capsys.readouterr().out
+    assert "shared stages" in out and "training groups" in out
+    assert not (tmp_path / "out").exists() and not (tmp_path / "data").exists()  # nothing generated or written

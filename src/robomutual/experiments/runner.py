@@ -45,6 +45,7 @@ from robomutual.experiments.captions import (
     retrieval_captions,
 )
 from robomutual.experiments.grid import Cell, Grid, load_grid, parse_grid, read_grid_file
+from robomutual.experiments.plan import PROMPT_OF_EVAL, plan_grid
 from robomutual.experiments.timing import SessionTiming
 from robomutual.gap.report import fit_stats
 from robomutual.gap.stats import GapStats
@@ -55,11 +56,6 @@ from robomutual.runtime import configure_threads
 
 if TYPE_CHECKING:
     from robomutual.experiments.launchers import Launcher
-
-# eval modality -> (prompt, control) of `robomutual eval`
-PROMPT_OF_EVAL = {"visual": ("visual", "matched"), "text": ("text", "matched"),
-                  "paraphrase": ("paraphrase", "matched"), "blind": ("visual", "blind")}
-
 
 @dataclass
 class ExperimentConfig(RunConfig):
@@ -92,6 +88,9 @@ class ExperimentConfig(RunConfig):
     # With --import_results: copy the archive in and stop, running no cell (then pick the cells to run with --only;
     # without this flag, an import goes on to run every selected cell the archive lacks)
     import_only: bool = False
+    # Print the grid's plan (shared stages, training groups, cells, the inputs it reads as given) after building and
+    # validating every config its cells need, and stop: nothing is generated, trained or written
+    plan: bool = False
     # (--output_dir: the grid folder; default outputs/experiment/<grid name>, fixed so that a re-run resumes)
 
 
@@ -496,8 +495,13 @@ def run_experiment(cfg: ExperimentConfig) -> Path:
     if cfg.import_only and not cfg.import_results:
         raise InputError("--import_only copies an archive in and runs no cell: it needs --import_results=<archive> "
                          "(written by `robomutual archive`)")
-    check_launcher(cfg)
     grid = load_grid(cfg.grid)
+    cells = select_cells(grid.cells, cfg.only)
+    plan = plan_grid(grid, cells)  # every cell's configs validated before any work
+    if cfg.plan:
+        print("\n".join([f"[experiment {grid.name}] plan of {cfg.grid}:", *plan.lines()]), flush=True)
+        return Path(cfg.grid)
+    check_launcher(cfg)
     threads = configure_threads(cfg.threads)
     root = grid_folder(cfg, grid)
     root.mkdir(parents=True, exist_ok=True)
@@ -509,7 +513,6 @@ def run_experiment(cfg: ExperimentConfig) -> Path:
     shutil.copyfile(cfg.grid, recorded)
     _write_json(root / "grid.json", {"name": grid.name, "source": str(cfg.grid), "cells": len(grid.cells),
                                      "methods": {k: m.to_dict() for k, m in grid.methods.items()}})
-    cells = select_cells(grid.cells, cfg.only)
     launcher = make_launcher(cfg, grid, root)
     if launcher is not None:  # e.g. SLURM jobs of an earlier submission still queued: refused before any work
         launcher.check_before_work(sorted({c.training_id for c in cells}))
