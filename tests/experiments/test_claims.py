@@ -17,6 +17,7 @@ from robomutual.experiments.claims import (
     check_claims,
     collect,
     condition_intervals,
+    difference_interval,
     paper_claims,
 )
 
@@ -162,3 +163,49 @@ def test_paper_claims_cover_the_grids_ablation_methods():
     texts = [c.text for c in paper_claims({"robomutual", "gaussian_0.1", "gaussian_0.5", "alpha_0.5"})]
     assert "(b) cosine noise beats Gaussian noise std 0.1" in texts and "(c) alpha 0.2 and alpha 0.5 are comparable" in texts
     assert sum(t.startswith("transfers") for t in texts) == 2  # both directions
+
+
+def test_arms_are_compared_on_the_episodes_both_ran(tmp_path):
+    """An ablation with 6 episodes per task against Robo-MUTUAL's 10: on the 6 initial states both ran they agree
+    exactly, so the claim's statistic is 0 and its a % / b % are those episodes' (Robo-MUTUAL's last 4 episodes,
+    all failures here, would otherwise lower it by 13.3 points)."""
+    results = []
+    for seed in (0, 1, 2):
+        shared = {"x": [1, 0, 1, 1, 0, 1], "y": [0, 1, 1, 0, 0, 1]}
+        results.append(_cell(tmp_path, "robomutual", "visual", "text", seed,
+                             {task: [*v, 0, 0, 0, 0] for task, v in shared.items()}))
+        results.append(_cell(tmp_path, "no_noise", "visual", "text", seed, shared))
+    (claim,) = [c for c in check_claims(results) if c["claim"] == "(b) cosine noise beats no noise"]
+    assert claim["statistic"] == pytest.approx(0.0)
+    assert claim["a_pc"] == pytest.approx(claim["b_pc"]) == pytest.approx(100 * 7 / 12)
+    assert claim["episodes"] == [36, 36] and "36 shared episodes" in claim["test"]
+    everything = collect(results)[("ambiguous", "robomutual", "visual", "text")]
+    assert everything.pc_success == pytest.approx(100 * 7 / 20)  # the condition itself keeps all its episodes
+
+
+def test_a_task_at_0_or_100_percent_still_has_binomial_noise():
+    perfect = _episodes([[1.0, 0.0], [1.0, 0.0]], n=10)
+    assert (perfect.seed_variances() > 0).all()
+    # two arms that both score 100% / 0% on every episode: the interval still has a width (of the episodes' noise)
+    result = check_claim(GREATER, perfect, _episodes([[1.0, 0.0], [1.0, 0.0]], n=10))
+    lo, hi = result["ci95"]
+    assert lo < 0 < hi and hi - lo > 5
+
+
+def test_comparable_is_an_equivalence_test_at_5_percent():
+    """TOST at 5%: the 90% interval inside the +-10 margin is enough. Per-seed differences -4, -6, -8: the 90%
+    t-interval is -6 +- 2.92 x 1.15 = [-9.4, -2.6] (holds), the 95% one would reach -11.0."""
+    comparable = Claim("3", "a and b are comparable", ("a", "v", "t"), ("b", "v", "t"), "comparable")
+    a = _episodes([[0.5] * 10] * 3, n=100)
+    b = _episodes([[0.54] * 10, [0.56] * 10, [0.58] * 10], n=100)
+    result = check_claim(comparable, a, b)
+    assert result["verdict"] == HOLDS and result["level"] == 0.90
+    assert result["ci95"][0] == pytest.approx(-6 - 2.919986 * 2 / np.sqrt(3), abs=1e-3)
+    assert difference_interval(a, b, level=0.95)["interval"][0] < -10
+
+
+def test_condition_intervals_stay_within_0_and_100(tmp_path):
+    results = [_cell(tmp_path, "robomutual", "visual", "visual", s, {"x": [1] * 10, "y": [1] * (9 + s) + [0] * (1 - s)})
+               for s in (0, 1)]
+    mean, (lo, hi) = condition_intervals(results)[("ambiguous", "robomutual", "visual", "visual")]
+    assert mean == pytest.approx(97.5) and 0 <= lo < mean and hi == 100.0  # t(1) would reach 129

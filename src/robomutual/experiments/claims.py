@@ -6,10 +6,15 @@ difference of success rates in percentage points: ``a - b`` ("a beats b"), ``a -
 comparable"). A seed is one replicate of the whole pipeline (it fixes a policy's initialisation, data order and
 evaluation episodes), so the test is on the per-seed values:
 
-- on the seeds both sides share (at least 2): the per-seed differences d_s, interval mean(d) +- t(S-1) sd(d)/sqrt(S)
-  (paired); otherwise Welch's interval on the two sides' per-seed values;
-- never narrower than the episodes alone allow: the half-width is at least 1.96 x the standard error that the
-  binomial noise of each seed's episodes gives (a seed's value is its mean over tasks of per-task rates).
+- on the seeds both sides share (at least 2): only the episodes both sides evaluated (the same seed, task and
+  initial state: an arm with 6 episodes per task is compared with the first 6 of an arm with 10), the per-seed
+  differences d_s on them, interval mean(d) +- t(S-1) sd(d)/sqrt(S) (paired); the sides' success rates shown beside
+  the claim are on those shared episodes too. Otherwise Welch's interval on the two sides' per-seed values;
+- never narrower than the episodes alone allow: the half-width is at least z x the standard error that the
+  binomial noise of each seed's episodes gives (a seed's value is its mean over tasks of per-task rates; a task's
+  rate enters that variance as (k + 1) / (n + 2), so a task at 0% or 100% is not taken as noiseless).
+
+"Comparable" is an equivalence test (two one-sided tests at 5%, TOST): the 90% interval must lie inside the margin.
 
 With 3 seeds t(2) = 4.3: only differences that are large against the seeds' spread are called, which is the point
 (a percentile bootstrap over 3 seeds behaves like a z-interval and calls about 1 in 5 null differences). Verdicts:
@@ -30,6 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.stats import norm
 from scipy.stats import t as student_t
 
 Condition = tuple[str, str, str]  # (method, train, eval)
@@ -94,12 +100,14 @@ def paper_claims(methods: set[str]) -> list[Claim]:
 
 @dataclass
 class Episodes:
-    """One condition's outcomes: per seed, per task, the number of episodes and of successes."""
+    """One condition's outcomes: per seed, per task, the number of episodes and of successes; and, where known,
+    each episode's outcome by its initial state (``outcomes[i][task][initial-state seed]``, for seed ``seeds[i]``)."""
 
     seeds: list[int]
     tasks: list[str]
     n: np.ndarray  # (seeds, tasks)
     successes: np.ndarray  # (seeds, tasks)
+    outcomes: list[dict[str, dict[int, bool]]] | None = None
 
     @property
     def rate(self) -> np.ndarray:
@@ -118,26 +126,59 @@ class Episodes:
         return 100 * self.rate.mean(axis=1)
 
     def seed_variances(self) -> np.ndarray:
-        """The binomial variance of each seed's success % that its episodes alone give."""
-        p = self.rate
+        """The binomial variance of each seed's success % that its episodes alone give; a task's rate enters as
+        (k + 1) / (n + 2) (a task at 0 or 100% has binomial noise too)."""
+        p = (self.successes + 1) / (self.n + 2)
         return 1e4 * (p * (1 - p) / self.n).sum(axis=1) / p.shape[1] ** 2
 
 
-def cell_outcomes(result: dict) -> dict[str, tuple[int, int]]:
-    """task -> (episodes, successes) of one cell, under the cell's success protocol (any / last step)."""
+def shared_episodes(a: Episodes, b: Episodes) -> tuple[Episodes, Episodes]:
+    """``a`` and ``b`` on the episodes both evaluated: their shared seeds and tasks, and per (seed, task) the initial
+    states both ran. A task without a shared episode in some shared seed is left out for every seed (a seed's value
+    is a mean over the same tasks on both sides). Sides without episode identities pair on whole cells."""
+    seeds = [s for s in a.seeds if s in b.seeds]
+    tasks = [task for task in a.tasks if task in b.tasks]
+    if a.outcomes is None or b.outcomes is None:
+        def cells(e: Episodes) -> Episodes:
+            rows = np.ix_([e.seeds.index(s) for s in seeds], [e.tasks.index(x) for x in tasks])
+            return Episodes(seeds, tasks, e.n[rows], e.successes[rows])
+
+        return cells(a), cells(b)
+    oa = {s: a.outcomes[a.seeds.index(s)] for s in seeds}
+    ob = {s: b.outcomes[b.seeds.index(s)] for s in seeds}
+    common = {(s, task): sorted(set(oa[s][task]) & set(ob[s][task])) for s in seeds for task in tasks}
+    tasks = [task for task in tasks if all(common[s, task] for s in seeds)]
+    if not tasks:
+        raise ValueError(f"the two sides share no episode (seeds {seeds}): they ran other initial states")
+
+    def side(out: dict[int, dict[str, dict[int, bool]]]) -> Episodes:
+        n = np.array([[len(common[s, task]) for task in tasks] for s in seeds], dtype=float)
+        k = np.array([[sum(out[s][task][e] for e in common[s, task]) for task in tasks] for s in seeds], dtype=float)
+        return Episodes(seeds, tasks, n, k, [{task: {e: out[s][task][e] for e in common[s, task]} for task in tasks}
+                                             for s in seeds])
+
+    return side(oa), side(ob)
+
+
+def cell_outcomes(result: dict) -> dict[str, dict[int, bool]]:
+    """task -> {initial-state seed: success} of one cell, under the cell's success protocol (any / last step).
+    The initial state is the episode's recorded ``seed`` (``eval_seed`` of the cell's seed, the task and the episode
+    index), else its index: arms of one seed and task ran the same initial state at the same index."""
     info = json.loads(Path(result["eval_info"]).read_text())  # load_results makes it absolute
     key = result.get("protocol", "success_any")
-    out: dict[str, list[int]] = {}
+    out: dict[str, dict[int, bool]] = {}
     for episode in info["per_episode"]:
-        counts = out.setdefault(episode["task"], [0, 0])
-        counts[0] += 1
-        counts[1] += bool(episode[key])
-    return {task: (n, k) for task, (n, k) in sorted(out.items())}
+        state = int(episode.get("seed", episode["episode"]))
+        task = out.setdefault(episode["task"], {})
+        if state in task:
+            raise ValueError(f"{result['eval_info']}: task {episode['task']!r} has two episodes of initial state {state}")
+        task[state] = bool(episode[key])
+    return dict(sorted(out.items()))
 
 
 def collect(results: list[dict]) -> dict[tuple[str, str, str, str], Episodes]:
     """(suite, method, train, eval) -> its episodes over seeds, from the cells' evaluation files."""
-    grouped: dict[tuple[str, str, str, str], dict[int, dict[str, tuple[int, int]]]] = {}
+    grouped: dict[tuple[str, str, str, str], dict[int, dict[str, dict[int, bool]]]] = {}
     for r in results:
         grouped.setdefault((r["suite"], r["method"], r["train"], r["eval"]), {})[int(r["seed"])] = cell_outcomes(r)
     out = {}
@@ -147,9 +188,9 @@ def collect(results: list[dict]) -> dict[tuple[str, str, str, str], Episodes]:
         missing = [(s, t) for s in seeds for t in tasks if t not in by_seed[s]]
         if missing:
             raise ValueError(f"{key}: seeds evaluated different tasks (missing {missing[:3]})")
-        n = np.array([[by_seed[s][t][0] for t in tasks] for s in seeds], dtype=float)
-        k = np.array([[by_seed[s][t][1] for t in tasks] for s in seeds], dtype=float)
-        out[key] = Episodes(seeds, tasks, n, k)
+        n = np.array([[len(by_seed[s][t]) for t in tasks] for s in seeds], dtype=float)
+        k = np.array([[sum(by_seed[s][t].values()) for t in tasks] for s in seeds], dtype=float)
+        out[key] = Episodes(seeds, tasks, n, k, [by_seed[s] for s in seeds])
     return out
 
 
@@ -157,20 +198,24 @@ def collect(results: list[dict]) -> dict[tuple[str, str, str, str], Episodes]:
 Z95 = 1.959963984540054
 
 
-def difference_interval(a: Episodes, b: Episodes, factor: float = 1.0) -> dict:
-    """``a - factor * b`` in points with its 95% interval (paired on shared seeds, else Welch; floored by
-    the episodes' binomial noise). ``interval`` is None with fewer than 2 seeds on a side."""
+def difference_interval(a: Episodes, b: Episodes, factor: float = 1.0, level: float = 0.95) -> dict:
+    """``a - factor * b`` in points with its ``level`` interval (paired on the episodes of shared seeds, else Welch;
+    floored by the episodes' binomial noise), and the two sides' success % the statistic is computed on (``a_pc``,
+    ``b_pc``: on the shared episodes where paired). ``interval`` is None with fewer than 2 seeds on a side."""
     shared = sorted(set(a.seeds) & set(b.seeds))
+    if len(shared) >= 2:
+        a, b = shared_episodes(a, b)
     va, vb = a.seed_values(), b.seed_values()
     wa, wb = a.seed_variances(), b.seed_variances()
     stat = float(va.mean() - factor * vb.mean())
+    sides = {"a_pc": a.pc_success, "b_pc": b.pc_success, "episodes": [a.episodes, b.episodes]}
+    tail = 1 - (1 - level) / 2
     if len(shared) >= 2:
-        ia, ib = [a.seeds.index(s) for s in shared], [b.seeds.index(s) for s in shared]
-        d = va[ia] - factor * vb[ib]
+        d = va - factor * vb
         n_seeds = len(shared)
         se_seeds, df = float(d.std(ddof=1) / np.sqrt(n_seeds)), n_seeds - 1
-        se_episodes = float(np.sqrt((wa[ia] + factor ** 2 * wb[ib]).mean() / n_seeds))
-        stat, how = float(d.mean()), f"paired on {n_seeds} seeds"
+        se_episodes = float(np.sqrt((wa + factor ** 2 * wb).mean() / n_seeds))
+        stat, how = float(d.mean()), f"paired on {n_seeds} seeds, {a.episodes} shared episodes"
     elif len(va) >= 2 and len(vb) >= 2:
         qa, qb = va.var(ddof=1) / len(va), factor ** 2 * vb.var(ddof=1) / len(vb)
         se_seeds = float(np.sqrt(qa + qb))
@@ -178,14 +223,15 @@ def difference_interval(a: Episodes, b: Episodes, factor: float = 1.0) -> dict:
         se_episodes = float(np.sqrt(wa.mean() / len(va) + factor ** 2 * wb.mean() / len(vb)))
         how = f"Welch, {len(va)} and {len(vb)} seeds"
     else:
-        return {"statistic": stat, "interval": None, "how": "fewer than 2 seeds on a side"}
-    half = max(float(student_t.ppf(0.975, df)) * se_seeds, Z95 * se_episodes)
-    return {"statistic": stat, "interval": (stat - half, stat + half), "how": how}
+        return {"statistic": stat, "interval": None, "how": "fewer than 2 seeds on a side", **sides}
+    half = max(float(student_t.ppf(tail, df)) * se_seeds, float(norm.ppf(tail)) * se_episodes)
+    return {"statistic": stat, "interval": (stat - half, stat + half), "how": how, **sides}
 
 
 def check_claim(claim: Claim, a: Episodes, b: Episodes) -> dict:
+    """The claim's verdict; ``ci95`` is the 95% interval (the 90% one for "comparable", its TOST at 5%)."""
     f = claim.factor if claim.kind == "ratio" else 1.0
-    out = difference_interval(a, b, f)
+    out = difference_interval(a, b, f, level=0.90 if claim.kind == "comparable" else 0.95)
     m = COMPARABLE_MARGIN
     measure = ("a - b" if f == 1.0 else f"a - {f:g} x b") + (f", comparable within +-{m:g}" if
                                                               claim.kind == "comparable" else "")
@@ -199,11 +245,11 @@ def check_claim(claim: Claim, a: Episodes, b: Episodes) -> dict:
         else:
             verdict = HOLDS if lo > 0 else FAILS if hi < 0 else UNCLEAR
         reason = out["how"]
-    ratio = a.pc_success / b.pc_success if b.pc_success > 0 else None
+    ratio = out["a_pc"] / out["b_pc"] if out["b_pc"] > 0 else None
     return {"group": claim.group, "claim": claim.text, "a": "/".join(claim.a), "b": "/".join(claim.b),
-            "a_pc": a.pc_success, "b_pc": b.pc_success, "ratio": ratio, "measure": measure,
-            "statistic": out["statistic"], "ci95": [lo, hi], "verdict": verdict, "test": reason,
-            "seeds": [len(a.seeds), len(b.seeds)], "episodes": [a.episodes, b.episodes]}
+            "a_pc": out["a_pc"], "b_pc": out["b_pc"], "ratio": ratio, "measure": measure,
+            "statistic": out["statistic"], "ci95": [lo, hi], "level": 0.90 if claim.kind == "comparable" else 0.95,
+            "verdict": verdict, "test": reason, "seeds": [len(a.seeds), len(b.seeds)], "episodes": out["episodes"]}
 
 
 def _gate(claim: Claim, result: dict, prompt_use: dict[str, dict]) -> dict:
@@ -257,5 +303,5 @@ def condition_intervals(results: list[dict] | dict) -> dict[tuple[str, str, str,
             continue
         half = max(float(student_t.ppf(0.975, n - 1)) * float(values.std(ddof=1)) / np.sqrt(n),
                    Z95 * float(np.sqrt(ep.seed_variances().mean() / n)))
-        out[key] = (mean, (mean - half, mean + half))
+        out[key] = (mean, (max(0.0, mean - half), min(100.0, mean + half)))  # a success rate lies in [0, 100]
     return out

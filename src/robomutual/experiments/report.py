@@ -180,13 +180,15 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
     lines += ["", "## The paper's claims", "",
               "Each claim's statistic is a difference of success in points (a - b, or a - 0.8 x b). A seed is one "
               "replicate of the pipeline: the 95% interval is a t-interval over the per-seed differences (paired on "
-              "the seeds both sides share, else Welch), never narrower than the episodes' binomial noise allows. "
-              "holds: the interval is above 0 (within +-10 points for `comparable`); does not hold: wholly on the "
+              "the seeds both sides share, on the episodes both ran: same seed, task and initial state, and a % / b % "
+              "are on those episodes; else Welch), never narrower than the episodes' binomial noise allows. "
+              "holds: the interval is above 0 (for `comparable`: its 90% interval, a TOST at 5%, within +-10 "
+              "points); does not hold: wholly on the "
               "other side; cannot tell: otherwise, with fewer than 2 seeds, or (for claims a policy that ignores "
               "its prompt would pass) where the blind control does not show that the prompt is used. No "
               "correction for the number of claims.", ""]
     if claims:
-        lines += ["| suite | claim | a | b | a % | b % | statistic | 95% interval | verdict | test | episodes |",
+        lines += ["| suite | claim | a | b | a % | b % | statistic | interval (95%; comparable: 90%) | verdict | test | episodes |",
                   "|---|---|---|---|---|---|---|---|---|---|---|"]
         for c in claims:
             lo, hi = c["ci95"]
