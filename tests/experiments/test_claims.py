@@ -154,7 +154,12 @@ def test_transfer_counts_only_where_the_blind_control_shows_the_prompt_is_used(t
     assert "does not show" in transfer["test"]
     used = check_claims(_conditions(tmp_path / "used", {("visual", "visual"): 0.8, ("visual", "text"): 0.75,
                                                         ("visual", "blind"): 0.1}))
-    assert {c["claim"][:18]: c["verdict"] for c in used} == {"uses its prompt: t": HOLDS, "transfers: trained": HOLDS}
+    assert {c["claim"]: c["verdict"] for c in used} == {
+        "uses its prompt: trained on visual goals, visual prompts beat the blind control": HOLDS,
+        "uses its prompt across modalities: trained on visual goals, text prompts beat the blind control": HOLDS,
+        "transfers: trained on visual goals, text prompts reach 0.8 x visual prompts": HOLDS,
+        "transfers, blind-normalised: trained on visual goals, text prompts keep 0.8 of what visual prompts gain over "
+        "the blind control": HOLDS}
     none = check_claims(_conditions(tmp_path / "none", {("visual", "visual"): 0.8, ("visual", "text"): 0.75}))
     assert none[0]["verdict"] == UNCLEAR and "no blind control" in none[0]["test"]
 
@@ -162,7 +167,8 @@ def test_transfer_counts_only_where_the_blind_control_shows_the_prompt_is_used(t
 def test_paper_claims_cover_the_grids_ablation_methods():
     texts = [c.text for c in paper_claims({"robomutual", "gaussian_0.1", "gaussian_0.5", "alpha_0.5"})]
     assert "(b) cosine noise beats Gaussian noise std 0.1" in texts and "(c) alpha 0.2 and alpha 0.5 are comparable" in texts
-    assert sum(t.startswith("transfers") for t in texts) == 2  # both directions
+    assert sum(t.startswith("transfers:") for t in texts) == 2  # both directions, as ratios
+    assert sum(t.startswith("transfers, blind-normalised") for t in texts) == 2  # and as kept fractions
 
 
 def test_arms_are_compared_on_the_episodes_both_ran(tmp_path):
@@ -209,3 +215,50 @@ def test_condition_intervals_stay_within_0_and_100(tmp_path):
                for s in (0, 1)]
     mean, (lo, hi) = condition_intervals(results)[("ambiguous", "robomutual", "visual", "visual")]
     assert mean == pytest.approx(97.5) and 0 <= lo < mean and hi == 100.0  # t(1) would reach 129
+
+
+def test_a_cross_modal_claim_is_gated_by_the_cross_modal_control(tmp_path):
+    """Visual prompts beat the blind control (+6 points), text prompts do not (+1): "text reaches 0.8 x visual"
+    (45 vs 40) would pass for a policy that ignores text prompts, so it counts only if text beats blind."""
+    results = _conditions(tmp_path, {("visual", "visual"): 0.50, ("visual", "text"): 0.45, ("visual", "blind"): 0.44},
+                          n=2000)
+    by_claim = {c["claim"]: c for c in check_claims(results)}
+    assert by_claim["uses its prompt: trained on visual goals, visual prompts beat the blind control"]["verdict"] == HOLDS
+    transfer = by_claim["transfers: trained on visual goals, text prompts reach 0.8 x visual prompts"]
+    assert transfer["measured_verdict"] == HOLDS and transfer["verdict"] == UNCLEAR
+    assert "text prompts of policies trained on visual" in transfer["test"]
+
+
+def test_the_kept_fraction_claim_tests_what_the_prompt_buys_over_blind(tmp_path):
+    """Raw ratio 0.83 (passes 0.8 x), but of the 30 points visual prompts buy over blind, text keeps 20: 0.67."""
+    results = _conditions(tmp_path, {("visual", "visual"): 0.60, ("visual", "text"): 0.50, ("visual", "blind"): 0.30},
+                          n=2000)
+    by_claim = {c["claim"]: c for c in check_claims(results)}
+    ratio = by_claim["transfers: trained on visual goals, text prompts reach 0.8 x visual prompts"]
+    kept = by_claim["transfers, blind-normalised: trained on visual goals, text prompts keep 0.8 of what visual "
+                    "prompts gain over the blind control"]
+    assert ratio["verdict"] == HOLDS and ratio["statistic"] == pytest.approx(50 - 0.8 * 60)
+    assert kept["statistic"] == pytest.approx((50 - 30) - 0.8 * (60 - 30))
+    assert kept["kept"] == pytest.approx(20 / 30) and kept["verdict"] == FAILS and kept["c_pc"] == pytest.approx(30)
+
+
+def test_p_values_agree_with_the_intervals_and_holm_adjusts_them():
+    from robomutual.experiments.claims import holm
+
+    rng = np.random.default_rng(0)
+    for _ in range(40):
+        a = _episodes(rng.uniform(0.2, 0.8, (3, 4)), n=20)
+        b = _episodes(rng.uniform(0.2, 0.8, (3, 4)), n=20)
+        result = check_claim(GREATER, a, b)
+        lo, hi = result["ci95"]
+        assert (result["p"] < 0.05) == (lo > 0 or hi < 0), result
+    adjusted = holm([0.01, 0.04, 0.03, float("nan")])
+    assert adjusted[:3] == pytest.approx([0.03, 0.06, 0.06]) and np.isnan(adjusted[3])
+    # against the definition: the k-th smallest p times (m - k + 1), made monotone, capped at 1
+    p = rng.uniform(0, 0.3, 12).tolist()
+    ranked = sorted(range(12), key=lambda i: p[i])
+    expected, running = [0.0] * 12, 0.0
+    for k, i in enumerate(ranked):
+        running = max(running, min(1.0, (12 - k) * p[i]))
+        expected[i] = running
+    assert holm(p) == pytest.approx(expected)

@@ -49,13 +49,28 @@ class Claim:
     text: str
     a: Condition
     b: Condition
-    kind: str = "greater"  # greater: a > b | ratio: a >= factor * b | comparable: |a - b| <= margin
+    kind: str = "greater"  # greater: a > b | ratio: a >= factor * b | comparable: |a - b| <= margin |
+    # kept: (a - c) >= factor * (b - c), the share of what b buys over the control c that a keeps
     factor: float = 1.0
+    c: Condition | None = None  # kept: the blind control both a and b are measured against
 
     @property
     def needs_prompt_use(self) -> bool:
         """Whether a policy that ignores its prompt could pass it (then the blind control must fail first)."""
-        return self.kind in ("ratio", "comparable")
+        return self.kind in ("ratio", "comparable", "kept")
+
+    @property
+    def gate(self) -> tuple[str, str]:
+        """(train, eval modality) whose prompts must beat the blind control for this claim to count: side a's own
+        (a cross-modal claim needs the cross-modal control; a paraphrase is a text prompt)."""
+        train, ev = self.a[1], self.a[2]
+        return train, "text" if ev == "paraphrase" else ev
+
+    def weights(self) -> list[float]:
+        """The claim's statistic as a weighted sum of its sides' success (a, b[, c]): positive where it holds."""
+        if self.kind == "kept":
+            return [1.0, -self.factor, self.factor - 1.0]
+        return [1.0, -(self.factor if self.kind == "ratio" else 1.0)]
 
 
 def _cross(method: str, other: str, text: str) -> list[Claim]:
@@ -72,10 +87,20 @@ def paper_claims(methods: set[str]) -> list[Claim]:
               ("robomutual", "visual", "visual"), ("robomutual", "visual", "blind")),
         Claim("0", "uses its prompt: trained on text, text prompts beat the blind control",
               ("robomutual", "text", "text"), ("robomutual", "text", "blind")),
+        Claim("0", "uses its prompt across modalities: trained on visual goals, text prompts beat the blind control",
+              ("robomutual", "visual", "text"), ("robomutual", "visual", "blind")),
+        Claim("0", "uses its prompt across modalities: trained on text, visual prompts beat the blind control",
+              ("robomutual", "text", "visual"), ("robomutual", "text", "blind")),
         Claim("1", "transfers: trained on visual goals, text prompts reach 0.8 x visual prompts",
               ("robomutual", "visual", "text"), ("robomutual", "visual", "visual"), "ratio", 0.8),
         Claim("1", "transfers: trained on text, visual prompts reach 0.8 x text prompts",
               ("robomutual", "text", "visual"), ("robomutual", "text", "text"), "ratio", 0.8),
+        Claim("1", "transfers, blind-normalised: trained on visual goals, text prompts keep 0.8 of what visual prompts "
+              "gain over the blind control", ("robomutual", "visual", "text"), ("robomutual", "visual", "visual"),
+              "kept", 0.8, ("robomutual", "visual", "blind")),
+        Claim("1", "transfers, blind-normalised: trained on text, visual prompts keep 0.8 of what text prompts gain "
+              "over the blind control", ("robomutual", "text", "visual"), ("robomutual", "text", "text"), "kept", 0.8,
+              ("robomutual", "text", "blind")),
         *_cross("robomutual", "no_collapse", "beats raw embeddings (no collapse)"),
         *_cross("robomutual", "narrow", "beats the narrow encoder"),
         Claim("2", "beats the synthetic-caption baseline (prompted with the real text)",
@@ -132,24 +157,23 @@ class Episodes:
         return 1e4 * (p * (1 - p) / self.n).sum(axis=1) / p.shape[1] ** 2
 
 
-def shared_episodes(a: Episodes, b: Episodes) -> tuple[Episodes, Episodes]:
-    """``a`` and ``b`` on the episodes both evaluated: their shared seeds and tasks, and per (seed, task) the initial
-    states both ran. A task without a shared episode in some shared seed is left out for every seed (a seed's value
-    is a mean over the same tasks on both sides). Sides without episode identities pair on whole cells."""
-    seeds = [s for s in a.seeds if s in b.seeds]
-    tasks = [task for task in a.tasks if task in b.tasks]
-    if a.outcomes is None or b.outcomes is None:
+def shared_episodes(*sides: Episodes) -> tuple[Episodes, ...]:
+    """The sides on the episodes all of them evaluated: their shared seeds and tasks, and per (seed, task) the initial
+    states all ran. A task without a shared episode in some shared seed is left out for every seed (a seed's value
+    is a mean over the same tasks on every side). Sides without episode identities pair on whole cells."""
+    seeds = [s for s in sides[0].seeds if all(s in e.seeds for e in sides)]
+    tasks = [task for task in sides[0].tasks if all(task in e.tasks for e in sides)]
+    if any(e.outcomes is None for e in sides):
         def cells(e: Episodes) -> Episodes:
             rows = np.ix_([e.seeds.index(s) for s in seeds], [e.tasks.index(x) for x in tasks])
             return Episodes(seeds, tasks, e.n[rows], e.successes[rows])
 
-        return cells(a), cells(b)
-    oa = {s: a.outcomes[a.seeds.index(s)] for s in seeds}
-    ob = {s: b.outcomes[b.seeds.index(s)] for s in seeds}
-    common = {(s, task): sorted(set(oa[s][task]) & set(ob[s][task])) for s in seeds for task in tasks}
+        return tuple(cells(e) for e in sides)
+    outs = [{s: e.outcomes[e.seeds.index(s)] for s in seeds} for e in sides]
+    common = {(s, task): sorted(set.intersection(*(set(o[s][task]) for o in outs))) for s in seeds for task in tasks}
     tasks = [task for task in tasks if all(common[s, task] for s in seeds)]
     if not tasks:
-        raise ValueError(f"the two sides share no episode (seeds {seeds}): they ran other initial states")
+        raise ValueError(f"the sides share no episode (seeds {seeds}): they ran other initial states")
 
     def side(out: dict[int, dict[str, dict[int, bool]]]) -> Episodes:
         n = np.array([[len(common[s, task]) for task in tasks] for s in seeds], dtype=float)
@@ -157,7 +181,7 @@ def shared_episodes(a: Episodes, b: Episodes) -> tuple[Episodes, Episodes]:
         return Episodes(seeds, tasks, n, k, [{task: {e: out[s][task][e] for e in common[s, task]} for task in tasks}
                                              for s in seeds])
 
-    return side(oa), side(ob)
+    return tuple(side(o) for o in outs)
 
 
 def cell_outcomes(result: dict) -> dict[str, dict[int, bool]]:
@@ -198,43 +222,65 @@ def collect(results: list[dict]) -> dict[tuple[str, str, str, str], Episodes]:
 Z95 = 1.959963984540054
 
 
-def difference_interval(a: Episodes, b: Episodes, factor: float = 1.0, level: float = 0.95) -> dict:
-    """``a - factor * b`` in points with its ``level`` interval (paired on the episodes of shared seeds, else Welch;
-    floored by the episodes' binomial noise), and the two sides' success % the statistic is computed on (``a_pc``,
-    ``b_pc``: on the shared episodes where paired). ``interval`` is None with fewer than 2 seeds on a side."""
-    shared = sorted(set(a.seeds) & set(b.seeds))
+def contrast_interval(sides: list[Episodes], weights: list[float], level: float = 0.95) -> dict:
+    """``sum_i w_i x success_i`` in points with its ``level`` interval and two-sided p-value against 0: paired on the
+    episodes of the seeds every side shares (at least 2), else Welch (two sides only); floored by the episodes'
+    binomial noise. Also each side's success % on the episodes used (``pcs``) and their counts. ``interval`` is None
+    with fewer than 2 seeds on a side."""
+    shared = [s for s in sides[0].seeds if all(s in e.seeds for e in sides)]
     if len(shared) >= 2:
-        a, b = shared_episodes(a, b)
-    va, vb = a.seed_values(), b.seed_values()
-    wa, wb = a.seed_variances(), b.seed_variances()
-    stat = float(va.mean() - factor * vb.mean())
-    sides = {"a_pc": a.pc_success, "b_pc": b.pc_success, "episodes": [a.episodes, b.episodes]}
+        sides = list(shared_episodes(*sides))
+    w = np.asarray(weights, dtype=float)
+    values = [e.seed_values() for e in sides]
+    variances = [e.seed_variances() for e in sides]
+    stat = float(sum(wi * v.mean() for wi, v in zip(w, values, strict=True)))
+    out = {"pcs": [e.pc_success for e in sides], "episodes": [e.episodes for e in sides]}
     tail = 1 - (1 - level) / 2
     if len(shared) >= 2:
-        d = va - factor * vb
+        d = sum(wi * v for wi, v in zip(w, values, strict=True))
         n_seeds = len(shared)
         se_seeds, df = float(d.std(ddof=1) / np.sqrt(n_seeds)), n_seeds - 1
-        se_episodes = float(np.sqrt((wa + factor ** 2 * wb).mean() / n_seeds))
-        stat, how = float(d.mean()), f"paired on {n_seeds} seeds, {a.episodes} shared episodes"
-    elif len(va) >= 2 and len(vb) >= 2:
-        qa, qb = va.var(ddof=1) / len(va), factor ** 2 * vb.var(ddof=1) / len(vb)
+        se_episodes = float(np.sqrt(sum(wi ** 2 * var for wi, var in zip(w, variances, strict=True)).mean() / n_seeds))
+        stat, how = float(d.mean()), f"paired on {n_seeds} seeds, {sides[0].episodes} shared episodes"
+    elif len(sides) == 2 and all(len(v) >= 2 for v in values):
+        (va, vb), (wa, wb), f = values, variances, -w[1]
+        qa, qb = va.var(ddof=1) / len(va), f ** 2 * vb.var(ddof=1) / len(vb)
         se_seeds = float(np.sqrt(qa + qb))
         df = (qa + qb) ** 2 / (qa ** 2 / (len(va) - 1) + qb ** 2 / (len(vb) - 1)) if qa + qb > 0 else 1.0
-        se_episodes = float(np.sqrt(wa.mean() / len(va) + factor ** 2 * wb.mean() / len(vb)))
+        se_episodes = float(np.sqrt(wa.mean() / len(va) + f ** 2 * wb.mean() / len(vb)))
         how = f"Welch, {len(va)} and {len(vb)} seeds"
     else:
-        return {"statistic": stat, "interval": None, "how": "fewer than 2 seeds on a side", **sides}
-    half = max(float(student_t.ppf(tail, df)) * se_seeds, float(norm.ppf(tail)) * se_episodes)
-    return {"statistic": stat, "interval": (stat - half, stat + half), "how": how, **sides}
+        return {"statistic": stat, "interval": None, "p": float("nan"), "how": "fewer than 2 seeds shared by every side"
+                if len(sides) > 2 else "fewer than 2 seeds on a side", **out}
+    # the wider of the seeds' t-interval and the episodes' z-interval decides; the p-value comes from the same one
+    t_half, z_half = float(student_t.ppf(tail, df)) * se_seeds, float(norm.ppf(tail)) * se_episodes
+    if t_half >= z_half:
+        half, dist, se = t_half, student_t(df), se_seeds
+    else:
+        half, dist, se = z_half, norm(), se_episodes
+    out["p_of"] = (dist, se)  # for one-sided tests against a margin (comparable); dropped before reporting
+    p_value = float(2 * dist.sf(abs(stat) / se)) if se > 0 else float(stat == 0)
+    return {"statistic": stat, "interval": (stat - half, stat + half), "p": p_value, "how": how, **out}
 
 
-def check_claim(claim: Claim, a: Episodes, b: Episodes) -> dict:
-    """The claim's verdict; ``ci95`` is the 95% interval (the 90% one for "comparable", its TOST at 5%)."""
-    f = claim.factor if claim.kind == "ratio" else 1.0
-    out = difference_interval(a, b, f, level=0.90 if claim.kind == "comparable" else 0.95)
-    m = COMPARABLE_MARGIN
-    measure = ("a - b" if f == 1.0 else f"a - {f:g} x b") + (f", comparable within +-{m:g}" if
-                                                              claim.kind == "comparable" else "")
+def difference_interval(a: Episodes, b: Episodes, factor: float = 1.0, level: float = 0.95) -> dict:
+    """``a - factor * b`` (see ``contrast_interval``), with the two sides' success % as ``a_pc`` / ``b_pc``."""
+    out = contrast_interval([a, b], [1.0, -factor], level)
+    out["a_pc"], out["b_pc"] = out["pcs"]
+    return out
+
+
+def check_claim(claim: Claim, *sides: Episodes) -> dict:
+    """The claim's verdict on its sides (a, b, and c for a kept-fraction claim); ``ci95`` is the 95% interval (the
+    90% one for "comparable", its TOST at 5%). ``p``: two-sided against 0, or TOST's p against the margin."""
+    if len(sides) != len(claim.weights()):
+        raise ValueError(f"claim {claim.text!r} compares {len(claim.weights())} conditions, got {len(sides)}")
+    level = 0.90 if claim.kind == "comparable" else 0.95
+    out = contrast_interval(list(sides), claim.weights(), level)
+    m, f = COMPARABLE_MARGIN, claim.factor
+    measure = {"greater": "a - b", "ratio": f"a - {f:g} x b", "kept": f"(a - c) - {f:g} x (b - c)",
+               "comparable": f"a - b, comparable within +-{m:g}"}[claim.kind]
+    p_value = out["p"]
     if out["interval"] is None:
         lo = hi = float("nan")
         verdict, reason = UNCLEAR, out["how"]
@@ -242,26 +288,46 @@ def check_claim(claim: Claim, a: Episodes, b: Episodes) -> dict:
         lo, hi = out["interval"]
         if claim.kind == "comparable":
             verdict = HOLDS if -m <= lo and hi <= m else FAILS if lo > m or hi < -m else UNCLEAR
+            dist, se = out["p_of"]
+            stat = out["statistic"]
+            p_value = float(max(dist.sf((stat + m) / se), dist.cdf((stat - m) / se))) if se > 0 else float(abs(stat) >= m)
         else:
             verdict = HOLDS if lo > 0 else FAILS if hi < 0 else UNCLEAR
         reason = out["how"]
-    ratio = out["a_pc"] / out["b_pc"] if out["b_pc"] > 0 else None
-    return {"group": claim.group, "claim": claim.text, "a": "/".join(claim.a), "b": "/".join(claim.b),
-            "a_pc": out["a_pc"], "b_pc": out["b_pc"], "ratio": ratio, "measure": measure,
-            "statistic": out["statistic"], "ci95": [lo, hi], "level": 0.90 if claim.kind == "comparable" else 0.95,
-            "verdict": verdict, "test": reason, "seeds": [len(a.seeds), len(b.seeds)], "episodes": out["episodes"]}
+    a_pc, b_pc = out["pcs"][0], out["pcs"][1]
+    ratio = a_pc / b_pc if b_pc > 0 else None
+    result = {"group": claim.group, "claim": claim.text, "a": "/".join(claim.a), "b": "/".join(claim.b),
+              "a_pc": a_pc, "b_pc": b_pc, "ratio": ratio, "measure": measure,
+              "statistic": out["statistic"], "ci95": [lo, hi], "level": level, "p": p_value,
+              "verdict": verdict, "test": reason, "seeds": [len(e.seeds) for e in sides], "episodes": out["episodes"]}
+    if claim.c is not None:
+        c_pc = out["pcs"][2]
+        result.update({"c": "/".join(claim.c), "c_pc": c_pc,
+                       "kept": (a_pc - c_pc) / (b_pc - c_pc) if b_pc != c_pc else None})
+    return result
 
 
-def _gate(claim: Claim, result: dict, prompt_use: dict[str, dict]) -> dict:
-    """A claim a prompt-ignoring policy could pass counts only where the blind control says the prompt is used."""
+def holm(p_values: list[float]) -> list[float]:
+    """Holm's step-down adjustment (family-wise error): NaN p-values (claims without an interval) stay NaN."""
+    order = sorted((p, i) for i, p in enumerate(p_values) if not np.isnan(p))
+    adjusted, running = [float("nan")] * len(p_values), 0.0
+    for rank, (p, i) in enumerate(order):
+        running = max(running, min(1.0, (len(order) - rank) * p))
+        adjusted[i] = running
+    return adjusted
+
+
+def _gate(claim: Claim, result: dict, prompt_use: dict[tuple[str, str], dict]) -> dict:
+    """A claim a prompt-ignoring policy could pass counts only where the blind control says the prompt is used, for
+    the prompts of its side a: a cross-modal claim needs cross-modal prompts to beat the blind control."""
     if not claim.needs_prompt_use or result["verdict"] == UNCLEAR:
         return result
-    train = claim.a[1]
-    control = prompt_use.get(train)
+    train, ev = claim.gate
+    control = prompt_use.get((train, ev))
     if control is None:
-        why = f"no blind control for policies trained on {train} (add eval = \"blind\" cells)"
+        why = f"no blind control for {ev} prompts of policies trained on {train} (add eval = \"blind\" cells)"
     elif control["verdict"] != HOLDS:
-        why = f"the blind control does not show that policies trained on {train} use their prompt"
+        why = f"the blind control does not show that {ev} prompts of policies trained on {train} are used"
     else:
         return result
     return {**result, "verdict": UNCLEAR, "measured_verdict": result["verdict"], "test": f"{result['test']}; {why}"}
@@ -273,21 +339,29 @@ def _collected(results: list[dict] | dict) -> dict[tuple[str, str, str, str], Ep
 
 
 def check_claims(results: list[dict] | dict) -> list[dict]:
-    """Every paper claim whose two sides were measured, per suite (gated by the blind control, see above).
-    ``results``: the cells' results, or ``collect`` of them."""
+    """Every paper claim whose sides were measured, per suite (gated by the blind control, see above), with raw and
+    Holm-adjusted p-values: the "uses its prompt" claims (group 0) as the first family of a fixed sequence, adjusted
+    among themselves, then every other claim of the suite adjusted together. ``results``: the cells' results, or
+    ``collect`` of them."""
     episodes = _collected(results)
     out = []
     for suite in sorted({k[0] for k in episodes}):
         methods = {k[1] for k in episodes if k[0] == suite}
-        prompt_use: dict[str, dict] = {}
+        prompt_use: dict[tuple[str, str], dict] = {}
+        rows = []
         for claim in paper_claims(methods):
-            a, b = episodes.get((suite, *claim.a)), episodes.get((suite, *claim.b))
-            if a is None or b is None:
+            conditions = [claim.a, claim.b] + ([claim.c] if claim.c is not None else [])
+            sides = [episodes.get((suite, *c)) for c in conditions]
+            if any(s is None for s in sides):
                 continue
-            result = check_claim(claim, a, b)
+            result = check_claim(claim, *sides)
             if claim.group == "0":
-                prompt_use[claim.a[1]] = result
-            out.append({"suite": suite, **_gate(claim, result, prompt_use)})
+                prompt_use[(claim.a[1], claim.a[2])] = result
+            rows.append({"suite": suite, **_gate(claim, result, prompt_use)})
+        for family in ([r for r in rows if r["group"] == "0"], [r for r in rows if r["group"] != "0"]):
+            for row, adjusted in zip(family, holm([r["p"] for r in family]), strict=True):
+                row["p_holm"] = adjusted
+        out += rows
     return out
 
 

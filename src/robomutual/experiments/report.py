@@ -178,25 +178,32 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
         lines.append("")
     lines += [f"![{k}]({v})" for k, v in figures.items()]
     lines += ["", "## The paper's claims", "",
-              "Each claim's statistic is a difference of success in points (a - b, or a - 0.8 x b). A seed is one "
-              "replicate of the pipeline: the 95% interval is a t-interval over the per-seed differences (paired on "
-              "the seeds both sides share, on the episodes both ran: same seed, task and initial state, and a % / b % "
-              "are on those episodes; else Welch), never narrower than the episodes' binomial noise allows. "
-              "holds: the interval is above 0 (for `comparable`: its 90% interval, a TOST at 5%, within +-10 "
-              "points); does not hold: wholly on the "
-              "other side; cannot tell: otherwise, with fewer than 2 seeds, or (for claims a policy that ignores "
-              "its prompt would pass) where the blind control does not show that the prompt is used. No "
-              "correction for the number of claims.", ""]
+              "Each claim's statistic is a difference of success in points (a - b, a - 0.8 x b, or for a "
+              "blind-normalised transfer (a - c) - 0.8 x (b - c), c the blind control). A seed is one replicate of "
+              "the pipeline: the interval is a t-interval over the per-seed differences (paired on the seeds the "
+              "sides share, on the episodes they all ran: same seed, task and initial state, and a % / b % / c % are "
+              "on those episodes; else Welch), never narrower than the episodes' binomial noise allows. holds: the "
+              "95% interval is above 0 (for `comparable`: its 90% interval, a TOST at 5%, within +-10 points); does "
+              "not hold: wholly on the other side; cannot tell: otherwise, with fewer than 2 seeds, or (for claims a "
+              "policy that ignores its prompt would pass) where the blind control does not show that side a's "
+              "prompts are used. p: two-sided against 0 (comparable: TOST's), from the same t or z the interval "
+              "uses; Holm: adjusted within the \"uses its prompt\" family (group 0), then within all other claims. "
+              "The verdicts are per claim (unadjusted); a claim whose Holm p is above 0.05 could be one of the "
+              "chance findings among the many tested.", ""]
     if claims:
-        lines += ["| suite | claim | a | b | a % | b % | statistic | interval (95%; comparable: 90%) | verdict | test | episodes |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+        lines += ["| suite | claim | a | b | a % | b % | statistic | interval (95%; comparable: 90%) | verdict | p | "
+                  "p, Holm | test | episodes |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for c in claims:
             lo, hi = c["ci95"]
             ci = "n/a" if np.isnan(lo) else f"[{lo:+.1f}, {hi:+.1f}]"
             measured = f" (measured: {c['measured_verdict']})" if "measured_verdict" in c else ""
-            lines.append(f"| {c['suite']} | {c['group']}. {c['claim']} | {c['a']} | {c['b']} | {c['a_pc']:.1f} | "
+            kept = (f" (c: {c['c']} {c['c_pc']:.1f}%, kept {c['kept']:.2f})" if c.get("kept") is not None else "")
+            p_raw = "n/a" if np.isnan(c["p"]) else f"{c['p']:.3g}"
+            p_holm = "n/a" if np.isnan(c.get("p_holm", float("nan"))) else f"{c['p_holm']:.3g}"
+            lines.append(f"| {c['suite']} | {c['group']}. {c['claim']}{kept} | {c['a']} | {c['b']} | {c['a_pc']:.1f} | "
                          f"{c['b_pc']:.1f} | {c['measure']}: {c['statistic']:+.1f} | {ci} | "
-                         f"**{c['verdict']}**{measured} | {c['test']} | {c['episodes'][0]} / {c['episodes'][1]} |")
+                         f"**{c['verdict']}**{measured} | {p_raw} | {p_holm} | {c['test']} | "
+                         f"{' / '.join(str(e) for e in c['episodes'])} |")
     else:
         lines.append("No claim of the paper has both of its sides in this grid.")
     lines += _per_task_section(episodes)
