@@ -357,7 +357,13 @@ def check_claims(results: list[dict] | dict) -> list[dict]:
             result = check_claim(claim, *sides)
             if claim.group == "0":
                 prompt_use[(claim.a[1], claim.a[2])] = result
-            rows.append({"suite": suite, **_gate(claim, result, prompt_use)})
+            row = {"suite": suite, **_gate(claim, result, prompt_use)}
+            if row["verdict"] == UNCLEAR and not np.isnan(row["statistic"]):
+                from robomutual.experiments.power import cheapest_design
+
+                design = cheapest_design(claim, sides, row["statistic"], len({c[:2] for c in conditions}))
+                row["design"] = design.describe() if design is not None else "more than 10 seeds x 100 episodes per task"
+            rows.append(row)
         for family in ([r for r in rows if r["group"] == "0"], [r for r in rows if r["group"] != "0"]):
             for row, adjusted in zip(family, holm([r["p"] for r in family]), strict=True):
                 row["p_holm"] = adjusted

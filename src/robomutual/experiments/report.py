@@ -204,6 +204,16 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
                          f"{c['b_pc']:.1f} | {c['measure']}: {c['statistic']:+.1f} | {ci} | "
                          f"**{c['verdict']}**{measured} | {p_raw} | {p_holm} | {c['test']} | "
                          f"{' / '.join(str(e) for e in c['episodes'])} |")
+        undecided = [c for c in claims if "design" in c]
+        if undecided:
+            lines += ["", "### What would decide the claims that cannot tell", "",
+                      "For each, the cheapest seeds x episodes per task (per side) that would decide it, either way, for "
+                      "an effect of its observed size with 80% power (a 95% t-test over seeds; the seeds' own spread estimated from "
+                      "this grid; one policy's training counted as 800 episodes; `robomutual.experiments.power`). "
+                      "An estimate from the grid's own noise: a claim whose effect is really smaller needs more.", "",
+                      "| suite | claim | statistic | design |", "|---|---|---|---|"]
+            lines += [f"| {c['suite']} | {c['group']}. {c['claim']} | {c['statistic']:+.1f} | {c['design']} |"
+                      for c in undecided]
     else:
         lines.append("No claim of the paper has both of its sides in this grid.")
     lines += _per_task_section(episodes)

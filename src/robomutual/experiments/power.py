@@ -1,0 +1,91 @@
+"""The design helper: for a claim the grid could not decide, the seeds x episodes that would decide it, either way,
+for an effect of its observed size, at 80% power.
+
+A claim's per-seed statistic d_s = sum_i w_i x success_i(s) varies for two reasons: the episodes' binomial noise
+(which more episodes per task shrink) and the seeds' own spread beyond it (which only more seeds average out;
+``seed_spread``, estimated from the grid's per-seed differences minus their binomial part, floored at 0). With S
+seeds and n episodes per task per side, the standard error of the mean difference is
+sqrt((sigma_seed^2 + V_binomial(n)) / S), and the claim's two-sided 95% t-test (df S - 1) detects an effect delta
+with power P(noncentral t(S - 1, |delta| / se) > t_0.975); delta is the observed statistic (its distance from 0,
+whichever side it is on: the design decides "holds" or "does not hold"), for "comparable" its distance to the
+margin (TOST). Training one policy costs about ``TRAIN_EPISODES`` evaluation episodes here (REFERENCE section 11), so the
+cheapest design is the one with the fewest episode-equivalents.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import nct
+from scipy.stats import t as student_t
+
+from robomutual.experiments.claims import COMPARABLE_MARGIN, Claim, Episodes, shared_episodes
+
+TRAIN_EPISODES = 800  # one policy's training, in evaluation episodes of the built-in suite (about 1,100 s / 1.4 s)
+SEEDS = range(2, 11)
+EPISODES_PER_TASK = (10, 20, 30, 50, 100)
+TARGET_POWER = 0.8
+
+
+@dataclass(frozen=True)
+class Design:
+    seeds: int
+    episodes_per_task: int
+    power: float
+    cost: int  # episode-equivalents: policies trained x TRAIN_EPISODES + episodes evaluated
+
+    def describe(self) -> str:
+        return (f"{self.seeds} seeds x {self.episodes_per_task} episodes per task (power {self.power:.2f}, "
+                f"~{self.cost:,} episode-equivalents)")
+
+
+def _binomial_variance(sides: list[Episodes], weights: np.ndarray, n: int) -> float:
+    """Variance of one seed's weighted statistic from the episodes alone, at ``n`` episodes per task per side, with
+    each task's success rate pooled over the grid's seeds ((k + 1) / (n + 2))."""
+    total = 0.0
+    for w, e in zip(weights, sides, strict=True):
+        p = (e.successes.sum(0) + 1) / (e.n.sum(0) + 2)
+        total += w ** 2 * 1e4 * float((p * (1 - p) / n).sum()) / p.size ** 2
+    return total
+
+
+def seed_spread(sides: list[Episodes], weights: np.ndarray) -> float:
+    """The seeds' variance of the per-seed statistic beyond what their episodes' binomial noise explains (>= 0)."""
+    values = sum(w * e.seed_values() for w, e in zip(weights, sides, strict=True))
+    if len(values) < 2:
+        return 0.0
+    binomial = float(sum(w ** 2 * e.seed_variances() for w, e in zip(weights, sides, strict=True)).mean())
+    return max(0.0, float(values.var(ddof=1)) - binomial)
+
+
+def power(effect: float, sigma_seed2: float, binomial: float, seeds: int) -> float:
+    se = np.sqrt((sigma_seed2 + binomial) / seeds)
+    df = seeds - 1
+    return float(nct.sf(student_t.ppf(0.975, df), df, abs(effect) / se)) if se > 0 else 1.0
+
+
+def cheapest_design(claim: Claim, sides: list[Episodes], statistic: float, policies: int) -> Design | None:
+    """The cheapest (seeds, episodes per task) reaching 80% power for an effect of ``statistic``'s size (None: not
+    within 10 seeds x 100 episodes, or a statistic exactly on the boundary). ``policies``: distinct policies per seed the claim's
+    sides need (one for a transfer claim, two for a baseline comparison)."""
+    shared = [s for s in sides[0].seeds if all(s in e.seeds for e in sides)]
+    if len(shared) >= 2:
+        sides = list(shared_episodes(*sides))
+    weights = np.asarray(claim.weights(), dtype=float)
+    # the distance to the verdict's boundary, either way: 0 for a claim, the margin for "comparable" (TOST)
+    effect = abs(COMPARABLE_MARGIN - abs(statistic)) if claim.kind == "comparable" else abs(statistic)
+    if effect == 0:
+        return None
+    sigma2, tasks = seed_spread(sides, weights), sides[0].n.shape[1]
+    best: Design | None = None
+    for n in EPISODES_PER_TASK:
+        binomial = _binomial_variance(sides, weights, n)
+        for s in SEEDS:
+            pw = power(effect, sigma2, binomial, s)
+            if pw >= TARGET_POWER:
+                cost = s * (policies * TRAIN_EPISODES + len(sides) * n * tasks)
+                if best is None or cost < best.cost:
+                    best = Design(s, n, pw, cost)
+                break
+    return best

@@ -1,0 +1,41 @@
+"""The design helper: its power formula against simulated t-tests, and designs that grow as effects shrink."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.stats import t as student_t
+
+from robomutual.experiments.claims import Claim, Episodes
+from robomutual.experiments.power import cheapest_design, power, seed_spread
+
+
+@pytest.mark.parametrize("effect, sigma2, seeds", [(5.0, 10.0, 3), (3.0, 4.0, 5), (8.0, 30.0, 4)])
+def test_power_matches_simulated_paired_t_tests(effect, sigma2, seeds):
+    """Per-seed differences ~ N(effect, sigma2): the share of 95% t-tests that reject is the predicted power."""
+    rng = np.random.default_rng(0)
+    d = rng.normal(effect, np.sqrt(sigma2), (20000, seeds))
+    t_stat = d.mean(1) / (d.std(1, ddof=1) / np.sqrt(seeds))
+    rejected = float((np.abs(t_stat) > student_t.ppf(0.975, seeds - 1)).mean())
+    assert power(effect, sigma2, 0.0, seeds) == pytest.approx(rejected, abs=0.015)
+
+
+def _sides(rate_a: float, rate_b: float, seeds: int = 3, tasks: int = 10, n: int = 10) -> list[Episodes]:
+    shape = (seeds, tasks)
+    return [Episodes(list(range(seeds)), [f"t{i}" for i in range(tasks)], np.full(shape, float(n)),
+                     np.full(shape, round(rate * n), dtype=float)) for rate in (rate_a, rate_b)]
+
+
+def test_smaller_effects_need_bigger_designs_and_the_spread_is_beyond_binomial():
+    claim = Claim("2", "a beats b", ("a", "v", "t"), ("b", "v", "t"))
+    big = cheapest_design(claim, _sides(0.7, 0.4), 30.0, policies=2)
+    small = cheapest_design(claim, _sides(0.55, 0.5), 5.0, policies=2)
+    assert big is not None and small is not None and small.cost > big.cost and small.power >= 0.8
+    assert cheapest_design(claim, _sides(0.5, 0.5), 0.0, policies=2) is None  # nothing to decide
+    # identical seeds: no spread beyond the episodes' noise
+    assert seed_spread(_sides(0.6, 0.4), np.array([1.0, -1.0])) == 0.0
+    # comparable: the effect is the distance to the 10-point margin, so a difference of 9.5 is hard to decide
+    comparable = Claim("3", "comparable", ("a", "v", "t"), ("b", "v", "t"), "comparable")
+    near_margin = cheapest_design(comparable, _sides(0.595, 0.5, n=200), 9.5, policies=2)
+    clear = cheapest_design(comparable, _sides(0.5, 0.5, n=200), 0.0, policies=2)
+    assert clear is not None and (near_margin is None or near_margin.cost > clear.cost)
