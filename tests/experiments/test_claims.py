@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from scipy.stats import t as student_t
 
 from robomutual.experiments.claims import (
     FAILS,
@@ -262,3 +263,20 @@ def test_p_values_agree_with_the_intervals_and_holm_adjusts_them():
         running = max(running, min(1.0, (12 - k) * p[i]))
         expected[i] = running
     assert holm(p) == pytest.approx(expected)
+
+
+def test_pooling_a_family_gives_each_claim_the_familys_degrees_of_freedom():
+    """Three ablations on 2 seeds each: alone each t-interval has 1 df; pooled, the variance is
+    sum of squared deviations / 3 and the df 3, so an ablation whose seeds agree is not left at t(1) = 12.7."""
+    from robomutual.experiments.claims import pool_family
+
+    differences = [np.array([4.0, 6.0]), np.array([-1.0, 3.0]), np.array([10.0, 10.0])]
+    rows = [{"statistic": float(d.mean()), "_paired": {"differences": d, "se_episodes": 0.5}} for d in differences]
+    pool_family(rows, ["greater", "comparable", "greater"])
+    variance = (2 + 8 + 0) / 3  # (4-5)^2 + (6-5)^2, (-1-1)^2 + (3-1)^2, 0
+    for row, d, kind in zip(rows, differences, ["greater", "comparable", "greater"], strict=True):
+        level = 0.90 if kind == "comparable" else 0.95
+        half = student_t.ppf(1 - (1 - level) / 2, 3) * np.sqrt(variance / 2)
+        assert row["pooled"]["df"] == 3 and row["pooled"]["ci"] == pytest.approx([d.mean() - half, d.mean() + half])
+    assert rows[2]["pooled"]["verdict"] == HOLDS  # +10 with the family's spread; alone its sd is 0 (floor only)
+    assert rows[1]["pooled"]["verdict"] == HOLDS  # +1 +- 4.0 at 90%: inside +-10

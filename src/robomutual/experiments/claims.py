@@ -242,6 +242,7 @@ def contrast_interval(sides: list[Episodes], weights: list[float], level: float 
         se_seeds, df = float(d.std(ddof=1) / np.sqrt(n_seeds)), n_seeds - 1
         se_episodes = float(np.sqrt(sum(wi ** 2 * var for wi, var in zip(w, variances, strict=True)).mean() / n_seeds))
         stat, how = float(d.mean()), f"paired on {n_seeds} seeds, {sides[0].episodes} shared episodes"
+        out["paired"] = {"differences": d, "se_episodes": se_episodes}  # for pooling within a family of claims
     elif len(sides) == 2 and all(len(v) >= 2 for v in values):
         (va, vb), (wa, wb), f = values, variances, -w[1]
         qa, qb = va.var(ddof=1) / len(va), f ** 2 * vb.var(ddof=1) / len(vb)
@@ -296,7 +297,8 @@ def check_claim(claim: Claim, *sides: Episodes) -> dict:
         reason = out["how"]
     a_pc, b_pc = out["pcs"][0], out["pcs"][1]
     ratio = a_pc / b_pc if b_pc > 0 else None
-    result = {"group": claim.group, "claim": claim.text, "a": "/".join(claim.a), "b": "/".join(claim.b),
+    result = {"_paired": out.get("paired"),
+              "group": claim.group, "claim": claim.text, "a": "/".join(claim.a), "b": "/".join(claim.b),
               "a_pc": a_pc, "b_pc": b_pc, "ratio": ratio, "measure": measure,
               "statistic": out["statistic"], "ci95": [lo, hi], "level": level, "p": p_value,
               "verdict": verdict, "test": reason, "seeds": [len(e.seeds) for e in sides], "episodes": out["episodes"]}
@@ -305,6 +307,36 @@ def check_claim(claim: Claim, *sides: Episodes) -> dict:
         result.update({"c": "/".join(claim.c), "c_pc": c_pc,
                        "kept": (a_pc - c_pc) / (b_pc - c_pc) if b_pc != c_pc else None})
     return result
+
+
+def _verdict(kind: str, lo: float, hi: float) -> str:
+    m = COMPARABLE_MARGIN
+    if kind == "comparable":
+        return HOLDS if -m <= lo and hi <= m else FAILS if lo > m or hi < -m else UNCLEAR
+    return HOLDS if lo > 0 else FAILS if hi < 0 else UNCLEAR
+
+
+def pool_family(rows: list[dict], kinds: list[str]) -> None:
+    """Pool the seeds' spread over a family of paired claims that share side a (the ablations against Robo-MUTUAL):
+    the per-seed differences' variance, sum over claims of sum_s (d_s - mean)^2 / sum (S - 1), gives every claim a
+    t-interval with the family's degrees of freedom (9 for 9 ablations on 2 seeds, against 1 per claim alone),
+    still floored by its episodes' binomial noise. Assumes the seeds spread alike for every member (the grid's
+    ablations: about 0 beyond binomial, REFERENCE section 11). Adds ``pooled`` (interval, df, verdict) to each."""
+    members = [(r, k) for r, k in zip(rows, kinds, strict=True) if r.get("_paired") is not None]
+    if len(members) < 2:
+        return
+    ss = sum(float(((r["_paired"]["differences"] - r["_paired"]["differences"].mean()) ** 2).sum()) for r, _ in members)
+    df = sum(len(r["_paired"]["differences"]) - 1 for r, _ in members)
+    variance = ss / df
+    for row, kind in members:
+        level = 0.90 if kind == "comparable" else 0.95
+        tail = 1 - (1 - level) / 2
+        n_seeds = len(row["_paired"]["differences"])
+        half = max(float(student_t.ppf(tail, df)) * np.sqrt(variance / n_seeds),
+                   float(norm.ppf(tail)) * row["_paired"]["se_episodes"])
+        lo, hi = row["statistic"] - half, row["statistic"] + half
+        row["pooled"] = {"ci": [lo, hi], "df": df, "level": level, "verdict": _verdict(kind, lo, hi),
+                         "members": len(members)}
 
 
 def holm(p_values: list[float]) -> list[float]:
@@ -348,7 +380,7 @@ def check_claims(results: list[dict] | dict) -> list[dict]:
     for suite in sorted({k[0] for k in episodes}):
         methods = {k[1] for k in episodes if k[0] == suite}
         prompt_use: dict[tuple[str, str], dict] = {}
-        rows = []
+        rows, used = [], []
         for claim in paper_claims(methods):
             conditions = [claim.a, claim.b] + ([claim.c] if claim.c is not None else [])
             sides = [episodes.get((suite, *c)) for c in conditions]
@@ -364,9 +396,20 @@ def check_claims(results: list[dict] | dict) -> list[dict]:
                 design = cheapest_design(claim, sides, row["statistic"], len({c[:2] for c in conditions}))
                 row["design"] = design.describe() if design is not None else "more than 10 seeds x 100 episodes per task"
             rows.append(row)
+            used.append(claim)
         for family in ([r for r in rows if r["group"] == "0"], [r for r in rows if r["group"] != "0"]):
             for row, adjusted in zip(family, holm([r["p"] for r in family]), strict=True):
                 row["p_holm"] = adjusted
+        # the ablations (claim 3 a-c: Robo-MUTUAL visual -> text against each variant) as one family
+        ablations = [(r, c.kind) for r, c in zip(rows, used, strict=True)
+                     if c.group == "3" and c.kind in ("greater", "comparable") and c.a == ("robomutual", "visual", "text")]
+        pool_family([r for r, _ in ablations], [k for _, k in ablations])
+        for row, claim in zip(rows, used, strict=True):  # the blind control gates a pooled verdict as it gates the claim
+            control = prompt_use.get(claim.gate)
+            if "pooled" in row and claim.needs_prompt_use and (control is None or control["verdict"] != HOLDS):
+                row["pooled"].update(verdict=UNCLEAR, gated=True)
+        for row in rows:
+            row.pop("_paired", None)
         out += rows
     return out
 

@@ -189,10 +189,14 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
               "prompts are used. p: two-sided against 0 (comparable: TOST's), from the same t or z the interval "
               "uses; Holm: adjusted within the \"uses its prompt\" family (group 0), then within all other claims. "
               "The verdicts are per claim (unadjusted); a claim whose Holm p is above 0.05 could be one of the "
-              "chance findings among the many tested.", ""]
+              "chance findings among the many tested. Pooled: the ablations' seed spread pooled over the family "
+              "(claims 3 a-c against Robo-MUTUAL's visual -> text cells), so each ablation's interval has the "
+              "family's degrees of freedom instead of its own (S - 1); it assumes the seeds spread alike for every "
+              "ablation.", ""]
     if claims:
         lines += ["| suite | claim | a | b | a % | b % | statistic | interval (95%; comparable: 90%) | verdict | p | "
-                  "p, Holm | test | episodes |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "p, Holm | pooled over the ablations | test | episodes |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for c in claims:
             lo, hi = c["ci95"]
             ci = "n/a" if np.isnan(lo) else f"[{lo:+.1f}, {hi:+.1f}]"
@@ -202,7 +206,7 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
             p_holm = "n/a" if np.isnan(c.get("p_holm", float("nan"))) else f"{c['p_holm']:.3g}"
             lines.append(f"| {c['suite']} | {c['group']}. {c['claim']}{kept} | {c['a']} | {c['b']} | {c['a_pc']:.1f} | "
                          f"{c['b_pc']:.1f} | {c['measure']}: {c['statistic']:+.1f} | {ci} | "
-                         f"**{c['verdict']}**{measured} | {p_raw} | {p_holm} | {c['test']} | "
+                         f"**{c['verdict']}**{measured} | {p_raw} | {p_holm} | {_pooled(c)} | {c['test']} | "
                          f"{' / '.join(str(e) for e in c['episodes'])} |")
         undecided = [c for c in claims if "design" in c]
         if undecided:
@@ -232,6 +236,15 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
               f"policies), {sum(r['eval_seconds'] for r in results) / 60:.1f} min of evaluation."]
     lines += _sessions_table(sessions)
     return "\n".join(lines) + "\n"
+
+
+def _pooled(claim: dict) -> str:
+    pooled = claim.get("pooled")
+    if pooled is None:
+        return ""
+    lo, hi = pooled["ci"]
+    gated = " (blind control: prompt use not shown)" if pooled.get("gated") else ""
+    return f"[{lo:+.1f}, {hi:+.1f}], df {pooled['df']}: {pooled['verdict']}{gated}"
 
 
 def _per_task_section(episodes: dict[tuple[str, str, str, str], Episodes]) -> list[str]:
