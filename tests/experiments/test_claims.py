@@ -280,3 +280,15 @@ def test_pooling_a_family_gives_each_claim_the_familys_degrees_of_freedom():
         assert row["pooled"]["df"] == 3 and row["pooled"]["ci"] == pytest.approx([d.mean() - half, d.mean() + half])
     assert rows[2]["pooled"]["verdict"] == HOLDS  # +10 with the family's spread; alone its sd is 0 (floor only)
     assert rows[1]["pooled"]["verdict"] == HOLDS  # +1 +- 4.0 at 90%: inside +-10
+
+
+def test_dunnett_with_one_comparison_is_the_t_test_and_adjusts_between_raw_and_bonferroni():
+    from robomutual.experiments.claims import dunnett
+
+    one = [{"statistic": 5.0, "pooled": {"se": 2.0}}]
+    dunnett(one, df=9)
+    assert one[0]["pooled"]["p_dunnett"] == pytest.approx(2 * student_t.sf(2.5, 9), abs=2e-4)
+    rows = [{"statistic": s, "pooled": {"se": 2.0}} for s in (5.0, 1.0, -3.0, 0.5)]
+    dunnett(rows, df=9)
+    raw = 2 * student_t.sf(2.5, 9)
+    assert raw < rows[0]["pooled"]["p_dunnett"] < 4 * raw

@@ -39,3 +39,16 @@ def test_smaller_effects_need_bigger_designs_and_the_spread_is_beyond_binomial()
     near_margin = cheapest_design(comparable, _sides(0.595, 0.5, n=200), 9.5, policies=2)
     clear = cheapest_design(comparable, _sides(0.5, 0.5, n=200), 0.0, policies=2)
     assert clear is not None and (near_margin is None or near_margin.cost > clear.cost)
+
+
+def test_the_minimum_detectable_effect_is_detected_at_80_percent():
+    from robomutual.experiments.power import TARGET_POWER, _binomial_variance, minimum_detectable_effect
+
+    claim = Claim("2", "a beats b", ("a", "v", "t"), ("b", "v", "t"))
+    sides = _sides(0.6, 0.5)
+    mde = minimum_detectable_effect(claim, sides)
+    weights = np.array([1.0, -1.0])
+    binomial = float(sum(w ** 2 * e.seed_variances() for w, e in zip(weights, sides, strict=True)).mean())
+    assert power(mde, seed_spread(sides, weights), binomial, 3) == pytest.approx(TARGET_POWER, abs=1e-6)
+    assert minimum_detectable_effect(claim, _sides(0.6, 0.5, n=100)) < mde  # more episodes detect less
+    assert _binomial_variance(sides, weights, 10) > _binomial_variance(sides, weights, 100)

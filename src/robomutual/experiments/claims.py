@@ -35,7 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.stats import norm
+from scipy.stats import multivariate_t, norm
 from scipy.stats import t as student_t
 
 Condition = tuple[str, str, str]  # (method, train, eval)
@@ -335,8 +335,27 @@ def pool_family(rows: list[dict], kinds: list[str]) -> None:
         half = max(float(student_t.ppf(tail, df)) * np.sqrt(variance / n_seeds),
                    float(norm.ppf(tail)) * row["_paired"]["se_episodes"])
         lo, hi = row["statistic"] - half, row["statistic"] + half
+        crit = float(student_t.ppf(tail, df)) if half > float(norm.ppf(tail)) * row["_paired"]["se_episodes"] \
+            else float(norm.ppf(tail))
         row["pooled"] = {"ci": [lo, hi], "df": df, "level": level, "verdict": _verdict(kind, lo, hi),
-                         "members": len(members)}
+                         "members": len(members), "se": half / crit}
+    dunnett([r for r, k in members if k == "greater"], df)
+
+
+def dunnett(rows: list[dict], df: int) -> None:
+    """Dunnett's many-to-one adjustment of the pooled "a beats b" tests that share side a (Robo-MUTUAL against each
+    ablation): p = P(max_j |T_j| >= |t|) for T multivariate t with the family's df and correlation 1/2 between
+    comparisons (each is a difference with the same control arm, at equal sizes). Adds ``p_dunnett`` to ``pooled``."""
+    if not rows:
+        return
+    k = len(rows)
+    shape = np.full((k, k), 0.5) + 0.5 * np.eye(k)
+    dist = multivariate_t(loc=np.zeros(k), shape=shape, df=df)
+    for row in rows:
+        c = abs(row["statistic"]) / row["pooled"]["se"] if row["pooled"]["se"] > 0 else np.inf
+        inside = (float(dist.cdf(np.full(k, c), lower_limit=np.full(k, -c), maxpts=200_000 * k, random_state=0))
+                  if np.isfinite(c) else 1.0)
+        row["pooled"]["p_dunnett"] = min(1.0, max(0.0, 1.0 - inside))
 
 
 def holm(p_values: list[float]) -> list[float]:
@@ -390,6 +409,11 @@ def check_claims(results: list[dict] | dict) -> list[dict]:
             if claim.group == "0":
                 prompt_use[(claim.a[1], claim.a[2])] = result
             row = {"suite": suite, **_gate(claim, result, prompt_use)}
+            if result["_paired"] is not None:
+                from robomutual.experiments.power import minimum_detectable_effect
+
+                row["seed_differences"] = [float(d) for d in result["_paired"]["differences"]]
+                row["mde"] = minimum_detectable_effect(claim, sides)
             if row["verdict"] == UNCLEAR and not np.isnan(row["statistic"]):
                 from robomutual.experiments.power import cheapest_design
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.optimize import brentq
 from scipy.stats import nct
 from scipy.stats import t as student_t
 
@@ -89,3 +90,21 @@ def cheapest_design(claim: Claim, sides: list[Episodes], statistic: float, polic
                     best = Design(s, n, pw, cost)
                 break
     return best
+
+
+def minimum_detectable_effect(claim: Claim, sides: list[Episodes]) -> float | None:
+    """The smallest effect (points) the grid's own design detects with 80% power: its shared seeds and episodes per
+    task, its seed spread (None with fewer than 2 shared seeds, or above 100 points)."""
+    shared = [s for s in sides[0].seeds if all(s in e.seeds for e in sides)]
+    if len(shared) < 2:
+        return None
+    sides = list(shared_episodes(*sides))
+    weights = np.asarray(claim.weights(), dtype=float)
+    sigma2 = seed_spread(sides, weights)
+    binomial = float(sum(w ** 2 * e.seed_variances() for w, e in zip(weights, sides, strict=True)).mean())
+    def short_of_target(effect: float) -> float:
+        return power(effect, sigma2, binomial, len(shared)) - TARGET_POWER
+
+    if short_of_target(100.0) < 0:
+        return None
+    return float(brentq(short_of_target, 1e-6, 100.0))

@@ -192,7 +192,9 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
               "chance findings among the many tested. Pooled: the ablations' seed spread pooled over the family "
               "(claims 3 a-c against Robo-MUTUAL's visual -> text cells), so each ablation's interval has the "
               "family's degrees of freedom instead of its own (S - 1); it assumes the seeds spread alike for every "
-              "ablation.", ""]
+              "ablation; the ablations that claim to be beaten also get Dunnett's many-to-one adjusted p. The test "
+              "column gives each claim's per-seed differences and the effect its design (seeds, shared episodes, "
+              "the grid's seed spread) detects with 80% power.", ""]
     if claims:
         lines += ["| suite | claim | a | b | a % | b % | statistic | interval (95%; comparable: 90%) | verdict | p | "
                   "p, Holm | pooled over the ablations | test | episodes |",
@@ -206,7 +208,7 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
             p_holm = "n/a" if np.isnan(c.get("p_holm", float("nan"))) else f"{c['p_holm']:.3g}"
             lines.append(f"| {c['suite']} | {c['group']}. {c['claim']}{kept} | {c['a']} | {c['b']} | {c['a_pc']:.1f} | "
                          f"{c['b_pc']:.1f} | {c['measure']}: {c['statistic']:+.1f} | {ci} | "
-                         f"**{c['verdict']}**{measured} | {p_raw} | {p_holm} | {_pooled(c)} | {c['test']} | "
+                         f"**{c['verdict']}**{measured} | {p_raw} | {p_holm} | {_pooled(c)} | {_test(c)} | "
                          f"{' / '.join(str(e) for e in c['episodes'])} |")
         undecided = [c for c in claims if "design" in c]
         if undecided:
@@ -244,7 +246,18 @@ def _pooled(claim: dict) -> str:
         return ""
     lo, hi = pooled["ci"]
     gated = " (blind control: prompt use not shown)" if pooled.get("gated") else ""
-    return f"[{lo:+.1f}, {hi:+.1f}], df {pooled['df']}: {pooled['verdict']}{gated}"
+    dunnett = f", Dunnett p {pooled['p_dunnett']:.3g}" if "p_dunnett" in pooled else ""
+    return f"[{lo:+.1f}, {hi:+.1f}], df {pooled['df']}: {pooled['verdict']}{gated}{dunnett}"
+
+
+def _test(claim: dict) -> str:
+    """How the claim was tested, with its per-seed differences and the effect its design detects at 80% power."""
+    out = claim["test"]
+    if claim.get("seed_differences"):
+        out += "; per seed " + ", ".join(f"{d:+.1f}" for d in claim["seed_differences"])
+    if claim.get("mde") is not None:
+        out += f"; detects {claim['mde']:.1f} points at 80% power"
+    return out
 
 
 def _per_task_section(episodes: dict[tuple[str, str, str, str], Episodes]) -> list[str]:
