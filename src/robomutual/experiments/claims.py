@@ -335,23 +335,24 @@ def pool_family(rows: list[dict], kinds: list[str]) -> None:
         half = max(float(student_t.ppf(tail, df)) * np.sqrt(variance / n_seeds),
                    float(norm.ppf(tail)) * row["_paired"]["se_episodes"])
         lo, hi = row["statistic"] - half, row["statistic"] + half
-        crit = float(student_t.ppf(tail, df)) if half > float(norm.ppf(tail)) * row["_paired"]["se_episodes"] \
-            else float(norm.ppf(tail))
+        by_seeds = half > float(norm.ppf(tail)) * row["_paired"]["se_episodes"]  # else the episodes' floor decides
+        crit = float(student_t.ppf(tail, df)) if by_seeds else float(norm.ppf(tail))
         row["pooled"] = {"ci": [lo, hi], "df": df, "level": level, "verdict": _verdict(kind, lo, hi),
-                         "members": len(members), "se": half / crit}
+                         "members": len(members), "se": half / crit, "test_df": df if by_seeds else 10 ** 6}
     dunnett([r for r, k in members if k == "greater"], df)
 
 
 def dunnett(rows: list[dict], df: int) -> None:
     """Dunnett's many-to-one adjustment of the pooled "a beats b" tests that share side a (Robo-MUTUAL against each
     ablation): p = P(max_j |T_j| >= |t|) for T multivariate t with the family's df and correlation 1/2 between
-    comparisons (each is a difference with the same control arm, at equal sizes). Adds ``p_dunnett`` to ``pooled``."""
+    comparisons (each is a difference with the same control arm, at equal sizes); a normal (df 10^6) for a claim
+    whose interval the episodes' binomial floor decided, as its interval does. Adds ``p_dunnett`` to ``pooled``."""
     if not rows:
         return
     k = len(rows)
     shape = np.full((k, k), 0.5) + 0.5 * np.eye(k)
-    dist = multivariate_t(loc=np.zeros(k), shape=shape, df=df)
     for row in rows:
+        dist = multivariate_t(loc=np.zeros(k), shape=shape, df=row["pooled"].get("test_df", df))
         c = abs(row["statistic"]) / row["pooled"]["se"] if row["pooled"]["se"] > 0 else np.inf
         inside = (float(dist.cdf(np.full(k, c), lower_limit=np.full(k, -c), maxpts=200_000 * k, random_state=0))
                   if np.isfinite(c) else 1.0)
