@@ -350,7 +350,8 @@ def test_a_grid_changed_only_in_its_launcher_table_is_the_same_grid(tmp_path, da
     changed.write_text(moved.read_text().replace("steps: 8", "steps: 9"))
     assert same_grid(recorded, recorded) and same_grid(recorded, moved)
     assert not same_grid(recorded, changed)
-    # added cells (a blind control block) are the same grid; a cell evaluated with other episodes is not
+    # added cells (a blind control block) are the same grid, and so are more episodes (the cells are evaluated
+    # again); fewer episodes are not
     (tmp_path / "e").mkdir()
     added = write_grid(tmp_path / "e", data_root, cells=[
         {"train": "visual", "eval": ["text", "visual"], "method": "robomutual"},
@@ -358,4 +359,6 @@ def test_a_grid_changed_only_in_its_launcher_table_is_the_same_grid(tmp_path, da
     (tmp_path / "d").mkdir()
     other_episodes = write_grid(tmp_path / "d", data_root, cells=[
         {"train": "visual", "eval": ["text", "visual"], "method": "robomutual", "episodes": 3}])
-    assert same_grid(recorded, added) and not same_grid(recorded, other_episodes)
+    fewer = tmp_path / "f.yaml"
+    fewer.write_text(other_episodes.read_text().replace("episodes: 3", "episodes: 1"))
+    assert same_grid(recorded, added) and same_grid(recorded, other_episodes) and not same_grid(other_episodes, fewer)

@@ -123,3 +123,34 @@ def test_prune_keeps_only_the_last_checkpoint(tmp_path):
     prune_checkpoints(tmp_path / "checkpoints")
     left = sorted(p.name for p in (tmp_path / "checkpoints").iterdir())
     assert left == ["000003", "last"] and (tmp_path / "checkpoints" / "last" / "weights").read_text() == "3"
+
+
+def test_more_episodes_reevaluate_with_the_kept_policy(tmp_path, capsys, monkeypatch):
+    """A grid asked for more episodes per task re-evaluates its finished cells with their kept policies (training
+    again would fail here); asked for fewer, it is another grid and refused."""
+    grid = tmp_path / "tiny.toml"
+    grid.write_text(TINY_GRID.format(data=tmp_path / "data"))
+    out = tmp_path / "grid"
+    run = ["experiment", str(grid), f"--output_dir={out}", "--progress=false", "--threads=1",
+           "--only=ambiguous/robomutual/train-visual/eval-text/seed-0"]
+    assert main(run) == 0
+    cell = out / "cells" / "ambiguous" / "robomutual" / "train-visual" / "eval-text" / "seed-0"
+    first = json.loads((cell / "result.json").read_text())
+    assert first["episodes_per_task"] == 1
+    grid.write_text(grid.read_text().replace("[eval]\nepisodes = 1", "[eval]\nepisodes = 2"))
+    from robomutual.experiments import runner as runner_module
+
+    def train_again(cfg):
+        raise AssertionError("the policy was trained again instead of kept")
+
+    monkeypatch.setattr(runner_module, "train", train_again)
+    capsys.readouterr()
+    assert main(run) == 0
+    assert "evaluated again with 2 episodes per task (it has 1); its trained policy is kept" in capsys.readouterr().out
+    second = json.loads((cell / "result.json").read_text())
+    assert second["episodes_per_task"] == 2 and second["inputs"]["policy"] == first["inputs"]["policy"]
+    episodes = json.loads((cell / "eval" / "eval_info.json").read_text())["per_episode"]
+    assert len(episodes) == 2 * len({e["task"] for e in episodes})
+    assert main(run) == 0 and "evaluated again" not in capsys.readouterr().out  # now finished
+    grid.write_text(grid.read_text().replace("[eval]\nepisodes = 2", "[eval]\nepisodes = 1"))
+    assert main(run) == 1 and "different version" in capsys.readouterr().err

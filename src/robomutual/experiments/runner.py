@@ -347,14 +347,34 @@ class GridRunner:
 
         return GapReducer.load(checkpoint).delete_k
 
+    def episodes_per_task(self, cell: Cell) -> int:
+        return int(cell.episodes or self.grid.eval.episodes)
+
+    def recorded_episodes(self, cell: Cell) -> int:
+        """Episodes per task the cell's finished evaluation ran (its fewest over tasks)."""
+        result = json.loads((self.cell_dir(cell) / "result.json").read_text())
+        if "episodes_per_task" in result:
+            return int(result["episodes_per_task"])
+        info = json.loads((self.cell_dir(cell) / "eval" / "eval_info.json").read_text())  # cells from before the field
+        counts: dict[str, int] = {}
+        for episode in info["per_episode"]:
+            counts[episode["task"]] = counts.get(episode["task"], 0) + 1
+        return min(counts.values())
+
     def finished(self, cell: Cell) -> bool:
-        return (self.cell_dir(cell) / "result.json").is_file()
+        """Evaluated, with at least the episodes the grid asks of it now."""
+        marker = self.cell_dir(cell) / "result.json"
+        return marker.is_file() and self.recorded_episodes(cell) >= self.episodes_per_task(cell)
 
     def run_cell(self, cell: Cell) -> dict:
         g = self.grid
         marker = self.cell_dir(cell) / "result.json"
         if marker.is_file():
-            return json.loads(marker.read_text())
+            if self.finished(cell):
+                return json.loads(marker.read_text())
+            print(f"[experiment] {cell.id}: evaluated again with {self.episodes_per_task(cell)} episodes per task "
+                  f"(it has {self.recorded_episodes(cell)}); its trained policy is kept", flush=True)
+            marker.unlink()
         start = time.perf_counter()
         checkpoint = self.trained_policy(cell)
         train_seconds = json.loads((self.training_dir(cell) / "train.done.json").read_text())["seconds"]
@@ -368,7 +388,7 @@ class GridRunner:
         evaluate(EvalConfig(policy=str(checkpoint), suite=cell.suite, tasks=g.data.tasks,
                             prompt=PROMPT_OF_EVAL[cell.eval][0], control=PROMPT_OF_EVAL[cell.eval][1],
                             prompt_dataset=str(data.prompts),
-                            episodes=cell.episodes or g.eval.episodes, max_steps=g.eval.max_steps,
+                            episodes=self.episodes_per_task(cell), max_steps=g.eval.max_steps,
                             early_stop=g.eval.early_stop,
                             image_size=g.eval.image_size or g.data.image_size,
                             execution=g.eval.execution, workers=g.eval.workers, seed=cell.seed, videos_per_task=0,
@@ -377,7 +397,8 @@ class GridRunner:
         agg = info["aggregated"]
         protocol = "success_any" if g.eval.success == "any" else "success_last"
         per_task = {k: v[protocol]["pc_success"] for k, v in info["per_task"].items()}
-        result = {**asdict(cell), "id": cell.id, "pc_success": float(np.mean(list(per_task.values()))),
+        result = {**asdict(cell), "id": cell.id, "episodes_per_task": self.episodes_per_task(cell),
+                  "pc_success": float(np.mean(list(per_task.values()))),
                   "protocol": protocol,
                   "success_any": agg["success_any"], "success_last": agg.get("success_last"),
                   "per_task": per_task,
@@ -466,21 +487,24 @@ def grid_folder(cfg: ExperimentConfig, grid: Grid) -> Path:
 
 def same_grid(recorded: Path, current: Path) -> bool:
     """Whether a grid file holds the grid a folder was run with: the same text, or the same settings but for the
-    [launcher] table (where cells run changes none of their results) and its cells (blocks and seeds may be added
-    or removed), as long as every cell in both is evaluated with the same episodes."""
+    [launcher] table (where cells run changes none of their results), its cells (blocks and seeds may be added or
+    removed) and its episodes, as long as no cell in both is evaluated with fewer episodes than before (a cell asked
+    for more is evaluated again with its kept policy: more episodes need no retraining)."""
     if recorded.read_text() == current.read_text():
         return True
     try:
         old, new = read_grid_file(recorded), read_grid_file(current)
-        old_cells = {c.id: c.episodes for c in parse_grid(old, recorded).cells}
-        new_cells = {c.id: c.episodes for c in parse_grid(new, current).cells}
+        old_grid, new_grid = parse_grid(old, recorded), parse_grid(new, current)
     except Exception:  # a recorded copy that no longer parses is another version
         return False
-    if any(new_cells[k] != v for k, v in old_cells.items() if k in new_cells):
+    old_cells = {c.id: c.episodes or old_grid.eval.episodes for c in old_grid.cells}
+    new_cells = {c.id: c.episodes or new_grid.eval.episodes for c in new_grid.cells}
+    if any(new_cells[k] < v for k, v in old_cells.items() if k in new_cells):
         return False
     for data in (old, new):
         for key in ("launcher", "cells", "seeds"):
             data.pop(key, None)
+        data.get("eval", {}).pop("episodes", None)
     return old == new
 
 
