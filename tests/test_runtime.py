@@ -1,7 +1,9 @@
-"""bf16 only where the CPU has it: the detection, the note when it is asked for anyway, and the CPU defaults."""
+"""The runtime: bf16 only where the CPU has it (the detection, the note when it is asked for anyway, the CPU
+defaults), and --device resolution."""
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from robomutual import runtime
@@ -27,3 +29,21 @@ def test_cpu_defaults_use_bf16_only_where_native():
     assert PolicyConfig(profile="cpu").bf16 is native and PolicyConfig(profile="cpu_resnet").bf16 is native
     assert EncoderSpec().pretrain["bf16"] is native
     assert PolicyConfig(profile="cpu", bf16=True).bf16 is True  # asked for explicitly: kept
+
+
+def test_device_auto_is_the_cpu_without_cuda_and_cuda_is_refused_naming_the_fix(monkeypatch):
+    import torch
+
+    from robomutual.errors import InputError
+    from robomutual.runtime import resolve_device
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert resolve_device("auto") == torch.device("cpu") and resolve_device("cpu") == torch.device("cpu")
+    with pytest.raises(InputError, match=r"no CUDA device.*--device=cpu"):
+        resolve_device("cuda")
+    with pytest.raises(InputError, match="no CUDA device"):
+        resolve_device("cuda:1")
+    with pytest.raises(InputError, match=r"device='tpu'"):
+        resolve_device("tpu")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert resolve_device("auto") == torch.device("cuda")

@@ -19,7 +19,7 @@ from robomutual.encoders.multimodal import EncoderConfig, MultimodalEncoder
 from robomutual.envs.tasks import training_paraphrases
 from robomutual.errors import InputError
 from robomutual.runs import RunConfig, make_run_dir
-from robomutual.runtime import configure_threads
+from robomutual.runtime import configure_threads, resolve_device
 
 
 @dataclass
@@ -37,6 +37,9 @@ class EmbedConfig(RunConfig):
     batch_size: int = 64
     # Output file; default <run folder>/embeddings.safetensors.
     out: str | None = None
+    # auto (CUDA when torch sees a GPU, else the CPU) | cpu | cuda | cuda:<index>: where the encoder runs (the
+    # embeddings are saved from the CPU either way). Untested on a GPU so far.
+    device: str = "auto"
     # Also save the encoder here (for one built from `encoder` flags, e.g. a DecisionNCE checkpoint), so that
     # `robomutual train --encoder_dir=<it>` can record its identity.
     save_encoder: str | None = None
@@ -89,6 +92,7 @@ def embed(cfg: EmbedConfig) -> Path:
     encoder = load_or_build_encoder(cfg.encoder_dir, cfg.encoder)
     if cfg.save_encoder:
         encoder.save(cfg.save_encoder)
+    encoder.to(resolve_device(cfg.device))
     embeddings = embed_dataset(encoder, cfg.dataset, cfg.paraphrases, cfg.batch_size)
     run_dir = make_run_dir("embed", cfg)
     out = Path(cfg.out) if cfg.out else run_dir / "embeddings.safetensors"

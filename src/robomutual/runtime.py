@@ -18,6 +18,25 @@ import torch
 THREADS_ENV = "ROBOMUTUAL_THREADS"
 
 
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def resolve_device(name: str) -> torch.device:
+    """``--device``: auto (CUDA when torch sees a GPU, else the CPU) | cpu | cuda (refused where there is none)."""
+    if name not in DEVICES and not str(name).startswith("cuda:"):
+        from robomutual.errors import InputError
+
+        raise InputError(f"device={name!r} must be one of {DEVICES} (or cuda:<index>)")
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if str(name).startswith("cuda") and not torch.cuda.is_available():
+        from robomutual.errors import InputError
+
+        raise InputError(f"device={name!r} but torch sees no CUDA device here (torch.cuda.is_available() is False, "
+                         f"torch {torch.__version__}): pass --device=cpu, or auto")
+    return torch.device(name)
+
+
 def native_bf16() -> bool:
     """Whether this CPU computes bfloat16 natively (AVX512-BF16 or AMX). Without it, bf16 autocast is emulated
     and slower than fp32: a `cpu`-profile policy step ran at 0.4x and a resnet18 pretraining step at 0.5x of

@@ -80,6 +80,8 @@ class WorkerSettings:
     # ws://host:port of a `robomutual serve`: chunks come from it instead of a policy loaded here
     server: str | None = None
     server_token: str | None = None
+    # where each worker's policy runs (resolved already: "cpu", "cuda", "cuda:1")
+    device: str = "cpu"
 
 
 _state: dict = {}
@@ -105,7 +107,8 @@ def _init(settings: WorkerSettings) -> None:
             util.Finalize(None, _close_policy, exitpriority=10)
     else:
         _state["policy"] = Policy.from_pretrained(settings.policy_path, encoder_dir=settings.encoder_dir,
-                                                  sampler=settings.sampler, execution=settings.execution)
+                                                  sampler=settings.sampler, execution=settings.execution,
+                                                  device=settings.device)
     _state["envs"] = {}
 
 

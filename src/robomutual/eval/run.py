@@ -34,6 +34,7 @@ from robomutual.eval.plots import plot_success
 from robomutual.eval.prompts import CONTROLS, PromptBank, PromptSpec, load_custom_texts, other_task_in_family
 from robomutual.eval.rollout import EpisodeJob, EpisodeResult, WorkerSettings, run_episodes, write_video
 from robomutual.runs import RunConfig, make_run_dir
+from robomutual.runtime import resolve_device
 
 
 @dataclass
@@ -83,6 +84,9 @@ class EvalConfig(RunConfig):
     server: str | None = None
     # The server's --token, when it has one.
     server_token: str | None = None
+    # auto (CUDA when torch sees a GPU, else the CPU) | cpu | cuda | cuda:<index>: where each worker's policy runs.
+    # Untested on a GPU so far (no GPU machine has been lent to this project's sessions).
+    device: str = "auto"
 
     def __post_init__(self) -> None:
         if self.server is not None and not self.server.startswith(("ws://", "wss://")):
@@ -198,8 +202,10 @@ def evaluate(cfg: EvalConfig) -> Path:
     run_dir = make_run_dir("eval", shown)
     if server_meta is not None:
         (run_dir / "server_metadata.json").write_text(json.dumps(server_meta, indent=2) + "\n")
+    device = "cpu" if cfg.server else str(resolve_device(cfg.device))  # a server samples on its own device
     settings = WorkerSettings(cfg.policy or "", cfg.encoder_dir, cfg.image_size, cfg.max_steps, cfg.early_stop,
-                              cfg.sampler, cfg.execution, server=cfg.server, server_token=cfg.server_token)
+                              cfg.sampler, cfg.execution, server=cfg.server, server_token=cfg.server_token,
+                              device=device)
     results = run_episodes(jobs, settings, cfg.workers)
     for r in results:
         if r.frames:

@@ -44,10 +44,14 @@ Prompt = TextPrompt | VisualPrompt
 
 class Policy:
     def __init__(self, model: RoboMutualPolicy, encoder: MultimodalEncoder, execution: str = "ensemble",
-                 ensemble_decay: float = 0.25, sampler: str | None = None, seed: int = 0) -> None:
+                 ensemble_decay: float = 0.25, sampler: str | None = None, seed: int = 0,
+                 device: str | torch.device = "cpu") -> None:
+        """``device``: where the model and the encoder run (``runtime.resolve_device`` resolves "auto"); noise is
+        drawn from a CPU generator either way, so a seed gives the same draws on any device."""
         self.executor = ChunkExecutor(execution, ensemble_decay)
         model.reducer.stats.check_compatible(encoder.dim, encoder.identity)
-        self.model, self.encoder = model.eval(), encoder.eval()
+        self.device = torch.device(device)
+        self.model, self.encoder = model.to(self.device).eval(), encoder.to(self.device).eval()
         self.execution, self.sampler = execution, sampler
         self.generator = torch.Generator().manual_seed(seed)
         self.seed = seed
@@ -108,7 +112,7 @@ class Policy:
             return self.model.sample_chunk(
                 torch.as_tensor(observation["agentview"])[None], torch.as_tensor(observation["wrist"])[None],
                 torch.as_tensor(observation["state"], dtype=torch.float32)[None], goal, sampler=self.sampler,
-                generator=self.generator)[0]
+                generator=self.generator)[0].cpu()
 
         return self.executor.step(predict)
 

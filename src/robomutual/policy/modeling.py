@@ -151,6 +151,8 @@ class RoboMutualPolicy(nn.Module):
         chunk does not depend on the other rows of its batch (the policy server batches clients this way).
         """
         sampler = sampler or self.cfg.sampler
+        device = self.pixel_mean.device  # the model's: inputs come from numpy on the CPU
+        agent, wrist, state, goal = agent.to(device), wrist.to(device), state.to(device), goal.to(device)
         rows = list(generator) if isinstance(generator, Sequence) else None
         if rows is not None and len(rows) != agent.shape[0]:
             raise InputError(f"{len(rows)} generators for a batch of {agent.shape[0]}: give one per row or one in all")

@@ -52,6 +52,9 @@ class ServeConfig(RunConfig):
     sampler: str | None = None
     # Distinct prompts whose goal vectors are kept.
     prompt_cache: int = 1024
+    # auto (CUDA when torch sees a GPU, else the CPU) | cpu | cuda | cuda:<index>: where the policy runs (noise is
+    # drawn on the CPU, so a seed answers alike on any device). Untested on a GPU so far.
+    device: str = "auto"
 
     @property
     def origins(self) -> tuple[str, ...]:
@@ -116,11 +119,13 @@ def serve(cfg: ServeConfig) -> None:
         from robomutual.serving.server import PolicyServer
     except ImportError as exc:
         raise InputError(f"`robomutual serve` needs the serve extra ({exc}): pip install 'robomutual[serve]'") from exc
+    from robomutual.runtime import resolve_device  # torch: only where a policy is served (stubs load none)
     from robomutual.serving.engine import PolicyEngine
 
     if not cfg.policy:
         raise InputError("--policy is required: a checkpoint folder of `robomutual train`")
-    engine = PolicyEngine(cfg.policy, cfg.encoder_dir, cfg.sampler, cfg.seed, cfg.threads, cfg.prompt_cache)
+    engine = PolicyEngine(cfg.policy, cfg.encoder_dir, cfg.sampler, cfg.seed, cfg.threads, cfg.prompt_cache,
+                          device=str(resolve_device(cfg.device)))
     # the saved config must not leak the secret
     run_dir = make_run_dir("serve", replace(cfg, token="<redacted>", token_file=None) if cfg.token else cfg)
     server = PolicyServer(engine, cfg)

@@ -56,8 +56,9 @@ def _tensor(array: np.ndarray, dtype: torch.dtype | None = None) -> torch.Tensor
 
 class PolicyEngine:
     def __init__(self, checkpoint: str | Path, encoder_dir: str | None = None, sampler: str | None = None,
-                 seed: int = 0, threads: int | None = None, cache_size: int = 1024) -> None:
+                 seed: int = 0, threads: int | None = None, cache_size: int = 1024, device: str = "cpu") -> None:
         self.checkpoint = Path(checkpoint)
+        self.device = device  # resolved by the caller (`robomutual serve --device`)
         if not (self.checkpoint / "config.json").is_file():
             raise InputError(f"--policy={checkpoint} is not a policy checkpoint folder (no config.json); pass a "
                              "`checkpoints/last` folder of `robomutual train`")
@@ -72,7 +73,7 @@ class PolicyEngine:
 
         configure_threads(self.threads)  # OpenMP thread counts are per thread: set on the thread that computes
         self.policy = Policy.from_pretrained(self.checkpoint, encoder_dir=self.encoder_dir, sampler=self.sampler,
-                                             seed=self.seed)
+                                             seed=self.seed, device=self.device)
         cfg = self.policy.model.cfg
         self.state_dim = cfg.state_dim
         self._id = file_digest(self.checkpoint / "model.safetensors")
@@ -190,7 +191,7 @@ class PolicyEngine:
                 self._undo(jobs[i].session, before)  # a failed request changes nothing in its session
                 results[i] = _row_error(chunk)
             else:
-                results[i] = Result(chunk.numpy().astype(np.float32, copy=False), cached)
+                results[i] = Result(chunk.cpu().numpy().astype(np.float32, copy=False), cached)
         return results  # type: ignore[return-value]
 
 
