@@ -265,21 +265,28 @@ def test_p_values_agree_with_the_intervals_and_holm_adjusts_them():
     assert holm(p) == pytest.approx(expected)
 
 
-def test_pooling_a_family_gives_each_claim_the_familys_degrees_of_freedom():
-    """Three ablations on 2 seeds each: alone each t-interval has 1 df; pooled, the variance is
-    sum of squared deviations / 3 and the df 3, so an ablation whose seeds agree is not left at t(1) = 12.7."""
+def test_pooling_a_family_uses_the_two_way_residual_of_its_arms():
+    """A control and three ablations on 3 seeds: the pooled variance of a difference is 2 s^2, s^2 the residual
+    of the additive arm + seed model over all four arms, with (4 - 1)(3 - 1) = 6 df (independent formula below);
+    summing the claims' own squared deviations would reuse the control arm once per claim."""
     from robomutual.experiments.claims import pool_family
 
-    differences = [np.array([4.0, 6.0]), np.array([-1.0, 3.0]), np.array([10.0, 10.0])]
-    rows = [{"statistic": float(d.mean()), "_paired": {"differences": d, "se_episodes": 0.5}} for d in differences]
-    pool_family(rows, ["greater", "comparable", "greater"])
-    variance = (2 + 8 + 0) / 3  # (4-5)^2 + (6-5)^2, (-1-1)^2 + (3-1)^2, 0
-    for row, d, kind in zip(rows, differences, ["greater", "comparable", "greater"], strict=True):
-        level = 0.90 if kind == "comparable" else 0.95
-        half = student_t.ppf(1 - (1 - level) / 2, 3) * np.sqrt(variance / 2)
-        assert row["pooled"]["df"] == 3 and row["pooled"]["ci"] == pytest.approx([d.mean() - half, d.mean() + half])
-    assert rows[2]["pooled"]["verdict"] == HOLDS  # +10 with the family's spread; alone its sd is 0 (floor only)
-    assert rows[1]["pooled"]["verdict"] == HOLDS  # +1 +- 4.0 at 90%: inside +-10
+    control = _episodes([[0.60] * 5, [0.70] * 5, [0.50] * 5], n=1000)
+    arms = [_episodes([[r] * 5 for r in rates], n=1000) for rates in ((0.50, 0.62, 0.41), (0.58, 0.66, 0.52),
+                                                                       (0.30, 0.45, 0.20))]
+    rows = []
+    for arm in arms:
+        result = check_claim(GREATER, control, arm)
+        rows.append({"statistic": result["statistic"], "_paired": result["_paired"]})
+    pool_family(rows, ["greater"] * 3, [[control, arm] for arm in arms])
+    y = np.array([[60, 70, 50], [50, 62, 41], [58, 66, 52], [30, 45, 20]], dtype=float)
+    residual = y - y.mean(1, keepdims=True) - y.mean(0, keepdims=True) + y.mean()
+    s2 = (residual ** 2).sum() / 6
+    half = student_t.ppf(0.975, 6) * np.sqrt(2 * s2 / 3)
+    for row in rows:
+        assert row["pooled"]["df"] == 6 and not row["pooled"]["floor_decides"]
+        assert row["pooled"]["ci"] == pytest.approx([row["statistic"] - half, row["statistic"] + half])
+    assert [r["pooled"]["verdict"] for r in rows] == [HOLDS, UNCLEAR, HOLDS]  # +9, +1.3, +28.3 against +-7.5
 
 
 def test_dunnett_with_one_comparison_is_the_t_test_and_adjusts_between_raw_and_bonferroni():

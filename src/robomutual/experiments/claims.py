@@ -19,13 +19,14 @@ evaluation episodes), so the test is on the per-seed values:
 With 3 seeds t(2) = 4.3: only differences that are large against the seeds' spread are called, which is the point
 (a percentile bootstrap over 3 seeds behaves like a z-interval and calls about 1 in 5 null differences). Verdicts:
 "holds" when the interval lies on the claim's side of zero (inside the margin for "comparable"), "does not hold"
-when it lies wholly on the other side, "cannot tell" otherwise, and always with fewer than 2 seeds per side. The
-claims are not corrected for being many: about 1 in 20 decided claims may be decided by chance.
+when it lies wholly on the other side, "cannot tell" otherwise, and always with fewer than 2 seeds per side.
+Each claim also has a p-value and a Holm-adjusted one, within two separately adjusted families (the "uses its prompt" claims, and all others); the
+verdicts themselves are per claim.
 
 Claims that a policy ignoring its prompt would pass (transfer: cross ~ same-modal; paraphrases ~ instructions;
-"comparable" ablations) count only where the blind control shows the policy uses its prompt: the "uses its
-prompt" claim (same-modal prompts beat the blind control) must hold for that train modality, else they are
-"cannot tell" with the reason.
+"comparable" ablations, blind-normalised transfer) count only where the blind control shows the policy uses the
+prompts of the claim's side a: the "uses its prompt" claim for that train and eval modality (a cross-modal claim
+needs cross-modal prompts to beat the blind control) must hold, else they are "cannot tell" with the reason.
 """
 
 from __future__ import annotations
@@ -316,30 +317,42 @@ def _verdict(kind: str, lo: float, hi: float) -> str:
     return HOLDS if lo > 0 else FAILS if hi < 0 else UNCLEAR
 
 
-def pool_family(rows: list[dict], kinds: list[str]) -> None:
-    """Pool the seeds' spread over a family of paired claims that share side a (the ablations against Robo-MUTUAL):
-    the per-seed differences' variance, sum over claims of sum_s (d_s - mean)^2 / sum (S - 1), gives every claim a
-    t-interval with the family's degrees of freedom (9 for 9 ablations on 2 seeds, against 1 per claim alone),
-    still floored by its episodes' binomial noise. Assumes the seeds spread alike for every member (the grid's
-    ablations: about 0 beyond binomial, REFERENCE section 11). Adds ``pooled`` (interval, df, verdict) to each."""
-    members = [(r, k) for r, k in zip(rows, kinds, strict=True) if r.get("_paired") is not None]
+def pool_family(rows: list[dict], kinds: list[str], family_sides: list[list[Episodes]]) -> None:
+    """Pool the seeds' spread over a family of claims that share side a (the ablations against Robo-MUTUAL): a
+    two-way (arm x seed) additive model on every arm's per-seed success, over the seeds and episodes all arms share,
+    gives the residual variance s^2 with (arms - 1)(seeds - 1) degrees of freedom; a claim's difference of two arms
+    then has variance 2 s^2 / S, and its t-interval the family's df (8 for 9 ablations on 2 seeds, against 1 per claim
+    alone), still floored by its own episodes' binomial noise. (Summing the claims' squared deviations of their
+    differences instead would count the shared control arm once per claim: those differences are correlated, and
+    such an interval is too narrow.) Assumes the seeds spread alike for every arm (the grid's ablations: about 0
+    beyond binomial, REFERENCE section 11). Adds ``pooled`` (interval, df, verdict) to each member."""
+    members = [(r, k, s) for r, k, s in zip(rows, kinds, family_sides, strict=True) if r.get("_paired") is not None]
     if len(members) < 2:
         return
-    ss = sum(float(((r["_paired"]["differences"] - r["_paired"]["differences"].mean()) ** 2).sum()) for r, _ in members)
-    df = sum(len(r["_paired"]["differences"]) - 1 for r, _ in members)
-    variance = ss / df
-    for row, kind in members:
+    arms = [members[0][2][0]] + [s[1] for _, _, s in members]  # the shared control, then each claim's other arm
+    try:
+        common = shared_episodes(*arms)
+    except ValueError:  # no episode all arms ran: nothing to pool over
+        return
+    n_seeds = len(common[0].seeds)
+    if n_seeds < 2:
+        return
+    values = np.stack([e.seed_values() for e in common])  # (arms, seeds)
+    residual = values - values.mean(1, keepdims=True) - values.mean(0, keepdims=True) + values.mean()
+    df = (len(arms) - 1) * (n_seeds - 1)
+    variance = 2 * float((residual ** 2).sum()) / df  # of one claim's per-seed difference
+    for row, kind, _ in members:
         level = 0.90 if kind == "comparable" else 0.95
         tail = 1 - (1 - level) / 2
-        n_seeds = len(row["_paired"]["differences"])
-        half = max(float(student_t.ppf(tail, df)) * np.sqrt(variance / n_seeds),
-                   float(norm.ppf(tail)) * row["_paired"]["se_episodes"])
+        t_half = float(student_t.ppf(tail, df)) * np.sqrt(variance / n_seeds)
+        z_half = float(norm.ppf(tail)) * row["_paired"]["se_episodes"]
+        half, by_seeds = max(t_half, z_half), t_half >= z_half  # else the episodes' floor decides
         lo, hi = row["statistic"] - half, row["statistic"] + half
-        by_seeds = half > float(norm.ppf(tail)) * row["_paired"]["se_episodes"]  # else the episodes' floor decides
         crit = float(student_t.ppf(tail, df)) if by_seeds else float(norm.ppf(tail))
         row["pooled"] = {"ci": [lo, hi], "df": df, "level": level, "verdict": _verdict(kind, lo, hi),
-                         "members": len(members), "se": half / crit, "test_df": df if by_seeds else 10 ** 6}
-    dunnett([r for r, k in members if k == "greater"], df)
+                         "members": len(members), "se": half / crit, "test_df": df if by_seeds else 10 ** 6,
+                         "floor_decides": not by_seeds}
+    dunnett([r for r, k, _ in members if k == "greater"], df)
 
 
 def dunnett(rows: list[dict], df: int) -> None:
@@ -392,15 +405,15 @@ def _collected(results: list[dict] | dict) -> dict[tuple[str, str, str, str], Ep
 
 def check_claims(results: list[dict] | dict) -> list[dict]:
     """Every paper claim whose sides were measured, per suite (gated by the blind control, see above), with raw and
-    Holm-adjusted p-values: the "uses its prompt" claims (group 0) as the first family of a fixed sequence, adjusted
-    among themselves, then every other claim of the suite adjusted together. ``results``: the cells' results, or
+    Holm-adjusted p-values in two separately adjusted families: the "uses its prompt" claims (group 0), and every
+    other claim of the suite. ``results``: the cells' results, or
     ``collect`` of them."""
     episodes = _collected(results)
     out = []
     for suite in sorted({k[0] for k in episodes}):
         methods = {k[1] for k in episodes if k[0] == suite}
         prompt_use: dict[tuple[str, str], dict] = {}
-        rows, used = [], []
+        rows, used, used_sides = [], [], []
         for claim in paper_claims(methods):
             conditions = [claim.a, claim.b] + ([claim.c] if claim.c is not None else [])
             sides = [episodes.get((suite, *c)) for c in conditions]
@@ -411,24 +424,27 @@ def check_claims(results: list[dict] | dict) -> list[dict]:
                 prompt_use[(claim.a[1], claim.a[2])] = result
             row = {"suite": suite, **_gate(claim, result, prompt_use)}
             if result["_paired"] is not None:
-                from robomutual.experiments.power import minimum_detectable_effect
+                from robomutual.experiments.power import cheapest_design, minimum_detectable_effect
 
                 row["seed_differences"] = [float(d) for d in result["_paired"]["differences"]]
-                row["mde"] = minimum_detectable_effect(claim, sides)
-            if row["verdict"] == UNCLEAR and not np.isnan(row["statistic"]):
-                from robomutual.experiments.power import cheapest_design
-
-                design = cheapest_design(claim, sides, row["statistic"], len({c[:2] for c in conditions}))
-                row["design"] = design.describe() if design is not None else "more than 10 seeds x 100 episodes per task"
+                if claim.kind != "comparable":  # a TOST's power is about the margin, not about 0
+                    row["mde"] = minimum_detectable_effect(claim, sides)
+                if row["verdict"] == UNCLEAR:
+                    design = cheapest_design(claim, sides, row["statistic"], len({c[:2] for c in conditions}))
+                    row["design"] = design.describe() if design is not None else \
+                        "more than 10 seeds x 100 episodes per task"
+            elif row["verdict"] == UNCLEAR:
+                row["design"] = "no design: fewer than 2 seeds shared by every side (run the same seeds for all arms)"
             rows.append(row)
             used.append(claim)
+            used_sides.append(sides)
         for family in ([r for r in rows if r["group"] == "0"], [r for r in rows if r["group"] != "0"]):
             for row, adjusted in zip(family, holm([r["p"] for r in family]), strict=True):
                 row["p_holm"] = adjusted
         # the ablations (claim 3 a-c: Robo-MUTUAL visual -> text against each variant) as one family
-        ablations = [(r, c.kind) for r, c in zip(rows, used, strict=True)
+        ablations = [(r, c.kind, s) for r, c, s in zip(rows, used, used_sides, strict=True)
                      if c.group == "3" and c.kind in ("greater", "comparable") and c.a == ("robomutual", "visual", "text")]
-        pool_family([r for r, _ in ablations], [k for _, k in ablations])
+        pool_family([r for r, _, _ in ablations], [k for _, k, _ in ablations], [s for _, _, s in ablations])
         for row, claim in zip(rows, used, strict=True):  # the blind control gates a pooled verdict as it gates the claim
             control = prompt_use.get(claim.gate)
             if "pooled" in row and claim.needs_prompt_use and (control is None or control["verdict"] != HOLDS):

@@ -187,12 +187,13 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
               "not hold: wholly on the other side; cannot tell: otherwise, with fewer than 2 seeds, or (for claims a "
               "policy that ignores its prompt would pass) where the blind control does not show that side a's "
               "prompts are used. p: two-sided against 0 (comparable: TOST's), from the same t or z the interval "
-              "uses; Holm: adjusted within the \"uses its prompt\" family (group 0), then within all other claims. "
+              "uses; Holm: adjusted within two separate families, the \"uses its prompt\" claims (group 0) and "
+              "all other claims. "
               "The verdicts are per claim (unadjusted); a claim whose Holm p is above 0.05 could be one of the "
               "chance findings among the many tested. Pooled: the ablations' seed spread pooled over the family "
-              "(claims 3 a-c against Robo-MUTUAL's visual -> text cells), so each ablation's interval has the "
-              "family's degrees of freedom instead of its own (S - 1); it assumes the seeds spread alike for every "
-              "ablation; the ablations that claim to be beaten also get Dunnett's many-to-one adjusted p. The test "
+              "(claims 3 a-c against Robo-MUTUAL's visual -> text cells) by a two-way arm x seed model, so each "
+              "ablation's interval has the family's degrees of freedom instead of its own (S - 1) unless its "
+              "episodes' binomial floor is wider; it assumes the seeds spread alike for every arm; the ablations that claim to be beaten also get Dunnett's many-to-one adjusted p. The test "
               "column gives each claim's per-seed differences and the effect its design (seeds, shared episodes, "
               "the grid's seed spread) detects with 80% power.", ""]
     if claims:
@@ -247,7 +248,8 @@ def _pooled(claim: dict) -> str:
     lo, hi = pooled["ci"]
     gated = " (blind control: prompt use not shown)" if pooled.get("gated") else ""
     dunnett = f", Dunnett p {pooled['p_dunnett']:.3g}" if "p_dunnett" in pooled else ""
-    return f"[{lo:+.1f}, {hi:+.1f}], df {pooled['df']}: {pooled['verdict']}{gated}{dunnett}"
+    how = "the episodes' binomial floor decides" if pooled.get("floor_decides") else f"df {pooled['df']}"
+    return f"[{lo:+.1f}, {hi:+.1f}] ({how}): {pooled['verdict']}{gated}{dunnett}"
 
 
 def _test(claim: dict) -> str:

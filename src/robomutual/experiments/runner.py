@@ -372,8 +372,11 @@ class GridRunner:
         if marker.is_file():
             if self.finished(cell):
                 return json.loads(marker.read_text())
+            kept = (self.training_dir(cell) / "train.done.json").is_file()
             print(f"[experiment] {cell.id}: evaluated again with {self.episodes_per_task(cell)} episodes per task "
-                  f"(it has {self.recorded_episodes(cell)}); its trained policy is kept", flush=True)
+                  f"(it has {self.recorded_episodes(cell)}); " + ("its trained policy is kept" if kept else
+                  "its policy is trained here first (an imported cell carries none: on another CPU model the "
+                  "retrained policy differs and its archived siblings refuse it)"), flush=True)
             marker.unlink()
         start = time.perf_counter()
         checkpoint = self.trained_policy(cell)
