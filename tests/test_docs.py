@@ -52,3 +52,11 @@ def test_docs_site_builds_strictly(tmp_path):
                          cwd=ROOT, capture_output=True, text=True, env=env, timeout=300)
     assert run.returncode == 0, run.stdout + run.stderr
     assert (tmp_path / "site" / "cli" / "index.html").exists()
+
+
+def test_the_readme_is_a_front_page():
+    """At most about 200 lines, none over 400 characters, and the two set-up commands CI relies on."""
+    lines = (ROOT / "README.md").read_text().splitlines()
+    assert len(lines) <= 200
+    assert [i + 1 for i, line in enumerate(lines) if len(line) > 400] == []
+    assert any(line.startswith("make quickstart") for line in lines) and any(line.startswith("make test") for line in lines)
