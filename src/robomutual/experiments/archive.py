@@ -394,10 +394,11 @@ def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], g
     archived = {c.relative_to(archive / "cells").as_posix(): c for c in finished_cells(archive)}
     chosen = [c for c in cells if c.id in archived and not runner.finished(c)]
     stages_dir = Path(stages) if stages is not None else archive / "shared"
-    if stages is not None and not carried_stages(stages_dir):
+    carried = carried_stages(stages_dir)
+    if stages is not None and not carried:
         raise InputError(f"--import_stages={stages} holds no finished shared stage (no *done.json with its files): "
                          "pass the `shared/` folder `robomutual archive` wrote beside the cells")
-    if chosen and not carried_stages(stages_dir):
+    if chosen and not carried:
         # git keeps an archive's text only (results/*/shared/ is ignored): from a clone the stages are computed here
         print(f"[experiment] note: {archive} carries no shared stages (encoders, statistics, embeddings: git keeps "
               "only an archive's text), so those this grid folder lacks are computed here, and its cells are imported "

@@ -158,11 +158,16 @@ class Episodes:
         return 1e4 * (p * (1 - p) / self.n).sum(axis=1) / p.shape[1] ** 2
 
 
+def shared_seeds(*sides: Episodes) -> list[int]:
+    """The seeds every side evaluated, in the first side's order."""
+    return [s for s in sides[0].seeds if all(s in e.seeds for e in sides)]
+
+
 def shared_episodes(*sides: Episodes) -> tuple[Episodes, ...]:
     """The sides on the episodes all of them evaluated: their shared seeds and tasks, and per (seed, task) the initial
     states all ran. A task without a shared episode in some shared seed is left out for every seed (a seed's value
     is a mean over the same tasks on every side). Sides without episode identities pair on whole cells."""
-    seeds = [s for s in sides[0].seeds if all(s in e.seeds for e in sides)]
+    seeds = shared_seeds(*sides)
     tasks = [task for task in sides[0].tasks if all(task in e.tasks for e in sides)]
     if any(e.outcomes is None for e in sides):
         def cells(e: Episodes) -> Episodes:
@@ -223,12 +228,20 @@ def collect(results: list[dict]) -> dict[tuple[str, str, str, str], Episodes]:
 Z95 = 1.959963984540054
 
 
+def _wider(tail: float, df: float, se_seeds: float, se_episodes: float) -> tuple[float, object, float, bool]:
+    """The wider of the seeds' t-interval (``df``) and the episodes' z-interval, which decides a claim: its
+    half-width, the distribution its p-value comes from, that distribution's standard error, and whether the seeds
+    (not the episodes' binomial floor) decided."""
+    t_half, z_half = float(student_t.ppf(tail, df)) * se_seeds, float(norm.ppf(tail)) * se_episodes
+    return (t_half, student_t(df), se_seeds, True) if t_half >= z_half else (z_half, norm(), se_episodes, False)
+
+
 def contrast_interval(sides: list[Episodes], weights: list[float], level: float = 0.95) -> dict:
     """``sum_i w_i x success_i`` in points with its ``level`` interval and two-sided p-value against 0: paired on the
     episodes of the seeds every side shares (at least 2), else Welch (two sides only); floored by the episodes'
     binomial noise. Also each side's success % on the episodes used (``pcs``) and their counts. ``interval`` is None
     with fewer than 2 seeds on a side."""
-    shared = [s for s in sides[0].seeds if all(s in e.seeds for e in sides)]
+    shared = shared_seeds(*sides)
     if len(shared) >= 2:
         sides = list(shared_episodes(*sides))
     w = np.asarray(weights, dtype=float)
@@ -254,12 +267,7 @@ def contrast_interval(sides: list[Episodes], weights: list[float], level: float 
     else:
         return {"statistic": stat, "interval": None, "p": float("nan"), "how": "fewer than 2 seeds shared by every side"
                 if len(sides) > 2 else "fewer than 2 seeds on a side", **out}
-    # the wider of the seeds' t-interval and the episodes' z-interval decides; the p-value comes from the same one
-    t_half, z_half = float(student_t.ppf(tail, df)) * se_seeds, float(norm.ppf(tail)) * se_episodes
-    if t_half >= z_half:
-        half, dist, se = t_half, student_t(df), se_seeds
-    else:
-        half, dist, se = z_half, norm(), se_episodes
+    half, dist, se, _ = _wider(tail, df, se_seeds, se_episodes)
     out["p_of"] = (dist, se)  # for one-sided tests against a margin (comparable); dropped before reporting
     p_value = float(2 * dist.sf(abs(stat) / se)) if se > 0 else float(stat == 0)
     return {"statistic": stat, "interval": (stat - half, stat + half), "p": p_value, "how": how, **out}
@@ -288,13 +296,11 @@ def check_claim(claim: Claim, *sides: Episodes) -> dict:
         verdict, reason = UNCLEAR, out["how"]
     else:
         lo, hi = out["interval"]
+        verdict = _verdict(claim.kind, lo, hi)
         if claim.kind == "comparable":
-            verdict = HOLDS if -m <= lo and hi <= m else FAILS if lo > m or hi < -m else UNCLEAR
             dist, se = out["p_of"]
             stat = out["statistic"]
             p_value = float(max(dist.sf((stat + m) / se), dist.cdf((stat - m) / se))) if se > 0 else float(abs(stat) >= m)
-        else:
-            verdict = HOLDS if lo > 0 else FAILS if hi < 0 else UNCLEAR
         reason = out["how"]
     a_pc, b_pc = out["pcs"][0], out["pcs"][1]
     ratio = a_pc / b_pc if b_pc > 0 else None
@@ -343,14 +349,11 @@ def pool_family(rows: list[dict], kinds: list[str], family_sides: list[list[Epis
     variance = 2 * float((residual ** 2).sum()) / df  # of one claim's per-seed difference
     for row, kind, _ in members:
         level = 0.90 if kind == "comparable" else 0.95
-        tail = 1 - (1 - level) / 2
-        t_half = float(student_t.ppf(tail, df)) * np.sqrt(variance / n_seeds)
-        z_half = float(norm.ppf(tail)) * row["_paired"]["se_episodes"]
-        half, by_seeds = max(t_half, z_half), t_half >= z_half  # else the episodes' floor decides
+        half, _, se, by_seeds = _wider(1 - (1 - level) / 2, df, np.sqrt(variance / n_seeds),
+                                       row["_paired"]["se_episodes"])
         lo, hi = row["statistic"] - half, row["statistic"] + half
-        crit = float(student_t.ppf(tail, df)) if by_seeds else float(norm.ppf(tail))
         row["pooled"] = {"ci": [lo, hi], "df": df, "level": level, "verdict": _verdict(kind, lo, hi),
-                         "members": len(members), "se": half / crit, "test_df": df if by_seeds else 10 ** 6,
+                         "members": len(members), "se": se, "test_df": df if by_seeds else 10 ** 6,
                          "floor_decides": not by_seeds}
     dunnett([r for r, k, _ in members if k == "greater"], df)
 
@@ -408,6 +411,11 @@ def check_claims(results: list[dict] | dict) -> list[dict]:
     Holm-adjusted p-values in two separately adjusted families: the "uses its prompt" claims (group 0), and every
     other claim of the suite. ``results``: the cells' results, or
     ``collect`` of them."""
+    from robomutual.experiments.power import (  # power imports this module
+        cheapest_design,
+        minimum_detectable_effect,
+    )
+
     episodes = _collected(results)
     out = []
     for suite in sorted({k[0] for k in episodes}):
@@ -424,8 +432,6 @@ def check_claims(results: list[dict] | dict) -> list[dict]:
                 prompt_use[(claim.a[1], claim.a[2])] = result
             row = {"suite": suite, **_gate(claim, result, prompt_use)}
             if result["_paired"] is not None:
-                from robomutual.experiments.power import cheapest_design, minimum_detectable_effect
-
                 row["seed_differences"] = [float(d) for d in result["_paired"]["differences"]]
                 if claim.kind != "comparable":  # a TOST's power is about the margin, not about 0
                     row["mde"] = minimum_detectable_effect(claim, sides)

@@ -106,6 +106,16 @@ class EncoderSpec:
     def pretrained(self) -> bool:
         return int(self.pretrain["steps"]) == 0
 
+    def given_config(self, kind: str) -> EncoderConfig:
+        """The config of a given (not pretrained) ``kind`` encoder: the narrow one is the broad one with
+        ``narrow_overrides`` applied, refused without them (it would equal the broad one)."""
+        if kind != "narrow":
+            return self.config
+        if not self.narrow_overrides:
+            raise InputError("encoder.steps = 0 with the narrow method needs encoder.narrow_overrides "
+                             "(e.g. the narrow checkpoint): otherwise narrow == broad")
+        return EncoderConfig(**{**asdict(self.config), **self.narrow_overrides})
+
 
 @dataclass
 class PolicySpec:

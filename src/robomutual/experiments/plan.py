@@ -17,6 +17,7 @@ from pathlib import Path
 from robomutual.errors import InputError
 from robomutual.eval.run import EvalConfig
 from robomutual.experiments.grid import Cell, Grid
+from robomutual.policy.configuration import PolicyConfig
 
 # what an evaluated prompt is, in `robomutual eval`'s terms (the runner uses the same table)
 PROMPT_OF_EVAL = {"visual": ("visual", "matched"), "text": ("text", "matched"),
@@ -47,15 +48,31 @@ def _check_captioner(grid: Grid, suite: str) -> None:
         caption_vocabulary(suite)  # refuses a suite whose tasks the offline captioner cannot name
 
 
-def _check_cell(grid: Grid, cell: Cell) -> None:
-    method = grid.methods[cell.method]
+def cell_episodes(grid: Grid, cell: Cell) -> int:
+    """Evaluation episodes per task of a cell: its block's count, else the grid's [eval] episodes."""
+    return int(cell.episodes or grid.eval.episodes)
+
+
+def cell_policy_config(grid: Grid, cell: Cell) -> PolicyConfig:
+    """The policy a cell's training group trains: the grid's [policy] with the cell's modality and method's gap."""
     policy = grid.policy.policy_config()
-    policy.train_modality, policy.gap = cell.train, method.gap
+    policy.train_modality, policy.gap = cell.train, grid.methods[cell.method].gap
+    return policy
+
+
+def cell_eval_config(grid: Grid, cell: Cell, **run: object) -> EvalConfig:
+    """How a cell is evaluated (the grid's [eval] for its suite, prompt, control and seed); ``run``: the paths and
+    settings of this run (policy, prompt_dataset, output_dir, ...)."""
     prompt, control = PROMPT_OF_EVAL[cell.eval]
-    EvalConfig(policy="<planned>", suite=cell.suite, tasks=grid.data.tasks, prompt=prompt, control=control,
-               episodes=cell.episodes or grid.eval.episodes, max_steps=grid.eval.max_steps,
-               early_stop=grid.eval.early_stop, image_size=grid.eval.image_size or grid.data.image_size,
-               execution=grid.eval.execution, workers=grid.eval.workers, seed=cell.seed)
+    return EvalConfig(suite=cell.suite, tasks=grid.data.tasks, prompt=prompt, control=control,
+                      episodes=cell_episodes(grid, cell), max_steps=grid.eval.max_steps, early_stop=grid.eval.early_stop,
+                      image_size=grid.eval.image_size or grid.data.image_size, execution=grid.eval.execution,
+                      workers=grid.eval.workers, seed=cell.seed, **run)
+
+
+def _check_cell(grid: Grid, cell: Cell) -> None:
+    cell_policy_config(grid, cell)
+    cell_eval_config(grid, cell, policy="<planned>")
 
 
 def plan_grid(grid: Grid, cells: list[Cell] | None = None) -> Plan:
@@ -81,11 +98,7 @@ def plan_grid(grid: Grid, cells: list[Cell] | None = None) -> Plan:
             plan.stages.append("data: the encoder corpus (generated)")
     for kind in encoders:
         if grid.encoder.pretrained:
-            overrides = grid.encoder.narrow_overrides if kind == "narrow" else {}
-            if kind == "narrow" and not overrides:
-                raise InputError("encoder.steps = 0 with the narrow method needs encoder.narrow_overrides "
-                                 "(e.g. the narrow checkpoint): otherwise narrow == broad")
-            checkpoint = overrides.get("clip_checkpoint", grid.encoder.config.clip_checkpoint)
+            checkpoint = grid.encoder.given_config(kind).clip_checkpoint
             if checkpoint:
                 plan.inputs[str(checkpoint)] = Path(checkpoint).exists()
             plan.stages.append(f"encoder {kind}: given weights, not pretrained")

@@ -21,7 +21,7 @@ from scipy.optimize import brentq
 from scipy.stats import nct
 from scipy.stats import t as student_t
 
-from robomutual.experiments.claims import COMPARABLE_MARGIN, Claim, Episodes, shared_episodes
+from robomutual.experiments.claims import COMPARABLE_MARGIN, Claim, Episodes, shared_episodes, shared_seeds
 
 TRAIN_EPISODES = 800  # one policy's training, in evaluation episodes of the built-in suite (about 1,100 s / 1.4 s)
 SEEDS = range(2, 11)
@@ -51,13 +51,23 @@ def _binomial_variance(sides: list[Episodes], weights: np.ndarray, n: int) -> fl
     return total
 
 
+def _paired(sides: list[Episodes]) -> list[Episodes] | None:
+    """The sides on their shared episodes, where they share at least 2 seeds (else None: nothing to pair on)."""
+    return list(shared_episodes(*sides)) if len(shared_seeds(*sides)) >= 2 else None
+
+
+def _grid_binomial_variance(sides: list[Episodes], weights: np.ndarray) -> float:
+    """The mean over seeds of the weighted statistic's binomial variance at the grid's own episodes."""
+    return float(sum(w ** 2 * e.seed_variances() for w, e in zip(weights, sides, strict=True)).mean())
+
+
 def seed_spread(sides: list[Episodes], weights: np.ndarray) -> float:
-    """The seeds' variance of the per-seed statistic beyond what their episodes' binomial noise explains (>= 0)."""
+    """The seeds' variance of the per-seed statistic beyond what their episodes' binomial noise explains (>= 0);
+    ``sides`` paired (the same seeds, in the same order)."""
     values = sum(w * e.seed_values() for w, e in zip(weights, sides, strict=True))
     if len(values) < 2:
         return 0.0
-    binomial = float(sum(w ** 2 * e.seed_variances() for w, e in zip(weights, sides, strict=True)).mean())
-    return max(0.0, float(values.var(ddof=1)) - binomial)
+    return max(0.0, float(values.var(ddof=1)) - _grid_binomial_variance(sides, weights))
 
 
 def power(effect: float, sigma_seed2: float, binomial: float, seeds: int) -> float:
@@ -68,11 +78,13 @@ def power(effect: float, sigma_seed2: float, binomial: float, seeds: int) -> flo
 
 def cheapest_design(claim: Claim, sides: list[Episodes], statistic: float, policies: int) -> Design | None:
     """The cheapest (seeds, episodes per task) reaching 80% power for an effect of ``statistic``'s size (None: not
-    within 10 seeds x 100 episodes, or a statistic exactly on the boundary). ``policies``: distinct policies per seed the claim's
-    sides need (one for a transfer claim, two for a baseline comparison)."""
-    shared = [s for s in sides[0].seeds if all(s in e.seeds for e in sides)]
-    if len(shared) >= 2:
-        sides = list(shared_episodes(*sides))
+    within 10 seeds x 100 episodes, a statistic exactly on the boundary, or sides sharing fewer than 2 seeds).
+    ``policies``: distinct policies per seed the claim's sides need (one for a transfer claim, two for a baseline
+    comparison)."""
+    paired = _paired(sides)
+    if paired is None:
+        return None
+    sides = paired
     weights = np.asarray(claim.weights(), dtype=float)
     # the distance to the verdict's boundary, either way: 0 for a claim, the margin for "comparable" (TOST)
     effect = abs(COMPARABLE_MARGIN - abs(statistic)) if claim.kind == "comparable" else abs(statistic)
@@ -95,15 +107,15 @@ def cheapest_design(claim: Claim, sides: list[Episodes], statistic: float, polic
 def minimum_detectable_effect(claim: Claim, sides: list[Episodes]) -> float | None:
     """The smallest effect (points) the grid's own design detects with 80% power: its shared seeds and episodes per
     task, its seed spread (None with fewer than 2 shared seeds, or above 100 points)."""
-    shared = [s for s in sides[0].seeds if all(s in e.seeds for e in sides)]
-    if len(shared) < 2:
+    paired = _paired(sides)
+    if paired is None:
         return None
-    sides = list(shared_episodes(*sides))
     weights = np.asarray(claim.weights(), dtype=float)
-    sigma2 = seed_spread(sides, weights)
-    binomial = float(sum(w ** 2 * e.seed_variances() for w, e in zip(weights, sides, strict=True)).mean())
+    sigma2, binomial = seed_spread(paired, weights), _grid_binomial_variance(paired, weights)
+    n_seeds = len(paired[0].seeds)
+
     def short_of_target(effect: float) -> float:
-        return power(effect, sigma2, binomial, len(shared)) - TARGET_POWER
+        return power(effect, sigma2, binomial, n_seeds) - TARGET_POWER
 
     if short_of_target(100.0) < 0:
         return None

@@ -20,6 +20,7 @@ import os
 import shutil
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -30,10 +31,10 @@ import torch
 
 from robomutual.data.embeddings import EmbeddingSet
 from robomutual.embed import embed_dataset
-from robomutual.encoders.multimodal import EncoderConfig, MultimodalEncoder
+from robomutual.encoders.multimodal import MultimodalEncoder
 from robomutual.envs.benchmark_data import CORPUS_SUITE, BenchmarkData, generate_corpus, prepare_suite
 from robomutual.errors import InputError
-from robomutual.eval.run import EvalConfig, evaluate
+from robomutual.eval.run import evaluate
 from robomutual.experiments.archive import content_digest, environment, finished_cells, import_archive
 from robomutual.experiments.captions import (
     OpenAICaptioner,
@@ -45,7 +46,7 @@ from robomutual.experiments.captions import (
     retrieval_captions,
 )
 from robomutual.experiments.grid import Cell, Grid, load_grid, parse_grid, read_grid_file
-from robomutual.experiments.plan import PROMPT_OF_EVAL, plan_grid
+from robomutual.experiments.plan import cell_episodes, cell_eval_config, cell_policy_config, plan_grid
 from robomutual.experiments.timing import SessionTiming
 from robomutual.gap.report import fit_stats
 from robomutual.gap.stats import GapStats
@@ -164,12 +165,7 @@ class GridRunner:
 
         def work() -> dict:
             if g.encoder.pretrained:  # a given checkpoint, used as it is
-                config = g.encoder.config
-                if kind == "narrow":
-                    if not g.encoder.narrow_overrides:
-                        raise InputError("encoder.steps = 0 with the narrow method needs encoder.narrow_overrides "
-                                         "(e.g. the narrow checkpoint): otherwise narrow == broad")
-                    config = EncoderConfig(**{**asdict(config), **g.encoder.narrow_overrides})
+                config = g.encoder.given_config(kind)
                 MultimodalEncoder(config).save(out / "encoder")
                 return {"encoder": str(out / "encoder"), "pretrained": False, "config": asdict(config)}
             resume = str(out) if (out / "checkpoints" / "last").exists() else None
@@ -289,8 +285,7 @@ class GridRunner:
             return None
 
         def work() -> dict:
-            policy = g.policy.policy_config()
-            policy.train_modality, policy.gap = cell.train, method.gap
+            policy = cell_policy_config(g, cell)
             resume = str(out) if (out / "checkpoints" / "last").exists() else None
             steps = g.policy.steps_for(cell.train)
             warmup = g.policy.warmup_steps if g.policy.warmup_steps is not None else min(500, steps // 10)
@@ -348,7 +343,7 @@ class GridRunner:
         return GapReducer.load(checkpoint).delete_k
 
     def episodes_per_task(self, cell: Cell) -> int:
-        return int(cell.episodes or self.grid.eval.episodes)
+        return cell_episodes(self.grid, cell)
 
     def recorded_episodes(self, cell: Cell) -> int:
         """Episodes per task the cell's finished evaluation ran (its fewest over tasks)."""
@@ -356,10 +351,7 @@ class GridRunner:
         if "episodes_per_task" in result:
             return int(result["episodes_per_task"])
         info = json.loads((self.cell_dir(cell) / "eval" / "eval_info.json").read_text())  # cells from before the field
-        counts: dict[str, int] = {}
-        for episode in info["per_episode"]:
-            counts[episode["task"]] = counts.get(episode["task"], 0) + 1
-        return min(counts.values())
+        return min(Counter(episode["task"] for episode in info["per_episode"]).values())
 
     def finished(self, cell: Cell) -> bool:
         """Evaluated, with at least the episodes the grid asks of it now."""
@@ -388,14 +380,8 @@ class GridRunner:
         if eval_dir.exists():  # a half-finished evaluation of a killed run: redo it whole
             shutil.rmtree(eval_dir)
         t = time.perf_counter()
-        evaluate(EvalConfig(policy=str(checkpoint), suite=cell.suite, tasks=g.data.tasks,
-                            prompt=PROMPT_OF_EVAL[cell.eval][0], control=PROMPT_OF_EVAL[cell.eval][1],
-                            prompt_dataset=str(data.prompts),
-                            episodes=self.episodes_per_task(cell), max_steps=g.eval.max_steps,
-                            early_stop=g.eval.early_stop,
-                            image_size=g.eval.image_size or g.data.image_size,
-                            execution=g.eval.execution, workers=g.eval.workers, seed=cell.seed, videos_per_task=0,
-                            output_dir=eval_dir, threads=self.threads))
+        evaluate(cell_eval_config(g, cell, policy=str(checkpoint), prompt_dataset=str(data.prompts),
+                                  videos_per_task=0, output_dir=eval_dir, threads=self.threads))
         info = json.loads((eval_dir / "eval_info.json").read_text())
         agg = info["aggregated"]
         protocol = "success_any" if g.eval.success == "any" else "success_last"
