@@ -15,6 +15,7 @@ import torch
 
 from robomutual.data.embeddings import EmbeddingSet, demo_fingerprint
 from robomutual.data.episodes import FrameReader, demo_for, index_episodes
+from robomutual.data.keys import DEFAULT_KEYS, DataKeys
 from robomutual.encoders.multimodal import EncoderConfig, MultimodalEncoder
 from robomutual.envs.tasks import training_paraphrases
 from robomutual.errors import InputError
@@ -26,8 +27,10 @@ from robomutual.runtime import configure_threads, resolve_device
 class EmbedConfig(RunConfig):
     # Short name for the run; part of the output folder's name.
     name: str = "embed"
-    # Folder (or files) of episode HDF5 files.
+    # Folder (or files) of episode HDF5 files, or a LeRobotDataset v3 folder.
     dataset: str | None = None
+    # Which cameras / state / action / instruction of --dataset to read (robomutual.data.keys; unset: the defaults).
+    keys: DataKeys = field(default_factory=DataKeys)
     # Saved encoder folder (from `robomutual pretrain`); without it, a fresh encoder from `encoder` (untrained).
     encoder_dir: str | None = None
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
@@ -51,9 +54,9 @@ def load_or_build_encoder(encoder_dir: str | None, config: EncoderConfig) -> Mul
 
 @torch.no_grad()
 def embed_dataset(encoder: MultimodalEncoder, dataset: str | Path, paraphrases: bool = True,
-                  batch_size: int = 64) -> EmbeddingSet:
+                  batch_size: int = 64, keys: DataKeys = DEFAULT_KEYS) -> EmbeddingSet:
     encoder.eval()
-    refs = index_episodes(dataset)
+    refs = index_episodes(dataset, keys)
     task_names = sorted({r.task for r in refs})
     task_index = {t: i for i, t in enumerate(task_names)}
     reader = FrameReader()
@@ -93,7 +96,7 @@ def embed(cfg: EmbedConfig) -> Path:
     if cfg.save_encoder:
         encoder.save(cfg.save_encoder)
     encoder.to(resolve_device(cfg.device))
-    embeddings = embed_dataset(encoder, cfg.dataset, cfg.paraphrases, cfg.batch_size)
+    embeddings = embed_dataset(encoder, cfg.dataset, cfg.paraphrases, cfg.batch_size, cfg.keys)
     run_dir = make_run_dir("embed", cfg)
     out = Path(cfg.out) if cfg.out else run_dir / "embeddings.safetensors"
     embeddings.save(out)

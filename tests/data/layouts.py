@@ -86,9 +86,11 @@ def _write_video(path: Path, frames: np.ndarray, fps: int) -> None:
 
 
 def write_lerobot_v3(root: Path, episodes: list[tuple[str, dict]], fps: int = 10, images: str = "video",
-                     camera_keys: tuple[str, str] = ("observation.images.image", "observation.images.wrist_image"),
-                     version: str = "v3.0") -> None:
-    """A LeRobotDataset v3 folder: all episodes in one data file and, per camera, one mp4 (or PNG bytes)."""
+                     camera_keys: tuple[str, ...] = ("observation.images.image", "observation.images.wrist_image"),
+                     version: str = "v3.0", camera_sources: tuple[str, ...] = ("agent", "wrist"),
+                     state_key: str = "observation.state", action_key: str = "action") -> None:
+    """A LeRobotDataset v3 folder: all episodes in one data file and, per camera, one mp4 (or PNG bytes).
+    ``camera_sources`` says which episode array each camera key shows (agent | wrist), one per key."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -100,9 +102,9 @@ def write_lerobot_v3(root: Path, episodes: list[tuple[str, dict]], fps: int = 10
             "chunks_size": 1000, "fps": fps, "splits": {"train": f"0:{len(episodes)}"},
             "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
             "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
-            "features": {camera_keys[0]: camera_feature, camera_keys[1]: camera_feature,
-                         "observation.state": {"dtype": "float32", "shape": [9]},
-                         "action": {"dtype": "float32", "shape": [7]},
+            "features": {**{key: camera_feature for key in camera_keys},
+                         state_key: {"dtype": "float32", "shape": [episodes[0][1]["robot_states"].shape[1]]},
+                         action_key: {"dtype": "float32", "shape": [episodes[0][1]["actions"].shape[1]]},
                          "timestamp": {"dtype": "float32", "shape": [1]},
                          "frame_index": {"dtype": "int64", "shape": [1]},
                          "episode_index": {"dtype": "int64", "shape": [1]},
@@ -118,11 +120,11 @@ def write_lerobot_v3(root: Path, episodes: list[tuple[str, dict]], fps: int = 10
         n = len(ep["actions"])
         for t in range(n):
             row = {"index": offset + t, "episode_index": e, "frame_index": t, "timestamp": t / fps,
-                   "task_index": tasks.index(task), "action": ep["actions"][t].astype(np.float32).tolist(),
-                   "observation.state": ep["robot_states"][t].astype(np.float32).tolist()}
+                   "task_index": tasks.index(task), action_key: ep["actions"][t].astype(np.float32).tolist(),
+                   state_key: ep["robot_states"][t].astype(np.float32).tolist()}
             if images == "image":
-                row[camera_keys[0]] = {"bytes": _png(ep["agent"][t]), "path": None}
-                row[camera_keys[1]] = {"bytes": _png(ep["wrist"][t]), "path": None}
+                for key, camera in zip(camera_keys, camera_sources, strict=True):
+                    row[key] = {"bytes": _png(ep[camera][t]), "path": None}
             frames_rows.append(row)
         meta = {"episode_index": e, "tasks": [task], "length": n, "data/chunk_index": 0, "data/file_index": 0,
                 "dataset_from_index": offset, "dataset_to_index": offset + n}
@@ -137,6 +139,6 @@ def write_lerobot_v3(root: Path, episodes: list[tuple[str, dict]], fps: int = 10
     (root / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
     pq.write_table(pa.Table.from_pylist(episode_rows), root / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
     if images == "video":
-        for key, camera in zip(camera_keys, ("agent", "wrist"), strict=True):
+        for key, camera in zip(camera_keys, camera_sources, strict=True):
             _write_video(root / "videos" / key / "chunk-000" / "file-000.mp4",
                          np.concatenate([ep[camera] for _, ep in episodes]), fps)

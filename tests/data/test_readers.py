@@ -161,7 +161,7 @@ def test_lerobot_error_cases_name_the_file_and_key(tmp_path):
     _edit_json(info, fps=10)
     with pytest.raises(InputError, match=re.escape("feature 'observation.state.eef' is missing")):
         read_lerobot(root, state_key="observation.state.eef")
-    with pytest.raises(InputError, match=re.escape("camera 'observation.images.top'")):
+    with pytest.raises(InputError, match=re.escape("--keys.agent=observation.images.top is not among")):
         read_lerobot(root, agent_key="observation.images.top")
     video = root / "videos" / "observation.images.image" / "chunk-000" / "file-000.mp4"
     video.write_bytes(video.read_bytes()[:200])

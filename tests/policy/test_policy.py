@@ -303,3 +303,35 @@ def test_noise_samples_average_k_draws_per_observation(tiny_data):
 def test_noise_samples_must_be_positive():
     with pytest.raises(InputError, match="noise_samples=0"):
         tiny_policy_config(noise_samples=0)
+
+
+def test_single_view_policy_trains_acts_and_refuses_two_view_data_without_the_flag(tmp_path):
+    """A dataset with one camera: refused with a pointer to --keys.wrist=none; with it, a policy without a wrist
+    encoder that trains, records its keys, and acts from the agent view alone (a wrist image changes nothing)."""
+    from robomutual.data.keys import DataKeys
+    from robomutual.embed import embed_dataset
+    from robomutual.encoders import EncoderConfig, MultimodalEncoder
+    from robomutual.policy.checkpoint import meta_keys
+    from tests.conftest import write_square_episodes
+
+    write_square_episodes(tmp_path / "one_camera", num_tasks=2, demos=3, length=8, size=32, wrist=False)
+    torch.manual_seed(0)
+    encoder = MultimodalEncoder(EncoderConfig(visual="small-cnn", image_size=32, small_cnn_width=8)).eval()
+    encoder.save(tmp_path / "encoder")
+    embed_dataset(encoder, tmp_path / "one_camera").save(tmp_path / "emb.safetensors")
+    data = {"episodes": tmp_path / "one_camera", "embeddings": tmp_path / "emb.safetensors",
+            "encoder": tmp_path / "encoder"}
+    with pytest.raises(InputError, match="--keys.wrist=none"):
+        train(_train_cfg(data, tmp_path / "refused"))
+    single = DataKeys(wrist="none")
+    run = train(_train_cfg(data, tmp_path / "run", keys=single))
+    ckpt = run / "checkpoints" / "last"
+    assert meta_keys(ckpt) == single
+    model, _ = load_policy(ckpt)
+    assert model.wrist_encoder is None and not model.cfg.wrist_view
+    obs = {"agentview": np.full((32, 32, 3), 90, np.uint8), "state": np.zeros(4, np.float32)}
+    prompt = TextPrompt("move the square to the left")
+    alone = Policy.from_pretrained(ckpt, seed=1).select_action(obs, prompt)
+    with_wrist = Policy.from_pretrained(ckpt, seed=1).select_action({**obs, "wrist": np.zeros((32, 32, 3), np.uint8)},
+                                                                     prompt)
+    np.testing.assert_array_equal(alone, with_wrist)

@@ -83,3 +83,16 @@ def test_learned_logit_scale_gets_a_gradient():
     loss = decisionnce_t_loss(torch.randn(4, 3, generator=g), torch.randn(4, 3, generator=g), logit_scale=scale)
     loss.backward()
     assert scale.grad is not None and float(scale.grad.abs()) > 0
+
+
+def test_same_task_masking_matches_loop():
+    # paraphrases (ids 0 / 1) of one task (0): with task ids the two are not each other's negatives
+    g = torch.Generator().manual_seed(3)
+    goal, text = torch.randn(5, 4, generator=g, dtype=torch.float64), torch.randn(5, 4, generator=g, dtype=torch.float64)
+    text_ids, task_ids = [0, 1, 2, 0, 3], [0, 0, 1, 0, 2]
+    logit = [[3.0 * _cos(goal[i], text[j]) for j in range(5)] for i in range(5)]
+    got = decisionnce_t_loss(goal, text, logit_scale=3.0, text_ids=torch.tensor(text_ids),
+                             task_ids=torch.tensor(task_ids))
+    assert float(got) == pytest.approx(_masked_ce(logit, task_ids), rel=1e-9)
+    by_text = decisionnce_t_loss(goal, text, logit_scale=3.0, text_ids=torch.tensor(text_ids))
+    assert float(by_text) != pytest.approx(float(got), rel=1e-6)

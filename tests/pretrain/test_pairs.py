@@ -95,3 +95,38 @@ def test_endpoint_pairs_are_first_and_last_frames(tmp_path):
     assert kinds == {True, False}
     with pytest.raises(InputError, match="endpoint_prob"):
         FramePairDataset([refs], None, 24, endpoint_prob=1.5)
+
+
+def test_sibling_pairs_hold_a_task_and_its_scene_sibling(tmp_path):
+    write_square_episodes(tmp_path, num_tasks=4, demos=3)
+    refs = index_episodes(tmp_path)
+    # left / right share a scene, up / down another; a scene of one task opens no pair
+    scenes = {"slide-left": "horizontal", "slide-right": "horizontal", "slide-up": "vertical", "slide-down": "vertical"}
+    pairs = FramePairDataset([refs], None, 24, seed=2, sibling_share=1.0, scene_of=scenes)
+    for m in range(12):
+        a, b = pairs[2 * m]["task"], pairs[2 * m + 1]["task"]
+        assert a != b and scenes[a] == scenes[b]
+    again = FramePairDataset([refs], None, 24, seed=2, sibling_share=1.0, scene_of=scenes)
+    assert all(torch.equal(pairs[k]["frames"], again[k]["frames"]) for k in (0, 1, 7))
+    # at 0.5 both kinds of pair occur; at 0 the samples are today's (independent draws)
+    half = FramePairDataset([refs], None, 24, seed=2, sibling_share=0.5, scene_of=scenes)
+    same_scene = [scenes[half[2 * m]["task"]] == scenes[half[2 * m + 1]["task"]] and
+                  half[2 * m]["task"] != half[2 * m + 1]["task"] for m in range(40)]
+    assert 0 < sum(same_scene) < 40
+    plain = FramePairDataset([refs], None, 24, seed=2)
+    assert all(torch.equal(plain[k]["frames"], FramePairDataset([refs], None, 24, seed=2, sibling_share=0.0,
+                                                                scene_of=scenes)[k]["frames"]) for k in (0, 3))
+    with pytest.raises(InputError, match="share a scene"):
+        FramePairDataset([refs], None, 24, sibling_share=0.5, scene_of={"slide-left": "a", "slide-up": "b"})
+    with pytest.raises(InputError, match="sibling_share"):
+        FramePairDataset([refs], None, 24, sibling_share=1.5, scene_of=scenes)
+
+
+def test_metaworld_scenes_pair_the_suite_families():
+    from robomutual.envs.scenes import metaworld_scenes
+    from robomutual.envs.tasks import families
+
+    scenes = metaworld_scenes()
+    for family, specs in families("ambiguous").items():
+        assert len({scenes[s.name] for s in specs}) == 1, family
+    assert scenes["drawer-open"] != scenes["window-open"] and scenes["reach"] != scenes["reach-wall"]

@@ -183,3 +183,12 @@ def test_a_frame_of_millions_of_empty_lists_is_refused_without_decoding_them():
     frame = msgpack.packb({f"k{i}": 0 for i in range(100_000)})
     with pytest.raises(WireError, match="exceeds max_map_len"):
         unpackb(frame)
+
+
+def test_a_single_view_policy_takes_requests_without_a_wrist_image():
+    obs = {"agentview": np.full((8, 6, 3), 3, np.uint8), "state": np.zeros(4, np.float32)}
+    msg = unpackb(packb(build_request(obs, "go")))
+    with pytest.raises(RequestError, match="missing key 'observation/wrist_image'"):
+        parse_request(msg, state_dim=4)
+    request = parse_request(msg, state_dim=4, wrist_view=False)
+    assert request.wrist is None and np.array_equal(request.agent, obs["agentview"])

@@ -3,18 +3,20 @@
 Formats: a folder of (or a list of) LIBERO / robomimic ``*.hdf5`` files, ours or the official ones
 (``libero_hdf5``), and a LeRobotDataset v3 folder, the one holding ``meta/info.json`` (``lerobot_v3``).
 ``index_episodes`` lists every demo with its length, task and instruction; ``demo_for`` gives the lazy ``Demo``
-behind an index entry; ``FrameReader`` reads chosen frames. Every verb that takes ``--dataset`` goes through here.
+behind an index entry; ``FrameReader`` reads chosen frames. Every verb that takes ``--dataset`` goes through here,
+with the dataset's keys (``robomutual.data.keys.DataKeys``: which cameras, state, action and instruction to read).
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from robomutual.data.demo import Demo
+from robomutual.data.keys import DEFAULT_KEYS, DataKeys
 from robomutual.data.lerobot_v3 import is_lerobot_root, read_lerobot
 from robomutual.data.libero_hdf5 import close_handles, read_libero_hdf5
 from robomutual.errors import InputError
@@ -28,11 +30,12 @@ class EpisodeRef:
     task: str
     instruction: str  # the demo's own language_instruction attribute if any, else the file's instruction
     file_instruction: str
+    keys: DataKeys = DEFAULT_KEYS  # how the demo is read (cameras, state, action, instruction, orientation)
 
 
-# Demos opened in this process, by (source, name): index entries are plain data (picklable into workers),
+# Demos opened in this process, by (source, name, keys): index entries are plain data (picklable into workers),
 # and each process re-opens a source the first time it needs it.
-_OPENED: dict[tuple[str, str], Demo] = {}
+_OPENED: dict[tuple[str, str, DataKeys], Demo] = {}
 
 
 def episode_files(source: str | Path | Sequence[str | Path]) -> list[Path]:
@@ -52,30 +55,43 @@ def episode_files(source: str | Path | Sequence[str | Path]) -> list[Path]:
     return files
 
 
-def _open_source(path: str | Path) -> list[Demo]:
-    demos = read_lerobot(path) if is_lerobot_root(path) else read_libero_hdf5(path).demos
+def _rotated(demo: Demo) -> Demo:
+    """The same demo with every frame turned by 180 degrees as it is read."""
+    read = demo._frames
+    return replace(demo, _frames=lambda camera, indices: np.ascontiguousarray(read(camera, indices)[:, ::-1, ::-1]))
+
+
+def _open_source(path: str | Path, keys: DataKeys = DEFAULT_KEYS) -> list[Demo]:
+    if is_lerobot_root(path):
+        demos = read_lerobot(path, agent_key=keys.agent, wrist_key=keys.wrist, state_key=keys.state,
+                             action_key=keys.action, instruction_key=keys.instruction)
+    else:
+        demos = read_libero_hdf5(path, keys).demos
+    if keys.rotate180:
+        demos = [_rotated(d) for d in demos]
     for d in demos:
-        _OPENED[(d.source, d.name)] = d
+        _OPENED[(d.source, d.name, keys)] = d
     return demos
 
 
-def open_demos(source: str | Path | Sequence[str | Path]) -> list[Demo]:
-    """Every demo of ``source`` (HDF5 files, a folder of them, or a LeRobot v3 folder), in file and demo order."""
+def open_demos(source: str | Path | Sequence[str | Path], keys: DataKeys = DEFAULT_KEYS) -> list[Demo]:
+    """Every demo of ``source`` (HDF5 files, a folder of them, or a LeRobot v3 folder), in file and demo order,
+    read with ``keys``."""
     if isinstance(source, str | Path) and is_lerobot_root(source):
-        return _open_source(source)
-    return [d for f in episode_files(source) for d in _open_source(f)]
+        return _open_source(source, keys)
+    return [d for f in episode_files(source) for d in _open_source(f, keys)]
 
 
-def index_episodes(source: str | Path | Sequence[str | Path]) -> list[EpisodeRef]:
+def index_episodes(source: str | Path | Sequence[str | Path], keys: DataKeys = DEFAULT_KEYS) -> list[EpisodeRef]:
     """Every demo of ``source``, in file and demo order."""
-    return [EpisodeRef(d.source, d.name, d.length, d.task, d.instruction, d.file_instruction)
-            for d in open_demos(source)]
+    return [EpisodeRef(d.source, d.name, d.length, d.task, d.instruction, d.file_instruction, keys)
+            for d in open_demos(source, keys)]
 
 
 def demo_for(ref: EpisodeRef) -> Demo:
-    key = (str(Path(ref.path)), ref.demo)
+    key = (str(Path(ref.path)), ref.demo, ref.keys)
     if key not in _OPENED:
-        _open_source(ref.path)
+        _open_source(ref.path, ref.keys)
     if key not in _OPENED:
         raise InputError(f"{ref.path} has no demo {ref.demo} any more; re-index the dataset")
     return _OPENED[key]

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from robomutual.data.demo import Demo
+from robomutual.data.keys import NO_CAMERA
 from robomutual.errors import InputError
 
 SUPPORTED_MAJOR = "v3"
@@ -48,27 +49,36 @@ def _read_parquet(path: Path):
 
 
 def _pick_cameras(features: dict, agent_key: str | None, wrist_key: str | None, info_path: Path) -> dict[str, str]:
+    """camera role -> feature: the keys given, else the one wrist-named camera and the one other camera."""
     cameras = [k for k, v in features.items() if isinstance(v, dict) and v.get("dtype") in ("video", "image")]
-    for key in (agent_key, wrist_key):
-        if key is not None and key not in cameras:
-            raise InputError(f"{info_path}: camera {key!r} is not among the camera features {cameras}")
+    for flag, key in (("agent", agent_key), ("wrist", wrist_key)):
+        if key is not None and key != NO_CAMERA and key not in cameras:
+            raise InputError(f"{info_path}: --keys.{flag}={key} is not among the dataset's camera features {cameras}")
+    single = wrist_key == NO_CAMERA
     if wrist_key is None:
         wrists = [k for k in cameras if any(w in k.lower() for w in WRIST_WORDS) and k != agent_key]
         if len(wrists) > 1:
-            raise InputError(f"{info_path}: several wrist-like cameras {wrists}; pass wrist_key")
+            raise InputError(f"{info_path}: several wrist-like cameras {wrists}; name one with --keys.wrist=<feature> "
+                             "(or --keys.wrist=none for a single view)")
         wrist_key = wrists[0] if wrists else None
+    elif single:
+        wrist_key = None
     if agent_key is None:
         others = [k for k in cameras if k != wrist_key]
+        if single and len(others) > 1:  # one view asked for: the non-wrist camera, if only one is
+            others = [k for k in others if not any(w in k.lower() for w in WRIST_WORDS)] or others
         if len(others) != 1:
-            raise InputError(f"{info_path}: cannot tell the agent-view camera among {others or cameras}; "
-                             "pass agent_key (e.g. observation.images.image)")
+            raise InputError(f"{info_path}: cannot tell the agent-view camera among {others or cameras}; name it with "
+                             f"--keys.agent=<feature> (cameras: {cameras})")
         agent_key = others[0]
     return {"agent": agent_key, **({"wrist": wrist_key} if wrist_key else {})}
 
 
 class LeRobotV3:
     def __init__(self, root: str | Path, agent_key: str | None = None, wrist_key: str | None = None,
-                 state_key: str = "observation.state", action_key: str = "action", cache_episodes: int = 4) -> None:
+                 state_key: str | None = None, action_key: str | None = None, instruction_key: str | None = None,
+                 cache_episodes: int = 4) -> None:
+        state_key, action_key = state_key or "observation.state", action_key or "action"
         self.root = Path(root)
         info_path = self.root / "meta" / "info.json"
         if not info_path.is_file():
@@ -84,9 +94,14 @@ class LeRobotV3:
         features = self.info.get("features")
         if not isinstance(features, dict):
             raise InputError(f"{info_path}: key 'features' is missing")
-        for key in (state_key, action_key):
+        for flag, key in (("state", state_key), ("action", action_key)):
             if key not in features:
-                raise InputError(f"{info_path}: feature {key!r} is missing (features: {sorted(features)})")
+                raise InputError(f"{info_path}: feature {key!r} is missing; name the dataset's {flag} feature with "
+                                 f"--keys.{flag}=<feature> (features: {sorted(features)})")
+        if instruction_key is not None and instruction_key not in features:
+            raise InputError(f"{info_path}: --keys.instruction={instruction_key} is not a feature of the dataset "
+                             f"(features: {sorted(features)}); leave it unset to use each episode's task")
+        self.instruction_key = instruction_key
         if "fps" not in self.info:
             raise InputError(f"{info_path}: key 'fps' is missing")
         self.fps = float(self.info["fps"])
@@ -222,7 +237,10 @@ class LeRobotV3:
         out = []
         for episode in self.episodes:
             tasks = episode.get("tasks") or []
-            if tasks:
+            if self.instruction_key is not None:
+                _, rows = self._episode_rows(episode)
+                instruction = str(rows[self.instruction_key][0].as_py()).strip()
+            elif tasks:
                 instruction = str(tasks[0])
             else:
                 _, rows = self._episode_rows(episode)

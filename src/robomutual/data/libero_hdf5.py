@@ -21,10 +21,20 @@ import h5py
 import numpy as np
 
 from robomutual.data.demo import Demo
+from robomutual.data.keys import DEFAULT_KEYS, NO_CAMERA, DataKeys
 from robomutual.errors import InputError
 
 IMAGE_KEYS = {"agent": "obs/agentview_rgb", "wrist": "obs/eye_in_hand_rgb"}
 ARRAY_KEYS = ("actions", "robot_states", "dones")
+
+
+def hdf5_layout(keys: DataKeys) -> tuple[dict[str, str], dict[str, str], bool]:
+    """(camera role -> path, array kind -> path, whether the wrist camera is required) under data/demo_i."""
+    images = {"agent": keys.agent or IMAGE_KEYS["agent"]}
+    if keys.wrist != NO_CAMERA:
+        images["wrist"] = keys.wrist or IMAGE_KEYS["wrist"]
+    arrays = {"actions": keys.action or "actions", "robot_states": keys.state or "robot_states", "dones": "dones"}
+    return images, arrays, keys.wrist not in (None, NO_CAMERA)
 
 
 @dataclass
@@ -59,26 +69,36 @@ def file_instruction(path: Path, data: h5py.Group) -> str:
     return " ".join(words)
 
 
-def _check_demo(path: Path, demo: str, group: h5py.Group) -> tuple[int, tuple[str, ...]]:
+def _group_keys(group: h5py.Group) -> list[str]:
+    """Every dataset path under ``group`` (for error messages that name what a file does have)."""
+    found: list[str] = []
+    group.visititems(lambda name, obj: found.append(name) if isinstance(obj, h5py.Dataset) else None)
+    return found
+
+
+def _check_demo(path: Path, demo: str, group: h5py.Group, keys: DataKeys = DEFAULT_KEYS) -> tuple[int, tuple[str, ...]]:
     where = f"{path}: data/{demo}"
-    if IMAGE_KEYS["agent"] not in group:
-        raise InputError(f"{where}/{IMAGE_KEYS['agent']} is missing (the agent-view images)")
-    cameras = tuple(c for c, k in IMAGE_KEYS.items() if k in group)
+    images, arrays, wrist_required = hdf5_layout(keys)
+    for camera, flag in (("agent", keys.agent), ("wrist", keys.wrist if wrist_required else None)):
+        if camera in images and images[camera] not in group and (camera == "agent" or flag):
+            raise InputError(f"{where}/{images[camera]} is missing (the {camera}-view images); name it with "
+                             f"--keys.{camera}=<path> (the demo holds {_group_keys(group)})")
+    cameras = tuple(c for c, k in images.items() if k in group)
     length = None
     for camera in cameras:
-        ds = group[IMAGE_KEYS[camera]]
+        ds = group[images[camera]]
         if ds.dtype != np.uint8 or ds.ndim != 4 or ds.shape[-1] != 3:
-            raise InputError(f"{where}/{IMAGE_KEYS[camera]} must be (T, H, W, 3) uint8, got {ds.shape} {ds.dtype}")
+            raise InputError(f"{where}/{images[camera]} must be (T, H, W, 3) uint8, got {ds.shape} {ds.dtype}")
         length = ds.shape[0] if length is None else length
         if ds.shape[0] != length:
-            raise InputError(f"{where}/{IMAGE_KEYS[camera]} has {ds.shape[0]} frames, the agent view {length}")
-    for key in ARRAY_KEYS:
+            raise InputError(f"{where}/{images[camera]} has {ds.shape[0]} frames, the agent view {length}")
+    for kind, key in arrays.items():
         if key not in group:
             continue  # checked when read: pretraining and embedding need only frames
         ds = group[key]
         if ds.shape[0] != length:
             raise InputError(f"{where}/{key} has {ds.shape[0]} rows for {length} frames")
-        if key != "dones" and (ds.ndim != 2 or not np.issubdtype(ds.dtype, np.floating)):
+        if kind != "dones" and (ds.ndim != 2 or not np.issubdtype(ds.dtype, np.floating)):
             raise InputError(f"{where}/{key} must be a 2-D float array, got {ds.shape} {ds.dtype}")
     if not length:
         raise InputError(f"{where} has no frames")
@@ -129,18 +149,24 @@ def open_hdf5(path: Path) -> h5py.File:
 
 
 def _demo(path: Path, name: str, task: str, instruction: str, length: int, cameras: tuple[str, ...],
-          seed: int | None, file_text: str) -> Demo:
+          seed: int | None, file_text: str, keys: DataKeys = DEFAULT_KEYS) -> Demo:
     key = str(path)
+    images, array_paths, _ = hdf5_layout(keys)
 
     def arrays(kind: str) -> np.ndarray:
         group = _HANDLES.get(key)[f"data/{name}"]
-        if kind not in group:
-            raise InputError(f"{path}: data/{name}/{kind} is missing")
-        values = group[kind][:]
+        where = array_paths[kind]
+        if where not in group:
+            flag = {"actions": " (name it with --keys.action=<path>)",
+                    "robot_states": " (name it with --keys.state=<path>)"}.get(kind, "")
+            raise InputError(f"{path}: data/{name}/{where} is missing{flag}; the demo holds {_group_keys(group)}")
+        values = group[where][:]
+        if kind != "dones" and values.ndim == 1:
+            values = values[:, None]  # a scalar per step (a gripper width) is a 1-d vector per step
         return values.astype(bool).reshape(-1) if kind == "dones" else values.astype(np.float32)
 
     def frames(camera: str, indices) -> np.ndarray:
-        ds = _HANDLES.get(key)[f"data/{name}/{IMAGE_KEYS[camera]}"]
+        ds = _HANDLES.get(key)[f"data/{name}/{images[camera]}"]
         if indices is None:
             return ds[:]
         idx = [i % length for i in indices]  # -1 is the last frame, as in numpy
@@ -154,8 +180,9 @@ def _demo(path: Path, name: str, task: str, instruction: str, length: int, camer
     return Demo(key, name, task, instruction, length, cameras, arrays, frames, seed, file_text)
 
 
-def read_libero_hdf5(path: str | Path) -> TaskDemos:
-    """The task, its instruction and its demos (lazy: arrays and frames are read when asked for)."""
+def read_libero_hdf5(path: str | Path, keys: DataKeys = DEFAULT_KEYS) -> TaskDemos:
+    """The task, its instruction and its demos (lazy: arrays and frames are read when asked for), read with
+    ``keys`` (image and array paths under data/demo_i, and the demo attribute holding the instruction)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"episode file {path} does not exist")
@@ -174,11 +201,14 @@ def read_libero_hdf5(path: str | Path) -> TaskDemos:
             raise InputError(f"{path}: demo groups must be named demo_<number>, found {sorted(names)[:5]}") from exc
         demos = []
         for name in names:
-            length, cameras = _check_demo(path, name, data[name])
+            length, cameras = _check_demo(path, name, data[name], keys)
             attrs = data[name].attrs
-            text = str(attrs.get("language_instruction", instruction))
+            if keys.instruction is not None and keys.instruction not in attrs:
+                raise InputError(f"{path}: data/{name} has no attribute {keys.instruction!r} (--keys.instruction); "
+                                 f"its attributes: {sorted(attrs)}")
+            text = str(attrs.get(keys.instruction or "language_instruction", instruction)).strip()
             seed = int(attrs["seed"]) if "seed" in attrs else None
-            demos.append(_demo(path, name, task, text, length, cameras, seed, instruction))
+            demos.append(_demo(path, name, task, text, length, cameras, seed, instruction, keys))
     if not demos:
         raise InputError(f"{path} holds no data/demo_<i> groups")
     return TaskDemos(path, task, instruction, demos)

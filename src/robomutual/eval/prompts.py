@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from robomutual.data.episodes import FrameReader, demo_for, index_episodes
+from robomutual.data.episodes import EpisodeRef, FrameReader, demo_for, index_episodes
+from robomutual.data.keys import DEFAULT_KEYS, DataKeys
 from robomutual.envs.tasks import TaskSpec
 from robomutual.errors import InputError
 
@@ -34,6 +35,7 @@ class PromptSpec:
     demo: str | None = None
     demo_seed: int | None = None
     source_task: str | None = None  # the task the prompt describes (differs from the episode's for `wrong`)
+    keys: DataKeys = DEFAULT_KEYS  # how the prompt demo's file is read (the keys the policy was trained with)
 
     def describe(self) -> str:
         if self.kind == "text":
@@ -59,20 +61,21 @@ class PromptBank:
     """Prompts of every task of a suite for one prompt kind."""
 
     def __init__(self, tasks: list[TaskSpec], kind: str, prompt_dataset: str | Path | None = None,
-                 custom_texts: dict[str, list[str]] | None = None) -> None:
+                 custom_texts: dict[str, list[str]] | None = None, keys: DataKeys = DEFAULT_KEYS) -> None:
         if kind not in PROMPT_KINDS:
             raise InputError(f"prompt={kind!r} is not one of {PROMPT_KINDS}")
         self.kind, self.tasks = kind, {t.name: t for t in tasks}
         self.visual: dict[str, list] = {}
+        self.keys = keys
         if kind == "visual":
             if prompt_dataset is None:
                 raise InputError("visual prompts need --prompt_dataset: held-out demos of the suite "
                                  "(`robomutual demos --seed=<other seed> --out=...`)")
-            for ref in index_episodes(prompt_dataset):
-                self.visual.setdefault(ref.task, []).append(ref)
+            self.visual = demos_by_task(index_episodes(prompt_dataset, keys), tasks)
             missing = sorted(set(self.tasks) - set(self.visual))
             if missing:
-                raise InputError(f"{prompt_dataset} has no demos of the tasks {missing}")
+                raise InputError(f"{prompt_dataset} has no demos of the tasks {missing} (a demo counts for a task when "
+                                 "its task name or its instruction is the task's)")
         if kind == "custom_text":
             if custom_texts is None:
                 raise InputError("prompt=custom_text needs --instructions=<json file>")
@@ -100,7 +103,27 @@ class PromptBank:
         refs = self.visual[task]
         ref = refs[int(rng.integers(len(refs)))]
         return PromptSpec("visual", demo_path=ref.path, demo=ref.demo, source_task=task,
-                          demo_seed=demo_for(ref).seed)
+                          demo_seed=demo_for(ref).seed, keys=self.keys)
+
+
+def _normal_text(text: str) -> str:
+    return " ".join(text.lower().replace(".", " ").split())
+
+
+def demos_by_task(refs: list[EpisodeRef], tasks: list[TaskSpec]) -> dict[str, list[EpisodeRef]]:
+    """Each task's demos: those whose task name is the task's, or else whose instruction is the task's instruction
+    (LeRobot conversions of LIBERO name an episode's task by its instruction, LIBERO's suites by its file name)."""
+    by_name: dict[str, list[EpisodeRef]] = {}
+    by_text: dict[str, list[EpisodeRef]] = {}
+    for ref in refs:
+        by_name.setdefault(ref.task, []).append(ref)
+        by_text.setdefault(_normal_text(ref.instruction), []).append(ref)
+    out = {}
+    for spec in tasks:
+        found = by_name.get(spec.name) or by_text.get(_normal_text(spec.instruction))
+        if found:
+            out[spec.name] = found
+    return out
 
 
 def other_task_in_family(task: TaskSpec, tasks: list[TaskSpec], episode: int) -> str:
@@ -113,7 +136,7 @@ def other_task_in_family(task: TaskSpec, tasks: list[TaskSpec], episode: int) ->
 
 def visual_prompt_frames(prompt: PromptSpec, reader: FrameReader | None = None) -> tuple[np.ndarray, np.ndarray]:
     reader = reader or FrameReader()
-    refs = [r for r in index_episodes(prompt.demo_path) if r.demo == prompt.demo]
+    refs = [r for r in index_episodes(prompt.demo_path, prompt.keys) if r.demo == prompt.demo]
     ref = refs[0]
     frames = reader.read(ref, [0, ref.length - 1])
     return frames[0], frames[1]

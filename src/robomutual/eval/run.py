@@ -21,11 +21,12 @@ ambiguous suite; not on LIBERO or between the different scenes of mt10/mt50, whi
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
+from robomutual.data.keys import DataKeys
 from robomutual.envs.demos import episode_seed
 from robomutual.envs.tasks import get_task, suite_tasks
 from robomutual.errors import InputError
@@ -33,6 +34,7 @@ from robomutual.eval.metrics import summarize
 from robomutual.eval.plots import plot_success
 from robomutual.eval.prompts import CONTROLS, PromptBank, PromptSpec, load_custom_texts, other_task_in_family
 from robomutual.eval.rollout import EpisodeJob, EpisodeResult, WorkerSettings, run_episodes, write_video
+from robomutual.policy.checkpoint import meta_keys
 from robomutual.runs import RunConfig, make_run_dir
 from robomutual.runtime import resolve_device
 
@@ -56,6 +58,8 @@ class EvalConfig(RunConfig):
     control: str = "matched"
     # Held-out demos for visual prompts (generated with another seed than the training demos).
     prompt_dataset: str | None = None
+    # How to read --prompt_dataset (robomutual.data.keys): unset keys are the ones the policy was trained with.
+    keys: DataKeys = field(default_factory=DataKeys)
     # JSON file {task: [instructions...]} for prompt=custom_text.
     instructions: str | None = None
     # Episodes per task.
@@ -107,10 +111,18 @@ def eval_seed(seed: int, task_key: str, episode: int) -> int:
     return episode_seed(seed, f"eval:{task_key}", episode)
 
 
+def prompt_keys(cfg: EvalConfig) -> DataKeys:
+    """The keys the prompt dataset is read with: --keys.* where given, else the policy's training keys."""
+    if cfg.policy is None:  # a server's policy: its keys are not visible from here
+        return cfg.keys
+    return cfg.keys.over(meta_keys(cfg.policy))
+
+
 def make_jobs(cfg: EvalConfig) -> list[EpisodeJob]:
     tasks = [get_task(cfg.suite, t) for t in cfg.tasks] if cfg.tasks else list(suite_tasks(cfg.suite))
     custom = load_custom_texts(cfg.instructions) if cfg.instructions else None
-    bank = PromptBank(tasks, cfg.prompt, cfg.prompt_dataset, custom) if cfg.control != "blind" else None
+    bank = (PromptBank(tasks, cfg.prompt, cfg.prompt_dataset, custom, prompt_keys(cfg))
+            if cfg.control != "blind" else None)
     rng = np.random.default_rng(cfg.seed)
     jobs = []
     for spec in tasks:

@@ -46,7 +46,8 @@ EVAL_MODALITIES = ("visual", "text", "paraphrase", "blind")
 NARROW_TASKS = ("button-press", "coffee-button", "dial-turn", "hammer", "lever-pull", "plate-slide", "sweep",
                 "shelf-place")
 PRETRAIN_KEYS = ("steps", "batch_size", "brightness", "crop_scale_min", "bf16", "channels_last", "logit_scale",
-                 "lr", "loss", "mask_same_instruction", "learn_logit_scale", "endpoint_prob", "center_text", "recipe")
+                 "lr", "loss", "mask_same_instruction", "mask_same_task", "learn_logit_scale", "endpoint_prob", "center_text", "recipe",
+                 "sibling_share", "sibling_scenes")
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
+from robomutual.data.keys import DataKeys
 from robomutual.encoders.checkpoints import load_strict
 from robomutual.encoders.identity import EncoderIdentity
 from robomutual.errors import IncompatibleError
@@ -35,6 +36,14 @@ def save_policy(folder: Path, model: RoboMutualPolicy, weights: dict[str, torch.
     save_file({**model.action_norm.state_dict("action"), **model.state_norm.state_dict("state")},
               str(folder / "normalization.safetensors"))
     return folder
+
+
+def meta_keys(folder: str | Path) -> DataKeys:
+    """The dataset keys a policy checkpoint was trained with (the defaults for one saved before they were recorded)."""
+    path = Path(folder) / "config.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing: {folder} is not a complete policy checkpoint")
+    return DataKeys.from_dict(json.loads(path.read_text()).get("data_keys"))
 
 
 def load_policy(folder: str | Path, expected_encoder: EncoderIdentity | None = None) -> tuple[RoboMutualPolicy, dict]:

@@ -48,6 +48,9 @@ class PolicyConfig:
     conv_widths: tuple[int, ...] = (32, 64, 128, 256)  # convnet stage widths
     film_hidden_mult: int = 4  # FiLM MLP: cond -> mult*C -> 2C
     # Robot state entries the policy reads; `train` sets it from the dataset (built-in suites: hand xyz + gripper = 4).
+    # Read the wrist camera too (two view encoders); false: the agent view alone (a dataset with one camera,
+    # `--keys.wrist=none`); set from the dataset when training.
+    wrist_view: bool = True
     state_dim: int = 4
     # Action entries per step; `train` sets it from the dataset (built-in suites: delta xyz + gripper = 4; LIBERO: 7).
     action_dim: int = 4

@@ -21,6 +21,7 @@ from tqdm import tqdm
 
 from robomutual.data.embeddings import EmbeddingSet, demo_fingerprint
 from robomutual.data.episodes import demo_for, index_episodes
+from robomutual.data.keys import DEFAULT_KEYS, DataKeys
 from robomutual.errors import IncompatibleError, InputError
 
 
@@ -38,7 +39,7 @@ def _resize_uint8(frames: np.ndarray, size: int) -> np.ndarray:
 @dataclass
 class ChunkDataset:
     agent: np.ndarray  # (N, S, S, 3) uint8, every frame of every demo
-    wrist: np.ndarray
+    wrist: np.ndarray | None  # the same for the wrist camera; None for a single-view dataset (--keys.wrist=none)
     state: torch.Tensor  # (N, state_dim)
     actions: torch.Tensor  # (N, action_dim)
     chunk_index: torch.Tensor  # (N, H): frame rows of the chunk starting at each frame (padded at the end)
@@ -52,8 +53,9 @@ class ChunkDataset:
     wrist_features: torch.Tensor | None = None
 
     @classmethod
-    def load(cls, dataset: str | Path, embeddings: EmbeddingSet, chunk: int, image_size: int) -> ChunkDataset:
-        refs = index_episodes(dataset)
+    def load(cls, dataset: str | Path, embeddings: EmbeddingSet, chunk: int, image_size: int,
+             keys: DataKeys = DEFAULT_KEYS) -> ChunkDataset:
+        refs = index_episodes(dataset, keys)
         row_of = {name: i for i, name in enumerate(embeddings.visual_episode)}
         canonical = {}
         for i, (task, is_canonical) in enumerate(zip(embeddings.text_task.tolist(), embeddings.text_is_canonical,
@@ -75,9 +77,9 @@ class ChunkDataset:
             if not embeddings.visual_text_row and ref.task not in canonical:
                 raise IncompatibleError(f"task {ref.task!r} has no canonical instruction in the embedding file")
             demo = demo_for(ref)
-            if "wrist" not in demo.cameras:
-                raise InputError(f"{ref.path}:{ref.demo} has no wrist camera (obs/eye_in_hand_rgb); the policy "
-                                 "needs both views")
+            if not keys.single_view and "wrist" not in demo.cameras:
+                raise InputError(f"{ref.path}:{ref.demo} has no wrist camera (read with {keys.describe()}); name it "
+                                 "with --keys.wrist=<key>, or pass --keys.wrist=none to train a single-view policy")
             agent_frames = demo.frames("agent")
             recorded = embeddings.visual_fingerprint[row_of[key]]
             if demo_fingerprint(agent_frames[0], agent_frames[-1], demo.actions()) != recorded:
@@ -85,7 +87,8 @@ class ChunkDataset:
                                         "that name (its length, first/last frame or actions differ): the embeddings "
                                         f"come from another dataset; re-run `robomutual embed --dataset={dataset}`")
             agent.append(_resize_uint8(agent_frames, image_size))
-            wrist.append(_resize_uint8(demo.frames("wrist"), image_size))
+            if not keys.single_view:
+                wrist.append(_resize_uint8(demo.frames("wrist"), image_size))
             state.append(demo.robot_states())
             actions.append(demo.actions())
             n = len(actions[-1])
@@ -98,7 +101,7 @@ class ChunkDataset:
                              else canonical[ref.task])
             tasks.append(ref.task)
             offset += n
-        return cls(np.concatenate(agent), np.concatenate(wrist), torch.from_numpy(np.concatenate(state)),
+        return cls(np.concatenate(agent), np.concatenate(wrist) if wrist else None, torch.from_numpy(np.concatenate(state)),
                    torch.from_numpy(np.concatenate(actions)), torch.from_numpy(np.concatenate(chunk_rows)),
                    torch.from_numpy(np.concatenate(frame_demo)), torch.tensor(goal_rows), torch.tensor(text_rows),
                    tasks, embeddings)
@@ -110,6 +113,8 @@ class ChunkDataset:
         the memory; the rounding, about 1e-3 of a feature, is far below what the heads resolve)."""
         for view in ("agent", "wrist"):
             frames = getattr(self, view)
+            if frames is None:
+                continue
             out = None
             for start in tqdm(range(0, len(frames), batch), desc=f"frozen features ({view} view)", mininterval=10,
                               disable=not progress):
@@ -153,9 +158,12 @@ class ChunkDataset:
         out = {"state": self.state[indices], "actions": self.actions[self.chunk_index[indices]], "goal": goal,
                "goal_is_text": is_text}
         if self.agent_features is not None:
-            out.update(agent_features=self.agent_features[indices].float(),
-                       wrist_features=self.wrist_features[indices].float())
+            out["agent_features"] = self.agent_features[indices].float()
+            if self.wrist_features is not None:
+                out["wrist_features"] = self.wrist_features[indices].float()
         else:
             idx = indices.numpy()
-            out.update(agent=torch.from_numpy(self.agent[idx]), wrist=torch.from_numpy(self.wrist[idx]))
+            out["agent"] = torch.from_numpy(self.agent[idx])
+            if self.wrist is not None:
+                out["wrist"] = torch.from_numpy(self.wrist[idx])
         return out

@@ -106,11 +106,13 @@ class Policy:
             goal = self._goal
         def predict() -> torch.Tensor:
             # checked only where the observation is read: a step that plays a queued action needs none
-            for key in ("agentview", "wrist", "state"):
+            needed = ("agentview", "wrist", "state") if self.model.cfg.wrist_view else ("agentview", "state")
+            for key in needed:
                 if key not in observation:
                     raise InputError(f"observation lacks {key!r}; it has {sorted(observation)}")
+            wrist = torch.as_tensor(observation["wrist"])[None] if self.model.cfg.wrist_view else None
             return self.model.sample_chunk(
-                torch.as_tensor(observation["agentview"])[None], torch.as_tensor(observation["wrist"])[None],
+                torch.as_tensor(observation["agentview"])[None], wrist,
                 torch.as_tensor(observation["state"], dtype=torch.float32)[None], goal, sampler=self.sampler,
                 generator=self.generator)[0].cpu()
 

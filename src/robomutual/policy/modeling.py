@@ -43,8 +43,10 @@ class RoboMutualPolicy(nn.Module):
         self.tower = FrozenTower(cfg.frozen_arch, cfg.frozen_layer) if cfg.backbone == "frozen" else None
         frozen_shape = self.tower.output_shape(cfg.image_size) if self.tower is not None else None
         self.agent_encoder = image_encoder(cfg, cond, frozen_shape)
-        self.wrist_encoder = image_encoder(cfg, cond, frozen_shape)
-        self.denoiser = ResidualMLPDenoiser(cfg, 2 * self.agent_encoder.out_dim, cond if cfg.goal_to_denoiser else 0)
+        # a single-view policy (a dataset with one camera) has no wrist encoder and ignores a wrist image it is given
+        self.wrist_encoder = image_encoder(cfg, cond, frozen_shape) if cfg.wrist_view else None
+        views = 2 if cfg.wrist_view else 1
+        self.denoiser = ResidualMLPDenoiser(cfg, views * self.agent_encoder.out_dim, cond if cfg.goal_to_denoiser else 0)
         self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         self.train_scheduler = make_scheduler("ddpm", cfg.diffusion_steps, cfg.beta_min, cfg.beta_max)
@@ -66,11 +68,21 @@ class RoboMutualPolicy(nn.Module):
         x = self.prepare_images(images)
         return self.tower(x) if self.tower is not None else x
 
-    def batch_views(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        """A training batch's view inputs: its cached frozen features where it has them, else from its images."""
+    def batch_views(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """A training batch's view inputs: its cached frozen features where it has them, else from its images
+        (the wrist's None for a single-view policy)."""
         if "agent_features" in batch:
-            return batch["agent_features"], batch["wrist_features"]
-        return self.view_inputs(batch["agent"]), self.view_inputs(batch["wrist"])
+            return batch["agent_features"], batch.get("wrist_features") if self.cfg.wrist_view else None
+        return self.view_inputs(batch["agent"]), self.wrist_inputs(batch.get("wrist"))
+
+    def wrist_inputs(self, wrist: torch.Tensor | None) -> torch.Tensor | None:
+        """The wrist view's inputs, None for a single-view policy; a two-view policy refuses a missing wrist image."""
+        if self.wrist_encoder is None:
+            return None
+        if wrist is None:
+            raise InputError("this policy reads two views (agent + wrist) and got no wrist image "
+                             "(observation 'wrist' / observation/wrist_image)")
+        return self.view_inputs(wrist)
 
     def goal_vectors(self, embeddings: torch.Tensor, modality: torch.Tensor | str,
                      generator: torch.Generator | None = None) -> torch.Tensor:
@@ -98,12 +110,16 @@ class RoboMutualPolicy(nn.Module):
         drop = (torch.rand(goal.shape[0], generator=generator, device=where) < self.cfg.goal_dropout).to(goal.device)
         return torch.where(drop[:, None], self.null_goal.to(goal.dtype)[None], goal)
 
-    def features(self, agent: torch.Tensor, wrist: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        """Both views' FiLM features from their ``view_inputs``; ``cond`` is the projected goal (``project_goal``)."""
+    def features(self, agent: torch.Tensor, wrist: torch.Tensor | None, cond: torch.Tensor) -> torch.Tensor:
+        """The views' FiLM features from their ``view_inputs`` (``wrist`` None for a single-view policy); ``cond``
+        is the projected goal (``project_goal``)."""
         # bf16 autocast speeds training up 2x on AMX CPUs, but at batch 1 (acting) it is 2.6x slower than fp32
         bf16 = self.cfg.bf16 and (self.training or self.cfg.bf16_inference)
         with torch.autocast(agent.device.type, dtype=torch.bfloat16, enabled=bf16):
-            feats = torch.cat([self.agent_encoder(agent, cond), self.wrist_encoder(wrist, cond)], dim=-1)
+            views = [self.agent_encoder(agent, cond)]
+            if self.wrist_encoder is not None:
+                views.append(self.wrist_encoder(wrist, cond))
+            feats = torch.cat(views, dim=-1)
         return feats.float()
 
     def project_goal(self, goal: torch.Tensor) -> torch.Tensor:
@@ -141,7 +157,7 @@ class RoboMutualPolicy(nn.Module):
 
     # --- inference -----------------------------------------------------------------------------------
     @torch.no_grad()
-    def sample_chunk(self, agent: torch.Tensor, wrist: torch.Tensor, state: torch.Tensor, goal: torch.Tensor,
+    def sample_chunk(self, agent: torch.Tensor, wrist: torch.Tensor | None, state: torch.Tensor, goal: torch.Tensor,
                      sampler: str | None = None,
                      generator: torch.Generator | Sequence[torch.Generator] | None = None) -> torch.Tensor:
         """(B, chunk, action_dim) actions in the env's units; ``goal`` is already reduced (goal_vectors).
@@ -152,14 +168,15 @@ class RoboMutualPolicy(nn.Module):
         """
         sampler = sampler or self.cfg.sampler
         device = self.pixel_mean.device  # the model's: inputs come from numpy on the CPU
-        agent, wrist, state, goal = agent.to(device), wrist.to(device), state.to(device), goal.to(device)
+        agent, state, goal = agent.to(device), state.to(device), goal.to(device)
+        wrist = None if wrist is None or self.wrist_encoder is None else wrist.to(device)
         rows = list(generator) if isinstance(generator, Sequence) else None
         if rows is not None and len(rows) != agent.shape[0]:
             raise InputError(f"{len(rows)} generators for a batch of {agent.shape[0]}: give one per row or one in all")
         scheduler = make_scheduler(sampler, self.cfg.diffusion_steps, self.cfg.beta_min, self.cfg.beta_max)
         scheduler.set_timesteps(self.cfg.ddim_steps if sampler == "ddim" else self.cfg.diffusion_steps)
         cond = self.project_goal(goal)
-        feats = self.features(self.view_inputs(agent), self.view_inputs(wrist), cond)
+        feats = self.features(self.view_inputs(agent), self.wrist_inputs(wrist), cond)
         state = self.state_norm.normalize(state)
         shape = (self.cfg.chunk, self.cfg.action_dim)
         if rows is None:

@@ -29,13 +29,14 @@ from robomutual.checkpointing import (
     save_training_state,
 )
 from robomutual.data.embeddings import EmbeddingSet
+from robomutual.data.keys import DataKeys
 from robomutual.distributed import init_distributed, print0, shared_run_dir
 from robomutual.encoders.multimodal import MultimodalEncoder
 from robomutual.errors import IncompatibleError, InputError
 from robomutual.gap.reducer import GapReducer
 from robomutual.gap.stats import GapStats
 from robomutual.policy.augment import augment
-from robomutual.policy.checkpoint import load_policy, save_policy
+from robomutual.policy.checkpoint import load_policy, meta_keys, save_policy
 from robomutual.policy.configuration import FROZEN_ARCHS, PolicyConfig
 from robomutual.policy.data import ChunkDataset
 from robomutual.policy.goal_check import GoalCheck
@@ -52,8 +53,11 @@ from robomutual.training import Loggers, TrainingProgress, ema_decay, update_ema
 class TrainConfig(RunConfig):
     # Short name for the run; part of the output folder's name.
     name: str = "policy"
-    # Folder of episode HDF5 files, and its embedding file from `robomutual embed`.
+    # Folder of episode HDF5 files, or a LeRobotDataset v3 folder.
     dataset: str | None = None
+    # Which cameras / state / action of --dataset to read (robomutual.data.keys); saved with the policy, so that
+    # evaluation reads its prompt demos the same way. --keys.wrist=none trains a single-view policy.
+    keys: DataKeys = field(default_factory=DataKeys)
     # The embedding file of --dataset (from `robomutual embed`).
     embeddings: str | None = None
     # The encoder that produced the embeddings (recorded for inference; its identity must match).
@@ -131,6 +135,8 @@ def cache_frozen_features(model: RoboMutualPolicy, data: ChunkDataset, fit_stand
     data.cache_view_features(lambda frames: model.view_inputs(frames.to(device)), progress=progress)
     if fit_standardization:
         for head, feats in ((model.agent_encoder, data.agent_features), (model.wrist_encoder, data.wrist_features)):
+            if head is None:
+                continue
             if not isinstance(head, FrozenViewHead):
                 raise InputError(f"a frozen tower needs frozen view heads, got {type(head).__name__}")
             head.fit_standardization(feats)
@@ -180,7 +186,12 @@ def train(cfg: TrainConfig) -> Path:
         start_step = int(state["step"])
         cfg.policy = model.cfg
     warn_if_emulated_bf16(cfg.policy.bf16, info.device)
-    data = ChunkDataset.load(cfg.dataset, embeddings, cfg.policy.chunk, cfg.policy.image_size)
+    if cfg.resume and meta_keys(ckpt) != cfg.keys:
+        raise InputError(f"--resume={cfg.resume}: the run read its dataset with {meta_keys(ckpt).describe()}, this "
+                         f"command with {cfg.keys.describe()}; pass the run's keys")
+    if not cfg.resume:
+        cfg.policy.wrist_view = not cfg.keys.single_view
+    data = ChunkDataset.load(cfg.dataset, embeddings, cfg.policy.chunk, cfg.policy.image_size, cfg.keys)
     served = None  # the checkpoint's served weights: the EMA's, when it trained with EMA
     if state is None:
         model = build_policy(cfg, data, encoder)
@@ -217,7 +228,8 @@ def train(cfg: TrainConfig) -> Path:
     def write(folder: Path) -> None:
         serve = ema if ema is not None else model
         save_policy(folder, serve, serve.state_dict(), embeddings.encoder, cfg.encoder_dir,
-                    {"dataset": cfg.dataset, "embeddings": cfg.embeddings, "step": step})
+                    {"dataset": cfg.dataset, "embeddings": cfg.embeddings, "step": step,
+                     "data_keys": cfg.keys.to_dict()})
         save_training_state(folder, {"step": step, "optimizer": optimizer.state_dict(),
                                      "scheduler": scheduler.state_dict(), "rng": rng_state(),
                                      "raw_model": model.state_dict() if ema is not None else None})
@@ -234,7 +246,8 @@ def train(cfg: TrainConfig) -> Path:
         batch = data.batch(indices, cfg.policy.train_modality, generator=g)
         if "agent" in batch:  # (a frozen tower's batches carry cached features, never augmented)
             batch["agent"] = augment(batch["agent"], cfg.policy.augment, g)
-            batch["wrist"] = augment(batch["wrist"], cfg.policy.augment, g)
+            if "wrist" in batch:
+                batch["wrist"] = augment(batch["wrist"], cfg.policy.augment, g)
         batch = {k: v.to(info.device) for k, v in batch.items()}
         loss = net(batch, g)  # forward() is compute_loss: DDP's gradient hooks need the call to go through it
         optimizer.zero_grad(set_to_none=True)

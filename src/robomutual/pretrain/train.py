@@ -31,8 +31,10 @@ from robomutual.checkpointing import (
     save_training_state,
 )
 from robomutual.data.episodes import index_episodes
+from robomutual.data.keys import DataKeys
 from robomutual.distributed import DistInfo, gather_with_grad, init_distributed, print0, shared_run_dir
 from robomutual.encoders.multimodal import EncoderConfig, MultimodalEncoder
+from robomutual.envs.scenes import metaworld_scenes
 from robomutual.errors import InputError
 from robomutual.presets import apply_preset, explicit_fields, records_explicit_fields
 from robomutual.pretrain.losses import decisionnce_p_loss, decisionnce_t_loss
@@ -74,6 +76,8 @@ class PretrainConfig(RunConfig):
     datasets: list[str] = field(default_factory=lambda: ["data/corpus_mt50_policycam_96px"])
     # Mixture weights of the datasets, one per entry (default: equal).
     weights: list[float] | None = None
+    # Which camera of the datasets to read (--keys.agent; robomutual.data.keys; unset: the defaults), for all of them.
+    keys: DataKeys = field(default_factory=DataKeys)
     # scratch (what works from random init) | decisionnce (DecisionNCE's settings): sets the six fields marked
     # "recipe" below unless their flag is given; the defaults shown are scratch's
     recipe: str = "scratch"
@@ -87,8 +91,16 @@ class PretrainConfig(RunConfig):
     learn_logit_scale: bool = True
     # recipe. Leave the other samples of the same instruction out of each row and column (they are not negatives).
     mask_same_instruction: bool = True
+    # Also leave out the other samples of the same TASK (paraphrases of one task are then not negatives).
+    mask_same_task: bool = False
     # recipe. Probability that a pair is the clip's (first, last) frame, the pair a visual goal is made of.
     endpoint_prob: float = 1.0
+    # Share of each batch drawn as sibling pairs: a clip of one task beside a clip of another task of the same scene
+    # (drawer-open beside drawer-close), the hard negative a prompt must be told apart from.
+    sibling_share: float = 0.0
+    # Which tasks share a scene, for sibling_share: metaworld (from the environments' model files) or a JSON file
+    # {task: scene} (tasks as the episode files name them).
+    sibling_scenes: str = "metaworld"
     # Contrast with the instructions' embeddings minus their mean (over the corpus's distinct instructions).
     # The frozen text tower puts opposite instructions close together (MiniLM: cos("open the drawer", "close the
     # drawer") = 0.905); their shared component is what centralize removes later, so the visual goals learn
@@ -139,6 +151,8 @@ class PretrainConfig(RunConfig):
             raise InputError(f"loss={self.loss!r} must be 't' (DecisionNCE-T) or 'p' (DecisionNCE-P)")
         if not 0 < self.logit_scale <= 100:
             raise InputError(f"logit_scale={self.logit_scale} must be in (0, 100]")
+        if self.sibling_share > 0 and self.batch_size % 2:
+            raise InputError(f"sibling_share={self.sibling_share} pairs samples: batch_size={self.batch_size} must be even")
         if self.steps < 1 or self.batch_size < 2:
             raise InputError(f"steps={self.steps} must be >= 1 and batch_size={self.batch_size} >= 2 (negatives)")
 
@@ -147,18 +161,38 @@ def lr_at(step: int, cfg: PretrainConfig) -> float:
     return warmup_cosine(step, cfg.steps, cfg.warmup_steps, cfg.min_lr_ratio)
 
 
+def scene_map(spec: str) -> dict[str, str]:
+    """The task -> scene map that ``sibling_scenes`` names."""
+    if spec == "metaworld":
+        return metaworld_scenes()
+    path = Path(spec)
+    if not path.is_file():
+        raise InputError(f"sibling_scenes={spec!r} is neither 'metaworld' nor a JSON file of {{task: scene}}")
+    try:
+        scenes = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise InputError(f"sibling_scenes={spec}: not JSON ({exc})") from exc
+    if not isinstance(scenes, dict) or not all(isinstance(v, str) for v in scenes.values()):
+        raise InputError(f"sibling_scenes={spec}: must map each task name to a scene name (strings)")
+    return scenes
+
+
 def build_dataset(cfg: PretrainConfig) -> FramePairDataset:
-    sources = [index_episodes(d) for d in cfg.datasets]
+    sources = [index_episodes(d, cfg.keys) for d in cfg.datasets]
     return FramePairDataset(sources, cfg.weights, cfg.encoder.image_size, (cfg.crop_scale_min, 1.0),
-                            cfg.brightness, seed=cfg.seed, preload=cfg.preload, endpoint_prob=cfg.endpoint_prob)
+                            cfg.brightness, seed=cfg.seed, preload=cfg.preload, endpoint_prob=cfg.endpoint_prob,
+                            sibling_share=cfg.sibling_share,
+                            scene_of=scene_map(cfg.sibling_scenes) if cfg.sibling_share > 0 else None)
 
 
 def contrastive_loss(model: torch.nn.Module, encoder: MultimodalEncoder, frames: torch.Tensor, text: torch.Tensor,
                      info: DistInfo, kind: str = "t", logit_scale: float | torch.Tensor = 100.0, bf16: bool = False,
-                     channels_last: bool = False, text_ids: torch.Tensor | None = None) -> torch.Tensor:
+                     channels_last: bool = False, text_ids: torch.Tensor | None = None,
+                     task_ids: torch.Tensor | None = None) -> torch.Tensor:
     """DecisionNCE loss of this rank's frame pairs (b, 2, 3, S, S) against the pairs of every rank.
 
-    ``text_ids`` (b,): this rank's instruction ids; given, same-instruction pairs are masked (see losses).
+    ``text_ids`` / ``task_ids`` (b,): this rank's instruction / task ids; given, the other samples of the same
+    instruction / task are masked (see losses).
     """
     b = frames.shape[0]
     x = encoder.preprocess(frames.flatten(0, 1))
@@ -168,14 +202,16 @@ def contrastive_loss(model: torch.nn.Module, encoder: MultimodalEncoder, frames:
         emb = model(x).float().view(b, 2, -1)
     first, last = gather_with_grad(emb[:, 0], info), gather_with_grad(emb[:, 1], info)
     text_all = gather_with_grad(text, info)
-    ids = None if text_ids is None else gather_with_grad(text_ids.float()[:, None], info)[:, 0].long()
+    ids, tasks = (None if i is None else gather_with_grad(i.float()[:, None], info)[:, 0].long()
+                  for i in (text_ids, task_ids))
     if kind == "t":
-        return decisionnce_t_loss(last - first, text_all, logit_scale, ids)
-    return decisionnce_p_loss(first, last, text_all, logit_scale, ids)
+        return decisionnce_t_loss(last - first, text_all, logit_scale, ids, tasks)
+    return decisionnce_p_loss(first, last, text_all, logit_scale, ids, tasks)
 
 
 # the settings that define a pretraining run's data and loss: a resumed run must keep them
-RESUME_KEYS = ("loss", "batch_size", "center_text", *PRETRAIN_RECIPES["scratch"])
+RESUME_KEYS = ("loss", "batch_size", "center_text", "mask_same_task", "sibling_share", "sibling_scenes",
+               *PRETRAIN_RECIPES["scratch"])
 
 
 def check_resume_settings(cfg: PretrainConfig, saved_json: str | None) -> None:
@@ -228,6 +264,7 @@ def pretrain(cfg: PretrainConfig) -> Path:
     with torch.no_grad():
         text_table = torch.cat([encoder.encode_text(texts[i:i + 256]) for i in range(0, len(texts), 256)])
     text_index = {t: i for i, t in enumerate(texts)}
+    task_index = {t: i for i, t in enumerate(sorted({r.task for source in dataset.sources for r in source}))}
     if cfg.center_text:
         text_table = text_table - text_table.mean(dim=0, keepdim=True)
 
@@ -266,9 +303,10 @@ def pretrain(cfg: PretrainConfig) -> Path:
         frames = batch["frames"].to(info.device)  # (b, 2, 3, S, S)
         ids = torch.tensor([text_index[t] for t in batch["text"]], device=text_table.device)
         text = text_table[ids]
+        task_ids = torch.tensor([task_index[t] for t in batch["task"]], device=ids.device) if cfg.mask_same_task else None
         loss = contrastive_loss(model, encoder, frames, text, info, cfg.loss,
                                 scale() if cfg.learn_logit_scale else cfg.logit_scale, cfg.bf16, cfg.channels_last,
-                                text_ids=ids if cfg.mask_same_instruction else None)
+                                text_ids=ids if cfg.mask_same_instruction else None, task_ids=task_ids)
         b = frames.shape[0]
         optimizer.zero_grad(set_to_none=True)
         loss.backward()

@@ -49,9 +49,9 @@ class Session:
     start_digest: str | None = None
 
 
-def _tensor(array: np.ndarray, dtype: torch.dtype | None = None) -> torch.Tensor:
+def _tensor(array: np.ndarray | None, dtype: torch.dtype | None = None) -> torch.Tensor | None:
     # wire arrays are read-only views of the frame; torch wants writable memory
-    return torch.as_tensor(np.array(array), dtype=dtype)[None]
+    return None if array is None else torch.as_tensor(np.array(array), dtype=dtype)[None]
 
 
 class PolicyEngine:
@@ -66,6 +66,7 @@ class PolicyEngine:
         self.cache = PromptCache(cache_size)
         self.policy: Any = None
         self.state_dim = 0
+        self.wrist_view = True
 
     def load(self) -> None:
         from robomutual.policy.inference import Policy, TextPrompt
@@ -75,7 +76,7 @@ class PolicyEngine:
         self.policy = Policy.from_pretrained(self.checkpoint, encoder_dir=self.encoder_dir, sampler=self.sampler,
                                              seed=self.seed, device=self.device)
         cfg = self.policy.model.cfg
-        self.state_dim = cfg.state_dim
+        self.state_dim, self.wrist_view = cfg.state_dim, cfg.wrist_view
         self._id = file_digest(self.checkpoint / "model.safetensors")
         # run once (readiness means a request will not pay first-call costs): a text and a visual prompt, as
         # one batch of two; the results are not cached
@@ -98,7 +99,7 @@ class PolicyEngine:
                        "encoder": self.policy.encoder.identity.to_dict(), "sampler": sampler,
                        "denoising_steps": cfg.ddim_steps if sampler == "ddim" else cfg.diffusion_steps,
                        "default_seed": self.seed},
-            "observation": observation_spec(cfg.image_size, cfg.state_dim),
+            "observation": observation_spec(cfg.image_size, cfg.state_dim, cfg.wrist_view),
             # checkpoints do not record the control rate of the data they were trained on
             "action": {"key": "actions", "dim": cfg.action_dim, "chunk": cfg.chunk, "dtype": "float32",
                        "control_hz": None},

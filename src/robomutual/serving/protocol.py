@@ -3,7 +3,7 @@
 A request is one msgpack map (``serving.wire``) per control step:
 
     observation/image        uint8 (H, W, 3)  agent view, any size (the server resizes to the policy's)
-    observation/wrist_image  uint8 (H, W, 3)  wrist camera
+    observation/wrist_image  uint8 (H, W, 3)  wrist camera (may be left out for a single-view policy)
     observation/state        float (state_dim,), sent as float32 (other float widths are cast to float32); finite
     and exactly one prompt:
     prompt                   str: a text instruction
@@ -64,7 +64,7 @@ class GoalImage:
 @dataclass(frozen=True)
 class Request:
     agent: np.ndarray
-    wrist: np.ndarray
+    wrist: np.ndarray | None  # None: not sent (a single-view policy needs none)
     state: np.ndarray  # float32 (state_dim,)
     kind: str  # text | visual | goal_image
     text: str | None = None
@@ -120,15 +120,18 @@ def _seed(msg: dict[str, Any], reset: bool) -> int | None:
     return int(value)
 
 
-def parse_request(msg: dict[str, Any], state_dim: int) -> Request:
-    """Check a decoded request and return it; a ``RequestError`` names the first bad key."""
+def parse_request(msg: dict[str, Any], state_dim: int, wrist_view: bool = True) -> Request:
+    """Check a decoded request and return it; a ``RequestError`` names the first bad key. ``wrist_view`` False (a
+    single-view policy): the wrist image may be left out."""
     unknown = sorted(set(msg) - set(KEYS))
     if unknown:
         raise RequestError(f"unknown key(s) {unknown}; a request has {list(KEYS)}")
-    for key in (OBS_IMAGE, OBS_WRIST, OBS_STATE):
+    needed = (OBS_IMAGE, OBS_WRIST, OBS_STATE) if wrist_view else (OBS_IMAGE, OBS_STATE)
+    for key in needed:
         if key not in msg:
-            raise RequestError(f"missing key {key!r}; a request needs {[OBS_IMAGE, OBS_WRIST, OBS_STATE]} and a prompt")
-    agent, wrist, state = _image(msg, OBS_IMAGE), _image(msg, OBS_WRIST), _state(msg, state_dim)
+            raise RequestError(f"missing key {key!r}; a request needs {list(needed)} and a prompt")
+    wrist = _image(msg, OBS_WRIST) if OBS_WRIST in msg else None
+    agent, state = _image(msg, OBS_IMAGE), _state(msg, state_dim)
     reset = _flag(msg, RESET)
     seed = _seed(msg, reset)
     given = [kind for kind, keys in PROMPT_KINDS.items() if any(k in msg for k in keys)]
@@ -164,12 +167,13 @@ def build_request(observation: dict[str, np.ndarray], prompt: Any, reset: bool =
 
     ``prompt``: a str or ``TextPrompt`` (text), a ``VisualPrompt`` (first and last frame) or a ``GoalImage``.
     """
-    for key in ("agentview", "wrist", "state"):
+    for key in ("agentview", "state"):
         if key not in observation:
             raise InputError(f"observation lacks {key!r}; it has {sorted(observation)}")
     msg: dict[str, Any] = {OBS_IMAGE: np.asarray(observation["agentview"]),
-                           OBS_WRIST: np.asarray(observation["wrist"]),
                            OBS_STATE: np.asarray(observation["state"], dtype=np.float32)}
+    if "wrist" in observation:  # a single-view robot sends none (the server says whether its policy needs one)
+        msg[OBS_WRIST] = np.asarray(observation["wrist"])
     if isinstance(prompt, str):
         msg[PROMPT] = prompt
     elif isinstance(prompt, GoalImage):

@@ -16,15 +16,20 @@ from robomutual.policy.modeling import RoboMutualPolicy
 
 
 @torch.no_grad()
-def sample_rows(model: RoboMutualPolicy, agents: Sequence[torch.Tensor], wrists: Sequence[torch.Tensor],
+def sample_rows(model: RoboMutualPolicy, agents: Sequence[torch.Tensor], wrists: Sequence[torch.Tensor | None],
                 states: Sequence[torch.Tensor], goals: Sequence[torch.Tensor], generators: Sequence[torch.Generator],
                 sampler: str | None = None) -> torch.Tensor:
-    """(B, chunk, action_dim) for B requests; each input is one request's (1, ...) tensor, images uint8 (1, H, W, 3)."""
+    """(B, chunk, action_dim) for B requests; each input is one request's (1, ...) tensor, images uint8 (1, H, W, 3).
+    A single-view policy ignores the wrist images (a row may have None)."""
     if not len(agents) == len(wrists) == len(states) == len(goals) == len(generators) >= 1:
         raise ValueError(f"one agent/wrist/state/goal/generator per row, got {len(agents)}/{len(wrists)}/"
                          f"{len(states)}/{len(goals)}/{len(generators)}")
+    if not model.cfg.wrist_view:
+        wrists = [None] * len(agents)
     if len(agents) == 1:
         return model.sample_chunk(agents[0], wrists[0], states[0], goals[0], sampler=sampler, generator=generators[0])
+    if any(w is None for w in wrists):
+        raise ValueError("this policy reads two views: every row needs a wrist image")
     if len({tuple(a.shape) for a in agents}) > 1 or len({tuple(w.shape) for w in wrists}) > 1:
         # cameras of different sizes cannot share one batch before the policy resizes them: row by row
         return torch.cat([model.sample_chunk(a, w, s, g, sampler=sampler, generator=gen)

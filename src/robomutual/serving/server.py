@@ -228,7 +228,7 @@ class PolicyServer:
             self.in_flight -= 1
 
     def _parse(self, frame: bytes) -> Any:
-        return parse_request(unpackb(frame, KEYS), self.engine.state_dim)  # unknown keys: refused undecoded
+        return parse_request(unpackb(frame, KEYS), self.engine.state_dim, self.engine.wrist_view)  # unknown keys: refused undecoded
 
     async def _answer(self, session: Any, frame: bytes | str, pending: _Pending) -> bytes | str | None:
         if isinstance(frame, str):

@@ -39,9 +39,11 @@ class Engine(Protocol):
         """One ``Result`` or ``Exception`` per job, in order: a bad row fails only its own request."""
 
 
-def observation_spec(image_size: int | None, state_dim: int) -> dict[str, Any]:
+def observation_spec(image_size: int | None, state_dim: int, wrist_view: bool = True) -> dict[str, Any]:
     # any camera size is accepted (None): the server resizes to the policy's square input
     size = None if image_size is None else [image_size, image_size, 3]
     camera = {"dtype": "uint8", "shape": [None, None, 3], "policy_size": size}
-    return {"cameras": {OBS_IMAGE: camera, OBS_WRIST: dict(camera)},
+    # a single-view policy reads the agent view alone: its metadata lists no wrist camera
+    cameras = {OBS_IMAGE: camera, OBS_WRIST: dict(camera)} if wrist_view else {OBS_IMAGE: camera}
+    return {"cameras": cameras,
             "state": {"key": OBS_STATE, "dtype": "float32", "shape": [state_dim]}}
