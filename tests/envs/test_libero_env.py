@@ -66,3 +66,24 @@ def test_eval_jobs_on_a_libero_suite_use_its_instructions_and_init_states():
 
     with pytest.raises(InputError, match="LIBERO has no scripted experts"):
         demo_jobs("libero_goal", Path("unused"), 1, 0, 64, None, 2.0)
+
+
+def test_the_lerobot_state_layout_is_eef_pos_axis_angle_gripper():
+    from robosuite.utils.transform_utils import quat2axisangle
+
+    from robomutual.envs.libero_env import layout_for_state_dim
+
+    assert layout_for_state_dim(9) == "hdf5" and layout_for_state_dim(8) == "lerobot"
+    with pytest.raises(InputError, match="4-d state cannot run in LIBERO"):
+        layout_for_state_dim(4)
+    files = make_env("libero_goal", "open_the_middle_drawer_of_the_cabinet", image_size=32, max_steps=2)
+    lerobot = make_env("libero_goal", "open_the_middle_drawer_of_the_cabinet", image_size=32, max_steps=2, state_dim=8)
+    try:
+        a, _ = files.reset(options={"init_state": 3})
+        b, _ = lerobot.reset(options={"init_state": 3})
+        assert b["state"].shape == (8,) and lerobot.observation_space["state"].shape == (8,)
+        gripper, pos, quat = a["state"][:2], a["state"][2:5], a["state"][5:]
+        np.testing.assert_allclose(b["state"], np.concatenate([pos, quat2axisangle(quat), gripper]), atol=1e-5)
+    finally:
+        files.close()
+        lerobot.close()

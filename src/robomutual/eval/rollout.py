@@ -247,6 +247,15 @@ def _close_policy() -> None:
         policy.close()
 
 
+def _state_dim(policy) -> int | None:
+    """The robot-state size the policy reads (an in-process policy's config, a server's metadata), or None."""
+    if hasattr(policy, "model"):
+        return int(policy.model.cfg.state_dim)
+    metadata = getattr(getattr(policy, "client", None), "metadata", None) or {}  # a RemotePolicy's server
+    shape = metadata.get("observation", {}).get("state", {}).get("shape")
+    return int(shape[0]) if shape else None
+
+
 def run_episode(job: EpisodeJob) -> EpisodeResult:
     from robomutual.envs.factory import make_env
 
@@ -254,7 +263,7 @@ def run_episode(job: EpisodeJob) -> EpisodeResult:
     policy = _state["policy"]
     envs = _state["envs"]
     if job.task not in envs:
-        envs[job.task] = make_env(job.suite, job.task, settings.image_size, settings.max_steps)
+        envs[job.task] = make_env(job.suite, job.task, settings.image_size, settings.max_steps, _state_dim(policy))
     env = envs[job.task]
     policy.reset()
     goal = _goal(policy, job.prompt)

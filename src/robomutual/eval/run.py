@@ -121,8 +121,8 @@ def prompt_keys(cfg: EvalConfig) -> DataKeys:
 def make_jobs(cfg: EvalConfig) -> list[EpisodeJob]:
     tasks = [get_task(cfg.suite, t) for t in cfg.tasks] if cfg.tasks else list(suite_tasks(cfg.suite))
     custom = load_custom_texts(cfg.instructions) if cfg.instructions else None
-    bank = (PromptBank(tasks, cfg.prompt, cfg.prompt_dataset, custom, prompt_keys(cfg))
-            if cfg.control != "blind" else None)
+    keys = prompt_keys(cfg) if cfg.prompt == "visual" and cfg.control != "blind" else DataKeys()
+    bank = PromptBank(tasks, cfg.prompt, cfg.prompt_dataset, custom, keys) if cfg.control != "blind" else None
     rng = np.random.default_rng(cfg.seed)
     jobs = []
     for spec in tasks:
