@@ -45,7 +45,7 @@ def test_three_cameras_need_the_agent_named_and_one_camera_reads_single_view(tmp
     assert demo.cameras == ("agent", "wrist")
     single = demo_for(index_episodes(tmp_path / "three", DataKeys(agent="observation.images.front", wrist="none"))[0])
     assert single.cameras == ("agent",)
-    with pytest.raises(InputError, match="--keys.wrist=observation.images.side is not among"):
+    with pytest.raises(InputError, match=r"--keys.wrist=observation\.images\.side is not among"):
         index_episodes(tmp_path / "three", DataKeys(agent="observation.images.front", wrist="observation.images.side"))
 
 
@@ -62,7 +62,7 @@ def test_hdf5_keys_name_other_paths_and_errors_list_what_the_file_holds(tmp_path
     keys = DataKeys(agent="obs/front_image", state="obs/eef_pos")
     demo = demo_for(index_episodes(path, keys)[0])
     assert demo.frames("agent").shape == (5, 16, 16, 3) and demo.robot_states().shape == (5, 3)
-    with pytest.raises(InputError, match="--keys.action=<path>"):
+    with pytest.raises(InputError, match=r"--keys\.action=<path>"):
         demo_for(index_episodes(path, DataKeys(agent="obs/front_image", action="obs/joint_velocity"))[0]).actions()
     with pytest.raises(InputError, match="no attribute 'lang'"):
         index_episodes(path, DataKeys(agent="obs/front_image", instruction="lang"))

@@ -11,7 +11,7 @@ from robomutual.envs.demos import make_jobs as make_demo_jobs
 from robomutual.envs.demos import run_jobs
 from robomutual.errors import InputError
 from robomutual.eval.metrics import summarize, wilson_interval
-from robomutual.eval.run import EvalConfig, make_jobs
+from robomutual.eval.run import EvalConfig, evaluate, make_jobs
 from robomutual.policy.train import TrainConfig, train
 from tests.conftest import tiny_policy_config
 
@@ -115,3 +115,36 @@ def test_paraphrase_prompts_need_held_out_paraphrases():
 
     with pytest.raises(InputError, match=r"\['bare'\] have no held-out paraphrases"):
         PromptBank([TaskSpec("bare", "s", "do it", paraphrases=())], "paraphrase")
+
+
+def test_offline_eval_reports_losses_and_action_errors_per_goal_and_modality(tiny_data, tmp_path):
+    """On held-out demos: every task, both modalities, own / sibling / null; own is the demos' own goal, so a
+    policy fit on text goals (the tiny encoder's visual goals barely differ) does worse with its sibling's text."""
+    from robomutual.eval.offline import GOALS, MODALITIES
+
+    run = train(TrainConfig(dataset=str(tiny_data["episodes"]), embeddings=str(tiny_data["embeddings"]),
+                            encoder_dir=str(tiny_data["encoder"]),
+                            policy=tiny_policy_config(goal_dropout=0.2, dropout=0.0, backbone="convnet",
+                                                      conv_widths=(8, 16), goal_proj_dim=32, goal_to_denoiser=True,
+                                                      augment="none", train_modality="text"),
+                            steps=300, batch_size=16, warmup_steps=5, lr=2e-3, output_dir=tmp_path / "train",
+                            progress=False, threads=1))
+    out = tmp_path / "offline"
+    assert main(["eval", "--offline=true", f"--policy={run / 'checkpoints' / 'last'}",
+                 f"--prompt_dataset={tiny_data['episodes']}", "--offline_frames=16", "--offline_early_frames=3",
+                 f"--output_dir={out}"]) == 0
+    report = json.loads((out / "offline_eval.json").read_text())
+    for part in ("all_steps", "early_steps"):
+        for modality in MODALITIES:
+            for goal in GOALS:
+                cells = report[part][modality][goal]
+                assert set(cells) == {"slide-left", "slide-right", "all"}
+                assert all(c["loss"] > 0 and c["action_mae"] > 0 for c in cells.values())
+    assert report["all_steps"]["siblings"] == {"slide-left": "slide-right", "slide-right": "slide-left"}
+    text = report["all_steps"]["text"]
+    assert text["own"]["all"]["loss"] < text["sibling"]["all"]["loss"]
+    assert text["own"]["all"]["action_mae"] < text["sibling"]["all"]["action_mae"]
+    assert "| text | slide-left |" in (out / "offline_eval.md").read_text()
+    assert (out / "offline_eval.png").stat().st_size > 2000
+    with pytest.raises(InputError, match="--offline=true needs"):
+        evaluate(EvalConfig(offline=True, policy=str(run / "checkpoints" / "last"), output_dir=tmp_path / "x"))

@@ -321,7 +321,7 @@ def test_single_view_policy_trains_acts_and_refuses_two_view_data_without_the_fl
     embed_dataset(encoder, tmp_path / "one_camera").save(tmp_path / "emb.safetensors")
     data = {"episodes": tmp_path / "one_camera", "embeddings": tmp_path / "emb.safetensors",
             "encoder": tmp_path / "encoder"}
-    with pytest.raises(InputError, match="--keys.wrist=none"):
+    with pytest.raises(InputError, match=r"--keys\.wrist=none"):
         train(_train_cfg(data, tmp_path / "refused"))
     single = DataKeys(wrist="none")
     run = train(_train_cfg(data, tmp_path / "run", keys=single))

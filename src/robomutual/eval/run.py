@@ -60,6 +60,14 @@ class EvalConfig(RunConfig):
     prompt_dataset: str | None = None
     # How to read --prompt_dataset (robomutual.data.keys): unset keys are the ones the policy was trained with.
     keys: DataKeys = field(default_factory=DataKeys)
+    # Judge the policy on --prompt_dataset's held-out demos instead of rollouts (no simulator: real-robot data):
+    # denoising loss and action error with each demo's own, its sibling task's and the null goal, per task, in both
+    # prompt modalities (robomutual.eval.offline).
+    offline: bool = False
+    # --offline: frames drawn per task, from every step and (separately) from the first offline_early_frames steps.
+    offline_frames: int = 256
+    # --offline: the early steps of a demo, where the tasks of one scene start alike.
+    offline_early_frames: int = 12
     # JSON file {task: [instructions...]} for prompt=custom_text.
     instructions: str | None = None
     # Episodes per task.
@@ -100,6 +108,9 @@ class EvalConfig(RunConfig):
                              "takes): pass --policy instead of --server")
         if self.control not in CONTROLS:
             raise InputError(f"control={self.control!r} is not one of {CONTROLS}")
+        if self.offline_frames < 1 or self.offline_early_frames < 1:
+            raise InputError(f"offline_frames={self.offline_frames} and offline_early_frames="
+                             f"{self.offline_early_frames} must be >= 1")
         if self.episodes < 1:
             raise InputError(f"episodes={self.episodes} must be >= 1")
         if self.video_format not in ("mp4", "gif"):
@@ -205,6 +216,16 @@ def _server_metadata(cfg: EvalConfig) -> dict:
 
 
 def evaluate(cfg: EvalConfig) -> Path:
+    if cfg.offline:
+        from robomutual.eval.offline import offline_evaluate
+
+        if cfg.server or not cfg.policy or not cfg.prompt_dataset:
+            raise InputError("--offline=true needs --policy (a checkpoint folder, judged in process; not --server) and "
+                             "--prompt_dataset (held-out demos of the policy's tasks, never trained on)")
+        run_dir = make_run_dir("eval", cfg)
+        offline_evaluate(cfg, run_dir)
+        print(f"offline evaluation -> {run_dir / 'offline_eval.md'}")
+        return run_dir
     if bool(cfg.policy) == bool(cfg.server):
         raise InputError("pass one of --policy (a checkpoint folder of `robomutual train`, evaluated in process) "
                          "or --server (a ws:// address of `robomutual serve`)")
