@@ -1,8 +1,10 @@
 """Training samples for the policy: (agent view, wrist view, state) at step t, the action chunk t..t+H-1
 (padded by repeating the episode's last action), and the goal embedding of the demo from the cache.
 
-The whole dataset is loaded into memory once, resized to the policy's image size (the default benchmark is
-about 0.6 GB at 64 px), so a batch is a gather, not a decode; batches are drawn with a generator seeded by
+The whole dataset is read once, resized to the policy's image size, into memory (the default benchmark is about
+0.6 GB at 64 px) or, with ``frame_store="disk"``, into a file read row by row (``robomutual.policy.frames``: the
+process then holds one demo while loading and one batch while training, for datasets bigger than RAM); either way
+a batch is a gather, not a decode; batches are drawn with a generator seeded by
 (seed, step), which makes a resumed run see exactly the batches an uninterrupted one would have. A policy with a
 frozen image tower caches the tower's features of every frame once (``cache_view_features``); batches then carry
 those features instead of the images.
@@ -23,6 +25,7 @@ from robomutual.data.embeddings import EmbeddingSet, demo_fingerprint
 from robomutual.data.episodes import demo_for, index_episodes
 from robomutual.data.keys import DEFAULT_KEYS, DataKeys
 from robomutual.errors import IncompatibleError, InputError
+from robomutual.policy.frames import FRAME_STORES, DiskFrames, DiskFramesWriter
 
 
 def _resize_uint8(frames: np.ndarray, size: int) -> np.ndarray:
@@ -38,8 +41,8 @@ def _resize_uint8(frames: np.ndarray, size: int) -> np.ndarray:
 
 @dataclass
 class ChunkDataset:
-    agent: np.ndarray  # (N, S, S, 3) uint8, every frame of every demo
-    wrist: np.ndarray | None  # the same for the wrist camera; None for a single-view dataset (--keys.wrist=none)
+    agent: np.ndarray | DiskFrames  # (N, S, S, 3) uint8, every frame of every demo
+    wrist: np.ndarray | DiskFrames | None  # the same for the wrist camera; None for a single view (--keys.wrist=none)
     state: torch.Tensor  # (N, state_dim)
     actions: torch.Tensor  # (N, action_dim)
     chunk_index: torch.Tensor  # (N, H): frame rows of the chunk starting at each frame (padded at the end)
@@ -54,7 +57,14 @@ class ChunkDataset:
 
     @classmethod
     def load(cls, dataset: str | Path, embeddings: EmbeddingSet, chunk: int, image_size: int,
-             keys: DataKeys = DEFAULT_KEYS) -> ChunkDataset:
+             keys: DataKeys = DEFAULT_KEYS, frame_store: str = "memory",
+             store_dir: str | Path | None = None) -> ChunkDataset:
+        """``frame_store="disk"`` writes the resized frames to ``store_dir`` (one file per view) and reads batches
+        from there; "memory" keeps them in arrays."""
+        if frame_store not in FRAME_STORES:
+            raise InputError(f"frame_store={frame_store!r} is not one of {FRAME_STORES}")
+        if frame_store == "disk" and store_dir is None:
+            raise InputError("frame_store='disk' needs a folder for the frame files (store_dir)")
         refs = index_episodes(dataset, keys)
         row_of = {name: i for i, name in enumerate(embeddings.visual_episode)}
         canonical = {}
@@ -68,6 +78,11 @@ class ChunkDataset:
                                     f"so nothing shows it embedded {dataset}; re-run `robomutual embed "
                                     f"--dataset={dataset}` with the policy's encoder")
         agent, wrist, state, actions, chunk_rows, frame_demo, goal_rows, text_rows, tasks = ([] for _ in range(9))
+        if frame_store == "disk":  # appended demo by demo: the lists below then never hold frames
+            views = ("agent",) if keys.single_view else ("agent", "wrist")
+            writers = {view: DiskFramesWriter(Path(store_dir) / f"{view}_{image_size}px.u8") for view in views}
+        store = (lambda view, frames: writers[view].append(frames)) if frame_store == "disk" else (
+            lambda view, frames: (agent if view == "agent" else wrist).append(frames))
         offset = 0
         for d, ref in enumerate(refs):
             key = f"{Path(ref.path).name}:{ref.demo}"
@@ -86,9 +101,10 @@ class ChunkDataset:
                 raise IncompatibleError(f"demo {key} of {dataset} is not the demo the embedding file embedded under "
                                         "that name (its length, first/last frame or actions differ): the embeddings "
                                         f"come from another dataset; re-run `robomutual embed --dataset={dataset}`")
-            agent.append(_resize_uint8(agent_frames, image_size))
+            store("agent", _resize_uint8(agent_frames, image_size))
+            del agent_frames
             if not keys.single_view:
-                wrist.append(_resize_uint8(demo.frames("wrist"), image_size))
+                store("wrist", _resize_uint8(demo.frames("wrist"), image_size))
             state.append(demo.robot_states())
             actions.append(demo.actions())
             n = len(actions[-1])
@@ -101,7 +117,12 @@ class ChunkDataset:
                              else canonical[ref.task])
             tasks.append(ref.task)
             offset += n
-        return cls(np.concatenate(agent), np.concatenate(wrist) if wrist else None, torch.from_numpy(np.concatenate(state)),
+        if frame_store == "disk":
+            agent_rows = writers["agent"].close()
+            wrist_rows = writers["wrist"].close() if not keys.single_view else None
+        else:
+            agent_rows, wrist_rows = np.concatenate(agent), np.concatenate(wrist) if wrist else None
+        return cls(agent_rows, wrist_rows, torch.from_numpy(np.concatenate(state)),
                    torch.from_numpy(np.concatenate(actions)), torch.from_numpy(np.concatenate(chunk_rows)),
                    torch.from_numpy(np.concatenate(frame_demo)), torch.tensor(goal_rows), torch.tensor(text_rows),
                    tasks, embeddings)

@@ -16,6 +16,7 @@ features of every training frame once, before the first step.
 from __future__ import annotations
 
 import copy
+import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -39,6 +40,7 @@ from robomutual.policy.augment import augment
 from robomutual.policy.checkpoint import load_policy, meta_keys, save_policy
 from robomutual.policy.configuration import FROZEN_ARCHS, PolicyConfig
 from robomutual.policy.data import ChunkDataset
+from robomutual.policy.frames import FRAME_STORES
 from robomutual.policy.goal_check import GoalCheck
 from robomutual.policy.modeling import RoboMutualPolicy
 from robomutual.policy.networks import FrozenViewHead
@@ -85,6 +87,10 @@ class TrainConfig(RunConfig):
     early_frames: int = 12
     # Share of every batch drawn from the first early_frames steps of the demos (0: uniform).
     early_fraction: float = 0.0
+    # memory: every training frame (resized) in RAM, fastest; disk: in files under the run folder, read row by row
+    # (resident memory stays one demo while loading and one batch while training: for datasets bigger than RAM; the
+    # files are removed when training ends).
+    frame_store: str = "memory"
     # Own-goal vs sibling-goal loss on early frames (see policy.goal_check), every this many steps (0 = off).
     goal_check_every: int = 250
     # Write a resumable checkpoint every this many steps (and at the last).
@@ -101,6 +107,8 @@ class TrainConfig(RunConfig):
     progress: bool = True
 
     def __post_init__(self) -> None:
+        if self.frame_store not in FRAME_STORES:
+            raise InputError(f"frame_store={self.frame_store!r} is not one of {FRAME_STORES}")
         if self.steps < 1 or self.batch_size < 1:
             raise InputError(f"steps={self.steps} and batch_size={self.batch_size} must be >= 1")
         if not 0.0 <= self.ema < 1.0:
@@ -191,7 +199,10 @@ def train(cfg: TrainConfig) -> Path:
                          f"command with {cfg.keys.describe()}; pass the run's keys")
     if not cfg.resume:
         cfg.policy.wrist_view = not cfg.keys.single_view
-    data = ChunkDataset.load(cfg.dataset, embeddings, cfg.policy.chunk, cfg.policy.image_size, cfg.keys)
+    # every rank writes its own copy of the frame files (ranks may not share a file system)
+    store_dir = run_dir / f"frame_store_rank{info.rank}"
+    data = ChunkDataset.load(cfg.dataset, embeddings, cfg.policy.chunk, cfg.policy.image_size, cfg.keys,
+                             cfg.frame_store, store_dir)
     served = None  # the checkpoint's served weights: the EMA's, when it trained with EMA
     if state is None:
         model = build_policy(cfg, data, encoder)
@@ -264,6 +275,8 @@ def train(cfg: TrainConfig) -> Path:
         if info.is_main and (step % cfg.save_every == 0 or step == cfg.steps):
             save_checkpoint(run_dir, step, write)
     progress.close(run_dir if info.is_main else None)
+    if cfg.frame_store == "disk":
+        shutil.rmtree(store_dir, ignore_errors=True)  # a copy of the dataset's frames, not an output
     if info.is_main:
         print0(f"policy -> {run_dir / 'checkpoints' / 'last'}")
     if info.enabled:
