@@ -79,7 +79,7 @@ def main() -> None:
         m["final_loss"] = sum(h["loss"] for h in history[-5:]) / len(history[-5:])
     if args.encoder is None:
         m["pretrain_s"] = round(seconds)
-    print(args.name, json.dumps({k: round(v, 3) for k, v in m.items()}))
+    print(args.name, json.dumps({k: round(v, 3) for k, v in m.items() if isinstance(v, float)}))
     args.results.parent.mkdir(parents=True, exist_ok=True)
     with args.results.open("a") as f:
         f.write(json.dumps({"name": args.name, "steps": steps, "extra": json.loads(args.extra),

@@ -30,7 +30,7 @@ import torch
 from robomutual.data.embeddings import EmbeddingSet
 from robomutual.embed import embed_dataset
 from robomutual.encoders import MultimodalEncoder
-from robomutual.policy.checkpoint import load_policy
+from robomutual.policy.checkpoint import load_policy, meta_keys
 from robomutual.policy.data import ChunkDataset
 from robomutual.policy.goal_check import GoalCheck, sibling_tasks
 from robomutual.policy.train import cache_frozen_features
@@ -80,9 +80,12 @@ def main() -> None:
     model, meta = load_policy(args.policy)
     encoder = MultimodalEncoder.load(args.encoder or meta["encoder_dir"]).eval()
     size, chunk = model.cfg.image_size, model.cfg.chunk
-    train = ChunkDataset.load(args.data_root / f"{args.suite}_96px", EmbeddingSet.load(args.embeddings), chunk, size)
+    keys = meta_keys(args.policy)  # the data read as the policy's training read it
+    train = ChunkDataset.load(args.data_root / f"{args.suite}_96px", EmbeddingSet.load(args.embeddings), chunk, size,
+                              keys)
     prompts_dir = args.data_root / f"{args.suite}_prompts_96px"
-    heldout = ChunkDataset.load(prompts_dir, embed_dataset(encoder, prompts_dir, paraphrases=False), chunk, size)
+    heldout = ChunkDataset.load(prompts_dir, embed_dataset(encoder, prompts_dir, paraphrases=False, keys=keys), chunk,
+                                size, keys)
     if model.tower is not None:
         cache_frozen_features(model, heldout, fit_standardization=False, progress=False)
     sep, rel = separability(model, train), reliance(model, heldout, args.samples, args.seed)

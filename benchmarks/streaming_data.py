@@ -47,11 +47,13 @@ def run_case(dataset: Path, embeddings: Path, store: str, steps: int, out: Path)
            "--policy.profile=cpu", "--policy.noise_samples=8", f"--steps={steps}", "--batch_size=64",
            "--warmup_steps=5", "--log_every=5", "--goal_check_every=0", f"--save_every={steps}", "--threads=2",
            f"--frame_store={store}", "--progress=false", f"--output_dir={out}"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    _, status, usage = os.wait4(proc.pid, 0)
+    out.mkdir(parents=True, exist_ok=True)
+    with (out / "stderr.log").open("w") as err:  # a file, not a pipe: a full pipe would block the child
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
+        _, status, usage = os.wait4(proc.pid, 0)
     if os.waitstatus_to_exitcode(status) != 0:
-        raise SystemExit(f"train failed ({store}, {dataset}): {proc.stderr.read()[-2000:]}")
-    history = [json.loads(line) for line in next(out.glob("*/history.jsonl")).read_text().splitlines()]
+        raise SystemExit(f"train failed ({store}, {dataset}): {(out / 'stderr.log').read_text()[-2000:]}")
+    history = [json.loads(line) for line in (out / "history.jsonl").read_text().splitlines()]
     speeds = [h["samples_per_s"] for h in history[1:] if "samples_per_s" in h]
     return {"peak_rss_mb": round(usage.ru_maxrss / 1024), "samples_per_s": round(sum(speeds) / len(speeds), 1)}
 

@@ -104,3 +104,34 @@ def test_prompt_demos_match_a_task_by_name_or_by_its_instruction(tmp_path):
     assert [r.instruction for r in found["open_the_top_drawer"]] == ["Open the top drawer."]
     assert [r.instruction for r in found["put the bowl away"]] == ["put the bowl away"]
     assert "other" not in found
+
+
+def test_eval_reads_prompt_demos_with_the_policys_keys_and_refuses_them_across_formats(tmp_path):
+    import json
+
+    from robomutual.eval.prompts import PromptSpec, visual_prompt_frames
+    from robomutual.eval.run import EvalConfig, prompt_keys
+
+    episodes = [("open the drawer", episode_arrays(4, 16, seed=3))]
+    write_lerobot_v3(tmp_path / "lerobot", episodes, images="image")
+    (tmp_path / "hdf5").mkdir()
+    write_official_libero(tmp_path / "hdf5" / "task_demo.hdf5", "open the drawer", [4])
+    policy = tmp_path / "policy"
+    policy.mkdir()
+    (policy / "config.json").write_text(json.dumps({"data_keys": {"rotate180": True}, "data_format": "lerobot"}))
+    keys = prompt_keys(EvalConfig(policy=str(policy), prompt_dataset=str(tmp_path / "lerobot")))
+    assert keys == DataKeys(rotate180=True)
+    first, last = visual_prompt_frames(PromptSpec("visual", demo_path=str(tmp_path / "lerobot"),
+                                                  demo="episode_000000", keys=keys))
+    np.testing.assert_array_equal(first, episodes[0][1]["agent"][0, ::-1, ::-1])
+    np.testing.assert_array_equal(last, episodes[0][1]["agent"][-1, ::-1, ::-1])
+    # LIBERO's own files prompting a policy trained on a conversion: the conversion's keys do not apply
+    with pytest.raises(InputError, match=r"--keys\.rotate180=false"):
+        prompt_keys(EvalConfig(policy=str(policy), prompt_dataset=str(tmp_path / "hdf5")))
+    explicit = prompt_keys(EvalConfig(policy=str(policy), prompt_dataset=str(tmp_path / "hdf5"),
+                                      keys=DataKeys(rotate180=False)))
+    assert explicit.reads_like(DataKeys())
+    # the server's metadata says the same as a checkpoint
+    served = {"data": {"keys": {"rotate180": True}, "format": "lerobot"}}
+    assert prompt_keys(EvalConfig(server="ws://x:1", prompt_dataset=str(tmp_path / "lerobot")), served) == keys
+    assert DataKeys(wrist="None").single_view and DataKeys(rotate180=False).reads_like(DataKeys())

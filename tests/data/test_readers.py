@@ -101,7 +101,7 @@ def test_every_verb_accepts_a_lerobot_folder(tmp_path):
      "eye_in_hand_rgb must be"),
     (lambda g: (g.__delitem__("actions"), g.create_dataset("actions", data=np.zeros((4, 7)))), "actions has 4 rows"),
     (lambda g: (g.__delitem__("actions"), g.create_dataset("actions", data=np.zeros((5, 7), np.int64))),
-     "actions must be a 2-D float"),
+     "actions must be a 1-D or 2-D float"),
 ])
 def test_damaged_libero_files_fail_naming_file_and_key(tmp_path, damage, message):
     path = tmp_path / "task_demo.hdf5"

@@ -44,14 +44,18 @@ def prompt_dataset(tmp_path_factory):
     return folder
 
 
-def test_visual_prompts_are_held_out_demos_of_the_task(prompt_dataset):
+def test_visual_prompts_are_held_out_demos_of_the_task(prompt_dataset, tmp_path):
     import h5py
+
+    policy = tmp_path / "policy"  # make_jobs reads only how the policy's data was read (none recorded: the defaults)
+    policy.mkdir()
+    (policy / "config.json").write_text("{}")
 
     demo_seeds = set()
     for name in TASKS:
         with h5py.File(prompt_dataset / f"{name}_demo.hdf5", "r") as f:
             demo_seeds |= {int(d.attrs["seed"]) for d in f["data"].values()}
-    jobs = make_jobs(EvalConfig(policy="-", tasks=TASKS, prompt="visual", prompt_dataset=str(prompt_dataset),
+    jobs = make_jobs(EvalConfig(policy=str(policy), tasks=TASKS, prompt="visual", prompt_dataset=str(prompt_dataset),
                                 episodes=4))
     assert len(jobs) == 8
     for job in jobs:

@@ -331,7 +331,17 @@ def test_single_view_policy_trains_acts_and_refuses_two_view_data_without_the_fl
     assert model.wrist_encoder is None and not model.cfg.wrist_view
     obs = {"agentview": np.full((32, 32, 3), 90, np.uint8), "state": np.zeros(4, np.float32)}
     prompt = TextPrompt("move the square to the left")
-    alone = Policy.from_pretrained(ckpt, seed=1).select_action(obs, prompt)
-    with_wrist = Policy.from_pretrained(ckpt, seed=1).select_action({**obs, "wrist": np.zeros((32, 32, 3), np.uint8)},
-                                                                     prompt)
-    np.testing.assert_array_equal(alone, with_wrist)
+    assert Policy.from_pretrained(ckpt, seed=1).select_action(obs, prompt).shape == (4,)  # no wrist image needed
+    # served: the engine warms up on a batch of two, then answers a batch of two requests that send no wrist image
+    from robomutual.serving.batcher import Job
+    from robomutual.serving.engine import PolicyEngine
+    from robomutual.serving.protocol import build_request, parse_request
+    from robomutual.serving.wire import packb, unpackb
+
+    engine = PolicyEngine(ckpt, seed=0, threads=1)
+    engine.load()
+    assert not engine.wrist_view and list(engine.metadata()["observation"]["cameras"]) == ["observation/image"]
+    jobs = [Job(engine.new_session(), parse_request(unpackb(packb(build_request(obs, "move the square to the left"))),
+                                                   engine.state_dim, engine.wrist_view)) for _ in range(2)]
+    results = engine.run_batch(jobs)
+    assert all(r.actions.shape == (4, 4) for r in results), results

@@ -140,3 +140,30 @@ def test_resume_refuses_other_loss_or_data_settings(corpus, tmp_path):
     pretrain(_cfg(corpus, tmp_path / "first", steps=2, save_every=1))
     with pytest.raises(InputError, match=r"endpoint_prob=1\.0 there, 0\.0 here"):
         pretrain(_cfg(corpus, tmp_path / "again", steps=4, resume=str(tmp_path / "first"), recipe="decisionnce"))
+    with pytest.raises(InputError, match=r"sibling_share=0\.0 there, 0\.5 here"):
+        pretrain(_cfg(corpus, tmp_path / "again", steps=4, resume=str(tmp_path / "first"), sibling_share=0.5,
+                      sibling_scenes=str(_scenes(tmp_path))))
+    from robomutual.data.keys import DataKeys
+
+    with pytest.raises(InputError, match="dataset keys"):
+        pretrain(_cfg(corpus, tmp_path / "again", steps=4, resume=str(tmp_path / "first"),
+                      keys=DataKeys(rotate180=True)))
+
+
+def _scenes(tmp_path):
+    import json
+
+    path = tmp_path / "scenes.json"
+    path.write_text(json.dumps({"slide-left": "horizontal", "slide-right": "horizontal"}))
+    return path
+
+
+def test_pretraining_with_sibling_pairs_and_task_masking_runs(corpus, tmp_path):
+    import math
+
+    run = pretrain(_cfg(corpus, tmp_path / "sib", steps=6, sibling_share=1.0, sibling_scenes=str(_scenes(tmp_path)),
+                        mask_same_task=True))
+    losses = [json.loads(line)["loss"] for line in (run / "history.jsonl").read_text().splitlines()]
+    assert len(losses) == 6 and all(math.isfinite(x) for x in losses)
+    with pytest.raises(InputError, match="neither 'metaworld' nor a JSON file"):
+        pretrain(_cfg(corpus, tmp_path / "bad", steps=1, sibling_share=0.5, sibling_scenes="nowhere.json"))

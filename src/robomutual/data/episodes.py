@@ -55,6 +55,11 @@ def episode_files(source: str | Path | Sequence[str | Path]) -> list[Path]:
     return files
 
 
+def dataset_format(source: str | Path | Sequence[str | Path]) -> str:
+    """lerobot (a LeRobotDataset v3 folder) or hdf5 (HDF5 episode files): what a set of keys names depends on it."""
+    return "lerobot" if isinstance(source, str | Path) and is_lerobot_root(source) else "hdf5"
+
+
 def _rotated(demo: Demo) -> Demo:
     """The same demo with every frame turned by 180 degrees as it is read."""
     read = demo._frames

@@ -51,7 +51,10 @@ class DataKeys:
             value = getattr(self, name)
             if value is not None and (not isinstance(value, str) or not value.strip()):
                 raise InputError(f"keys.{name}={value!r} must be a non-empty key name (or left unset)")
-        if self.agent == NO_CAMERA:
+        if isinstance(self.wrist, str) and self.wrist.lower() == NO_CAMERA:  # --keys.wrist=None as well
+            object.__setattr__(self, "wrist", NO_CAMERA)
+
+        if isinstance(self.agent, str) and self.agent.lower() == NO_CAMERA:
             raise InputError("keys.agent='none': the agent view is required (only the wrist camera may be left out)")
 
     @property
@@ -61,6 +64,12 @@ class DataKeys:
     def to_dict(self) -> dict[str, object]:
         """The keys that are set (unset ones take the format's default)."""
         return {k: v for k, v in asdict(self).items() if v is not None}
+
+    def reads_like(self, other: DataKeys) -> bool:
+        """Whether the two read a dataset the same way (an explicit rotate180=false is the default)."""
+        def norm(keys: DataKeys) -> dict[str, object]:
+            return {k: v for k, v in keys.to_dict().items() if not (k == "rotate180" and v is False)}
+        return norm(self) == norm(other)
 
     def over(self, base: DataKeys) -> DataKeys:
         """These keys where set, ``base``'s elsewhere (evaluation's flags over the keys a policy was trained with)."""

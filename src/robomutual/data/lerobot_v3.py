@@ -237,18 +237,22 @@ class LeRobotV3:
         out = []
         for episode in self.episodes:
             tasks = episode.get("tasks") or []
-            if self.instruction_key is not None:
-                _, rows = self._episode_rows(episode)
-                instruction = str(rows[self.instruction_key][0].as_py()).strip()
-            elif tasks:
-                instruction = str(tasks[0])
+            rows = None
+            if tasks:
+                task = str(tasks[0])
             else:
                 _, rows = self._episode_rows(episode)
-                instruction = self.tasks[int(rows["task_index"][0].as_py())]
-            out.append(Demo(str(self.root), f"episode_{int(episode['episode_index']):06d}", instruction, instruction,
+                task = self.tasks[int(rows["task_index"][0].as_py())]
+            # the task groups episodes (one per task string); --keys.instruction only changes what each one says
+            instruction = task
+            if self.instruction_key is not None:
+                if rows is None:
+                    _, rows = self._episode_rows(episode)
+                instruction = str(rows[self.instruction_key][0].as_py()).strip()
+            out.append(Demo(str(self.root), f"episode_{int(episode['episode_index']):06d}", task, instruction,
                             int(episode["length"]), tuple(self.cameras),
                             lambda kind, e=episode: self.arrays(e, kind),
-                            lambda camera, idx, e=episode: self.frames(e, camera, idx)))
+                            lambda camera, idx, e=episode: self.frames(e, camera, idx), file_instruction=task))
         return out
 
 

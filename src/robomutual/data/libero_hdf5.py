@@ -98,8 +98,8 @@ def _check_demo(path: Path, demo: str, group: h5py.Group, keys: DataKeys = DEFAU
         ds = group[key]
         if ds.shape[0] != length:
             raise InputError(f"{where}/{key} has {ds.shape[0]} rows for {length} frames")
-        if kind != "dones" and (ds.ndim != 2 or not np.issubdtype(ds.dtype, np.floating)):
-            raise InputError(f"{where}/{key} must be a 2-D float array, got {ds.shape} {ds.dtype}")
+        if kind != "dones" and (ds.ndim not in (1, 2) or not np.issubdtype(ds.dtype, np.floating)):
+            raise InputError(f"{where}/{key} must be a 1-D or 2-D float array, got {ds.shape} {ds.dtype}")
     if not length:
         raise InputError(f"{where} has no frames")
     return int(length), cameras

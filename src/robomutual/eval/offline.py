@@ -2,7 +2,7 @@
 
     robomutual eval --offline=true --policy=<train run>/checkpoints/last --prompt_dataset=<held-out demos>
 
-For frames of the held-out demos (at most ``offline_frames`` per task, drawn evenly over each demo, and
+For frames of the held-out demos (at most ``offline_frames`` per task, drawn at random over the task's demos, and
 separately the first ``offline_early_frames`` steps, where the tasks of one scene start alike), in both prompt
 modalities (a demo's own visual goal, its task's instruction):
 
@@ -50,18 +50,20 @@ def _goal_sets(model, data: ChunkDataset, rows: torch.Tensor, modality: str, rng
                siblings: dict[str, str] | None) -> dict[str, torch.Tensor]:
     """Reduced goal vectors per row: the demo's own, a demo of its sibling task's, the null goal."""
     demos = data.frame_demo[rows]
-    out = {"own": model.goal_vectors(data.goal_embeddings(demos, modality), modality)}
+    device = model.pixel_mean.device
+    out = {"own": model.goal_vectors(data.goal_embeddings(demos, modality).to(device), modality)}
     if siblings is not None:
         demos_of = {t: [d for d, task in enumerate(data.demo_task) if task == t] for t in set(data.demo_task)}
         other = torch.tensor([int(rng.choice(demos_of[siblings[data.demo_task[d]]])) for d in demos.tolist()])
-        out["sibling"] = model.goal_vectors(data.goal_embeddings(other, modality), modality)
+        out["sibling"] = model.goal_vectors(data.goal_embeddings(other, modality).to(device), modality)
     if model.null_goal is not None:
         out["null"] = model.blind_goal(len(rows))
     return out
 
 
 @torch.no_grad()
-def judge(model, data: ChunkDataset, rows: torch.Tensor, seed: int, batch: int = 128) -> dict[str, dict]:
+def judge(model, data: ChunkDataset, rows: torch.Tensor, seed: int, batch: int = 128,
+          sampler: str | None = None) -> dict[str, dict]:
     """Per modality, goal and task: mean denoising loss and mean absolute action error of sampled chunks."""
     siblings = sibling_tasks(data) if len(set(data.demo_task)) > 1 else None
     tasks = [data.demo_task[d] for d in data.frame_demo[rows].tolist()]
@@ -73,13 +75,15 @@ def judge(model, data: ChunkDataset, rows: torch.Tensor, seed: int, batch: int =
             losses, errors = [], []
             for start in range(0, len(rows), batch):
                 part = rows[start:start + batch]
-                b = data.batch(part, modality)
-                g = goal[start:start + batch]
+                device = model.pixel_mean.device
+                b = {k: v.to(device) for k, v in data.batch(part, modality).items()}
+                g = goal[start:start + batch].to(device)
                 # the same noise for every goal (seeded per slice): differences come from the goal alone
                 losses.append(model.per_sample_loss(b, torch.Generator().manual_seed(seed + start), goal=g))
-                chunks = model.sample_chunk(b["agent"], b.get("wrist"), b["state"], g,
+                chunks = model.sample_chunk(b["agent"], b.get("wrist"), b["state"], g, sampler=sampler,
                                             generator=torch.Generator().manual_seed(seed + start))
-                errors.append((chunks.cpu() - b["actions"]).abs().mean(dim=(1, 2)))
+                errors.append((chunks - b["actions"]).abs().mean(dim=(1, 2)).cpu())
+                losses[-1] = losses[-1].cpu()
             loss, error = torch.cat(losses), torch.cat(errors)
             per_goal[name] = {task: {"loss": float(loss[[t == task for t in tasks]].mean()),
                                      "action_mae": float(error[[t == task for t in tasks]].mean())}
@@ -98,8 +102,10 @@ def offline_evaluate(cfg, run_dir: Path) -> dict:
     from robomutual.encoders.multimodal import MultimodalEncoder
     from robomutual.eval.run import prompt_keys
     from robomutual.policy.checkpoint import load_policy
+    from robomutual.runtime import resolve_device
 
     model, meta = load_policy(cfg.policy)
+    model.to(resolve_device(cfg.device))
     encoder_dir = cfg.encoder_dir or meta.get("encoder_dir")
     if not encoder_dir:
         raise InputError(f"{cfg.policy} records no encoder folder; pass --encoder_dir (the encoder it trained with)")
@@ -112,9 +118,10 @@ def offline_evaluate(cfg, run_dir: Path) -> dict:
     # images, not cached features: sampling chunks needs them (a frozen tower recomputes its features from them)
     data = ChunkDataset.load(cfg.prompt_dataset, embeddings, model.cfg.chunk, model.cfg.image_size, keys)
     report = {"frames_per_task": cfg.offline_frames, "early_frames": cfg.offline_early_frames,
-              "all_steps": judge(model, data, frame_sample(data, cfg.offline_frames, None, cfg.seed), cfg.seed),
+              "all_steps": judge(model, data, frame_sample(data, cfg.offline_frames, None, cfg.seed), cfg.seed,
+                                 sampler=cfg.sampler),
               "early_steps": judge(model, data, frame_sample(data, cfg.offline_frames, cfg.offline_early_frames,
-                                                             cfg.seed), cfg.seed)}
+                                                             cfg.seed), cfg.seed, sampler=cfg.sampler)}
     (run_dir / "offline_eval.json").write_text(json.dumps(report, indent=2) + "\n")
     (run_dir / "offline_eval.md").write_text(markdown(report, cfg))
     plot(report, run_dir / "offline_eval.png")

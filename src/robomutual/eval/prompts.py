@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from robomutual.data.episodes import EpisodeRef, FrameReader, demo_for, index_episodes
+from robomutual.data.episodes import EpisodeRef, demo_for, index_episodes
 from robomutual.data.keys import DEFAULT_KEYS, DataKeys
 from robomutual.envs.tasks import TaskSpec
 from robomutual.errors import InputError
@@ -118,9 +118,19 @@ def demos_by_task(refs: list[EpisodeRef], tasks: list[TaskSpec]) -> dict[str, li
     for ref in refs:
         by_name.setdefault(ref.task, []).append(ref)
         by_text.setdefault(_normal_text(ref.instruction), []).append(ref)
+    shared: dict[str, list[str]] = {}
+    for spec in tasks:
+        shared.setdefault(_normal_text(spec.instruction), []).append(spec.name)
     out = {}
     for spec in tasks:
-        found = by_name.get(spec.name) or by_text.get(_normal_text(spec.instruction))
+        found = by_name.get(spec.name)
+        if not found and by_text.get(_normal_text(spec.instruction)):
+            namesakes = shared[_normal_text(spec.instruction)]
+            if len(namesakes) > 1:  # tasks of different scenes with one instruction: its demos could be either's
+                raise InputError(f"the prompt demos name no task {spec.name!r}, and its instruction "
+                                 f"{spec.instruction!r} is also the instruction of {[n for n in namesakes if n != spec.name]}"
+                                 ": name the demos' tasks by task name (the file name), not by instruction")
+            found = by_text[_normal_text(spec.instruction)]
         if found:
             out[spec.name] = found
     return out
@@ -134,9 +144,9 @@ def other_task_in_family(task: TaskSpec, tasks: list[TaskSpec], episode: int) ->
     return others[episode % len(others)]
 
 
-def visual_prompt_frames(prompt: PromptSpec, reader: FrameReader | None = None) -> tuple[np.ndarray, np.ndarray]:
-    reader = reader or FrameReader()
-    refs = [r for r in index_episodes(prompt.demo_path, prompt.keys) if r.demo == prompt.demo]
-    ref = refs[0]
-    frames = reader.read(ref, [0, ref.length - 1])
+def visual_prompt_frames(prompt: PromptSpec) -> tuple[np.ndarray, np.ndarray]:
+    # the demo from the index the prompt bank built in this process (re-indexing the dataset per prompt would reopen
+    # it and drop its decoded frames)
+    demo = demo_for(EpisodeRef(prompt.demo_path, prompt.demo, 0, "", "", "", prompt.keys))
+    frames = demo.frames("agent", [0, demo.length - 1])
     return frames[0], frames[1]

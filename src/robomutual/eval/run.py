@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from robomutual.data.episodes import dataset_format
 from robomutual.data.keys import DataKeys
 from robomutual.envs.demos import episode_seed
 from robomutual.envs.tasks import get_task, suite_tasks
@@ -34,7 +35,7 @@ from robomutual.eval.metrics import summarize
 from robomutual.eval.plots import plot_success
 from robomutual.eval.prompts import CONTROLS, PromptBank, PromptSpec, load_custom_texts, other_task_in_family
 from robomutual.eval.rollout import EpisodeJob, EpisodeResult, WorkerSettings, run_episodes, write_video
-from robomutual.policy.checkpoint import meta_keys
+from robomutual.policy.checkpoint import data_reading
 from robomutual.runs import RunConfig, make_run_dir
 from robomutual.runtime import resolve_device
 
@@ -122,17 +123,32 @@ def eval_seed(seed: int, task_key: str, episode: int) -> int:
     return episode_seed(seed, f"eval:{task_key}", episode)
 
 
-def prompt_keys(cfg: EvalConfig) -> DataKeys:
-    """The keys the prompt dataset is read with: --keys.* where given, else the policy's training keys."""
-    if cfg.policy is None:  # a server's policy: its keys are not visible from here
+def prompt_keys(cfg: EvalConfig, server_meta: dict | None = None) -> DataKeys:
+    """The keys the prompt dataset is read with: --keys.* where given, else the keys the policy's training data was
+    read with (from its checkpoint, or from the server's metadata), when the prompt dataset has that data's format.
+
+    A policy trained on data of the other format with non-default keys (a LeRobot conversion read with
+    --keys.rotate180, prompted from LIBERO's HDF5 files) is refused unless --keys.* says how to read the prompts:
+    its keys name the other format's features."""
+    if cfg.prompt_dataset is None:  # nothing to read (the prompt bank says what is missing)
         return cfg.keys
-    return cfg.keys.over(meta_keys(cfg.policy))
+    reading = data_reading(cfg.policy) if cfg.policy else (server_meta or {}).get("data")
+    if reading is None:  # a server of a robomutual without dataset keys: its policy read the default keys
+        return cfg.keys
+    trained, trained_format = DataKeys.from_dict(reading["keys"]), reading["format"]
+    if trained_format in (None, dataset_format(cfg.prompt_dataset)):
+        return cfg.keys.over(trained)
+    if not trained.reads_like(DataKeys()) and cfg.keys.reads_like(DataKeys()) and cfg.keys.rotate180 is None:
+        raise InputError(f"the policy's data ({trained_format}) was read with {trained.describe()}, but "
+                         f"--prompt_dataset={cfg.prompt_dataset} is {dataset_format(cfg.prompt_dataset)}: say how to "
+                         "read it with --keys.* (e.g. --keys.rotate180=false for LIBERO's own files)")
+    return cfg.keys
 
 
-def make_jobs(cfg: EvalConfig) -> list[EpisodeJob]:
+def make_jobs(cfg: EvalConfig, server_meta: dict | None = None) -> list[EpisodeJob]:
     tasks = [get_task(cfg.suite, t) for t in cfg.tasks] if cfg.tasks else list(suite_tasks(cfg.suite))
     custom = load_custom_texts(cfg.instructions) if cfg.instructions else None
-    keys = prompt_keys(cfg) if cfg.prompt == "visual" and cfg.control != "blind" else DataKeys()
+    keys = prompt_keys(cfg, server_meta) if cfg.prompt == "visual" and cfg.control != "blind" else DataKeys()
     bank = PromptBank(tasks, cfg.prompt, cfg.prompt_dataset, custom, keys) if cfg.control != "blind" else None
     rng = np.random.default_rng(cfg.seed)
     jobs = []
@@ -230,7 +246,7 @@ def evaluate(cfg: EvalConfig) -> Path:
         raise InputError("pass one of --policy (a checkpoint folder of `robomutual train`, evaluated in process) "
                          "or --server (a ws:// address of `robomutual serve`)")
     server_meta = _server_metadata(cfg) if cfg.server else None
-    jobs = make_jobs(cfg)
+    jobs = make_jobs(cfg, server_meta)
     shown = replace(cfg, server_token="<redacted>") if cfg.server_token else cfg  # saved files keep no secret
     run_dir = make_run_dir("eval", shown)
     if server_meta is not None:

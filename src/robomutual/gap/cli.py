@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from robomutual.data.embeddings import EmbeddingSet
+from robomutual.data.keys import DataKeys
 from robomutual.errors import InputError
 from robomutual.gap.figures import mean_difference_plot
 from robomutual.gap.reducer import GapConfig
@@ -25,6 +26,8 @@ class GapFitConfig(RunConfig):
     dataset: str | None = None
     # The encoder folder (`<pretrain run>/encoder`) that embeds --dataset; the statistics record its identity.
     encoder_dir: str | None = None
+    # Which camera of --dataset to read (robomutual.data.keys; unset: the defaults).
+    keys: DataKeys = field(default_factory=DataKeys)
     gap: GapConfig = field(default_factory=GapConfig)
 
 
@@ -58,7 +61,7 @@ def _fit_embeddings(cfg: GapFitConfig) -> EmbeddingSet:
     from robomutual.embed import embed_dataset
     from robomutual.encoders.multimodal import MultimodalEncoder
 
-    return embed_dataset(MultimodalEncoder.load(cfg.encoder_dir), cfg.dataset)
+    return embed_dataset(MultimodalEncoder.load(cfg.encoder_dir), cfg.dataset, keys=cfg.keys)
 
 
 def gap_fit(cfg: GapFitConfig) -> Path:

@@ -40,10 +40,16 @@ def save_policy(folder: Path, model: RoboMutualPolicy, weights: dict[str, torch.
 
 def meta_keys(folder: str | Path) -> DataKeys:
     """The dataset keys a policy checkpoint was trained with (the defaults for one saved before they were recorded)."""
+    return DataKeys.from_dict(data_reading(folder)["keys"])
+
+
+def data_reading(folder: str | Path) -> dict[str, object]:
+    """How the policy's training data was read: {"keys": DataKeys dict, "format": lerobot | hdf5 | None}."""
     path = Path(folder) / "config.json"
     if not path.is_file():
         raise FileNotFoundError(f"{path} is missing: {folder} is not a complete policy checkpoint")
-    return DataKeys.from_dict(json.loads(path.read_text()).get("data_keys"))
+    meta = json.loads(path.read_text())
+    return {"keys": meta.get("data_keys") or {}, "format": meta.get("data_format")}
 
 
 def load_policy(folder: str | Path, expected_encoder: EncoderIdentity | None = None) -> tuple[RoboMutualPolicy, dict]:

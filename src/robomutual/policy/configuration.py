@@ -47,10 +47,10 @@ class PolicyConfig:
     feature_dim: int = 512  # per view (ResNet18/34 width; convnet projects its flattened map to this)
     conv_widths: tuple[int, ...] = (32, 64, 128, 256)  # convnet stage widths
     film_hidden_mult: int = 4  # FiLM MLP: cond -> mult*C -> 2C
-    # Robot state entries the policy reads; `train` sets it from the dataset (built-in suites: hand xyz + gripper = 4).
-    # Read the wrist camera too (two view encoders); false: the agent view alone (a dataset with one camera,
-    # `--keys.wrist=none`); set from the dataset when training.
+    # Read the wrist camera too (two view encoders); false: the agent view alone. `train` sets it from the dataset's
+    # keys (`--keys.wrist=none`: one view).
     wrist_view: bool = True
+    # Robot state entries the policy reads; `train` sets it from the dataset (built-in suites: hand xyz + gripper = 4).
     state_dim: int = 4
     # Action entries per step; `train` sets it from the dataset (built-in suites: delta xyz + gripper = 4; LIBERO: 7).
     action_dim: int = 4

@@ -100,7 +100,9 @@ class ChunkDataset:
             if demo_fingerprint(agent_frames[0], agent_frames[-1], demo.actions()) != recorded:
                 raise IncompatibleError(f"demo {key} of {dataset} is not the demo the embedding file embedded under "
                                         "that name (its length, first/last frame or actions differ): the embeddings "
-                                        f"come from another dataset; re-run `robomutual embed --dataset={dataset}`")
+                                        "come from another dataset, or were made with other dataset keys (this read: "
+                                        f"{keys.describe()}); re-run `robomutual embed --dataset={dataset}` with the "
+                                        "keys training uses")
             store("agent", _resize_uint8(agent_frames, image_size))
             del agent_frames
             if not keys.single_view:

@@ -30,6 +30,7 @@ from robomutual.checkpointing import (
     save_training_state,
 )
 from robomutual.data.embeddings import EmbeddingSet
+from robomutual.data.episodes import dataset_format
 from robomutual.data.keys import DataKeys
 from robomutual.distributed import init_distributed, print0, shared_run_dir
 from robomutual.encoders.multimodal import MultimodalEncoder
@@ -194,89 +195,94 @@ def train(cfg: TrainConfig) -> Path:
         start_step = int(state["step"])
         cfg.policy = model.cfg
     warn_if_emulated_bf16(cfg.policy.bf16, info.device)
-    if cfg.resume and meta_keys(ckpt) != cfg.keys:
+    if cfg.resume and not meta_keys(ckpt).reads_like(cfg.keys):
         raise InputError(f"--resume={cfg.resume}: the run read its dataset with {meta_keys(ckpt).describe()}, this "
                          f"command with {cfg.keys.describe()}; pass the run's keys")
     if not cfg.resume:
+        if "wrist_view" in explicit_fields(cfg.policy) and cfg.policy.wrist_view == cfg.keys.single_view:
+            raise InputError(f"--policy.wrist_view={cfg.policy.wrist_view} contradicts the dataset keys "
+                             f"({cfg.keys.describe()}): the views follow the keys; use --keys.wrist=none for one view")
         cfg.policy.wrist_view = not cfg.keys.single_view
     # every rank writes its own copy of the frame files (ranks may not share a file system)
     store_dir = run_dir / f"frame_store_rank{info.rank}"
-    data = ChunkDataset.load(cfg.dataset, embeddings, cfg.policy.chunk, cfg.policy.image_size, cfg.keys,
-                             cfg.frame_store, store_dir)
-    served = None  # the checkpoint's served weights: the EMA's, when it trained with EMA
-    if state is None:
-        model = build_policy(cfg, data, encoder)
-    elif state.get("raw_model") is not None:
-        served = {k: v.clone() for k, v in model.state_dict().items()}
-        model.load_state_dict(state["raw_model"])
-    model.to(info.device).train()
-    if cfg.policy.channels_last:
-        model.to(memory_format=torch.channels_last)
-    if model.tower is not None:
-        cache_frozen_features(model, data, state is None, info.device, cfg.progress and info.is_main)
-    ema = copy.deepcopy(model).eval() if cfg.ema > 0 else None
-    if ema is not None and served is not None:
-        ema.load_state_dict(served)
-    net = torch.nn.parallel.DistributedDataParallel(model) if info.enabled else model
-    params = [p for p in model.parameters() if p.requires_grad]
-    optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay,
-                                  fused=info.device.type == "cpu" or None)
-    min_ratio = cfg.min_lr / cfg.lr
-    scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda s: warmup_cosine(s, cfg.steps, cfg.warmup_steps, min_ratio))
-    if state is not None:
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        torch.set_rng_state(state["rng"]["torch"])
+    try:
+        data = ChunkDataset.load(cfg.dataset, embeddings, cfg.policy.chunk, cfg.policy.image_size, cfg.keys,
+                                 cfg.frame_store, store_dir)
+        served = None  # the checkpoint's served weights: the EMA's, when it trained with EMA
+        if state is None:
+            model = build_policy(cfg, data, encoder)
+        elif state.get("raw_model") is not None:
+            served = {k: v.clone() for k, v in model.state_dict().items()}
+            model.load_state_dict(state["raw_model"])
+        model.to(info.device).train()
+        if cfg.policy.channels_last:
+            model.to(memory_format=torch.channels_last)
+        if model.tower is not None:
+            cache_frozen_features(model, data, state is None, info.device, cfg.progress and info.is_main)
+        ema = copy.deepcopy(model).eval() if cfg.ema > 0 else None
+        if ema is not None and served is not None:
+            ema.load_state_dict(served)
+        net = torch.nn.parallel.DistributedDataParallel(model) if info.enabled else model
+        params = [p for p in model.parameters() if p.requires_grad]
+        optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay,
+                                      fused=info.device.type == "cpu" or None)
+        min_ratio = cfg.min_lr / cfg.lr
+        scheduler = torch.optim.lr_scheduler.LambdaLR(
+            optimizer, lambda s: warmup_cosine(s, cfg.steps, cfg.warmup_steps, min_ratio))
+        if state is not None:
+            optimizer.load_state_dict(state["optimizer"])
+            scheduler.load_state_dict(state["scheduler"])
+            torch.set_rng_state(state["rng"]["torch"])
 
-    loggers = Loggers(run_dir, cfg.name, asdict(cfg), cfg.tensorboard, cfg.wandb, info.is_main)
-    progress = TrainingProgress("train", cfg.steps, start_step, cfg.log_every, loggers, cfg.progress and info.is_main)
-    if cfg.batch_size % info.world:
-        raise InputError(f"batch_size={cfg.batch_size} must be divisible by the number of processes ({info.world})")
-    local_batch = cfg.batch_size // info.world
-    step = start_step
+        loggers = Loggers(run_dir, cfg.name, asdict(cfg), cfg.tensorboard, cfg.wandb, info.is_main)
+        progress = TrainingProgress("train", cfg.steps, start_step, cfg.log_every, loggers, cfg.progress and info.is_main)
+        if cfg.batch_size % info.world:
+            raise InputError(f"batch_size={cfg.batch_size} must be divisible by the number of processes ({info.world})")
+        local_batch = cfg.batch_size // info.world
+        step = start_step
 
-    def write(folder: Path) -> None:
-        serve = ema if ema is not None else model
-        save_policy(folder, serve, serve.state_dict(), embeddings.encoder, cfg.encoder_dir,
-                    {"dataset": cfg.dataset, "embeddings": cfg.embeddings, "step": step,
-                     "data_keys": cfg.keys.to_dict()})
-        save_training_state(folder, {"step": step, "optimizer": optimizer.state_dict(),
-                                     "scheduler": scheduler.state_dict(), "rng": rng_state(),
-                                     "raw_model": model.state_dict() if ema is not None else None})
+        def write(folder: Path) -> None:
+            serve = ema if ema is not None else model
+            save_policy(folder, serve, serve.state_dict(), embeddings.encoder, cfg.encoder_dir,
+                        {"dataset": cfg.dataset, "embeddings": cfg.embeddings, "step": step,
+                         "data_keys": cfg.keys.to_dict(), "data_format": dataset_format(cfg.dataset)})
+            save_training_state(folder, {"step": step, "optimizer": optimizer.state_dict(),
+                                         "scheduler": scheduler.state_dict(), "rng": rng_state(),
+                                         "raw_model": model.state_dict() if ema is not None else None})
 
-    early_rows = data.early_frames(cfg.early_frames)
-    num_early = round(local_batch * cfg.early_fraction)
-    check = (GoalCheck(data, cfg.policy.train_modality, seed=cfg.seed)
-             if cfg.goal_check_every > 0 and info.is_main and len(set(data.demo_task)) > 1 else None)
-    while step < cfg.steps:
-        g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step * 131 + info.rank)
-        indices = torch.randint(0, len(data), (local_batch,), generator=g)
-        if num_early:
-            indices[:num_early] = early_rows[torch.randint(0, len(early_rows), (num_early,), generator=g)]
-        batch = data.batch(indices, cfg.policy.train_modality, generator=g)
-        if "agent" in batch:  # (a frozen tower's batches carry cached features, never augmented)
-            batch["agent"] = augment(batch["agent"], cfg.policy.augment, g)
-            if "wrist" in batch:
-                batch["wrist"] = augment(batch["wrist"], cfg.policy.augment, g)
-        batch = {k: v.to(info.device) for k, v in batch.items()}
-        loss = net(batch, g)  # forward() is compute_loss: DDP's gradient hooks need the call to go through it
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        scheduler.step()
-        if ema is not None:  # `step` optimizer steps were taken before this one
-            update_ema(ema, model, ema_decay(step, cfg.ema, cfg.ema_power))
-        step += 1
-        extra = None
-        if check is not None and progress.due(step) and (step % cfg.goal_check_every == 0 or step == cfg.steps):
-            extra = check(ema if ema is not None else model)
-        progress.update(step, local_batch * info.world, loss, scheduler.get_last_lr()[0], extra)
-        if info.is_main and (step % cfg.save_every == 0 or step == cfg.steps):
-            save_checkpoint(run_dir, step, write)
-    progress.close(run_dir if info.is_main else None)
-    if cfg.frame_store == "disk":
-        shutil.rmtree(store_dir, ignore_errors=True)  # a copy of the dataset's frames, not an output
+        early_rows = data.early_frames(cfg.early_frames)
+        num_early = round(local_batch * cfg.early_fraction)
+        check = (GoalCheck(data, cfg.policy.train_modality, seed=cfg.seed)
+                 if cfg.goal_check_every > 0 and info.is_main and len(set(data.demo_task)) > 1 else None)
+        while step < cfg.steps:
+            g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step * 131 + info.rank)
+            indices = torch.randint(0, len(data), (local_batch,), generator=g)
+            if num_early:
+                indices[:num_early] = early_rows[torch.randint(0, len(early_rows), (num_early,), generator=g)]
+            batch = data.batch(indices, cfg.policy.train_modality, generator=g)
+            if "agent" in batch:  # (a frozen tower's batches carry cached features, never augmented)
+                batch["agent"] = augment(batch["agent"], cfg.policy.augment, g)
+                if "wrist" in batch:
+                    batch["wrist"] = augment(batch["wrist"], cfg.policy.augment, g)
+            batch = {k: v.to(info.device) for k, v in batch.items()}
+            loss = net(batch, g)  # forward() is compute_loss: DDP's gradient hooks need the call to go through it
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            scheduler.step()
+            if ema is not None:  # `step` optimizer steps were taken before this one
+                update_ema(ema, model, ema_decay(step, cfg.ema, cfg.ema_power))
+            step += 1
+            extra = None
+            if check is not None and progress.due(step) and (step % cfg.goal_check_every == 0 or step == cfg.steps):
+                extra = check(ema if ema is not None else model)
+            progress.update(step, local_batch * info.world, loss, scheduler.get_last_lr()[0], extra)
+            if info.is_main and (step % cfg.save_every == 0 or step == cfg.steps):
+                save_checkpoint(run_dir, step, write)
+        progress.close(run_dir if info.is_main else None)
+    finally:
+        # a copy of the dataset's frames, not an output: removed however training ends
+        shutil.rmtree(store_dir, ignore_errors=True)
     if info.is_main:
         print0(f"policy -> {run_dir / 'checkpoints' / 'last'}")
     if info.enabled:

@@ -222,6 +222,8 @@ def check_resume_settings(cfg: PretrainConfig, saved_json: str | None) -> None:
     saved = json.loads(saved_json)
     changed = [f"{key}={saved[key]!r} there, {getattr(cfg, key)!r} here" for key in RESUME_KEYS
                if key in saved and saved[key] != getattr(cfg, key)]
+    if "keys" in saved and not DataKeys.from_dict(saved["keys"]).reads_like(cfg.keys):
+        changed.append(f"dataset keys {DataKeys.from_dict(saved['keys']).describe()} there, {cfg.keys.describe()} here")
     if changed:
         raise InputError(f"--resume={cfg.resume}: the run was started with other settings ({'; '.join(changed)}); "
                          "pass the checkpoint's values as flags (a run started before 2026-12-18 without recipe flags "

@@ -90,6 +90,8 @@ class PolicyEngine:
                     self.policy.sampler)
 
     def metadata(self) -> dict[str, Any]:
+        from robomutual.policy.checkpoint import data_reading
+
         model = self.policy.model
         cfg = model.cfg
         sampler = self.policy.sampler or cfg.sampler
@@ -100,6 +102,8 @@ class PolicyEngine:
                        "denoising_steps": cfg.ddim_steps if sampler == "ddim" else cfg.diffusion_steps,
                        "default_seed": self.seed},
             "observation": observation_spec(cfg.image_size, cfg.state_dim, cfg.wrist_view),
+            # how the training data was read: a client reading its visual prompts from a dataset reads them likewise
+            "data": data_reading(self.checkpoint),
             # checkpoints do not record the control rate of the data they were trained on
             "action": {"key": "actions", "dim": cfg.action_dim, "chunk": cfg.chunk, "dtype": "float32",
                        "control_hz": None},

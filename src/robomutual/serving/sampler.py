@@ -24,15 +24,17 @@ def sample_rows(model: RoboMutualPolicy, agents: Sequence[torch.Tensor], wrists:
     if not len(agents) == len(wrists) == len(states) == len(goals) == len(generators) >= 1:
         raise ValueError(f"one agent/wrist/state/goal/generator per row, got {len(agents)}/{len(wrists)}/"
                          f"{len(states)}/{len(goals)}/{len(generators)}")
-    if not model.cfg.wrist_view:
+    two_views = model.cfg.wrist_view
+    if not two_views:
         wrists = [None] * len(agents)
+    elif any(w is None for w in wrists):
+        raise ValueError("this policy reads two views: every row needs a wrist image")
     if len(agents) == 1:
         return model.sample_chunk(agents[0], wrists[0], states[0], goals[0], sampler=sampler, generator=generators[0])
-    if any(w is None for w in wrists):
-        raise ValueError("this policy reads two views: every row needs a wrist image")
-    if len({tuple(a.shape) for a in agents}) > 1 or len({tuple(w.shape) for w in wrists}) > 1:
+    if len({tuple(a.shape) for a in agents}) > 1 or (two_views and len({tuple(w.shape) for w in wrists}) > 1):
         # cameras of different sizes cannot share one batch before the policy resizes them: row by row
         return torch.cat([model.sample_chunk(a, w, s, g, sampler=sampler, generator=gen)
                           for a, w, s, g, gen in zip(agents, wrists, states, goals, generators, strict=True)])
-    return model.sample_chunk(torch.cat(list(agents)), torch.cat(list(wrists)), torch.cat(list(states)),
+    return model.sample_chunk(torch.cat(list(agents)), torch.cat(list(wrists)) if two_views else None,
+                              torch.cat(list(states)),
                               torch.cat(list(goals)), sampler=sampler, generator=list(generators))

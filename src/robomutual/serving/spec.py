@@ -27,6 +27,7 @@ class Result:
 
 class Engine(Protocol):
     state_dim: int
+    wrist_view: bool  # False: a single-view policy, whose requests may leave out the wrist image
 
     def load(self) -> None:
         """Load and run once (called on the worker thread before the first request)."""

@@ -34,6 +34,7 @@ class StubEngine:
         self.delay, self.chunk, self.state_dim, self.load_s = delay_ms / 1000.0, chunk, state_dim, load_s
         self.busy, self.log_batches, self.fail_load = busy_ms / 1000.0, log_batches, fail_load
         self.batches: list[list[float]] = []  # per batch, the first state value of each row, in order
+        self.wrist_view = True
 
     def load(self) -> None:
         time.sleep(self.load_s)
