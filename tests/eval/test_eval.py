@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from robomutual.cli import main
@@ -152,3 +153,27 @@ def test_offline_eval_reports_losses_and_action_errors_per_goal_and_modality(tin
     assert (out / "offline_eval.png").stat().st_size > 2000
     with pytest.raises(InputError, match="--offline=true needs"):
         evaluate(EvalConfig(offline=True, policy=str(run / "checkpoints" / "last"), output_dir=tmp_path / "x"))
+
+
+@pytest.mark.parametrize("control", ["matched", "wrong"])
+def test_batched_eval_plays_the_per_worker_loops_episodes(tiny_data, tmp_path, control):
+    """The same episodes, step for step: every recorded frame (which the actions move) equals the per-worker loop's,
+    with 3 environments for 4 episodes (a slot takes the next job) and the wrong control's probe."""
+    from robomutual.eval.batched import run_episodes_batched
+    from robomutual.eval.rollout import WorkerSettings, run_episodes
+
+    run = train(TrainConfig(dataset=str(tiny_data["episodes"]), embeddings=str(tiny_data["embeddings"]),
+                            encoder_dir=str(tiny_data["encoder"]), policy=tiny_policy_config(), steps=2, batch_size=4,
+                            output_dir=tmp_path / "train", progress=False, threads=1))
+    cfg = EvalConfig(policy=str(run / "checkpoints" / "last"), tasks=TASKS, prompt="text", control=control,
+                     episodes=2, videos_per_task=2)
+    jobs = make_jobs(cfg)
+    settings = WorkerSettings(cfg.policy, None, 32, 8, False, None, "receding")
+    alone = run_episodes(jobs, settings, 1, progress=False)
+    batched = run_episodes_batched(jobs, settings, 3, threads=1, progress=False)
+    assert [(r.task, r.episode) for r in batched] == [(r.task, r.episode) for r in alone]
+    for a, b in zip(alone, batched, strict=True):
+        assert a.to_dict() == b.to_dict()
+        assert len(a.frames) == len(b.frames) == 9 and all(np.array_equal(x, y) for x, y in zip(a.frames, b.frames))
+    with pytest.raises(InputError, match="not --server"):
+        EvalConfig(server="ws://x:1", batch_envs=4)

@@ -193,24 +193,50 @@ def play_episode(env: Any, act: Callable[[dict, dict], np.ndarray], seed: int, i
 
 
 def _play(env, act, seed, init_state, probe, early_stop, on_frame, revokes, reads_next) -> Outcome:
-    # LIBERO: episode i starts from the task's i-th fixed initial state; Meta-World draws it from the seed
-    obs, info = env.reset(seed=seed, options={"init_state": init_state})
-    if probe is not None:
-        probe.reset(seed)
-    if on_frame is not None:
-        on_frame(obs)
-    outcome = Outcome(guarded=probe is not None, revokes=probe is not None and revokes)
-    for _ in range(env.max_steps):
+    runner = EpisodeRunner(env, probe, early_stop, on_frame, revokes)
+    obs, info = runner.start(seed, init_state)
+    while not runner.done:
         action = act(obs, info)
-        if reads_next is not None:
-            env.render_images = reads_next()
-        obs, _, terminated, truncated, info = env.step(action)
-        outcome.update(bool(info["is_success"]), probe is not None and probe.success(action))
-        if on_frame is not None:
-            on_frame(obs)
-        if (early_stop and outcome.settled) or terminated or truncated:
-            break
-    return outcome
+        obs, info = runner.step(action, None if reads_next is None else reads_next())
+    return runner.outcome
+
+
+class EpisodeRunner:
+    """One episode, step by step: reset, then ``step(action)`` until ``done``; the outcome as ``play_episode``'s.
+
+    ``play_episode`` drives it with a policy in the same process; the batched evaluation drives one per environment
+    process, with the actions of one batched policy call (``robomutual.eval.batched``).
+    """
+
+    def __init__(self, env: Any, probe: Probe | None = None, early_stop: bool = False,
+                 on_frame: Callable[[dict], None] | None = None, revokes: bool = True) -> None:
+        self.env, self.probe, self.early_stop, self.on_frame = env, probe, early_stop, on_frame
+        self.outcome = Outcome(guarded=probe is not None, revokes=probe is not None and revokes)
+        self.done = False
+
+    def start(self, seed: int, init_state: int) -> tuple[dict, dict]:
+        # LIBERO: episode i starts from the task's i-th fixed initial state; Meta-World draws it from the seed
+        obs, info = self.env.reset(seed=seed, options={"init_state": init_state})
+        if self.probe is not None:
+            self.probe.reset(seed)
+        if self.on_frame is not None:
+            self.on_frame(obs)
+        self.done = self.env.max_steps <= 0
+        return obs, info
+
+    def step(self, action: np.ndarray, render_next: bool | None = None) -> tuple[dict, dict]:
+        """Play ``action``; ``render_next`` False: the next step's action will not read this observation, so an
+        environment that can skips rendering it (None: always render)."""
+        if render_next is not None:
+            self.env.render_images = render_next
+        obs, _, terminated, truncated, info = self.env.step(action)
+        outcome = self.outcome
+        outcome.update(bool(info["is_success"]), self.probe is not None and self.probe.success(action))
+        if self.on_frame is not None:
+            self.on_frame(obs)
+        self.done = ((self.early_stop and outcome.settled) or terminated or truncated
+                     or outcome.steps >= self.env.max_steps)
+        return obs, info
 
 
 def _implied_by(job: EpisodeJob) -> tuple[str, ...]:

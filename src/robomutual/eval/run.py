@@ -37,7 +37,7 @@ from robomutual.eval.prompts import CONTROLS, PromptBank, PromptSpec, load_custo
 from robomutual.eval.rollout import EpisodeJob, EpisodeResult, WorkerSettings, run_episodes, write_video
 from robomutual.policy.checkpoint import data_reading
 from robomutual.runs import RunConfig, make_run_dir
-from robomutual.runtime import resolve_device
+from robomutual.runtime import configure_threads, resolve_device
 
 
 @dataclass
@@ -86,6 +86,10 @@ class EvalConfig(RunConfig):
     execution: str = "ensemble"
     # Processes running episodes (each renders with one thread).
     workers: int = 2
+    # > 0: this many environments in as many processes, the policy in this process with one batched call per step
+    # for all of them (robomutual.eval.batched; --workers is then unused). Same episodes and seeds as the per-worker
+    # loop; chunks equal to float rounding.
+    batch_envs: int = 0
     # Episodes per task saved as video.
     videos_per_task: int = 1
     # mp4 | gif.
@@ -109,6 +113,11 @@ class EvalConfig(RunConfig):
                              "takes): pass --policy instead of --server")
         if self.control not in CONTROLS:
             raise InputError(f"control={self.control!r} is not one of {CONTROLS}")
+        if self.batch_envs < 0:
+            raise InputError(f"batch_envs={self.batch_envs} must be >= 0 (0: the per-worker loop)")
+        if self.batch_envs and self.server:
+            raise InputError("--batch_envs batches the policy in this process: pass --policy, not --server (a server "
+                             "batches its clients itself)")
         if self.offline_frames < 1 or self.offline_early_frames < 1:
             raise InputError(f"offline_frames={self.offline_frames} and offline_early_frames="
                              f"{self.offline_early_frames} must be >= 1")
@@ -255,7 +264,12 @@ def evaluate(cfg: EvalConfig) -> Path:
     settings = WorkerSettings(cfg.policy or "", cfg.encoder_dir, cfg.image_size, cfg.max_steps, cfg.early_stop,
                               cfg.sampler, cfg.execution, server=cfg.server, server_token=cfg.server_token,
                               device=device)
-    results = run_episodes(jobs, settings, cfg.workers)
+    if cfg.batch_envs > 0:
+        from robomutual.eval.batched import run_episodes_batched
+
+        results = run_episodes_batched(jobs, settings, cfg.batch_envs, threads=configure_threads(cfg.threads))
+    else:
+        results = run_episodes(jobs, settings, cfg.workers)
     for r in results:
         if r.frames:
             write_video(r.frames, run_dir / "videos" / f"{r.task}_ep{r.episode}.{cfg.video_format}")

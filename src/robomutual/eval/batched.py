@@ -1,0 +1,179 @@
+"""Batched evaluation (``robomutual eval --batch_envs=N``): N environments in N processes, one policy call per step.
+
+The policy lives in this process, on its device. Each of N environment processes plays one episode at a time
+(``rollout.EpisodeRunner``: the same reset, probe, early stop and lazy rendering as the per-worker loop); every
+step this process gathers the observations of the episodes whose chunk executor needs a prediction, samples all
+their chunks in ONE batched call (``serving.sampler.sample_rows``, one noise generator per row, seeded per episode
+as ``Policy.reset`` seeds it, so a row's chunk does not depend on the batch it shares), and sends each
+environment its action. A finished episode's slot takes the next job. On a CPU a policy call at batch 1 costs
+about as much as the whole physics and rendering of the steps it covers, and a batch of 16 costs a few batch-1
+calls, which is what this buys (``benchmarks/eval_batched.py``); on a GPU more so.
+
+Results equal the per-worker loop's episode for episode up to float rounding of batched convolutions (a row of a
+batch agrees with batch 1 to about 1e-6), which can flip an episode that sits on a success threshold.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from robomutual.errors import InputError
+from robomutual.eval.rollout import EpisodeJob, EpisodeResult, EpisodeRunner, WorkerSettings
+
+
+def _env_process(conn, settings: WorkerSettings, state_dim: int) -> None:
+    """One environment process: ("start", job) -> first observation; ("step", action, render_next) -> the next
+    observation (None where it will not be read) or, at the episode's end, its result; ("close",) -> exit."""
+    torch.set_num_threads(1)
+    from robomutual.envs.factory import make_env
+    from robomutual.eval import rollout
+
+    envs: dict[str, object] = {}
+    job = runner = frames = None
+    lazy = False
+    try:
+        while True:
+            msg = conn.recv()
+            if msg[0] == "close":
+                return
+            if msg[0] == "start":
+                job = msg[1]
+                if job.task not in envs:
+                    envs[job.task] = make_env(job.suite, job.task, settings.image_size, settings.max_steps, state_dim)
+                env = envs[job.task]
+                probe = rollout._probe_for(job, env)
+                revokes = probe is not None and job.prompt.source_task in rollout._implied_by(job)
+                frames = [] if job.record_video else None
+                runner = EpisodeRunner(env, probe, settings.early_stop,
+                                       None if frames is None else lambda obs: frames.append(obs["agentview"]), revokes)
+                lazy = frames is None and getattr(env, "render_images", False)
+                obs, _ = runner.start(job.seed, job.episode)
+                conn.send(("obs", obs))
+                continue
+            _, action, render_next = msg
+            obs, _ = runner.step(action, render_next if lazy else None)
+            if runner.done:
+                if lazy:
+                    runner.env.render_images = True
+                conn.send(("done", rollout.episode_result(job, runner.outcome, settings.early_stop, frames)))
+            else:
+                conn.send(("obs", obs if render_next or not lazy else None))
+    finally:
+        for env in envs.values():
+            env.close()
+        for probe in rollout._state.get("probes", {}).values():
+            probe.close()
+
+
+@dataclass
+class _Slot:
+    """An environment process and the episode it plays."""
+
+    conn: object
+    process: object
+    job: EpisodeJob | None = None
+    executor: object = None
+    generator: torch.Generator | None = None
+    goal: torch.Tensor | None = None
+    obs: dict | None = None
+
+
+def _goal_vector(policy, prompt) -> torch.Tensor:
+    from robomutual.eval.rollout import _goal
+
+    goal = _goal(policy, prompt)
+    return goal if isinstance(goal, torch.Tensor) else policy.goal_vector(goal)
+
+
+def run_episodes_batched(jobs: list[EpisodeJob], settings: WorkerSettings, envs: int, threads: int = 2,
+                         progress: bool = True) -> list[EpisodeResult]:
+    """Every job's result, playing ``envs`` episodes at a time with one batched policy call per step."""
+    from tqdm import tqdm
+
+    from robomutual.policy.execution import ChunkExecutor
+    from robomutual.policy.inference import Policy
+    from robomutual.serving.sampler import sample_rows
+
+    if envs < 1:
+        raise InputError(f"batch_envs={envs} must be >= 1")
+    if settings.server:
+        raise InputError("--batch_envs batches the policy in this process: pass --policy, not --server (a server "
+                         "batches its clients itself: run several eval workers against it)")
+    torch.set_num_threads(threads)
+    policy = Policy.from_pretrained(settings.policy_path, encoder_dir=settings.encoder_dir, sampler=settings.sampler,
+                                    execution=settings.execution, device=settings.device)
+    model = policy.model
+    pending = deque(sorted(jobs, key=lambda j: (j.task, j.episode)))
+    ctx = mp.get_context("spawn")
+    slots: list[_Slot] = []
+    for _ in range(min(envs, len(pending))):
+        parent, child = ctx.Pipe()
+        process = ctx.Process(target=_env_process, args=(child, settings, model.cfg.state_dim), daemon=True)
+        process.start()
+        slots.append(_Slot(parent, process))
+    results: list[EpisodeResult] = []
+    bar = tqdm(total=len(jobs), desc=f"eval ({len(slots)} envs, batched)", unit="episode", disable=not progress)
+
+    def start(slot: _Slot) -> None:
+        slot.job = pending.popleft()
+        slot.executor = ChunkExecutor(settings.execution)
+        slot.generator = torch.Generator().manual_seed(policy.seed)  # as Policy.reset seeds every episode
+        slot.goal = _goal_vector(policy, slot.job.prompt)
+        slot.conn.send(("start", slot.job))
+
+    try:
+        for slot in slots:
+            start(slot)
+        for slot in slots:
+            slot.obs = _reply(slot)[1]
+        while any(slot.job is not None for slot in slots):
+            active = [slot for slot in slots if slot.job is not None]
+            asking = [slot for slot in active if slot.executor.will_predict]
+            chunks = {}
+            if asking:
+                out = sample_rows(model, [torch.as_tensor(s.obs["agentview"])[None] for s in asking],
+                                  [torch.as_tensor(s.obs["wrist"])[None] if "wrist" in s.obs else None for s in asking],
+                                  [torch.as_tensor(s.obs["state"], dtype=torch.float32)[None] for s in asking],
+                                  [s.goal for s in asking], [s.generator for s in asking], policy.sampler).cpu()
+                chunks = {id(s): out[i] for i, s in enumerate(asking)}
+            for slot in active:
+                action = slot.executor.step(lambda slot=slot: chunks[id(slot)])
+                slot.conn.send(("step", np.asarray(action), slot.executor.will_predict))
+            for slot in active:
+                kind, payload = _reply(slot)
+                if kind == "obs":
+                    slot.obs = payload
+                    continue
+                results.append(payload)
+                bar.update(1)
+                slot.job = None
+                if pending:
+                    start(slot)
+                    slot.obs = _reply(slot)[1]
+    finally:
+        bar.close()
+        for slot in slots:
+            try:
+                slot.conn.send(("close",))
+            except (BrokenPipeError, OSError):
+                pass
+            slot.process.join(timeout=30)
+            if slot.process.is_alive():
+                slot.process.terminate()
+    return sorted(results, key=lambda r: (r.task, r.episode))
+
+
+def _reply(slot: _Slot) -> tuple[str, object]:
+    if not slot.conn.poll(600):
+        raise RuntimeError(f"environment process {slot.process.pid} did not answer in 600 s "
+                           f"(episode {slot.job.task}#{slot.job.episode})")
+    try:
+        return slot.conn.recv()
+    except EOFError as exc:
+        raise RuntimeError(f"environment process {slot.process.pid} died during episode "
+                           f"{slot.job.task}#{slot.job.episode} (exit code {slot.process.exitcode})") from exc
