@@ -174,6 +174,6 @@ def test_batched_eval_plays_the_per_worker_loops_episodes(tiny_data, tmp_path, c
     assert [(r.task, r.episode) for r in batched] == [(r.task, r.episode) for r in alone]
     for a, b in zip(alone, batched, strict=True):
         assert a.to_dict() == b.to_dict()
-        assert len(a.frames) == len(b.frames) == 9 and all(np.array_equal(x, y) for x, y in zip(a.frames, b.frames))
+        assert len(a.frames) == len(b.frames) == 9 and all(np.array_equal(x, y) for x, y in zip(a.frames, b.frames, strict=True))
     with pytest.raises(InputError, match="not --server"):
         EvalConfig(server="ws://x:1", batch_envs=4)

@@ -49,8 +49,8 @@ def _env_process(conn, settings: WorkerSettings, state_dim: int) -> None:
                 probe = rollout._probe_for(job, env)
                 revokes = probe is not None and job.prompt.source_task in rollout._implied_by(job)
                 frames = [] if job.record_video else None
-                runner = EpisodeRunner(env, probe, settings.early_stop,
-                                       None if frames is None else lambda obs: frames.append(obs["agentview"]), revokes)
+                record = None if frames is None else (lambda obs, into=frames: into.append(obs["agentview"]))
+                runner = EpisodeRunner(env, probe, settings.early_stop, record, revokes)
                 lazy = frames is None and getattr(env, "render_images", False)
                 obs, _ = runner.start(job.seed, job.episode)
                 conn.send(("obs", obs))
@@ -142,7 +142,7 @@ def run_episodes_batched(jobs: list[EpisodeJob], settings: WorkerSettings, envs:
                                   [s.goal for s in asking], [s.generator for s in asking], policy.sampler).cpu()
                 chunks = {id(s): out[i] for i, s in enumerate(asking)}
             for slot in active:
-                action = slot.executor.step(lambda slot=slot: chunks[id(slot)])
+                action = slot.executor.step(lambda slot=slot, chunks=chunks: chunks[id(slot)])
                 slot.conn.send(("step", np.asarray(action), slot.executor.will_predict))
             for slot in active:
                 kind, payload = _reply(slot)
