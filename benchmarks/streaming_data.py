@@ -7,8 +7,11 @@ Builds a 4x copy of the quickstart's training demos (symbolic links under new na
 episode), embeds both with a small random encoder (the goals' values do not matter for memory or speed), then runs
 `robomutual train` (the quickstart's `cpu` policy, batch 64, 8 noise draws) in a fresh process per case, with
 `--frame_store=memory` and `--frame_store=disk`, and reports each process's peak resident memory (its ru_maxrss)
-and training samples/s (the mean of history.jsonl after the first logged interval). Prints one JSON line per case
-and the two ratios the issue asks for: disk's RSS growth from 1x to 4x, and disk's samples/s over memory's at 1x.
+and training samples/s (the mean of history.jsonl after the first logged interval). Processes run one after another,
+so their speeds carry the machine's drift; the speed ratio is therefore measured again in ONE process: both stores of
+the 1x data loaded side by side, the same policy trained in alternating blocks of --block steps from each (the same
+batch rows for both), timed per block. Prints one JSON line per case and the ratios the issue asks for: disk's RSS
+growth from 1x to 4x, and disk's samples/s over memory's (same process).
 """
 
 from __future__ import annotations
@@ -58,11 +61,50 @@ def run_case(dataset: Path, embeddings: Path, store: str, steps: int, out: Path)
     return {"peak_rss_mb": round(usage.ru_maxrss / 1024), "samples_per_s": round(sum(speeds) / len(speeds), 1)}
 
 
+def same_process_speed(dataset: Path, embeddings: Path, out: Path, rounds: int, block: int) -> dict:
+    """Training samples/s from each store in one process, blocks of ``block`` steps alternating ``rounds`` times."""
+    import time
+
+    from robomutual.data.embeddings import EmbeddingSet
+    from robomutual.policy.configuration import PolicyConfig
+    from robomutual.policy.data import ChunkDataset
+    from robomutual.policy.train import TrainConfig, build_policy
+    from robomutual.runtime import configure_threads
+
+    configure_threads(2)
+    emb = EmbeddingSet.load(embeddings)
+    policy = PolicyConfig(profile="cpu", noise_samples=8)
+    stores = {"memory": ChunkDataset.load(dataset, emb, policy.chunk, policy.image_size),
+              "disk": ChunkDataset.load(dataset, emb, policy.chunk, policy.image_size, frame_store="disk",
+                                        store_dir=out / "same_process_store")}
+    cfg = TrainConfig(dataset=str(dataset), embeddings=str(embeddings), policy=policy)
+    torch.manual_seed(0)
+    model = build_policy(cfg, stores["memory"]).train()
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    rng = torch.Generator().manual_seed(0)
+    seconds = {name: 0.0 for name in stores}
+    for r in range(rounds + 1):  # round 0 warms up and is not counted
+        for name, data in stores.items():
+            start = time.perf_counter()
+            for _ in range(block):
+                rows = torch.randint(len(data), (64,), generator=rng)
+                loss = model.compute_loss(data.batch(rows, "visual"), torch.Generator().manual_seed(r))
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+            if r > 0:
+                seconds[name] += time.perf_counter() - start
+    return {name: round(rounds * block * 64 / s, 1) for name, s in seconds.items()}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data_root", type=Path, default=Path("data"))
     p.add_argument("--out", type=Path, default=Path("outputs/benchmarks/streaming_data"))
     p.add_argument("--steps", type=int, default=40)
+    p.add_argument("--rounds", type=int, default=6, help="same-process speed: alternating blocks per store")
+    p.add_argument("--block", type=int, default=10, help="same-process speed: steps per block")
+    p.add_argument("--speed_only", action="store_true", help="only the same-process speed ratio")
     args = p.parse_args()
     from robomutual.encoders import EncoderConfig, MultimodalEncoder
 
@@ -72,6 +114,12 @@ def main() -> None:
         MultimodalEncoder(EncoderConfig(visual="small-cnn", image_size=32, small_cnn_width=8)).save(encoder_dir)
     sizes = {"1x": make_copies(args.data_root / "ambiguous_96px", args.out / "data_1x", 1),
              "4x": make_copies(args.data_root / "ambiguous_96px", args.out / "data_4x", 4)}
+    speed = same_process_speed(sizes["1x"], embed(sizes["1x"], encoder_dir, args.out / "embeddings_1x.safetensors"),
+                               args.out, args.rounds, args.block)
+    print(json.dumps({"same_process_samples_per_s": speed, "disk_over_memory": round(speed["disk"] / speed["memory"], 3)}),
+          flush=True)
+    if args.speed_only:
+        return
     results = {}
     for size, folder in sizes.items():
         emb = embed(folder, encoder_dir, args.out / f"embeddings_{size}.safetensors")
@@ -80,9 +128,10 @@ def main() -> None:
             print(json.dumps({"frame_store": store, "data": size, **results[(store, size)]}), flush=True)
     growth = results[("disk", "4x")]["peak_rss_mb"] / results[("disk", "1x")]["peak_rss_mb"] - 1
     memory_growth = results[("memory", "4x")]["peak_rss_mb"] / results[("memory", "1x")]["peak_rss_mb"] - 1
-    speed = results[("disk", "1x")]["samples_per_s"] / results[("memory", "1x")]["samples_per_s"]
+    separate = results[("disk", "1x")]["samples_per_s"] / results[("memory", "1x")]["samples_per_s"]
     print(json.dumps({"disk_rss_growth_1x_to_4x": round(growth, 3), "memory_rss_growth_1x_to_4x": round(memory_growth, 3),
-                      "disk_over_memory_samples_per_s_1x": round(speed, 3)}))
+                      "disk_over_memory_samples_per_s_same_process": round(speed["disk"] / speed["memory"], 3),
+                      "disk_over_memory_samples_per_s_separate_processes_1x": round(separate, 3)}))
 
 
 if __name__ == "__main__":

@@ -23,51 +23,8 @@ import numpy as np
 import torch
 
 from robomutual.errors import InputError
-from robomutual.eval.rollout import EpisodeJob, EpisodeResult, EpisodeRunner, WorkerSettings
-
-
-def _env_process(conn, settings: WorkerSettings, state_dim: int) -> None:
-    """One environment process: ("start", job) -> first observation; ("step", action, render_next) -> the next
-    observation (None where it will not be read) or, at the episode's end, its result; ("close",) -> exit."""
-    torch.set_num_threads(1)
-    from robomutual.envs.factory import make_env
-    from robomutual.eval import rollout
-
-    envs: dict[str, object] = {}
-    job = runner = frames = None
-    lazy = False
-    try:
-        while True:
-            msg = conn.recv()
-            if msg[0] == "close":
-                return
-            if msg[0] == "start":
-                job = msg[1]
-                if job.task not in envs:
-                    envs[job.task] = make_env(job.suite, job.task, settings.image_size, settings.max_steps, state_dim)
-                env = envs[job.task]
-                probe = rollout._probe_for(job, env)
-                revokes = probe is not None and job.prompt.source_task in rollout._implied_by(job)
-                frames = [] if job.record_video else None
-                record = None if frames is None else (lambda obs, into=frames: into.append(obs["agentview"]))
-                runner = EpisodeRunner(env, probe, settings.early_stop, record, revokes)
-                lazy = frames is None and getattr(env, "render_images", False)
-                obs, _ = runner.start(job.seed, job.episode)
-                conn.send(("obs", obs))
-                continue
-            _, action, render_next = msg
-            obs, _ = runner.step(action, render_next if lazy else None)
-            if runner.done:
-                if lazy:
-                    runner.env.render_images = True
-                conn.send(("done", rollout.episode_result(job, runner.outcome, settings.early_stop, frames)))
-            else:
-                conn.send(("obs", obs if render_next or not lazy else None))
-    finally:
-        for env in envs.values():
-            env.close()
-        for probe in rollout._state.get("probes", {}).values():
-            probe.close()
+from robomutual.eval.env_process import env_process
+from robomutual.eval.rollout import EpisodeJob, EpisodeResult, WorkerSettings
 
 
 @dataclass
@@ -81,6 +38,27 @@ class _Slot:
     generator: torch.Generator | None = None
     goal: torch.Tensor | None = None
     obs: dict | None = None
+    last_task: str | None = None
+
+
+class _Pending:
+    """The jobs left, by task: a slot takes its last task's next episode while there is one (its process keeps that
+    task's environment: building one costs about 0.6 s), else one of the task with the most episodes left."""
+
+    def __init__(self, jobs: list[EpisodeJob]) -> None:
+        self.by_task: dict[str, deque[EpisodeJob]] = {}
+        for job in sorted(jobs, key=lambda j: (j.task, j.episode)):
+            self.by_task.setdefault(job.task, deque()).append(job)
+
+    def __bool__(self) -> bool:
+        return any(self.by_task.values())
+
+    def __len__(self) -> int:
+        return sum(len(q) for q in self.by_task.values())
+
+    def take(self, last_task: str | None) -> EpisodeJob:
+        task = last_task if self.by_task.get(last_task) else max(self.by_task, key=lambda t: len(self.by_task[t]))
+        return self.by_task[task].popleft()
 
 
 def _goal_vector(policy, prompt) -> torch.Tensor:
@@ -108,19 +86,20 @@ def run_episodes_batched(jobs: list[EpisodeJob], settings: WorkerSettings, envs:
     policy = Policy.from_pretrained(settings.policy_path, encoder_dir=settings.encoder_dir, sampler=settings.sampler,
                                     execution=settings.execution, device=settings.device)
     model = policy.model
-    pending = deque(sorted(jobs, key=lambda j: (j.task, j.episode)))
+    pending = _Pending(jobs)
     ctx = mp.get_context("spawn")
     slots: list[_Slot] = []
     for _ in range(min(envs, len(pending))):
         parent, child = ctx.Pipe()
-        process = ctx.Process(target=_env_process, args=(child, settings, model.cfg.state_dim), daemon=True)
+        process = ctx.Process(target=env_process, args=(child, settings, model.cfg.state_dim), daemon=True)
         process.start()
         slots.append(_Slot(parent, process))
     results: list[EpisodeResult] = []
     bar = tqdm(total=len(jobs), desc=f"eval ({len(slots)} envs, batched)", unit="episode", disable=not progress)
 
     def start(slot: _Slot) -> None:
-        slot.job = pending.popleft()
+        slot.job = pending.take(slot.last_task)
+        slot.last_task = slot.job.task
         slot.executor = ChunkExecutor(settings.execution)
         slot.generator = torch.Generator().manual_seed(policy.seed)  # as Policy.reset seeds every episode
         slot.goal = _goal_vector(policy, slot.job.prompt)
