@@ -7,7 +7,8 @@ Trains the quickstart's `cpu` policy for one step on the quickstart's demos (goa
 its actions are arbitrary, so no episode succeeds early and every episode runs the full 120 steps, which makes the
 modes' episodes equal in cost. Then evaluates the same jobs (text prompts, receding horizon of 6, 96 px cameras,
 --episodes per task on the 10 tasks, no videos) each way in this process's children and prints episodes/s per mode and the
-ratio to the per-worker loop with 2 workers (the quickstart's default), one JSON line each.
+ratio to the per-worker loop with 2 workers (the quickstart's default), one JSON line each; first, what a step costs:
+an environment step with and without rendering, and one DDPM policy call at batch 1 and 4 (2 threads).
 """
 
 from __future__ import annotations
@@ -40,6 +41,42 @@ def make_policy(data_root: Path, out: Path) -> Path:
     return checkpoint
 
 
+def step_costs(policy: Path) -> dict[str, float]:
+    """ms per environment step with and without rendering, and per batched policy call at batch 1 and 4."""
+    import time
+
+    import numpy as np
+    import torch
+
+    from robomutual.envs.factory import make_env
+    from robomutual.policy.inference import Policy, TextPrompt
+    from robomutual.serving.sampler import sample_rows
+
+    env = make_env("ambiguous", "drawer-open", 96, 120)
+    obs, _ = env.reset(seed=0, options={"init_state": 0})
+    out = {}
+    for render in (True, False):
+        env.render_images = render
+        start = time.perf_counter()
+        for _ in range(50):
+            env.step(np.zeros(env.action_space.shape, np.float32))
+        out[f"env_step_ms_render_{str(render).lower()}"] = round((time.perf_counter() - start) * 20, 2)
+    env.close()
+    torch.set_num_threads(2)
+    model = Policy.from_pretrained(policy)
+    goal = model.goal_vector(TextPrompt("open the drawer"))
+    for batch in (1, 4):
+        rows = [torch.as_tensor(obs["agentview"])[None], torch.as_tensor(obs["wrist"])[None],
+                torch.as_tensor(obs["state"], dtype=torch.float32)[None]]
+        args = ([rows[0]] * batch, [rows[1]] * batch, [rows[2]] * batch, [goal] * batch)
+        sample_rows(model.model, *args, [torch.Generator().manual_seed(i) for i in range(batch)])  # warm-up
+        start = time.perf_counter()
+        for _ in range(5):
+            sample_rows(model.model, *args, [torch.Generator().manual_seed(i) for i in range(batch)])
+        out[f"policy_call_ms_batch_{batch}"] = round((time.perf_counter() - start) * 200, 1)
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data_root", type=Path, default=Path("data"))
@@ -52,6 +89,7 @@ def main() -> None:
     from robomutual.eval.run import EvalConfig, make_jobs
 
     policy = make_policy(args.data_root, args.out)
+    print(json.dumps(step_costs(policy)), flush=True)
     # no videos: a recorded episode renders every step, the others only the steps whose observation the policy reads
     jobs = make_jobs(EvalConfig(policy=str(policy), prompt="text", episodes=args.episodes, videos_per_task=0))
     settings = WorkerSettings(str(policy), None, 96, 120, True, None, "receding", device=args.device)

@@ -9,8 +9,9 @@ episode), embeds both with a small random encoder (the goals' values do not matt
 `--frame_store=memory` and `--frame_store=disk`, and reports each process's peak resident memory (its ru_maxrss)
 and training samples/s (the mean of history.jsonl after the first logged interval). Processes run one after another,
 so their speeds carry the machine's drift; the speed ratio is therefore measured again in ONE process: both stores of
-the 1x data loaded side by side, the same policy trained in alternating blocks of --block steps from each (the same
-batch rows for both), timed per block. Prints one JSON line per case and the ratios the issue asks for: disk's RSS
+the 1x data loaded side by side, the same policy trained in blocks of --block steps from each, the two blocks of a
+round on the same batch rows and in alternating order, timed per block. The frames are in the page cache either way
+(the disk store of 4x is 2.5 GB on a 24 GB machine): data really bigger than RAM reads from the disk, not measured. Prints one JSON line per case and the ratios the issue asks for: disk's RSS
 growth from 1x to 4x, and disk's samples/s over memory's (same process).
 """
 
@@ -19,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -50,7 +52,8 @@ def run_case(dataset: Path, embeddings: Path, store: str, steps: int, out: Path)
            "--policy.profile=cpu", "--policy.noise_samples=8", f"--steps={steps}", "--batch_size=64",
            "--warmup_steps=5", "--log_every=5", "--goal_check_every=0", f"--save_every={steps}", "--threads=2",
            f"--frame_store={store}", "--progress=false", f"--output_dir={out}"]
-    out.mkdir(parents=True, exist_ok=True)
+    shutil.rmtree(out, ignore_errors=True)  # history.jsonl is appended to: a rerun must not average with this one
+    out.mkdir(parents=True)
     with (out / "stderr.log").open("w") as err:  # a file, not a pipe: a full pipe would block the child
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
         _, status, usage = os.wait4(proc.pid, 0)
@@ -83,17 +86,21 @@ def same_process_speed(dataset: Path, embeddings: Path, out: Path, rounds: int, 
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
     rng = torch.Generator().manual_seed(0)
     seconds = {name: 0.0 for name in stores}
+    n = len(stores["memory"])
     for r in range(rounds + 1):  # round 0 warms up and is not counted
-        for name, data in stores.items():
+        rows_of_round = [torch.randint(n, (64,), generator=rng) for _ in range(block)]
+        order = list(stores) if r % 2 == 0 else list(stores)[::-1]
+        for name in order:
+            data = stores[name]
             start = time.perf_counter()
-            for _ in range(block):
-                rows = torch.randint(len(data), (64,), generator=rng)
+            for rows in rows_of_round:
                 loss = model.compute_loss(data.batch(rows, "visual"), torch.Generator().manual_seed(r))
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
             if r > 0:
                 seconds[name] += time.perf_counter() - start
+    shutil.rmtree(out / "same_process_store", ignore_errors=True)
     return {name: round(rounds * block * 64 / s, 1) for name, s in seconds.items()}
 
 

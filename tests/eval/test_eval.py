@@ -155,10 +155,12 @@ def test_offline_eval_reports_losses_and_action_errors_per_goal_and_modality(tin
         evaluate(EvalConfig(offline=True, policy=str(run / "checkpoints" / "last"), output_dir=tmp_path / "x"))
 
 
-@pytest.mark.parametrize("control", ["matched", "wrong"])
-def test_batched_eval_plays_the_per_worker_loops_episodes(tiny_data, tmp_path, control):
+@pytest.mark.parametrize("control, execution, videos", [("matched", "receding", 2), ("wrong", "receding", 2),
+                                                       ("matched", "ensemble", 0)])
+def test_batched_eval_plays_the_per_worker_loops_episodes(tiny_data, tmp_path, control, execution, videos):
     """The same episodes, step for step: every recorded frame (which the actions move) equals the per-worker loop's,
-    with 3 environments for 4 episodes (a slot takes the next job) and the wrong control's probe."""
+    with 3 environments for 4 episodes (a slot takes the next job), the wrong control's probe, and, without videos
+    (lazy rendering) and with temporal ensembling, the same results."""
     from robomutual.eval.batched import run_episodes_batched
     from robomutual.eval.rollout import WorkerSettings, run_episodes
 
@@ -166,14 +168,18 @@ def test_batched_eval_plays_the_per_worker_loops_episodes(tiny_data, tmp_path, c
                             encoder_dir=str(tiny_data["encoder"]), policy=tiny_policy_config(), steps=2, batch_size=4,
                             output_dir=tmp_path / "train", progress=False, threads=1))
     cfg = EvalConfig(policy=str(run / "checkpoints" / "last"), tasks=TASKS, prompt="text", control=control,
-                     episodes=2, videos_per_task=2)
+                     episodes=2, videos_per_task=videos)
     jobs = make_jobs(cfg)
-    settings = WorkerSettings(cfg.policy, None, 32, 8, False, None, "receding")
+    settings = WorkerSettings(cfg.policy, None, 32, 8, False, None, execution)
     alone = run_episodes(jobs, settings, 1, progress=False)
     batched = run_episodes_batched(jobs, settings, 3, threads=1, progress=False)
     assert [(r.task, r.episode) for r in batched] == [(r.task, r.episode) for r in alone]
     for a, b in zip(alone, batched, strict=True):
         assert a.to_dict() == b.to_dict()
-        assert len(a.frames) == len(b.frames) == 9 and all(np.array_equal(x, y) for x, y in zip(a.frames, b.frames, strict=True))
+        if videos:
+            assert len(a.frames) == len(b.frames) == 9
+            assert all(np.array_equal(x, y) for x, y in zip(a.frames, b.frames, strict=True))
+        else:
+            assert a.frames is None and b.frames is None
     with pytest.raises(InputError, match="not --server"):
         EvalConfig(server="ws://x:1", batch_envs=4)

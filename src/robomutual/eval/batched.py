@@ -5,9 +5,10 @@ The policy lives in this process, on its device. Each of N environment processes
 step this process gathers the observations of the episodes whose chunk executor needs a prediction, samples all
 their chunks in ONE batched call (``serving.sampler.sample_rows``, one noise generator per row, seeded per episode
 as ``Policy.reset`` seeds it, so a row's chunk does not depend on the batch it shares), and sends each
-environment its action. A finished episode's slot takes the next job. On a CPU a policy call at batch 1 costs
-about as much as the whole physics and rendering of the steps it covers, and a batch of 16 costs a few batch-1
-calls, which is what this buys (``benchmarks/eval_batched.py``); on a GPU more so.
+environment its action. A finished episode's slot takes the next job. The environments wait while the policy
+samples and the policy waits while they step, so on a 2-core CPU the per-worker loop (which overlaps the two across
+its workers) stays faster (``benchmarks/eval_batched.py``: 0.67-0.81x); batching is for a policy on a GPU beside
+many CPU cores (not measured yet).
 
 Results equal the per-worker loop's episode for episode up to float rounding of batched convolutions (a row of a
 batch agrees with batch 1 to about 1e-6), which can flip an episode that sits on a success threshold.
@@ -89,13 +90,9 @@ def run_episodes_batched(jobs: list[EpisodeJob], settings: WorkerSettings, envs:
     pending = _Pending(jobs)
     ctx = mp.get_context("spawn")
     slots: list[_Slot] = []
-    for _ in range(min(envs, len(pending))):
-        parent, child = ctx.Pipe()
-        process = ctx.Process(target=env_process, args=(child, settings, model.cfg.state_dim), daemon=True)
-        process.start()
-        slots.append(_Slot(parent, process))
     results: list[EpisodeResult] = []
-    bar = tqdm(total=len(jobs), desc=f"eval ({len(slots)} envs, batched)", unit="episode", disable=not progress)
+    bar = tqdm(total=len(jobs), desc=f"eval ({min(envs, len(pending))} envs, batched)", unit="episode",
+               disable=not progress)
 
     def start(slot: _Slot) -> None:
         slot.job = pending.take(slot.last_task)
@@ -106,6 +103,12 @@ def run_episodes_batched(jobs: list[EpisodeJob], settings: WorkerSettings, envs:
         slot.conn.send(("start", slot.job))
 
     try:
+        for _ in range(min(envs, len(pending))):
+            parent, child = ctx.Pipe()
+            process = ctx.Process(target=env_process, args=(child, settings, model.cfg.state_dim), daemon=True)
+            process.start()
+            child.close()  # the child's end lives in the child only: its death then reads as end-of-file here
+            slots.append(_Slot(parent, process))
         for slot in slots:
             start(slot)
         for slot in slots:
@@ -136,23 +139,39 @@ def run_episodes_batched(jobs: list[EpisodeJob], settings: WorkerSettings, envs:
                     slot.obs = _reply(slot)[1]
     finally:
         bar.close()
-        for slot in slots:
-            try:
-                slot.conn.send(("close",))
-            except (BrokenPipeError, OSError):
-                pass
-            slot.process.join(timeout=30)
-            if slot.process.is_alive():
-                slot.process.terminate()
+        _shut_down(slots)
     return sorted(results, key=lambda r: (r.task, r.episode))
 
 
+def _shut_down(slots: list[_Slot], grace_s: float = 30.0) -> None:
+    """Ask every environment process to exit, then wait for all of them against one deadline, then terminate the
+    rest (after an error some may be blocked sending a reply nobody reads)."""
+    import time
+
+    for slot in slots:
+        try:
+            slot.conn.send(("close",))
+        except (BrokenPipeError, OSError):
+            pass
+        slot.conn.close()
+    deadline = time.monotonic() + grace_s
+    for slot in slots:
+        slot.process.join(timeout=max(0.0, deadline - time.monotonic()))
+    for slot in slots:
+        if slot.process.is_alive():
+            slot.process.terminate()
+            slot.process.join(timeout=5)
+
+
 def _reply(slot: _Slot) -> tuple[str, object]:
-    if not slot.conn.poll(600):
-        raise RuntimeError(f"environment process {slot.process.pid} did not answer in 600 s "
-                           f"(episode {slot.job.task}#{slot.job.episode})")
+    from multiprocessing.connection import wait
+
+    where = f"episode {slot.job.task}#{slot.job.episode}"
+    if not wait([slot.conn, slot.process.sentinel], 600):
+        raise RuntimeError(f"environment process {slot.process.pid} did not answer in 600 s ({where})")
     try:
         return slot.conn.recv()
     except EOFError as exc:
-        raise RuntimeError(f"environment process {slot.process.pid} died during episode "
-                           f"{slot.job.task}#{slot.job.episode} (exit code {slot.process.exitcode})") from exc
+        slot.process.join(timeout=5)
+        raise RuntimeError(f"environment process {slot.process.pid} died during {where} (exit code "
+                           f"{slot.process.exitcode}; its traceback is above)") from exc

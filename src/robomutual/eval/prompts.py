@@ -129,7 +129,9 @@ def demos_by_task(refs: list[EpisodeRef], tasks: list[TaskSpec]) -> dict[str, li
             if len(namesakes) > 1:  # tasks of different scenes with one instruction: its demos could be either's
                 raise InputError(f"the prompt demos name no task {spec.name!r}, and its instruction "
                                  f"{spec.instruction!r} is also the instruction of {[n for n in namesakes if n != spec.name]}"
-                                 ": name the demos' tasks by task name (the file name), not by instruction")
+                                 " (libero_90 has such tasks in several scenes): demos that name their task by its "
+                                 "instruction (LeRobot conversions) cannot tell them apart; use demos named by task "
+                                 "(LIBERO's HDF5 files), or --tasks without the namesakes")
             found = by_text[_normal_text(spec.instruction)]
         if found:
             out[spec.name] = found

@@ -2,10 +2,12 @@
 
 ``ChunkDataset`` holds every training frame of a view at the policy's image size. For the built-in suite that is
 about 0.6 GB and an in-memory array is fastest; a real LeRobot dataset is tens of GB. ``DiskFrames`` keeps the
-resized frames in one flat uint8 file and reads the rows a batch asks for with ``os.pread``: the process's resident
-memory holds one batch, whatever the dataset's size (the kernel's page cache, which is not the process's memory and
-is given back under pressure, makes repeated reads about as fast as memory). The file is written once, demo by
-demo, so building it never holds more than one demo either.
+resized frames in one flat uint8 file and reads the rows a batch asks for with ``os.pread``: the frames' share of the
+process's resident memory is one batch, whatever the dataset's size (per-frame state, actions and chunk rows, a few
+hundred bytes a frame, stay in memory, as do a frozen tower's cached features). While the file fits the kernel's
+page cache (not the process's memory, and given back under pressure) a read costs about 3x an array gather,
+nothing beside a training step; data bigger than RAM reads from the disk, one row at a time (not measured). The file
+is written once, demo by demo, so building it never holds more than one demo either.
 """
 
 from __future__ import annotations

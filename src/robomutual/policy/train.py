@@ -89,8 +89,8 @@ class TrainConfig(RunConfig):
     # Share of every batch drawn from the first early_frames steps of the demos (0: uniform).
     early_fraction: float = 0.0
     # memory: every training frame (resized) in RAM, fastest; disk: in files under the run folder, read row by row
-    # (resident memory stays one demo while loading and one batch while training: for datasets bigger than RAM; the
-    # files are removed when training ends).
+    # (the frames' share of memory stays one demo while loading and one batch while training: for datasets bigger
+    # than RAM; each DDP process writes its own copy; the files are removed when training ends).
     frame_store: str = "memory"
     # Own-goal vs sibling-goal loss on early frames (see policy.goal_check), every this many steps (0 = off).
     goal_check_every: int = 250
@@ -203,7 +203,7 @@ def train(cfg: TrainConfig) -> Path:
             raise InputError(f"--policy.wrist_view={cfg.policy.wrist_view} contradicts the dataset keys "
                              f"({cfg.keys.describe()}): the views follow the keys; use --keys.wrist=none for one view")
         cfg.policy.wrist_view = not cfg.keys.single_view
-    # every rank writes its own copy of the frame files (ranks may not share a file system)
+    # every process writes its own copy of the frame files: right where ranks share no disk, N copies on one node
     store_dir = run_dir / f"frame_store_rank{info.rank}"
     try:
         data = ChunkDataset.load(cfg.dataset, embeddings, cfg.policy.chunk, cfg.policy.image_size, cfg.keys,
