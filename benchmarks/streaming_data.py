@@ -6,7 +6,7 @@
 Builds a 4x copy of the quickstart's training demos (symbolic links under new names, so every demo is a distinct
 episode), embeds both with a small random encoder (the goals' values do not matter for memory or speed), then runs
 `robomutual train` (the quickstart's `cpu` policy, batch 64, 8 noise draws) in a fresh process per case, with
-`--frame_store=memory` and `--frame_store=disk`, and reports each process's peak resident memory (its ru_maxrss)
+`--frame_store=memory` and `--frame_store=disk`, and reports each process's peak resident memory (its VmHWM)
 and training samples/s (the mean of history.jsonl after the first logged interval). Processes run one after another,
 so their speeds carry the machine's drift; the speed ratio is therefore measured again in ONE process: both stores of
 the 1x data loaded side by side, the same policy trained in blocks of --block steps from each, the two blocks of a
@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -47,21 +46,28 @@ def embed(folder: Path, encoder_dir: Path, out: Path) -> Path:
     return out
 
 
+# The child reports its own peak from /proc/self/status (VmHWM: this process image's high-water mark). ru_maxrss
+# from wait4 would not do: Linux carries the forking parent's resident size into the child's across exec.
+CHILD = ("import pathlib, sys; from robomutual.cli import main; rc = main(sys.argv[2:]); "
+         "hwm = next(line for line in open('/proc/self/status') if line.startswith('VmHWM')).split()[1]; "
+         "pathlib.Path(sys.argv[1]).write_text(hwm); sys.exit(rc)")
+
+
 def run_case(dataset: Path, embeddings: Path, store: str, steps: int, out: Path) -> dict:
-    cmd = [sys.executable, "-m", "robomutual.cli", "train", f"--dataset={dataset}", f"--embeddings={embeddings}",
+    cmd = [sys.executable, "-c", CHILD, str(out / "peak_kb"), "train", f"--dataset={dataset}", f"--embeddings={embeddings}",
            "--policy.profile=cpu", "--policy.noise_samples=8", f"--steps={steps}", "--batch_size=64",
            "--warmup_steps=5", "--log_every=5", "--goal_check_every=0", f"--save_every={steps}", "--threads=2",
            f"--frame_store={store}", "--progress=false", f"--output_dir={out}"]
     shutil.rmtree(out, ignore_errors=True)  # history.jsonl is appended to: a rerun must not average with this one
     out.mkdir(parents=True)
     with (out / "stderr.log").open("w") as err:  # a file, not a pipe: a full pipe would block the child
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
-        _, status, usage = os.wait4(proc.pid, 0)
-    if os.waitstatus_to_exitcode(status) != 0:
+        code = subprocess.call(cmd, stdout=subprocess.DEVNULL, stderr=err)
+    if code != 0:
         raise SystemExit(f"train failed ({store}, {dataset}): {(out / 'stderr.log').read_text()[-2000:]}")
     history = [json.loads(line) for line in (out / "history.jsonl").read_text().splitlines()]
     speeds = [h["samples_per_s"] for h in history[1:] if "samples_per_s" in h]
-    return {"peak_rss_mb": round(usage.ru_maxrss / 1024), "samples_per_s": round(sum(speeds) / len(speeds), 1)}
+    peak_kb = int((out / "peak_kb").read_text())
+    return {"peak_rss_mb": round(peak_kb / 1024), "samples_per_s": round(sum(speeds) / len(speeds), 1)}
 
 
 def same_process_speed(dataset: Path, embeddings: Path, out: Path, rounds: int, block: int) -> dict:

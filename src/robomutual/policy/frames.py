@@ -116,6 +116,10 @@ class DiskFramesWriter:
         self.rows += len(frames)
 
     def close(self) -> DiskFrames:
+        # written through to the disk now, while loading: otherwise the kernel's writeback of the whole file runs
+        # during the first minutes of training and takes CPU from it (measured: 76 -> 133 samples/s over 40 steps)
+        self._file.flush()
+        os.fsync(self._file.fileno())
         self._file.close()
         if self.frame_shape is None:
             raise InputError(f"no frames were written to {self.path}")
