@@ -7,7 +7,7 @@ their chunks in ONE batched call (``serving.sampler.sample_rows``, one noise gen
 as ``Policy.reset`` seeds it, so a row's chunk does not depend on the batch it shares), and sends each
 environment its action. A finished episode's slot takes the next job. The environments wait while the policy
 samples and the policy waits while they step, so on a 2-core CPU the per-worker loop (which overlaps the two across
-its workers) stays faster (``benchmarks/eval_batched.py``: 0.67-0.81x); batching is for a policy on a GPU beside
+its workers) is as fast or faster (``benchmarks/eval_batched.py``: 0.61-0.98x); batching is for a policy on a GPU beside
 many CPU cores (not measured yet).
 
 Results equal the per-worker loop's episode for episode up to float rounding of batched convolutions (a row of a

@@ -68,22 +68,22 @@ def judge(model, data: ChunkDataset, rows: torch.Tensor, seed: int, batch: int =
     siblings = sibling_tasks(data) if len(set(data.demo_task)) > 1 else None
     tasks = [data.demo_task[d] for d in data.frame_demo[rows].tolist()]
     out: dict[str, dict] = {}
+    device = model.pixel_mean.device
     for modality in MODALITIES:
         goals = _goal_sets(model, data, rows, modality, np.random.default_rng(seed), siblings)
+        # the frames are read once per modality, then judged with each goal
+        slices = [(start, {k: v.to(device) for k, v in data.batch(rows[start:start + batch], modality).items()})
+                  for start in range(0, len(rows), batch)]
         per_goal = {}
         for name, goal in goals.items():
             losses, errors = [], []
-            for start in range(0, len(rows), batch):
-                part = rows[start:start + batch]
-                device = model.pixel_mean.device
-                b = {k: v.to(device) for k, v in data.batch(part, modality).items()}
+            for start, b in slices:
                 g = goal[start:start + batch].to(device)
                 # the same noise for every goal (seeded per slice): differences come from the goal alone
-                losses.append(model.per_sample_loss(b, torch.Generator().manual_seed(seed + start), goal=g))
+                losses.append(model.per_sample_loss(b, torch.Generator().manual_seed(seed + start), goal=g).cpu())
                 chunks = model.sample_chunk(b["agent"], b.get("wrist"), b["state"], g, sampler=sampler,
                                             generator=torch.Generator().manual_seed(seed + start))
                 errors.append((chunks - b["actions"]).abs().mean(dim=(1, 2)).cpu())
-                losses[-1] = losses[-1].cpu()
             loss, error = torch.cat(losses), torch.cat(errors)
             per_goal[name] = {task: {"loss": float(loss[[t == task for t in tasks]].mean()),
                                      "action_mae": float(error[[t == task for t in tasks]].mean())}
