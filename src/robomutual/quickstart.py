@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from robomutual.embed import embed_dataset
@@ -191,14 +191,8 @@ def quickstart(cfg: QuickstartConfig) -> Path:
     seconds["embed_gap"] = time.perf_counter() - t
 
     t = _stage(4, f"policy on VISUAL goals only, {cfg.policy_steps} steps")
-    cfg.policy.train_modality, cfg.policy.gap = "visual", cfg.gap
-    train_dir = train(TrainConfig(dataset=str(demos_dir), embeddings=str(embeddings_path), encoder_dir=str(encoder_dir),
-                                  gap_stats=str(stats_path), policy=cfg.policy, steps=cfg.policy_steps,
-                                  batch_size=cfg.policy_batch, warmup_steps=min(500, cfg.policy_steps // 10),
-                                  ema=cfg.policy_ema, ema_power=cfg.policy_ema_power if cfg.policy_ema > 0 else 0.0,
-                                  save_every=cfg.policy_steps, early_frames=cfg.policy_early_frames,
-                                  early_fraction=cfg.policy_early_fraction, output_dir=run_dir / "train",
-                                  threads=threads, seed=cfg.seed))
+    train_dir = train(policy_train_config(cfg, demos_dir, embeddings_path, encoder_dir, stats_path, run_dir / "train",
+                                          threads, modality="visual"))
     report["goal_check"] = _last_goal_check(train_dir)
     seconds["train"] = time.perf_counter() - t
 
@@ -228,6 +222,20 @@ def quickstart(cfg: QuickstartConfig) -> Path:
     (run_dir / "report.md").write_text(_markdown(cfg, report, gap))
     print(f"[quickstart] done in {seconds['total'] / 60:.1f} min: {run_dir / 'report.md'}")
     return run_dir
+
+
+def policy_train_config(cfg: QuickstartConfig, demos_dir: Path, embeddings_path: Path, encoder_dir: Path,
+                        stats_path: Path, output_dir: Path, threads: int, modality: str = "visual") -> TrainConfig:
+    """The quickstart's policy training run (its budget, EMA and early-frame sampling) on goals of ``modality``;
+    benchmarks reuse it to train the quickstart's policy on either modality."""
+    policy = replace(cfg.policy, train_modality=modality, gap=cfg.gap)
+    return TrainConfig(dataset=str(demos_dir), embeddings=str(embeddings_path), encoder_dir=str(encoder_dir),
+                       gap_stats=str(stats_path), policy=policy, steps=cfg.policy_steps,
+                       batch_size=cfg.policy_batch, warmup_steps=min(500, cfg.policy_steps // 10),
+                       ema=cfg.policy_ema, ema_power=cfg.policy_ema_power if cfg.policy_ema > 0 else 0.0,
+                       save_every=cfg.policy_steps, early_frames=cfg.policy_early_frames,
+                       early_fraction=cfg.policy_early_fraction, output_dir=output_dir, threads=threads,
+                       seed=cfg.seed)
 
 
 def _nan_to_none(value: object) -> object:

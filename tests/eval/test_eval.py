@@ -14,6 +14,7 @@ from robomutual.errors import InputError
 from robomutual.eval.metrics import summarize, wilson_interval
 from robomutual.eval.run import EvalConfig, evaluate, make_jobs
 from robomutual.policy.train import TrainConfig, train
+from robomutual.prompt_projection import ProjectionConfig
 from tests.conftest import tiny_policy_config
 
 TASKS = ["drawer-open", "drawer-close"]
@@ -155,9 +156,11 @@ def test_offline_eval_reports_losses_and_action_errors_per_goal_and_modality(tin
         evaluate(EvalConfig(offline=True, policy=str(run / "checkpoints" / "last"), output_dir=tmp_path / "x"))
 
 
-@pytest.mark.parametrize("control, execution, videos", [("matched", "receding", 2), ("wrong", "receding", 2),
-                                                       ("matched", "ensemble", 0)])
-def test_batched_eval_plays_the_per_worker_loops_episodes(tiny_data, tmp_path, control, execution, videos):
+@pytest.mark.parametrize("control, execution, videos, projection", [
+    ("matched", "receding", 2, "none"), ("wrong", "receding", 2, "none"), ("matched", "ensemble", 0, "none"),
+    ("matched", "receding", 2, "bank")])
+def test_batched_eval_plays_the_per_worker_loops_episodes(tiny_data, tmp_path, control, execution, videos,
+                                                          projection):
     """The same episodes, step for step: every recorded frame (which the actions move) equals the per-worker loop's,
     with 3 environments for 4 episodes (a slot takes the next job), the wrong control's probe, and, without videos
     (lazy rendering) and with temporal ensembling, the same results."""
@@ -170,7 +173,13 @@ def test_batched_eval_plays_the_per_worker_loops_episodes(tiny_data, tmp_path, c
     cfg = EvalConfig(policy=str(run / "checkpoints" / "last"), tasks=TASKS, prompt="text", control=control,
                      episodes=2, videos_per_task=videos)
     jobs = make_jobs(cfg)
-    settings = WorkerSettings(cfg.policy, None, 32, 8, False, None, execution)
+    settings = WorkerSettings(cfg.policy, None, 32, 8, False, None, execution,
+                              projection=ProjectionConfig(projection))
+    if projection != "none":  # both paths load the policy with its projector (the text prompts are projected)
+        from robomutual.eval import rollout
+
+        rollout._init(settings)
+        assert rollout._state["policy"].projector is not None
     alone = run_episodes(jobs, settings, 1, progress=False)
     batched = run_episodes_batched(jobs, settings, 3, threads=1, progress=False)
     assert [(r.task, r.episode) for r in batched] == [(r.task, r.episode) for r in alone]
@@ -183,3 +192,5 @@ def test_batched_eval_plays_the_per_worker_loops_episodes(tiny_data, tmp_path, c
             assert a.frames is None and b.frames is None
     with pytest.raises(InputError, match="not --server"):
         EvalConfig(server="ws://x:1", batch_envs=4)
+    with pytest.raises(InputError, match="start the server with it"):
+        EvalConfig(server="ws://x:1", projection=ProjectionConfig("bank"))

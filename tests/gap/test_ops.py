@@ -168,3 +168,32 @@ def test_operations_reject_bad_embeddings(x, match):
 def test_centralize_rejects_mean_of_other_dimension():
     with pytest.raises(ValueError, match="dimension 3 but the embeddings have dimension 4"):
         centralize(torch.randn(2, 4), torch.zeros(3))
+
+
+def test_memory_projection_matches_a_loop_over_the_softmax_weights():
+    from robomutual.gap.ops import memory_projection
+
+    g = torch.Generator().manual_seed(0)
+    queries = l2_normalize(torch.randn(3, 6, generator=g, dtype=torch.float64))
+    keys = l2_normalize(torch.randn(5, 6, generator=g, dtype=torch.float64))
+    values = l2_normalize(torch.randn(5, 4, generator=g, dtype=torch.float64))
+    out = memory_projection(queries, keys, values, 0.3)
+    for i in range(3):
+        scores = np.array([float(queries[i] @ keys[j]) / 0.3 for j in range(5)])
+        weights = np.exp(scores - scores.max()) / np.exp(scores - scores.max()).sum()
+        mix = sum(w * values[j].numpy() for j, w in enumerate(weights))
+        np.testing.assert_allclose(out[i].numpy(), mix / np.linalg.norm(mix), atol=1e-12)
+
+
+def test_memory_projection_at_a_low_temperature_is_the_nearest_rows_value():
+    from robomutual.gap.ops import memory_projection
+
+    g = torch.Generator().manual_seed(1)
+    keys = l2_normalize(torch.randn(8, 5, generator=g))
+    values = l2_normalize(torch.randn(8, 5, generator=g))
+    queries = l2_normalize(keys[[6, 2]] + 0.01 * torch.randn(2, 5, generator=g))
+    torch.testing.assert_close(memory_projection(queries, keys, values, 1e-4), values[[6, 2]])
+    with pytest.raises(InputError, match="temperature"):
+        memory_projection(queries, keys, values, 0.0)
+    with pytest.raises(InputError, match="pair row by row"):
+        memory_projection(queries, keys, values[:7], 0.1)

@@ -179,3 +179,27 @@ def test_no_non_finite_action_leaves_the_engine(tiny_checkpoint):
     assert not sessions[1].started  # the refused row changes nothing in its session
     alone = engine.run_batch([_job(engine, engine.new_session(), good, "go left")])[0]
     np.testing.assert_allclose(results[0].actions, alone.actions, atol=1e-5)  # the other row is unaffected
+
+
+def test_a_projecting_engine_answers_text_with_the_projected_goal_and_says_so(tiny_checkpoint):
+    from robomutual.prompt_projection import ProjectionConfig
+
+    projection = ProjectionConfig("bank", temperature=0.05)
+    engine = PolicyEngine(tiny_checkpoint, seed=0, threads=1, projection=projection)
+    engine.load()
+    meta = engine.metadata()["policy"]
+    assert meta["projection"] == {"mode": "bank", "temperature": 0.05} and meta["train_modality"] == "visual"
+    session = engine.new_session()
+    served = engine.run_batch([_job(engine, session, observation(0), "go left")])[0]
+    local = Policy.from_pretrained(tiny_checkpoint, seed=0, projection=projection)
+    plain = Policy.from_pretrained(tiny_checkpoint, seed=0)
+    obs = observation(0)
+    inputs = [torch.as_tensor(obs[k])[None] for k in ("agentview", "wrist")] + [torch.as_tensor(obs["state"])[None]]
+
+    def chunk(policy):
+        goal = policy.goal_vector(TextPrompt("go left"))
+        return policy.model.sample_chunk(*inputs, goal, generator=torch.Generator().manual_seed(0))[0].numpy()
+
+    # the session's first chunk at the default seed is the projecting policy's, not the plain one's
+    np.testing.assert_allclose(served.actions, chunk(local), atol=1e-5)
+    assert not np.allclose(served.actions, chunk(plain), atol=1e-3)

@@ -85,7 +85,8 @@ def run_episodes_batched(jobs: list[EpisodeJob], settings: WorkerSettings, envs:
                          "batches its clients itself: run several eval workers against it)")
     torch.set_num_threads(threads)
     policy = Policy.from_pretrained(settings.policy_path, encoder_dir=settings.encoder_dir, sampler=settings.sampler,
-                                    execution=settings.execution, device=settings.device)
+                                    execution=settings.execution, device=settings.device,
+                                    projection=settings.projection)
     model = policy.model
     pending = _Pending(jobs)
     ctx = mp.get_context("spawn")

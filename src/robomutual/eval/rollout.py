@@ -22,11 +22,14 @@ import multiprocessing as mp
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from robomutual.eval.prompts import PromptSpec, visual_prompt_frames
+
+if TYPE_CHECKING:  # the policy's modules load torch: imported where a worker loads a policy
+    from robomutual.prompt_projection import ProjectionConfig
 
 
 @dataclass(frozen=True)
@@ -82,6 +85,8 @@ class WorkerSettings:
     server_token: str | None = None
     # where each worker's policy runs (resolved already: "cpu", "cuda", "cuda:1")
     device: str = "cpu"
+    # how prompts of the modality the policy was not trained on reach it (policy.goal_bank.ProjectionConfig)
+    projection: ProjectionConfig | None = None
 
 
 _state: dict = {}
@@ -108,7 +113,7 @@ def _init(settings: WorkerSettings) -> None:
     else:
         _state["policy"] = Policy.from_pretrained(settings.policy_path, encoder_dir=settings.encoder_dir,
                                                   sampler=settings.sampler, execution=settings.execution,
-                                                  device=settings.device)
+                                                  device=settings.device, projection=settings.projection)
     _state["envs"] = {}
 
 

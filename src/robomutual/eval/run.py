@@ -36,6 +36,7 @@ from robomutual.eval.plots import plot_success
 from robomutual.eval.prompts import CONTROLS, PromptBank, PromptSpec, load_custom_texts, other_task_in_family
 from robomutual.eval.rollout import EpisodeJob, EpisodeResult, WorkerSettings, run_episodes, write_video
 from robomutual.policy.checkpoint import data_reading
+from robomutual.prompt_projection import ProjectionConfig
 from robomutual.runs import RunConfig, make_run_dir
 from robomutual.runtime import configure_threads, resolve_device
 
@@ -84,6 +85,9 @@ class EvalConfig(RunConfig):
     sampler: str | None = None
     # ensemble (temporal ensembling of overlapping chunks, a prediction every step) | receding (execute a whole chunk, then predict).
     execution: str = "ensemble"
+    # Prompts of the modality the policy was not trained on: as they are, or projected into its training goals
+    # (robomutual.policy.goal_bank; --projection.mode=bank). With --server the server's setting applies.
+    projection: ProjectionConfig = field(default_factory=ProjectionConfig)
     # Processes running episodes (each renders with one thread).
     workers: int = 2
     # > 0: this many environments in as many processes, the policy in this process with one batched call per step
@@ -115,6 +119,9 @@ class EvalConfig(RunConfig):
             raise InputError(f"control={self.control!r} is not one of {CONTROLS}")
         if self.batch_envs < 0:
             raise InputError(f"batch_envs={self.batch_envs} must be >= 0 (0: the per-worker loop)")
+        if self.server and self.projection.mode != "none":
+            raise InputError(f"--projection.mode={self.projection.mode} projects in the process that holds the "
+                             "policy: start the server with it (`robomutual serve --projection.mode=...`)")
         if self.batch_envs and self.server:
             raise InputError("--batch_envs batches the policy in this process: pass --policy, not --server (a server "
                              "batches its clients itself)")
@@ -263,7 +270,7 @@ def evaluate(cfg: EvalConfig) -> Path:
     device = "cpu" if cfg.server else str(resolve_device(cfg.device))  # a server samples on its own device
     settings = WorkerSettings(cfg.policy or "", cfg.encoder_dir, cfg.image_size, cfg.max_steps, cfg.early_stop,
                               cfg.sampler, cfg.execution, server=cfg.server, server_token=cfg.server_token,
-                              device=device)
+                              device=device, projection=cfg.projection)
     if cfg.batch_envs > 0:
         from robomutual.eval.batched import run_episodes_batched
 

@@ -101,3 +101,24 @@ def gaussian_noise(x: torch.Tensor, std: float, generator: torch.Generator | Non
     noise = torch.randn(x.shape, generator=generator, dtype=torch.float64, device=device)
     out = x.detach().to(dtype=torch.float64, device=device) + std * noise
     return l2_normalize(out).to(dtype=x.dtype, device=x.device)
+
+
+def memory_projection(queries: torch.Tensor, keys: torch.Tensor, values: torch.Tensor,
+                      temperature: float) -> torch.Tensor:
+    """Each unit query row as the unit-normalised mix of ``values`` weighted by softmax(query . keys / temperature).
+
+    The projection of DeCap (Li et al., ICLR 2023, "Decoding CLIP Latents for Zero-Shot Captioning via Text-Only
+    Training"): an embedding of one modality is replaced by a convex combination of a memory of embeddings that a
+    model was trained on, so that it arrives inside the training distribution instead of across the modality gap.
+    With ``keys`` = ``values`` (the memory itself) the weights come from cross-modal cosines; with ``keys`` the
+    same memory rows' embeddings in the query's modality, from same-modality cosines.
+    """
+    check_embeddings(queries, "queries")
+    check_embeddings(keys, "keys", dim=queries.shape[1])
+    check_embeddings(values, "values")
+    if keys.shape[0] != values.shape[0]:
+        raise InputError(f"keys ({keys.shape[0]} rows) and values ({values.shape[0]} rows) must pair row by row")
+    if not float(temperature) > 0.0:
+        raise InputError(f"temperature={temperature!r} must be > 0 (smaller: closer to the nearest memory row)")
+    weights = torch.softmax(queries @ keys.T / float(temperature), dim=-1)
+    return l2_normalize(weights @ values)

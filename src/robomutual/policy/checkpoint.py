@@ -4,6 +4,7 @@
     model.safetensors        every weight of the policy (EMA weights when EMA is on), strict on load
     gap_config.json + gap_stats.safetensors    the fitted modality-gap statistics
     normalization.safetensors                  action and state min-max
+    goal_bank.safetensors    the training demos' goals in both modalities (robomutual.policy.goal_bank)
     training_state/state.pt  optimizer, scheduler, RNG, step (and raw weights when EMA is on)
 """
 
@@ -21,12 +22,13 @@ from robomutual.encoders.identity import EncoderIdentity
 from robomutual.errors import IncompatibleError
 from robomutual.gap.reducer import GapReducer
 from robomutual.policy.configuration import PolicyConfig
+from robomutual.policy.goal_bank import GoalBank
 from robomutual.policy.modeling import RoboMutualPolicy
 from robomutual.policy.normalization import MinMax
 
 
 def save_policy(folder: Path, model: RoboMutualPolicy, weights: dict[str, torch.Tensor], encoder: EncoderIdentity,
-                encoder_dir: str | None, extra: dict | None = None) -> Path:
+                encoder_dir: str | None, extra: dict | None = None, goal_bank: GoalBank | None = None) -> Path:
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     meta = {"policy": model.cfg.to_dict(), "encoder": encoder.to_dict(), "encoder_dir": encoder_dir, **(extra or {})}
@@ -35,6 +37,8 @@ def save_policy(folder: Path, model: RoboMutualPolicy, weights: dict[str, torch.
     model.reducer.save(folder)
     save_file({**model.action_norm.state_dict("action"), **model.state_norm.state_dict("state")},
               str(folder / "normalization.safetensors"))
+    if goal_bank is not None:
+        goal_bank.save(folder)
     return folder
 
 

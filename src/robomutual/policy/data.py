@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from robomutual.data.embeddings import EmbeddingSet, demo_fingerprint
-from robomutual.data.episodes import demo_for, index_episodes
+from robomutual.data.episodes import EpisodeRef, demo_for, index_episodes
 from robomutual.data.keys import DEFAULT_KEYS, DataKeys
 from robomutual.errors import IncompatibleError, InputError
 from robomutual.policy.frames import FRAME_STORES, DiskFrames, DiskFramesWriter
@@ -37,6 +37,30 @@ def _resize_uint8(frames: np.ndarray, size: int) -> np.ndarray:
         x = F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
         out.append(x.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).numpy())
     return np.concatenate(out)
+
+
+def demo_embedding_rows(refs: list[EpisodeRef], embeddings: EmbeddingSet, dataset: str | Path) -> list[tuple[int, int]]:
+    """(row of its visual goal, row of its instruction) in ``embeddings`` for each demo of ``refs``: goals are
+    matched to demos by file name and demo, the instruction is the demo's own (synthetic captions) where the file
+    has one, else its task's canonical one. A demo or task the file lacks is refused."""
+    row_of = {name: i for i, name in enumerate(embeddings.visual_episode)}
+    canonical = {}
+    for i, (task, is_canonical) in enumerate(zip(embeddings.text_task.tolist(), embeddings.text_is_canonical,
+                                                 strict=True)):
+        if is_canonical:
+            canonical.setdefault(embeddings.task_names[task], i)
+    rows = []
+    for ref in refs:
+        key = f"{Path(ref.path).name}:{ref.demo}"
+        if key not in row_of:
+            raise IncompatibleError(f"demo {key} has no visual goal in the embedding file; run `robomutual embed "
+                                    f"--dataset={dataset}` with the policy's encoder")
+        if not embeddings.visual_text_row and ref.task not in canonical:
+            raise IncompatibleError(f"task {ref.task!r} has no canonical instruction in the embedding file")
+        goal_row = row_of[key]
+        rows.append((goal_row, embeddings.visual_text_row[goal_row] if embeddings.visual_text_row
+                     else canonical[ref.task]))
+    return rows
 
 
 @dataclass
@@ -65,18 +89,13 @@ class ChunkDataset:
             raise InputError(f"frame_store={frame_store!r} is not one of {FRAME_STORES}")
         if frame_store == "disk" and store_dir is None:
             raise InputError("frame_store='disk' needs a folder for the frame files (store_dir)")
-        refs = index_episodes(dataset, keys)
-        row_of = {name: i for i, name in enumerate(embeddings.visual_episode)}
-        canonical = {}
-        for i, (task, is_canonical) in enumerate(zip(embeddings.text_task.tolist(), embeddings.text_is_canonical,
-                                                     strict=True)):
-            if is_canonical:
-                canonical.setdefault(embeddings.task_names[task], i)
         # goals are matched to demos by file name: the fingerprints tell a same-named demo of another dataset
         if not embeddings.visual_fingerprint:
             raise IncompatibleError(f"the embedding file records no demo fingerprints (written by an older robomutual), "
                                     f"so nothing shows it embedded {dataset}; re-run `robomutual embed "
                                     f"--dataset={dataset}` with the policy's encoder")
+        refs = index_episodes(dataset, keys)
+        rows = demo_embedding_rows(refs, embeddings, dataset)
         agent, wrist, state, actions, chunk_rows, frame_demo, goal_rows, text_rows, tasks = ([] for _ in range(9))
         if frame_store == "disk":  # appended demo by demo: the lists below then never hold frames
             views = ("agent",) if keys.single_view else ("agent", "wrist")
@@ -84,19 +103,14 @@ class ChunkDataset:
         store = (lambda view, frames: writers[view].append(frames)) if frame_store == "disk" else (
             lambda view, frames: (agent if view == "agent" else wrist).append(frames))
         offset = 0
-        for d, ref in enumerate(refs):
+        for d, (ref, (goal_row, text_row)) in enumerate(zip(refs, rows, strict=True)):
             key = f"{Path(ref.path).name}:{ref.demo}"
-            if key not in row_of:
-                raise IncompatibleError(f"demo {key} has no visual goal in the embedding file; run `robomutual embed "
-                                        f"--dataset={dataset}` with the policy's encoder")
-            if not embeddings.visual_text_row and ref.task not in canonical:
-                raise IncompatibleError(f"task {ref.task!r} has no canonical instruction in the embedding file")
             demo = demo_for(ref)
             if not keys.single_view and "wrist" not in demo.cameras:
                 raise InputError(f"{ref.path}:{ref.demo} has no wrist camera (read with {keys.describe()}); name it "
                                  "with --keys.wrist=<key>, or pass --keys.wrist=none to train a single-view policy")
             agent_frames = demo.frames("agent")
-            recorded = embeddings.visual_fingerprint[row_of[key]]
+            recorded = embeddings.visual_fingerprint[goal_row]
             if demo_fingerprint(agent_frames[0], agent_frames[-1], demo.actions()) != recorded:
                 raise IncompatibleError(f"demo {key} of {dataset} is not the demo the embedding file embedded under "
                                         "that name (its length, first/last frame or actions differ): the embeddings "
@@ -113,10 +127,8 @@ class ChunkDataset:
             steps = np.minimum(np.arange(n)[:, None] + np.arange(chunk)[None], n - 1)
             chunk_rows.append(offset + steps)
             frame_demo.append(np.full(n, d))
-            goal_rows.append(row_of[key])
-            # a demo's own instruction (synthetic captions) where the file has one, else its task's canonical one
-            text_rows.append(embeddings.visual_text_row[row_of[key]] if embeddings.visual_text_row
-                             else canonical[ref.task])
+            goal_rows.append(goal_row)
+            text_rows.append(text_row)
             tasks.append(ref.task)
             offset += n
         if frame_store == "disk":

@@ -5,6 +5,9 @@
     action = policy.select_action(obs, TextPrompt("open the drawer"))         # or
     action = policy.select_action(obs, VisualPrompt(first_frame, last_frame)) # a demo's first and last frame
 
+A prompt of the modality the policy was not trained on can be projected into its training goals
+(``projection=ProjectionConfig("bank")``, robomutual.policy.goal_bank) instead of being used as it is.
+
 ``select_action`` returns one action per call. With ``execution="ensemble"`` (default, ACT's temporal
 ensembling) a new chunk is predicted at every step and the action for this step averages every chunk that
 covers it, the oldest weighted most (weights exp(-0.25 i), i = 0 for the oldest). With ``"receding"`` a chunk is
@@ -23,7 +26,9 @@ from robomutual.encoders.multimodal import MultimodalEncoder
 from robomutual.errors import InputError
 from robomutual.policy.checkpoint import load_policy
 from robomutual.policy.execution import ChunkExecutor
+from robomutual.policy.goal_bank import GoalBank, PromptProjector
 from robomutual.policy.modeling import RoboMutualPolicy
+from robomutual.prompt_projection import ProjectionConfig
 
 
 @dataclass(frozen=True)
@@ -45,14 +50,22 @@ Prompt = TextPrompt | VisualPrompt
 class Policy:
     def __init__(self, model: RoboMutualPolicy, encoder: MultimodalEncoder, execution: str = "ensemble",
                  ensemble_decay: float = 0.25, sampler: str | None = None, seed: int = 0,
-                 device: str | torch.device = "cpu") -> None:
+                 device: str | torch.device = "cpu", projection: ProjectionConfig | None = None,
+                 goal_bank: GoalBank | None = None) -> None:
         """``device``: where the model and the encoder run (``runtime.resolve_device`` resolves "auto"); noise is
-        drawn from a CPU generator either way, so a seed gives the same draws on any device."""
+        drawn from a CPU generator either way, so a seed gives the same draws on any device. ``projection`` (mode
+        other than none) projects prompts of the other modality into ``goal_bank``, the checkpoint's."""
         self.executor = ChunkExecutor(execution, ensemble_decay)
         model.reducer.stats.check_compatible(encoder.dim, encoder.identity)
         self.device = torch.device(device)
         self.model, self.encoder = model.to(self.device).eval(), encoder.to(self.device).eval()
         self.execution, self.sampler = execution, sampler
+        self.projection = projection or ProjectionConfig()
+        self.projector = None
+        if self.projection.mode != "none":
+            if goal_bank is None:
+                raise InputError(f"projection mode {self.projection.mode!r} needs the policy's goal bank")
+            self.projector = PromptProjector(self.model, goal_bank, self.projection)
         self.generator = torch.Generator().manual_seed(seed)
         self.seed = seed
         self.reset()
@@ -69,6 +82,9 @@ class Policy:
         if recorded is not None and encoder.identity != recorded:
             raise InputError(f"encoder {encoder_dir} has identity {encoder.identity.to_dict()}, but the policy was "
                              f"trained on {recorded.to_dict()}")
+        projection = kwargs.get("projection")
+        if projection is not None and projection.mode != "none":
+            kwargs["goal_bank"] = GoalBank.load(path)
         return cls(model, encoder, **kwargs)
 
     def reset(self) -> None:
@@ -80,15 +96,19 @@ class Policy:
 
     @torch.no_grad()
     def goal_vector(self, prompt: Prompt) -> torch.Tensor:
-        """The reduced goal vector (1, D') of a prompt: encoder -> collapse -> normalise (no noise)."""
+        """The reduced goal vector (1, D') of a prompt: encoder -> collapse -> normalise (no noise) -> projection
+        into the training goals, for a prompt of the other modality when the policy projects."""
         if isinstance(prompt, TextPrompt):
             if not prompt.text.strip():
                 raise InputError("TextPrompt.text is empty")
-            return self.model.goal_vectors(self.encoder.encode_text([prompt.text]), "text")
-        if isinstance(prompt, VisualPrompt):
+            modality, raw = "text", self.encoder.encode_text([prompt.text])
+        elif isinstance(prompt, VisualPrompt):
             first, last = (torch.as_tensor(np.asarray(f))[None] for f in (prompt.first_frame, prompt.last_frame))
-            return self.model.goal_vectors(self.encoder.encode_visual_goal(first, last), "visual")
-        raise InputError(f"prompt must be a TextPrompt or a VisualPrompt, got {type(prompt).__name__}")
+            modality, raw = "visual", self.encoder.encode_visual_goal(first, last)
+        else:
+            raise InputError(f"prompt must be a TextPrompt or a VisualPrompt, got {type(prompt).__name__}")
+        goal = self.model.goal_vectors(raw, modality)
+        return goal if self.projector is None else self.projector(goal, modality)
 
     def blind_goal(self) -> torch.Tensor:
         """The 'no prompt' goal vector (the blind control): the policy's learned null goal, trained by goal

@@ -42,6 +42,7 @@ from robomutual.policy.checkpoint import load_policy, meta_keys, save_policy
 from robomutual.policy.configuration import FROZEN_ARCHS, PolicyConfig
 from robomutual.policy.data import ChunkDataset
 from robomutual.policy.frames import FRAME_STORES
+from robomutual.policy.goal_bank import GoalBank
 from robomutual.policy.goal_check import GoalCheck
 from robomutual.policy.modeling import RoboMutualPolicy
 from robomutual.policy.networks import FrozenViewHead
@@ -241,11 +242,15 @@ def train(cfg: TrainConfig) -> Path:
         local_batch = cfg.batch_size // info.world
         step = start_step
 
+        # every training demo's goal in both modalities: where prompts of the other modality can be projected
+        goal_bank = GoalBank.from_rows(data.embeddings, list(zip(data.demo_goal_row.tolist(),
+                                                                 data.demo_text_row.tolist(), strict=True)))
+
         def write(folder: Path) -> None:
             serve = ema if ema is not None else model
             save_policy(folder, serve, serve.state_dict(), embeddings.encoder, cfg.encoder_dir,
                         {"dataset": cfg.dataset, "embeddings": cfg.embeddings, "step": step,
-                         "data_keys": cfg.keys.to_dict(), "data_format": dataset_format(cfg.dataset)})
+                         "data_keys": cfg.keys.to_dict(), "data_format": dataset_format(cfg.dataset)}, goal_bank)
             save_training_state(folder, {"step": step, "optimizer": optimizer.state_dict(),
                                          "scheduler": scheduler.state_dict(), "rng": rng_state(),
                                          "raw_model": model.state_dict() if ema is not None else None})

@@ -6,10 +6,11 @@ import asyncio
 import ipaddress
 import json
 import os
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from robomutual.errors import InputError
+from robomutual.prompt_projection import ProjectionConfig
 from robomutual.runs import RunConfig, make_run_dir
 
 
@@ -52,6 +53,9 @@ class ServeConfig(RunConfig):
     sampler: str | None = None
     # Distinct prompts whose goal vectors are kept.
     prompt_cache: int = 1024
+    # Prompts of the modality the policy was not trained on: as they are, or projected into its training goals
+    # (robomutual.policy.goal_bank; --projection.mode=bank).
+    projection: ProjectionConfig = field(default_factory=ProjectionConfig)
     # auto (CUDA when torch sees a GPU, else the CPU) | cpu | cuda | cuda:<index>: where the policy runs (noise is
     # drawn on the CPU, so a seed answers alike on any device). Untested on a GPU so far.
     device: str = "auto"
@@ -125,7 +129,7 @@ def serve(cfg: ServeConfig) -> None:
     if not cfg.policy:
         raise InputError("--policy is required: a checkpoint folder of `robomutual train`")
     engine = PolicyEngine(cfg.policy, cfg.encoder_dir, cfg.sampler, cfg.seed, cfg.threads, cfg.prompt_cache,
-                          device=str(resolve_device(cfg.device)))
+                          device=str(resolve_device(cfg.device)), projection=cfg.projection)
     # the saved config must not leak the secret
     run_dir = make_run_dir("serve", replace(cfg, token="<redacted>", token_file=None) if cfg.token else cfg)
     server = PolicyServer(engine, cfg)

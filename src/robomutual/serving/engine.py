@@ -15,7 +15,7 @@ from __future__ import annotations
 import hashlib
 import logging
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from robomutual.errors import InputError
+from robomutual.prompt_projection import ProjectionConfig
 from robomutual.serving.batcher import Job
 from robomutual.serving.prompt_cache import PromptCache, frame_digest
 from robomutual.serving.protocol import GOAL_IMAGE, OBS_IMAGE, PROMPT_KINDS, Request, RequestError
@@ -56,9 +57,11 @@ def _tensor(array: np.ndarray | None, dtype: torch.dtype | None = None) -> torch
 
 class PolicyEngine:
     def __init__(self, checkpoint: str | Path, encoder_dir: str | None = None, sampler: str | None = None,
-                 seed: int = 0, threads: int | None = None, cache_size: int = 1024, device: str = "cpu") -> None:
+                 seed: int = 0, threads: int | None = None, cache_size: int = 1024, device: str = "cpu",
+                 projection: ProjectionConfig | None = None) -> None:
         self.checkpoint = Path(checkpoint)
         self.device = device  # resolved by the caller (`robomutual serve --device`)
+        self.projection = projection or ProjectionConfig()
         if not (self.checkpoint / "config.json").is_file():
             raise InputError(f"--policy={checkpoint} is not a policy checkpoint folder (no config.json); pass a "
                              "`checkpoints/last` folder of `robomutual train`")
@@ -74,7 +77,7 @@ class PolicyEngine:
 
         configure_threads(self.threads)  # OpenMP thread counts are per thread: set on the thread that computes
         self.policy = Policy.from_pretrained(self.checkpoint, encoder_dir=self.encoder_dir, sampler=self.sampler,
-                                             seed=self.seed, device=self.device)
+                                             seed=self.seed, device=self.device, projection=self.projection)
         cfg = self.policy.model.cfg
         self.state_dim, self.wrist_view = cfg.state_dim, cfg.wrist_view
         self._id = file_digest(self.checkpoint / "model.safetensors")
@@ -100,7 +103,8 @@ class PolicyEngine:
             "policy": {"checkpoint": "/".join(self.checkpoint.resolve().parts[1:][-3:]), "checkpoint_id": self._id,
                        "encoder": self.policy.encoder.identity.to_dict(), "sampler": sampler,
                        "denoising_steps": cfg.ddim_steps if sampler == "ddim" else cfg.diffusion_steps,
-                       "default_seed": self.seed},
+                       "default_seed": self.seed, "train_modality": cfg.train_modality,
+                       "projection": asdict(self.projection)},
             "observation": observation_spec(cfg.image_size, cfg.state_dim, cfg.wrist_view),
             # how the training data was read: a client reading its visual prompts from a dataset reads them likewise
             "data": data_reading(self.checkpoint),

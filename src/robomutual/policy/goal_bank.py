@@ -1,0 +1,119 @@
+"""A policy's goal bank: its training demos' goals in both modalities, kept with the checkpoint, so that a prompt of
+the modality the policy was NOT trained on can be projected into the goals it was trained on.
+
+Robo-MUTUAL closes the gap by collapse (and trains through it with corruption); a prompt of the other modality
+still arrives where no training goal ever was: on the quickstart's encoder a canonical instruction's cosine with its
+own task's mean training goal is 0.55 after centralize, where the training goals sit at 0.88. The projection of
+DeCap (Li et al., ICLR 2023; ``gap.ops.memory_projection``) replaces the prompt's goal vector with a softmax-weighted
+mix of the training goals, so it arrives among them (``docs/results.md``, "Prompt projection"):
+
+- ``bank``: the weights are the prompt's cosines with the training goals themselves (after the policy's collapse):
+  only the encoder's cross-modal alignment is used, and only the goals the policy was trained on;
+- ``paired``: the weights are the prompt's cosines with the same training demos' embeddings in the prompt's own
+  modality (a visual prompt finds the training demos whose goals look like it and takes their instructions).
+  It needs the training demos in both modalities: a text-trained policy's demos always have their frames; a
+  visual-trained policy's demos have instructions where its dataset records them.
+
+``goal_bank.safetensors``: the raw encoder embeddings of every training demo's visual goal ("visual", (M, D)) and
+its instruction ("text", (M, D)), row i for demo i, and their tasks in the header.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from robomutual.data.embeddings import EmbeddingSet
+from robomutual.errors import IncompatibleError, InputError
+from robomutual.gap.ops import memory_projection
+from robomutual.prompt_projection import ProjectionConfig
+from robomutual.tagged_file import read_tagged, write_tagged
+
+BANK_FILE = "goal_bank.safetensors"
+FORMAT_KEY = "robomutual.goal_bank"
+FORMAT_VERSION = 1
+
+
+@dataclass
+class GoalBank:
+    visual: torch.Tensor  # (M, D) raw visual-goal embedding of each training demo
+    text: torch.Tensor  # (M, D) raw embedding of each training demo's instruction
+    tasks: list[str]  # (M,) each demo's task
+
+    def __post_init__(self) -> None:
+        if self.visual.shape != self.text.shape or self.visual.ndim != 2 or len(self.tasks) != self.visual.shape[0]:
+            raise InputError(f"a goal bank needs visual and text rows of one shape (M, D) and M tasks; got "
+                             f"{tuple(self.visual.shape)}, {tuple(self.text.shape)} and {len(self.tasks)} tasks")
+
+    @classmethod
+    def from_rows(cls, embeddings: EmbeddingSet, rows: list[tuple[int, int]]) -> GoalBank:
+        """The bank of demos whose (visual goal row, instruction row) in ``embeddings`` are ``rows``."""
+        goal_rows = torch.tensor([g for g, _ in rows], dtype=torch.long)
+        text_rows = torch.tensor([t for _, t in rows], dtype=torch.long)
+        tasks = [embeddings.task_names[int(t)] for t in embeddings.visual_task[goal_rows]]
+        return cls(embeddings.visual[goal_rows].float(), embeddings.text[text_rows].float(), tasks)
+
+    def save(self, folder: str | Path) -> Path:
+        return write_tagged(Path(folder) / BANK_FILE, {"visual": self.visual, "text": self.text}, FORMAT_KEY,
+                            {"format_version": FORMAT_VERSION, "tasks": self.tasks})
+
+    @classmethod
+    def load(cls, folder: str | Path) -> GoalBank:
+        tensors, meta = read_tagged(Path(folder) / BANK_FILE, FORMAT_KEY, FORMAT_VERSION, ("visual", "text"),
+                                    "goal bank", f"`python -m robomutual.policy.goal_bank {folder}` (from the "
+                                    "training data the checkpoint records)")
+        return cls(tensors["visual"], tensors["text"], list(meta["tasks"]))
+
+
+def rebuild_goal_bank(checkpoint: str | Path) -> Path:
+    """Write the goal bank of a checkpoint saved before banks were kept, from the dataset and embedding file its
+    config.json records (read with its recorded dataset keys): the same rows training read."""
+    from robomutual.data.episodes import index_episodes
+    from robomutual.policy.checkpoint import meta_keys
+    from robomutual.policy.data import demo_embedding_rows
+
+    checkpoint = Path(checkpoint)
+    meta = json.loads((checkpoint / "config.json").read_text())
+    dataset, embeddings_path = meta.get("dataset"), meta.get("embeddings")
+    if not dataset or not embeddings_path:
+        raise IncompatibleError(f"{checkpoint}/config.json records no training dataset and embedding file")
+    embeddings = EmbeddingSet.load(embeddings_path)
+    rows = demo_embedding_rows(index_episodes(dataset, meta_keys(checkpoint)), embeddings, dataset)
+    return GoalBank.from_rows(embeddings, rows).save(checkpoint)
+
+
+class PromptProjector:
+    """Maps a reduced goal vector of the modality a policy was not trained on into its training goals."""
+
+    def __init__(self, model: torch.nn.Module, bank: GoalBank, config: ProjectionConfig) -> None:
+        trained = model.cfg.train_modality
+        if trained not in ("visual", "text"):
+            raise InputError(f"a policy trained on {trained!r} goals has no other modality to project: use "
+                             "--projection.mode=none")
+        if config.mode == "none":
+            raise InputError("PromptProjector needs projection mode bank or paired")
+        self.trained, self.config = trained, config
+        device = next(model.parameters()).device
+        with torch.no_grad():
+            self.values = model.goal_vectors(getattr(bank, trained).to(device), trained)
+            other = "text" if trained == "visual" else "visual"
+            self.keys = (self.values if config.mode == "bank"
+                         else model.goal_vectors(getattr(bank, other).to(device), other))
+
+    def __call__(self, goal: torch.Tensor, modality: str) -> torch.Tensor:
+        """``goal`` (N, D') reduced unit vectors of ``modality``; those of the training modality are returned as
+        they are."""
+        if modality == self.trained:
+            return goal
+        return memory_projection(goal, self.keys, self.values, self.config.temperature)
+
+
+if __name__ == "__main__":
+    import sys
+
+    if len(sys.argv) != 2:
+        raise SystemExit("usage: python -m robomutual.policy.goal_bank <policy checkpoint folder>")
+    print(f"goal bank -> {rebuild_goal_bank(sys.argv[1])}")

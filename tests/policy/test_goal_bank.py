@@ -1,0 +1,89 @@
+"""The goal bank saved with a policy, and the projection of other-modality prompts into it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from robomutual.data.embeddings import EmbeddingSet
+from robomutual.errors import InputError
+from robomutual.gap.ops import memory_projection
+from robomutual.policy import Policy, TextPrompt, VisualPrompt
+from robomutual.policy.goal_bank import BANK_FILE, GoalBank, rebuild_goal_bank
+from robomutual.policy.train import TrainConfig, train
+from robomutual.prompt_projection import ProjectionConfig
+from tests.conftest import tiny_policy_config
+
+
+@pytest.fixture(scope="module")
+def visual_policy(tiny_data, tmp_path_factory):
+    out = tmp_path_factory.mktemp("bank_policy")
+    run = train(TrainConfig(dataset=str(tiny_data["episodes"]), embeddings=str(tiny_data["embeddings"]),
+                            encoder_dir=str(tiny_data["encoder"]), policy=tiny_policy_config(goal_to_denoiser=True),
+                            steps=2, batch_size=8, warmup_steps=1, output_dir=out / "train", progress=False,
+                            threads=1))
+    return run / "checkpoints" / "last"
+
+
+def test_the_bank_holds_every_training_demo_goal_and_its_instruction(visual_policy, tiny_data):
+    bank = GoalBank.load(visual_policy)
+    emb = EmbeddingSet.load(tiny_data["embeddings"])
+    # the square corpus: every demo of the folder is a training demo, each once
+    row_of = {tuple(v.tolist()): i for i, v in enumerate(emb.visual.float())}
+    rows = [row_of[tuple(v.tolist())] for v in bank.visual]
+    assert sorted(rows) == list(range(len(emb.visual)))
+    canonical = {emb.task_names[int(t)]: emb.text[i] for i, t in enumerate(emb.text_task)
+                 if emb.text_is_canonical[i]}
+    for row, task in zip(rows, bank.tasks, strict=True):
+        assert emb.task_names[int(emb.visual_task[row])] == task
+        torch.testing.assert_close(bank.text[rows.index(row)], canonical[task].float())
+
+
+def test_a_rebuilt_bank_equals_the_one_training_saved(visual_policy, tmp_path):
+    import shutil
+
+    copy = tmp_path / "ckpt"
+    shutil.copytree(visual_policy, copy)
+    (copy / BANK_FILE).unlink()
+    with pytest.raises(FileNotFoundError, match=r"python -m robomutual\.policy\.goal_bank"):
+        Policy.from_pretrained(copy, projection=ProjectionConfig("bank"))
+    rebuild_goal_bank(copy)
+    saved, rebuilt = GoalBank.load(visual_policy), GoalBank.load(copy)
+    torch.testing.assert_close(rebuilt.visual, saved.visual)
+    torch.testing.assert_close(rebuilt.text, saved.text)
+    assert rebuilt.tasks == saved.tasks
+
+
+def _frames():
+    return np.zeros((32, 32, 3), np.uint8), np.full((32, 32, 3), 255, np.uint8)
+
+
+@pytest.mark.parametrize("mode", ["bank", "paired"])
+def test_projection_moves_only_prompts_of_the_other_modality(visual_policy, mode):
+    plain = Policy.from_pretrained(visual_policy)
+    projected = Policy.from_pretrained(visual_policy, projection=ProjectionConfig(mode, temperature=0.05))
+    bank = GoalBank.load(visual_policy)
+    text = TextPrompt("move the square to the left")
+    # the policy's own modality passes unchanged
+    torch.testing.assert_close(projected.goal_vector(VisualPrompt(*_frames())), plain.goal_vector(VisualPrompt(*_frames())))
+    # a text prompt: softmax over cosines with the collapsed training goals (bank) or the demos' own texts (paired)
+    with torch.no_grad():
+        values = plain.model.goal_vectors(bank.visual, "visual")
+        keys = values if mode == "bank" else plain.model.goal_vectors(bank.text, "text")
+    want = memory_projection(plain.goal_vector(text), keys, values, 0.05)
+    torch.testing.assert_close(projected.goal_vector(text), want)
+    assert not torch.allclose(want, plain.goal_vector(text))
+    # it lands inside the training goals' span: a convex mix of them, renormalised
+    assert float((projected.goal_vector(text) @ values.T).max()) > float((plain.goal_vector(text) @ values.T).max())
+
+
+def test_projection_is_refused_without_a_bank_and_for_a_policy_of_both_modalities(visual_policy):
+    plain = Policy.from_pretrained(visual_policy)
+    with pytest.raises(InputError, match="needs the policy's goal bank"):
+        Policy(plain.model, plain.encoder, projection=ProjectionConfig("bank"))
+    plain.model.cfg.train_modality = "both"
+    with pytest.raises(InputError, match="no other modality"):
+        Policy(plain.model, plain.encoder, projection=ProjectionConfig("bank"), goal_bank=GoalBank.load(visual_policy))
+    with pytest.raises(InputError, match="not one of"):
+        ProjectionConfig("decap")
