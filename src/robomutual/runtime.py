@@ -47,6 +47,23 @@ def native_bf16() -> bool:
     return any(bool(getattr(cpu, name, lambda: False)()) for name in checks)
 
 
+BF16_SETTINGS = ("auto", "true", "false")
+
+
+def inference_bf16(setting: str, device: torch.device | str) -> bool:
+    """``--bf16`` when acting: auto (on a CUDA GPU that computes bfloat16; never on a CPU, where a batch of one runs
+    2.6x slower in bf16 than in fp32) | true | false."""
+    if setting not in BF16_SETTINGS:
+        from robomutual.errors import InputError
+
+        raise InputError(f"bf16={setting!r} must be one of {BF16_SETTINGS}")
+    device = torch.device(device)
+    if setting == "auto":
+        return device.type == "cuda" and torch.cuda.is_bf16_supported()
+    warn_if_emulated_bf16(setting == "true", device)
+    return setting == "true"
+
+
 def warn_if_emulated_bf16(bf16: bool, device: torch.device | str = "cpu") -> None:
     """Say so when bf16 was asked for on a CPU that only emulates it (a run this slow is rarely intended)."""
     if bf16 and torch.device(device).type == "cpu" and not native_bf16():

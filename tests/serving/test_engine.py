@@ -9,6 +9,7 @@ import torch
 
 pytest.importorskip("msgpack", reason="the `serve` extra is not installed: pip install 'robomutual[serve]'")
 
+from robomutual.errors import InputError
 from robomutual.policy.execution import ChunkExecutor
 from robomutual.policy.inference import Policy, TextPrompt, VisualPrompt
 from robomutual.serving.batcher import Job
@@ -203,3 +204,21 @@ def test_a_projecting_engine_answers_text_with_the_projected_goal_and_says_so(ti
     # the session's first chunk at the default seed is the projecting policy's, not the plain one's
     np.testing.assert_allclose(served.actions, chunk(local), atol=1e-5)
     assert not np.allclose(served.actions, chunk(plain), atol=1e-3)
+
+
+def test_bf16_when_acting_is_off_by_default_on_a_cpu_and_close_to_fp32_when_asked(tiny_checkpoint):
+    from robomutual.runtime import inference_bf16
+
+    assert inference_bf16("auto", "cpu") is False
+    with pytest.raises(InputError, match="bf16"):
+        inference_bf16("yes", "cpu")
+    fp32 = PolicyEngine(tiny_checkpoint, seed=0, threads=1)
+    bf16 = PolicyEngine(tiny_checkpoint, seed=0, threads=1, bf16="true")
+    chunks = []
+    for engine in (fp32, bf16):
+        engine.load()
+        chunks.append(engine.run_batch([_job(engine, engine.new_session(), observation(0), "go left")])[0].actions)
+    assert fp32.metadata()["policy"]["bf16"] is False and bf16.metadata()["policy"]["bf16"] is True
+    # the same policy: bf16 rounding moves the actions a little, not to other actions
+    assert not np.array_equal(chunks[0], chunks[1])
+    np.testing.assert_allclose(chunks[0], chunks[1], atol=0.05)

@@ -86,7 +86,7 @@ def run_episodes_batched(jobs: list[EpisodeJob], settings: WorkerSettings, envs:
     torch.set_num_threads(threads)
     policy = Policy.from_pretrained(settings.policy_path, encoder_dir=settings.encoder_dir, sampler=settings.sampler,
                                     execution=settings.execution, device=settings.device,
-                                    projection=settings.projection)
+                                    projection=settings.projection, bf16=settings.bf16)
     model = policy.model
     pending = _Pending(jobs)
     ctx = mp.get_context("spawn")

@@ -87,6 +87,7 @@ class WorkerSettings:
     device: str = "cpu"
     # how prompts of the modality the policy was not trained on reach it (policy.goal_bank.ProjectionConfig)
     projection: ProjectionConfig | None = None
+    bf16: str = "auto"  # runtime.inference_bf16
 
 
 _state: dict = {}
@@ -113,7 +114,8 @@ def _init(settings: WorkerSettings) -> None:
     else:
         _state["policy"] = Policy.from_pretrained(settings.policy_path, encoder_dir=settings.encoder_dir,
                                                   sampler=settings.sampler, execution=settings.execution,
-                                                  device=settings.device, projection=settings.projection)
+                                                  device=settings.device, projection=settings.projection,
+                                                  bf16=settings.bf16)
     _state["envs"] = {}
 
 

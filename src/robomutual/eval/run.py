@@ -38,7 +38,7 @@ from robomutual.eval.rollout import EpisodeJob, EpisodeResult, WorkerSettings, r
 from robomutual.policy.checkpoint import data_reading
 from robomutual.prompt_projection import ProjectionConfig
 from robomutual.runs import RunConfig, make_run_dir
-from robomutual.runtime import configure_threads, resolve_device
+from robomutual.runtime import BF16_SETTINGS, configure_threads, resolve_device
 
 
 @dataclass
@@ -108,8 +108,13 @@ class EvalConfig(RunConfig):
     # auto (CUDA when torch sees a GPU, else the CPU) | cpu | cuda | cuda:<index>: where each worker's policy runs.
     # Untested on a GPU so far (no GPU machine has been lent to this project's sessions).
     device: str = "auto"
+    # auto (bf16 autocast of the policy's view encoders on a GPU that computes bf16; off on CPUs, where a batch of
+    # one is slower in bf16) | true | false.
+    bf16: str = "auto"
 
     def __post_init__(self) -> None:
+        if self.bf16 not in BF16_SETTINGS:
+            raise InputError(f"bf16={self.bf16!r} must be one of {BF16_SETTINGS}")
         if self.server is not None and not self.server.startswith(("ws://", "wss://")):
             raise InputError(f"server={self.server!r} must be a ws:// or wss:// address of `robomutual serve`")
         if self.server and self.control == "blind":
@@ -270,7 +275,7 @@ def evaluate(cfg: EvalConfig) -> Path:
     device = "cpu" if cfg.server else str(resolve_device(cfg.device))  # a server samples on its own device
     settings = WorkerSettings(cfg.policy or "", cfg.encoder_dir, cfg.image_size, cfg.max_steps, cfg.early_stop,
                               cfg.sampler, cfg.execution, server=cfg.server, server_token=cfg.server_token,
-                              device=device, projection=cfg.projection)
+                              device=device, projection=cfg.projection, bf16=cfg.bf16)
     if cfg.batch_envs > 0:
         from robomutual.eval.batched import run_episodes_batched
 

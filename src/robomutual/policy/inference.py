@@ -29,6 +29,7 @@ from robomutual.policy.execution import ChunkExecutor
 from robomutual.policy.goal_bank import GoalBank, PromptProjector
 from robomutual.policy.modeling import RoboMutualPolicy
 from robomutual.prompt_projection import ProjectionConfig
+from robomutual.runtime import inference_bf16
 
 
 @dataclass(frozen=True)
@@ -51,14 +52,16 @@ class Policy:
     def __init__(self, model: RoboMutualPolicy, encoder: MultimodalEncoder, execution: str = "ensemble",
                  ensemble_decay: float = 0.25, sampler: str | None = None, seed: int = 0,
                  device: str | torch.device = "cpu", projection: ProjectionConfig | None = None,
-                 goal_bank: GoalBank | None = None) -> None:
+                 goal_bank: GoalBank | None = None, bf16: str = "auto") -> None:
         """``device``: where the model and the encoder run (``runtime.resolve_device`` resolves "auto"); noise is
         drawn from a CPU generator either way, so a seed gives the same draws on any device. ``projection`` (mode
-        other than none) projects prompts of the other modality into ``goal_bank``, the checkpoint's."""
+        other than none) projects prompts of the other modality into ``goal_bank``, the checkpoint's. ``bf16``:
+        autocast of the view encoders (``runtime.inference_bf16``: auto is on for GPUs with bf16, off on CPUs)."""
         self.executor = ChunkExecutor(execution, ensemble_decay)
         model.reducer.stats.check_compatible(encoder.dim, encoder.identity)
         self.device = torch.device(device)
         self.model, self.encoder = model.to(self.device).eval(), encoder.to(self.device).eval()
+        self.model.inference_bf16 = inference_bf16(bf16, self.device)
         self.execution, self.sampler = execution, sampler
         self.projection = projection or ProjectionConfig()
         self.projector = None

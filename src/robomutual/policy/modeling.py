@@ -31,6 +31,7 @@ class RoboMutualPolicy(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.reducer = reducer
+        self.inference_bf16 = False  # bf16 autocast of the view encoders when acting (not saved: a run setting)
         self.action_norm, self.state_norm = action_norm, state_norm
         if action_norm.low.numel() != cfg.action_dim or state_norm.low.numel() != cfg.state_dim:
             raise InputError(f"normalisation has {action_norm.low.numel()} action / {state_norm.low.numel()} state dims, "
@@ -113,8 +114,10 @@ class RoboMutualPolicy(nn.Module):
     def features(self, agent: torch.Tensor, wrist: torch.Tensor | None, cond: torch.Tensor) -> torch.Tensor:
         """The views' FiLM features from their ``view_inputs`` (``wrist`` None for a single-view policy); ``cond``
         is the projected goal (``project_goal``)."""
-        # bf16 autocast speeds training up 2x on AMX CPUs, but at batch 1 (acting) it is 2.6x slower than fp32
-        bf16 = self.cfg.bf16 and (self.training or self.cfg.bf16_inference)
+        # bf16 autocast speeds training up 2x on AMX CPUs, but at batch 1 (acting) it is 2.6x slower than fp32;
+        # when acting, `inference_bf16` (set by Policy from --bf16, on by default on GPUs) turns it on too
+        bf16 = (self.cfg.bf16 and (self.training or self.cfg.bf16_inference)) or (
+            not self.training and self.inference_bf16)
         with torch.autocast(agent.device.type, dtype=torch.bfloat16, enabled=bf16):
             views = [self.agent_encoder(agent, cond)]
             if self.wrist_encoder is not None:

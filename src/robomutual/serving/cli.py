@@ -59,6 +59,8 @@ class ServeConfig(RunConfig):
     # auto (CUDA when torch sees a GPU, else the CPU) | cpu | cuda | cuda:<index>: where the policy runs (noise is
     # drawn on the CPU, so a seed answers alike on any device). Untested on a GPU so far.
     device: str = "auto"
+    # auto (bf16 autocast of the policy's view encoders on a GPU that computes bf16; off on CPUs) | true | false.
+    bf16: str = "auto"
 
     @property
     def origins(self) -> tuple[str, ...]:
@@ -69,6 +71,8 @@ class ServeConfig(RunConfig):
         for name in ("max_batch", "max_queue", "prompt_cache", "max_connections"):
             if getattr(self, name) < 1:
                 raise InputError(f"--{name}={getattr(self, name)} must be >= 1")
+        if self.bf16 not in ("auto", "true", "false"):  # runtime.BF16_SETTINGS (runtime loads torch)
+            raise InputError(f"--bf16={self.bf16!r} must be auto, true or false")
         if self.drain_s < 0:
             raise InputError(f"--drain_s={self.drain_s} must be >= 0")
         if self.max_wait_ms < 0 or self.max_message_mb <= 0:
@@ -129,7 +133,8 @@ def serve(cfg: ServeConfig) -> None:
     if not cfg.policy:
         raise InputError("--policy is required: a checkpoint folder of `robomutual train`")
     engine = PolicyEngine(cfg.policy, cfg.encoder_dir, cfg.sampler, cfg.seed, cfg.threads, cfg.prompt_cache,
-                          device=str(resolve_device(cfg.device)), projection=cfg.projection)
+                          device=str(resolve_device(cfg.device)), projection=cfg.projection,
+                          bf16=cfg.bf16)
     # the saved config must not leak the secret
     run_dir = make_run_dir("serve", replace(cfg, token="<redacted>", token_file=None) if cfg.token else cfg)
     server = PolicyServer(engine, cfg)

@@ -58,10 +58,11 @@ def _tensor(array: np.ndarray | None, dtype: torch.dtype | None = None) -> torch
 class PolicyEngine:
     def __init__(self, checkpoint: str | Path, encoder_dir: str | None = None, sampler: str | None = None,
                  seed: int = 0, threads: int | None = None, cache_size: int = 1024, device: str = "cpu",
-                 projection: ProjectionConfig | None = None) -> None:
+                 projection: ProjectionConfig | None = None, bf16: str = "auto") -> None:
         self.checkpoint = Path(checkpoint)
         self.device = device  # resolved by the caller (`robomutual serve --device`)
         self.projection = projection or ProjectionConfig()
+        self.bf16 = bf16  # runtime.inference_bf16
         if not (self.checkpoint / "config.json").is_file():
             raise InputError(f"--policy={checkpoint} is not a policy checkpoint folder (no config.json); pass a "
                              "`checkpoints/last` folder of `robomutual train`")
@@ -77,7 +78,8 @@ class PolicyEngine:
 
         configure_threads(self.threads)  # OpenMP thread counts are per thread: set on the thread that computes
         self.policy = Policy.from_pretrained(self.checkpoint, encoder_dir=self.encoder_dir, sampler=self.sampler,
-                                             seed=self.seed, device=self.device, projection=self.projection)
+                                             seed=self.seed, device=self.device, projection=self.projection,
+                                             bf16=self.bf16)
         cfg = self.policy.model.cfg
         self.state_dim, self.wrist_view = cfg.state_dim, cfg.wrist_view
         self._id = file_digest(self.checkpoint / "model.safetensors")
@@ -104,7 +106,7 @@ class PolicyEngine:
                        "encoder": self.policy.encoder.identity.to_dict(), "sampler": sampler,
                        "denoising_steps": cfg.ddim_steps if sampler == "ddim" else cfg.diffusion_steps,
                        "default_seed": self.seed, "train_modality": cfg.train_modality,
-                       "projection": asdict(self.projection)},
+                       "projection": asdict(self.projection), "bf16": self.policy.model.inference_bf16},
             "observation": observation_spec(cfg.image_size, cfg.state_dim, cfg.wrist_view),
             # how the training data was read: a client reading its visual prompts from a dataset reads them likewise
             "data": data_reading(self.checkpoint),
