@@ -124,22 +124,31 @@ class GridRunner:
     def data(self, suite: str) -> BenchmarkData:
         """The suite's training and prompt demos: a user's dataset where the grid names one, else generated."""
         g = self.grid
+        # the corpus is its own stage (a user's, or generated once for every suite), computed where an encoder or
+        # its gap statistics read it, never for a suite's data: a given encoder without data.corpus reads none
         if suite in g.data.datasets:
             demos = Path(g.data.datasets[suite])
-            return BenchmarkData(demos, Path(g.data.prompt_datasets.get(suite, demos)), self.corpus())
+            return BenchmarkData(demos, Path(g.data.prompt_datasets.get(suite, demos)), self.corpus_path())
         generated = BenchmarkData.at(g.data_root, suite, g.data.image_size)
-        # the corpus is its own stage (a user's, or generated once for every suite), not part of a suite's data
-        data = BenchmarkData(generated.demos, generated.prompts, self.corpus())
+        data = BenchmarkData(generated.demos, generated.prompts, self.corpus_path())
         once(self.shared / suite / "data.done.json", lambda: prepare_suite(
             data, suite, g.data.num_demos, g.data.prompt_demos, g.data.image_size, 0, g.data.workers,
             self.shared / suite, tasks=g.data.tasks))
         return data
 
-    def corpus(self) -> Path:
+    def corpus_path(self) -> Path:
+        """Where the encoder corpus is (a user's data.corpus, else the generated one), computed or not."""
         g = self.grid
         if g.data.corpus:
             return Path(g.data.corpus)
-        corpus = BenchmarkData.at(g.data_root, CORPUS_SUITE, g.data.image_size).corpus
+        return BenchmarkData.at(g.data_root, CORPUS_SUITE, g.data.image_size).corpus
+
+    def corpus(self) -> Path:
+        """The encoder corpus, generated first unless the grid names one."""
+        g = self.grid
+        corpus = self.corpus_path()
+        if g.data.corpus:
+            return corpus
         once(self.shared / "corpus.done.json", lambda: generate_corpus(
             corpus, g.data.corpus_demos, 0, g.data.image_size, g.data.workers, self.shared / "generation_corpus.json",
             tasks=g.data.corpus_tasks))
