@@ -184,3 +184,39 @@ def test_plan_refuses_cells_that_cannot_run_and_prints_without_working(tmp_path,
     out = capsys.readouterr().out
     assert "shared stages" in out and "training groups" in out
     assert not (tmp_path / "out").exists() and not (tmp_path / "data").exists()  # nothing generated or written
+
+
+@pytest.mark.parametrize("launcher, message", [
+    ({"stage_cpus": 0}, r"stage_cpus=0 must be a number, > 0"),
+    ({"stage_gpus": -1}, r"stage_gpus=-1 must be"),
+    ({"stage_cpus": "8"}, r"stage_cpus='8' must be a number"),
+    ({"slurm": {"stages": {"timeout": 30}}}, r"\[launcher.slurm.stages\]: unknown keys \['timeout'\]"),
+    ({"slurm": {"stages": {"setup": "module load cuda"}}}, r"\[launcher.slurm.stages\]: .*setup a list"),
+    ({"slurm": {"stages": 30}}, r"\[launcher.slurm.stages\] must be a table"),
+    ({"ray": {"runtime_env": "pip install robomutual"}}, r"runtime_env='pip install robomutual' must be a table"),
+    ({"ray": {"runtime_env": {"env_vars": {"OMP_NUM_THREADS": 1}}}}, r"env_vars=\{'OMP_NUM_THREADS': 1\}.*strings"),
+    ({"ray": {"runtim_env": {}}}, r"\[launcher.ray\]: unknown keys \['runtim_env'\]"),
+])
+def test_bad_stage_and_ray_launcher_settings_fail_naming_the_value(launcher, message):
+    with pytest.raises(InputError, match=message):
+        parse_grid({**_grid(), "launcher": launcher})
+
+
+def test_the_stage_jobs_resources_and_template_are_its_own():
+    """The stage job takes stage_cpus / stage_gpus (default: a group's), never a group's cpus_per_task and
+    gpus_per_node; [launcher.slurm.stages] changes the group template's fields, merging additional_parameters."""
+    default = parse_grid({**_grid(), "launcher": {"num_cpus": 4, "num_gpus": 0.5}}).launcher
+    assert default.stage_resources() == (4, 0.5)
+    spec = parse_grid({**_grid(), "launcher": {
+        "num_cpus": 4, "num_gpus": 1, "stage_cpus": 16, "stage_gpus": 0,
+        "slurm": {"partition": "gpu", "cpus_per_task": 4, "gpus_per_node": 1, "timeout_min": 90,
+                  "setup": ["source .venv/bin/activate"], "additional_parameters": {"account": "robots", "qos": "high"},
+                  "stages": {"timeout_min": 600, "mem_gb": 64, "additional_parameters": {"qos": "long"}}},
+        "ray": {"runtime_env": {"working_dir": ".", "env_vars": {"MUJOCO_GL": "egl"}}}}}).launcher
+    assert spec.stage_resources() == (16, 0)
+    stage = spec.stage_slurm()
+    assert (stage.partition, stage.timeout_min, stage.mem_gb, stage.setup) == ("gpu", 600, 64, ["source .venv/bin/activate"])
+    assert stage.cpus_per_task is None and stage.gpus_per_node is None  # from stage_cpus, stage_gpus
+    assert stage.additional_parameters == {"account": "robots", "qos": "long"}
+    assert spec.slurm.timeout_min == 90 and spec.slurm.additional_parameters["qos"] == "high"  # the groups' unchanged
+    assert spec.ray.runtime_env == {"working_dir": ".", "env_vars": {"MUJOCO_GL": "egl"}}

@@ -24,14 +24,27 @@ PROMPT_OF_EVAL = {"visual": ("visual", "matched"), "text": ("text", "matched"),
                   "paraphrase": ("paraphrase", "matched"), "blind": ("visual", "blind")}
 
 
+@dataclass(frozen=True)
+class Stage:
+    """A shared stage: what it is, and the marker (relative to the grid folder) its finished run writes."""
+
+    name: str
+    marker: str
+
+
 @dataclass
 class Plan:
-    stages: list[str] = field(default_factory=list)  # shared stages, in the order they are computed
+    # shared stages, in an order they can be computed in (each after the stages it reads), each once
+    stages: list[Stage] = field(default_factory=list)
     groups: dict[str, list[str]] = field(default_factory=dict)  # training id -> the ids of its evaluated cells
     inputs: dict[str, bool] = field(default_factory=dict)  # files the grid reads as given -> whether they exist
 
+    def add_stage(self, name: str, marker: str) -> None:
+        if all(s.marker != marker for s in self.stages):  # a stage shared by several suites or kinds is one stage
+            self.stages.append(Stage(name, marker))
+
     def lines(self) -> list[str]:
-        out = [f"{len(self.stages)} shared stages:", *(f"  {s}" for s in self.stages),
+        out = [f"{len(self.stages)} shared stages:", *(f"  {s.name}" for s in self.stages),
                f"{len(self.groups)} training groups, {sum(map(len, self.groups.values()))} cells:"]
         for group, cells in self.groups.items():
             out += [f"  {group}", *(f"    {c}" for c in cells)]
@@ -75,8 +88,17 @@ def _check_cell(grid: Grid, cell: Cell) -> None:
     cell_eval_config(grid, cell, policy="<planned>")
 
 
+def _gap_stats_marker(grid: Grid, suite: str, kind: str) -> str:
+    """Where the runner's gap statistics of ``kind`` policies are marked (GridRunner.gap_stats): fitted on the
+    suite's captioned or cached embeddings, or once per encoder on its corpus."""
+    if kind == "captioned" or (grid.encoder.pretrained and not grid.data.corpus):
+        return f"shared/{suite}/gap_stats_{kind}.done.json"
+    return f"shared/encoders/{kind}/gap_stats_corpus.done.json"
+
+
 def plan_grid(grid: Grid, cells: list[Cell] | None = None) -> Plan:
-    """The plan of ``cells`` (default: all of the grid's); raises ``InputError`` naming the first one that cannot run."""
+    """The plan of ``cells`` (default: all of the grid's); raises ``InputError`` naming the first one that cannot run.
+    Its stages are exactly the shared stages GridRunner computes for these cells, each with its marker."""
     from robomutual.pretrain.train import PretrainConfig
 
     cells = grid.cells if cells is None else cells
@@ -84,33 +106,42 @@ def plan_grid(grid: Grid, cells: list[Cell] | None = None) -> Plan:
     used_suites = sorted({c.suite for c in cells}, key=grid.suites.index)
     methods = {c.method: grid.methods[c.method] for c in cells}
     encoders = sorted({"broad" if m.captions else m.encoder for m in methods.values()})
+    # what each policy trains on: its encoder's embeddings, or the captioned ones
+    kinds = sorted({"captioned" if m.captions else m.encoder for m in methods.values()})
     for suite in used_suites:
         if suite in grid.data.datasets:
             for path in {grid.data.datasets[suite], grid.data.prompt_datasets.get(suite, grid.data.datasets[suite])}:
                 plan.inputs[path] = Path(path).exists()
         else:
-            plan.stages.append(f"data: {suite} demos and prompt demos (generated)")
-    needs_corpus = not grid.encoder.pretrained
+            plan.add_stage(f"data: {suite} demos and prompt demos (generated)", f"shared/{suite}/data.done.json")
+    # a pretrained encoder reads its corpus, and so do gap statistics fitted on a corpus the grid names
+    needs_corpus = not grid.encoder.pretrained or bool(grid.data.corpus)
     if needs_corpus:
         if grid.data.corpus:
             plan.inputs[grid.data.corpus] = Path(grid.data.corpus).exists()
         else:
-            plan.stages.append("data: the encoder corpus (generated)")
+            plan.add_stage("data: the encoder corpus (generated)", "shared/corpus.done.json")
     for kind in encoders:
+        marker = f"shared/encoders/{kind}/done.json"
         if grid.encoder.pretrained:
             checkpoint = grid.encoder.given_config(kind).clip_checkpoint
             if checkpoint:
                 plan.inputs[str(checkpoint)] = Path(checkpoint).exists()
-            plan.stages.append(f"encoder {kind}: given weights, not pretrained")
+            plan.add_stage(f"encoder {kind}: given weights, not pretrained", marker)
         else:
             PretrainConfig(datasets=["<corpus>"], encoder=grid.encoder.config, **grid.encoder.pretrain)
-            plan.stages.append(f"encoder {kind}: pretrained {grid.encoder.pretrain['steps']} steps")
+            plan.add_stage(f"encoder {kind}: pretrained {grid.encoder.pretrain['steps']} steps", marker)
     for suite in used_suites:
         for kind in encoders:
-            plan.stages.append(f"embeddings: {suite} with the {kind} encoder")
-        if any(m.captions for m in methods.values()):
+            plan.add_stage(f"embeddings: {suite} with the {kind} encoder", f"shared/{suite}/embeddings_{kind}.done.json")
+        if "captioned" in kinds:
             _check_captioner(grid, suite)
-            plan.stages.append(f"captions: {suite} ({grid.captions.captioner} captioner)")
+            plan.add_stage(f"captions: {suite} ({grid.captions.captioner} captioner)",
+                           f"shared/{suite}/embeddings_captioned.done.json")
+        for kind in kinds:
+            marker = _gap_stats_marker(grid, suite, kind)
+            where = f"{suite}'s embeddings" if marker.startswith(f"shared/{suite}/") else f"the {kind} encoder's corpus"
+            plan.add_stage(f"gap statistics: {kind} policies, fitted on {where}", marker)
     for cell in cells:
         try:
             _check_cell(grid, cell)
