@@ -46,7 +46,7 @@ from robomutual.experiments.captions import (
     retrieval_captions,
 )
 from robomutual.experiments.grid import Cell, Grid, load_grid, parse_grid, read_grid_file
-from robomutual.experiments.plan import cell_episodes, cell_eval_config, cell_policy_config, plan_grid
+from robomutual.experiments.plan import Stage, cell_episodes, cell_eval_config, cell_policy_config, plan_grid
 from robomutual.experiments.timing import SessionTiming
 from robomutual.gap.report import fit_stats
 from robomutual.gap.stats import GapStats
@@ -92,6 +92,9 @@ class ExperimentConfig(RunConfig):
     # Print the grid's plan (shared stages, training groups, cells, the inputs it reads as given) after building and
     # validating every config its cells need, and stop: nothing is generated, trained or written
     plan: bool = False
+    # --launcher=slurm: submit the shared-stage job and the training groups' jobs (which wait on it) and return at
+    # once, neither waiting for them nor writing the report (re-run or `robomutual report` once they are done)
+    detach: bool = False
     # (--output_dir: the grid folder; default outputs/experiment/<grid name>, fixed so that a re-run resumes)
 
 
@@ -280,6 +283,16 @@ class GridRunner:
     def cell_dir(self, cell: Cell) -> Path:
         return self.root / "cells" / cell.id
 
+    def compute_shared_stages(self, cells: list[Cell]) -> None:
+        """Every shared stage ``cells`` need, computed here unless its marker says it is done (a stage job's work)."""
+        for cell in cells:
+            self.trained_policy(cell, shared_only=True)
+
+    def missing_stages(self, cells: list[Cell]) -> list[Stage]:
+        """The shared stages ``cells`` need whose marker is not written yet (the plan's stages are the ones
+        compute_shared_stages computes)."""
+        return [s for s in plan_grid(self.grid, cells).stages if not (self.root / s.marker).is_file()]
+
     def trained_policy(self, cell: Cell, shared_only: bool = False) -> Path | None:
         """The cell's trained policy (trained now unless its marker says it is done); with ``shared_only``,
         only the shared stages it needs, computed or found (what a launcher computes before dispatching)."""
@@ -412,9 +425,11 @@ class GridRunner:
 
     def run(self, cells: list[Cell], launcher: Launcher | None = None,
             on_result: Callable[[dict], None] | None = None) -> list[dict]:
-        """Every cell's result. The shared stages the cells to run need are computed here first, in this process;
-        then the cells run here one after another, or, with a launcher, each training group (the cells of one
-        policy) as one task on a worker. ``on_result`` is called with each cell finished now."""
+        """Every cell's result (with a detached launcher, of the cells finished before). The shared stages the cells
+        to run need are computed first: here, without a launcher or with the local one, else as the launcher's stage
+        job that the groups' jobs wait on. Then the cells run here one after another, or, with a launcher, each
+        training group (the cells of one policy) as one task on a worker. ``on_result`` is called with each cell
+        finished now."""
         from tqdm import tqdm
 
         done = [c for c in cells if self.finished(c)]
@@ -424,8 +439,11 @@ class GridRunner:
         results = [self.run_cell(c) for c in done]
         # cells of one training run next to each other, so its policy is trained once, then evaluated
         todo.sort(key=lambda c: (c.training_id, c.eval))
-        for cell in todo:  # once, before any worker starts: no two workers ever compute a shared stage
-            self.trained_policy(cell, shared_only=True)
+        # once, before any group runs: no two workers ever compute a shared stage
+        if launcher is None:
+            self.compute_shared_stages(todo)
+        elif todo:
+            launcher.prepare_stages(todo, self.missing_stages(todo))
         bar = tqdm(total=len(cells), initial=len(done), unit="cell", desc=f"grid {self.grid.name}",
                    disable=not self.show_progress)
 
@@ -506,6 +524,14 @@ def same_grid(recorded: Path, current: Path) -> bool:
     return old == new
 
 
+def check_same_grid(root: Path, grid_file: str) -> None:
+    """Refuse a grid folder that holds results of another version of the grid file."""
+    recorded = root / "grid_source" / Path(grid_file).name
+    if recorded.is_file() and not same_grid(recorded, Path(grid_file)):
+        raise InputError(f"{root} holds results of a different version of {grid_file} (kept in {recorded}); "
+                         "pass another --output_dir or remove that folder")
+
+
 def run_experiment(cfg: ExperimentConfig) -> Path:
     from robomutual.experiments.launchers import check_launcher, make_launcher
     from robomutual.experiments.report import write_report
@@ -517,20 +543,20 @@ def run_experiment(cfg: ExperimentConfig) -> Path:
     if cfg.import_only and not cfg.import_results:
         raise InputError("--import_only copies an archive in and runs no cell: it needs --import_results=<archive> "
                          "(written by `robomutual archive`)")
+    if cfg.detach and cfg.import_only:
+        raise InputError("--import_only runs no cell, so it submits no job to --detach from: drop one of them")
     grid = load_grid(cfg.grid)
     cells = select_cells(grid.cells, cfg.only)
     plan = plan_grid(grid, cells)  # every cell's configs validated before any work
     if cfg.plan:
         print("\n".join([f"[experiment {grid.name}] plan of {cfg.grid}:", *plan.lines()]), flush=True)
         return Path(cfg.grid)
+    root = grid_folder(cfg, grid)
     check_launcher(cfg)
     threads = configure_threads(cfg.threads)
-    root = grid_folder(cfg, grid)
     root.mkdir(parents=True, exist_ok=True)
+    check_same_grid(root, cfg.grid)
     recorded = root / "grid_source" / Path(cfg.grid).name
-    if recorded.is_file() and not same_grid(recorded, Path(cfg.grid)):
-        raise InputError(f"{root} holds results of a different version of {cfg.grid} (kept in {recorded}); "
-                         "pass another --output_dir or remove that folder")
     recorded.parent.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(cfg.grid, recorded)
     _write_json(root / "grid.json", {"name": grid.name, "source": str(cfg.grid), "cells": len(grid.cells),
@@ -553,6 +579,10 @@ def run_experiment(cfg: ExperimentConfig) -> Path:
                   f"--import_only): {', '.join(groups) or 'none'}", flush=True)
         else:
             runner.run(cells, launcher, on_result=timing.cell_finished)
+    if cfg.detach and launcher.info()["workers"]:  # with nothing left to submit, the report is written as usual
+        print(f"[experiment {grid.name}] submitted; the jobs run on without this process: `robomutual report {root}` "
+              "writes the report once they are done", flush=True)
+        return root
     if cfg.import_only and not finished_cells(root):
         print(f"[experiment {grid.name}] no finished cell here yet, so no report", flush=True)
         return root
