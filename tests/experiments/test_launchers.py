@@ -591,7 +591,7 @@ def test_detach_submits_and_returns_computing_nothing_on_the_submitting_machine(
                                                   **{g: f"4243_{i}" for i, g in enumerate(sorted(GROUPS))}}
     assert not (out / "shared").exists() and not (out / "report.md").exists()
     printed = capsys.readouterr().out
-    assert "the shared-stage job 4242, then 2 group jobs 4243_0, 4243_1" in printed
+    assert "--status" in printed and "the shared-stage job 4242, then 2 group jobs 4243_0, 4243_1" in printed
     session = json.loads((out / "timing.json").read_text())["sessions"][-1]
     assert session["detach"] and session["stage_job"] == "4242" and session["cells_finished"] == 0
     assert main(["experiment", str(grid_file), "--launcher=ray", "--detach"]) == 1

@@ -93,8 +93,12 @@ class ExperimentConfig(RunConfig):
     # validating every config its cells need, and stop: nothing is generated, trained or written
     plan: bool = False
     # --launcher=slurm: submit the shared-stage job and the training groups' jobs (which wait on it) and return at
-    # once, neither waiting for them nor writing the report (re-run or `robomutual report` once they are done)
+    # once, neither waiting for them nor writing the report (--status shows where they stand; re-run or `robomutual
+    # report` once they are done)
     detach: bool = False
+    # Print where the grid folder stands and stop, running and writing nothing: each shared stage done or not, each
+    # cell finished / failed / policy trained / partly trained / not started, the SLURM jobs recorded and their state
+    status: bool = False
     # (--output_dir: the grid folder; default outputs/experiment/<grid name>, fixed so that a re-run resumes)
 
 
@@ -543,6 +547,8 @@ def run_experiment(cfg: ExperimentConfig) -> Path:
     if cfg.import_only and not cfg.import_results:
         raise InputError("--import_only copies an archive in and runs no cell: it needs --import_results=<archive> "
                          "(written by `robomutual archive`)")
+    if cfg.status and (cfg.plan or cfg.import_results or cfg.detach):
+        raise InputError("--status reads the grid folder and runs nothing: drop --plan, --import_results and --detach")
     if cfg.detach and cfg.import_only:
         raise InputError("--import_only runs no cell, so it submits no job to --detach from: drop one of them")
     grid = load_grid(cfg.grid)
@@ -552,6 +558,12 @@ def run_experiment(cfg: ExperimentConfig) -> Path:
         print("\n".join([f"[experiment {grid.name}] plan of {cfg.grid}:", *plan.lines()]), flush=True)
         return Path(cfg.grid)
     root = grid_folder(cfg, grid)
+    if cfg.status:
+        from robomutual.experiments.status import status_lines
+
+        check_same_grid(root, cfg.grid)
+        print("\n".join(status_lines(grid, root, cells, plan)), flush=True)
+        return root
     check_launcher(cfg)
     threads = configure_threads(cfg.threads)
     root.mkdir(parents=True, exist_ok=True)
@@ -580,8 +592,9 @@ def run_experiment(cfg: ExperimentConfig) -> Path:
         else:
             runner.run(cells, launcher, on_result=timing.cell_finished)
     if cfg.detach and launcher.info()["workers"]:  # with nothing left to submit, the report is written as usual
-        print(f"[experiment {grid.name}] submitted; the jobs run on without this process: `robomutual report {root}` "
-              "writes the report once they are done", flush=True)
+        print(f"[experiment {grid.name}] submitted; the jobs run on without this process: `robomutual experiment "
+              f"{cfg.grid} --status --output_dir={root}` shows where they stand, `robomutual report {root}` writes "
+              "the report once they are done", flush=True)
         return root
     if cfg.import_only and not finished_cells(root):
         print(f"[experiment {grid.name}] no finished cell here yet, so no report", flush=True)
