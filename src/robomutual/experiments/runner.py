@@ -46,7 +46,7 @@ from robomutual.experiments.captions import (
     retrieval_captions,
 )
 from robomutual.experiments.grid import Cell, Grid, load_grid, parse_grid, read_grid_file
-from robomutual.experiments.plan import cell_episodes, cell_eval_config, cell_policy_config, plan_grid
+from robomutual.experiments.plan import Stage, cell_episodes, cell_eval_config, cell_policy_config, plan_grid
 from robomutual.experiments.timing import SessionTiming
 from robomutual.gap.report import fit_stats
 from robomutual.gap.stats import GapStats
@@ -92,6 +92,13 @@ class ExperimentConfig(RunConfig):
     # Print the grid's plan (shared stages, training groups, cells, the inputs it reads as given) after building and
     # validating every config its cells need, and stop: nothing is generated, trained or written
     plan: bool = False
+    # --launcher=slurm: submit the shared-stage job and the training groups' jobs (which wait on it) and return at
+    # once, neither waiting for them nor writing the report (--status shows where they stand; re-run or `robomutual
+    # report` once they are done)
+    detach: bool = False
+    # Print where the grid folder stands and stop, running and writing nothing: each shared stage done or not, each
+    # cell finished / failed / policy trained / partly trained / not started, the SLURM jobs recorded and their state
+    status: bool = False
     # (--output_dir: the grid folder; default outputs/experiment/<grid name>, fixed so that a re-run resumes)
 
 
@@ -124,22 +131,31 @@ class GridRunner:
     def data(self, suite: str) -> BenchmarkData:
         """The suite's training and prompt demos: a user's dataset where the grid names one, else generated."""
         g = self.grid
+        # the corpus is its own stage (a user's, or generated once for every suite), computed where an encoder or
+        # its gap statistics read it, never for a suite's data: a given encoder without data.corpus reads none
         if suite in g.data.datasets:
             demos = Path(g.data.datasets[suite])
-            return BenchmarkData(demos, Path(g.data.prompt_datasets.get(suite, demos)), self.corpus())
+            return BenchmarkData(demos, Path(g.data.prompt_datasets.get(suite, demos)), self.corpus_path())
         generated = BenchmarkData.at(g.data_root, suite, g.data.image_size)
-        # the corpus is its own stage (a user's, or generated once for every suite), not part of a suite's data
-        data = BenchmarkData(generated.demos, generated.prompts, self.corpus())
+        data = BenchmarkData(generated.demos, generated.prompts, self.corpus_path())
         once(self.shared / suite / "data.done.json", lambda: prepare_suite(
             data, suite, g.data.num_demos, g.data.prompt_demos, g.data.image_size, 0, g.data.workers,
             self.shared / suite, tasks=g.data.tasks))
         return data
 
-    def corpus(self) -> Path:
+    def corpus_path(self) -> Path:
+        """Where the encoder corpus is (a user's data.corpus, else the generated one), computed or not."""
         g = self.grid
         if g.data.corpus:
             return Path(g.data.corpus)
-        corpus = BenchmarkData.at(g.data_root, CORPUS_SUITE, g.data.image_size).corpus
+        return BenchmarkData.at(g.data_root, CORPUS_SUITE, g.data.image_size).corpus
+
+    def corpus(self) -> Path:
+        """The encoder corpus, generated first unless the grid names one."""
+        g = self.grid
+        corpus = self.corpus_path()
+        if g.data.corpus:
+            return corpus
         once(self.shared / "corpus.done.json", lambda: generate_corpus(
             corpus, g.data.corpus_demos, 0, g.data.image_size, g.data.workers, self.shared / "generation_corpus.json",
             tasks=g.data.corpus_tasks))
@@ -270,6 +286,16 @@ class GridRunner:
 
     def cell_dir(self, cell: Cell) -> Path:
         return self.root / "cells" / cell.id
+
+    def compute_shared_stages(self, cells: list[Cell]) -> None:
+        """Every shared stage ``cells`` need, computed here unless its marker says it is done (a stage job's work)."""
+        for cell in cells:
+            self.trained_policy(cell, shared_only=True)
+
+    def missing_stages(self, cells: list[Cell]) -> list[Stage]:
+        """The shared stages ``cells`` need whose marker is not written yet (the plan's stages are the ones
+        compute_shared_stages computes)."""
+        return [s for s in plan_grid(self.grid, cells).stages if not (self.root / s.marker).is_file()]
 
     def trained_policy(self, cell: Cell, shared_only: bool = False) -> Path | None:
         """The cell's trained policy (trained now unless its marker says it is done); with ``shared_only``,
@@ -403,9 +429,11 @@ class GridRunner:
 
     def run(self, cells: list[Cell], launcher: Launcher | None = None,
             on_result: Callable[[dict], None] | None = None) -> list[dict]:
-        """Every cell's result. The shared stages the cells to run need are computed here first, in this process;
-        then the cells run here one after another, or, with a launcher, each training group (the cells of one
-        policy) as one task on a worker. ``on_result`` is called with each cell finished now."""
+        """Every cell's result (with a detached launcher, of the cells finished before). The shared stages the cells
+        to run need are computed first: here, without a launcher or with the local one, else as the launcher's stage
+        job that the groups' jobs wait on. Then the cells run here one after another, or, with a launcher, each
+        training group (the cells of one policy) as one task on a worker. ``on_result`` is called with each cell
+        finished now."""
         from tqdm import tqdm
 
         done = [c for c in cells if self.finished(c)]
@@ -415,8 +443,11 @@ class GridRunner:
         results = [self.run_cell(c) for c in done]
         # cells of one training run next to each other, so its policy is trained once, then evaluated
         todo.sort(key=lambda c: (c.training_id, c.eval))
-        for cell in todo:  # once, before any worker starts: no two workers ever compute a shared stage
-            self.trained_policy(cell, shared_only=True)
+        # once, before any group runs: no two workers ever compute a shared stage
+        if launcher is None:
+            self.compute_shared_stages(todo)
+        elif todo:
+            launcher.prepare_stages(todo, self.missing_stages(todo))
         bar = tqdm(total=len(cells), initial=len(done), unit="cell", desc=f"grid {self.grid.name}",
                    disable=not self.show_progress)
 
@@ -497,6 +528,14 @@ def same_grid(recorded: Path, current: Path) -> bool:
     return old == new
 
 
+def check_same_grid(root: Path, grid_file: str) -> None:
+    """Refuse a grid folder that holds results of another version of the grid file."""
+    recorded = root / "grid_source" / Path(grid_file).name
+    if recorded.is_file() and not same_grid(recorded, Path(grid_file)):
+        raise InputError(f"{root} holds results of a different version of {grid_file} (kept in {recorded}); "
+                         "pass another --output_dir or remove that folder")
+
+
 def run_experiment(cfg: ExperimentConfig) -> Path:
     from robomutual.experiments.launchers import check_launcher, make_launcher
     from robomutual.experiments.report import write_report
@@ -508,20 +547,28 @@ def run_experiment(cfg: ExperimentConfig) -> Path:
     if cfg.import_only and not cfg.import_results:
         raise InputError("--import_only copies an archive in and runs no cell: it needs --import_results=<archive> "
                          "(written by `robomutual archive`)")
+    if cfg.status and (cfg.plan or cfg.import_results or cfg.detach):
+        raise InputError("--status reads the grid folder and runs nothing: drop --plan, --import_results and --detach")
+    if cfg.detach and cfg.import_only:
+        raise InputError("--import_only runs no cell, so it submits no job to --detach from: drop one of them")
     grid = load_grid(cfg.grid)
     cells = select_cells(grid.cells, cfg.only)
     plan = plan_grid(grid, cells)  # every cell's configs validated before any work
     if cfg.plan:
         print("\n".join([f"[experiment {grid.name}] plan of {cfg.grid}:", *plan.lines()]), flush=True)
         return Path(cfg.grid)
+    root = grid_folder(cfg, grid)
+    if cfg.status:
+        from robomutual.experiments.status import status_lines
+
+        check_same_grid(root, cfg.grid)
+        print("\n".join(status_lines(grid, root, cells, plan)), flush=True)
+        return root
     check_launcher(cfg)
     threads = configure_threads(cfg.threads)
-    root = grid_folder(cfg, grid)
     root.mkdir(parents=True, exist_ok=True)
+    check_same_grid(root, cfg.grid)
     recorded = root / "grid_source" / Path(cfg.grid).name
-    if recorded.is_file() and not same_grid(recorded, Path(cfg.grid)):
-        raise InputError(f"{root} holds results of a different version of {cfg.grid} (kept in {recorded}); "
-                         "pass another --output_dir or remove that folder")
     recorded.parent.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(cfg.grid, recorded)
     _write_json(root / "grid.json", {"name": grid.name, "source": str(cfg.grid), "cells": len(grid.cells),
@@ -544,6 +591,11 @@ def run_experiment(cfg: ExperimentConfig) -> Path:
                   f"--import_only): {', '.join(groups) or 'none'}", flush=True)
         else:
             runner.run(cells, launcher, on_result=timing.cell_finished)
+    if cfg.detach and launcher.info()["workers"]:  # with nothing left to submit, the report is written as usual
+        print(f"[experiment {grid.name}] submitted; the jobs run on without this process: `robomutual experiment "
+              f"{cfg.grid} --status --output_dir={root}` shows where they stand, `robomutual report {root}` writes "
+              "the report once they are done", flush=True)
+        return root
     if cfg.import_only and not finished_cells(root):
         print(f"[experiment {grid.name}] no finished cell here yet, so no report", flush=True)
         return root
