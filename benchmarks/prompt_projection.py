@@ -15,7 +15,10 @@ evaluates each in the quickstart's protocol (held-out prompt demos, 120 steps, r
   over cross-modal cosines) and, for the text-trained policy, ``paired`` (over the training demos' visual goals);
 - for the visual-trained policy, the held-out paraphrases as they are and projected.
 
-Prints and writes (``results.md``, ``results.json``) each condition's success and the kept fraction
+First, offline (``margins.md``): for held-out prompts (the canonical instructions, the held-out paraphrases, the
+held-out prompt demos' visual goals), the margin of the goal vector the policy would see over the sibling task: its
+cosine with its own task's mean training goal minus its cosine with the sibling's, as it is and projected, at
+several temperatures. Then it prints and writes (``results.md``, ``results.json``) each condition's success and the kept fraction
 (cross - blind) / (same - blind) with a 95% paired bootstrap interval over episodes (within each task; with several
 seeds the episodes of all seeds are pooled per task). Trained policies and finished evaluations are reused.
 """
@@ -26,12 +29,19 @@ import argparse
 import json
 from pathlib import Path
 
+import torch
+
+from robomutual.data.embeddings import EmbeddingSet
 from robomutual.embed import embed_dataset
 from robomutual.encoders.multimodal import MultimodalEncoder
 from robomutual.envs.benchmark_data import BenchmarkData
+from robomutual.envs.tasks import suite_tasks
 from robomutual.eval.metrics import kept_fraction, paired_bootstrap
 from robomutual.eval.run import EvalConfig, evaluate
+from robomutual.gap.ops import l2_normalize, memory_projection
+from robomutual.gap.reducer import GapReducer
 from robomutual.gap.report import fit_stats
+from robomutual.gap.stats import GapStats
 from robomutual.policy.train import train
 from robomutual.prompt_projection import ProjectionConfig
 from robomutual.quickstart import QuickstartConfig, policy_train_config
@@ -74,6 +84,65 @@ def kept_cell(conditions: dict[str, dict], cross: str, same: str, out: dict, nam
     return f"{est:.2f} ({low:.2f} to {high:.2f})"
 
 
+def _sibling_margins(goals: torch.Tensor, tasks: torch.Tensor, prototypes: torch.Tensor,
+                     sibling: dict[int, int]) -> torch.Tensor:
+    """cos(goal, own task's mean training goal) - cos(goal, the sibling task's)."""
+    siblings = torch.tensor([sibling[int(t)] for t in tasks])
+    return (goals * prototypes[tasks]).sum(-1) - (goals * prototypes[siblings]).sum(-1)
+
+
+@torch.no_grad()
+def offline_margins(encoder: MultimodalEncoder, shared: Path, data: BenchmarkData,
+                    temperatures: tuple[float, ...] = (0.01, 0.02, 0.05, 0.1)) -> str:
+    """The margins table (see the module docstring) with the policy's collapse (corpus statistics, centralize)."""
+    train_set = EmbeddingSet.load(shared / "embeddings.safetensors")
+    reducer = GapReducer(QuickstartConfig().gap, GapStats.load(shared / "gap_stats_corpus.safetensors"))
+    prompts = embed_dataset(encoder, data.prompts, paraphrases=False)
+    specs = {s.name: s for s in suite_tasks("ambiguous")}
+    names = train_set.task_names
+    family = {i: specs[n].family for i, n in enumerate(names)}
+    sibling = {i: next(j for j in family if family[j] == family[i] and j != i) for i in family}
+
+    def reduce(x: torch.Tensor, modality: str) -> torch.Tensor:
+        return l2_normalize(reducer.collapse(x.float(), modality))
+
+    goals, goal_task = reduce(train_set.visual, "visual"), train_set.visual_task
+    canonical_row = {int(train_set.text_task[i]): i for i in range(len(train_set.instructions))
+                     if train_set.text_is_canonical[i]}
+    texts = reduce(train_set.text[[canonical_row[i] for i in range(len(names))]], "text")
+    text_task = torch.arange(len(names))
+    held = [(names.index(n), p) for n in names for p in specs[n].eval_paraphrases]
+    paraphrases = reduce(encoder.encode_text([p for _, p in held]), "text")
+    paraphrase_task = torch.tensor([i for i, _ in held])
+    visual_prompts = reduce(prompts.visual, "visual")
+    visual_prompt_task = torch.tensor([names.index(prompts.task_names[int(t)]) for t in prompts.visual_task])
+    visual_protos = l2_normalize(torch.stack([goals[goal_task == i].mean(0) for i in range(len(names))]))
+    text_protos = texts  # one canonical instruction per task: its own prototype
+    demo_texts = texts[goal_task]  # each training demo's instruction (the paired memory's values)
+    rows = [  # (label, queries, their tasks, keys, values, prototypes of the trained modality)
+        ("canonical text -> visual goals (bank)", texts, text_task, goals, goals, visual_protos),
+        ("held-out paraphrases -> visual goals (bank)", paraphrases, paraphrase_task, goals, goals, visual_protos),
+        ("held-out visual goals -> instructions (bank)", visual_prompts, visual_prompt_task, demo_texts, demo_texts,
+         text_protos),
+        ("held-out visual goals -> instructions (paired)", visual_prompts, visual_prompt_task, goals, demo_texts,
+         text_protos),
+    ]
+    header = " | ".join(f"T = {t:g}" for t in temperatures)
+    lines = ["Margin over the sibling task (mean; share > 0 in brackets), with the policy's collapse:", "",
+             f"| prompt, into | as it is | {header} |", "|---|---|" + "---|" * len(temperatures)]
+    for label, queries, tasks, keys, values, protos in rows:
+        raw = _sibling_margins(queries, tasks, protos, sibling)
+        cells = [f"{raw.mean():.3f} ({(raw > 0).float().mean():.2f})"]
+        for t in temperatures:
+            m = _sibling_margins(memory_projection(queries, keys, values, t), tasks, protos, sibling)
+            cells.append(f"{m.mean():.3f} ({(m > 0).float().mean():.2f})")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    own = _sibling_margins(visual_prompts, visual_prompt_task, visual_protos, sibling)
+    lines += ["", f"For scale, held-out visual prompts of a visual-trained policy: {own.mean():.3f} "
+                  f"({(own > 0).float().mean():.2f})."]
+    return "\n".join(lines)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--encoder", type=Path, required=True, help="the quickstart's pretrained encoder folder")
@@ -81,6 +150,7 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=20, help="evaluation episodes per task and condition")
     p.add_argument("--temperature", type=float, default=ProjectionConfig().temperature)
     p.add_argument("--modalities", nargs="+", default=["visual", "text"], choices=list(CONDITIONS))
+    p.add_argument("--offline_only", action="store_true", help="the margins table only, no training or rollouts")
     p.add_argument("--data_root", type=Path, default=Path("data"))
     p.add_argument("--out", type=Path, default=Path("outputs/benchmarks/prompt_projection"))
     args = p.parse_args()
@@ -93,6 +163,11 @@ def main() -> None:
         # the statistics from the corpus (the paper's D_O), never from evaluation prompts, as the quickstart
         fit_stats(embed_dataset(encoder, data.corpus)).save(shared / "gap_stats_corpus.safetensors")
         embed_dataset(encoder, data.demos).save(shared / "embeddings.safetensors")
+    margins = offline_margins(encoder, shared, data)
+    (shared / "margins.md").write_text(margins + "\n")
+    print(margins, flush=True)
+    if args.offline_only:
+        return
     pooled: dict[str, dict[str, dict]] = {m: {label: {} for label in CONDITIONS[m]} for m in args.modalities}
     rates: dict[str, dict[str, list[float]]] = {m: {label: [] for label in CONDITIONS[m]} for m in args.modalities}
     for seed in args.seeds:
