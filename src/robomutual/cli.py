@@ -49,6 +49,7 @@ def _verbs() -> dict[str, Verb]:
     from robomutual.experiments.report import ReportConfig, report
     from robomutual.experiments.runner import ExperimentConfig, run_experiment
     from robomutual.gap import cli as gap_cli
+    from robomutual.policy.goal_bank import GoalBankConfig, goal_bank_command
     from robomutual.policy.train import TrainConfig, train
     from robomutual.pretrain.train import PretrainConfig, pretrain
     from robomutual.serving.cli import ServeConfig, serve
@@ -60,6 +61,8 @@ def _verbs() -> dict[str, Verb]:
         "pretrain": Verb(PretrainConfig, pretrain, "DecisionNCE pretraining of the visual tower (torchrun for DDP)"),
         "embed": Verb(EmbedConfig, embed, "embedding cache: visual goal of every demo, every instruction and paraphrase"),
         "train": Verb(TrainConfig, train, "the diffusion policy on cached goal embeddings of one prompt modality"),
+        "goal-bank": Verb(GoalBankConfig, goal_bank_command, "write the goal bank (prompt projection) of a "
+                          "checkpoint saved before banks were kept"),
         "eval": Verb(EvalConfig, evaluate, "rollouts of a policy prompted with text or visual goals, with controls"),
         "experiment": Verb(ExperimentConfig, run_experiment,
                            "train and evaluate every cell of a grid file (the paper's figures); re-run to resume",

@@ -16,9 +16,10 @@ Evaluation texts (the held-out paraphrases, ``TaskSpec.eval_paraphrases``) reach
 
 from __future__ import annotations
 
+import copy
 import json
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from robomutual.embed import embed_dataset
@@ -228,7 +229,10 @@ def policy_train_config(cfg: QuickstartConfig, demos_dir: Path, embeddings_path:
                         stats_path: Path, output_dir: Path, threads: int, modality: str = "visual") -> TrainConfig:
     """The quickstart's policy training run (its budget, EMA and early-frame sampling) on goals of ``modality``;
     benchmarks reuse it to train the quickstart's policy on either modality."""
-    policy = replace(cfg.policy, train_modality=modality, gap=cfg.gap)
+    # a copy, not dataclasses.replace: replace re-runs __init__ with every field, which marks them all as set by
+    # the caller (presets.explicit_fields), so training would refuse, e.g., a frozen tower's image size it now adopts
+    policy = copy.deepcopy(cfg.policy)
+    policy.train_modality, policy.gap = modality, cfg.gap
     return TrainConfig(dataset=str(demos_dir), embeddings=str(embeddings_path), encoder_dir=str(encoder_dir),
                        gap_stats=str(stats_path), policy=policy, steps=cfg.policy_steps,
                        batch_size=cfg.policy_batch, warmup_steps=min(500, cfg.policy_steps // 10),

@@ -50,16 +50,17 @@ def native_bf16() -> bool:
 BF16_SETTINGS = ("auto", "true", "false")
 
 
-def inference_bf16(setting: str, device: torch.device | str) -> bool:
-    """``--bf16`` when acting: auto (on a CUDA GPU that computes bfloat16; never on a CPU, where a batch of one runs
-    2.6x slower in bf16 than in fp32) | true | false."""
+def inference_bf16(setting: str, device: torch.device | str, default: bool = False) -> bool:
+    """``--bf16`` when acting: auto (on a CUDA GPU that computes bfloat16 natively, compute capability 8 or more;
+    on a CPU the checkpoint's own ``default``: a batch of one runs 2.6x slower in bf16 there) | true | false."""
     if setting not in BF16_SETTINGS:
         from robomutual.errors import InputError
 
         raise InputError(f"bf16={setting!r} must be one of {BF16_SETTINGS}")
     device = torch.device(device)
     if setting == "auto":
-        return device.type == "cuda" and torch.cuda.is_bf16_supported()
+        # is_bf16_supported() also says yes where bf16 is emulated (T4, V100): ask for the capability instead
+        return torch.cuda.get_device_capability(device)[0] >= 8 if device.type == "cuda" else default
     warn_if_emulated_bf16(setting == "true", device)
     return setting == "true"
 

@@ -176,10 +176,17 @@ def test_batched_eval_plays_the_per_worker_loops_episodes(tiny_data, tmp_path, c
     settings = WorkerSettings(cfg.policy, None, 32, 8, False, None, execution,
                               projection=ProjectionConfig(projection))
     if projection != "none":  # both paths load the policy with its projector (the text prompts are projected)
+        import torch
+
         from robomutual.eval import rollout
 
-        rollout._init(settings)
-        assert rollout._state["policy"].projector is not None
+        threads = torch.get_num_threads()
+        try:
+            rollout._init(settings)
+            assert rollout._state["policy"].projector is not None
+        finally:  # what a worker keeps must not reach later tests of this process
+            rollout._state.clear()
+            torch.set_num_threads(threads)
     alone = run_episodes(jobs, settings, 1, progress=False)
     batched = run_episodes_batched(jobs, settings, 3, threads=1, progress=False)
     assert [(r.task, r.episode) for r in batched] == [(r.task, r.episode) for r in alone]
@@ -194,3 +201,7 @@ def test_batched_eval_plays_the_per_worker_loops_episodes(tiny_data, tmp_path, c
         EvalConfig(server="ws://x:1", batch_envs=4)
     with pytest.raises(InputError, match="start the server with it"):
         EvalConfig(server="ws://x:1", projection=ProjectionConfig("bank"))
+    with pytest.raises(InputError, match="start the server with it"):
+        EvalConfig(server="ws://x:1", bf16="true")
+    with pytest.raises(InputError, match="unprojected and in fp32"):
+        EvalConfig(offline=True, policy="p", prompt_dataset="d", projection=ProjectionConfig("bank"))

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch
 
+from robomutual.cli import main
 from robomutual.data.embeddings import EmbeddingSet
-from robomutual.errors import InputError
+from robomutual.errors import IncompatibleError, InputError
 from robomutual.gap.ops import memory_projection
 from robomutual.policy import Policy, TextPrompt, VisualPrompt
 from robomutual.policy.goal_bank import BANK_FILE, GoalBank, rebuild_goal_bank
@@ -16,14 +17,23 @@ from robomutual.prompt_projection import ProjectionConfig
 from tests.conftest import tiny_policy_config
 
 
-@pytest.fixture(scope="module")
-def visual_policy(tiny_data, tmp_path_factory):
-    out = tmp_path_factory.mktemp("bank_policy")
+def _trained(tiny_data, out, modality):
     run = train(TrainConfig(dataset=str(tiny_data["episodes"]), embeddings=str(tiny_data["embeddings"]),
-                            encoder_dir=str(tiny_data["encoder"]), policy=tiny_policy_config(goal_to_denoiser=True),
+                            encoder_dir=str(tiny_data["encoder"]),
+                            policy=tiny_policy_config(goal_to_denoiser=True, train_modality=modality),
                             steps=2, batch_size=8, warmup_steps=1, output_dir=out / "train", progress=False,
                             threads=1))
     return run / "checkpoints" / "last"
+
+
+@pytest.fixture(scope="module")
+def visual_policy(tiny_data, tmp_path_factory):
+    return _trained(tiny_data, tmp_path_factory.mktemp("bank_policy"), "visual")
+
+
+@pytest.fixture(scope="module")
+def text_policy(tiny_data, tmp_path_factory):
+    return _trained(tiny_data, tmp_path_factory.mktemp("bank_text_policy"), "text")
 
 
 def test_the_bank_holds_every_training_demo_goal_and_its_instruction(visual_policy, tiny_data):
@@ -35,6 +45,7 @@ def test_the_bank_holds_every_training_demo_goal_and_its_instruction(visual_poli
     assert sorted(rows) == list(range(len(emb.visual)))
     canonical = {emb.task_names[int(t)]: emb.text[i] for i, t in enumerate(emb.text_task)
                  if emb.text_is_canonical[i]}
+    assert bank.demos == [emb.visual_episode[row] for row in rows]
     for row, task in zip(rows, bank.tasks, strict=True):
         assert emb.task_names[int(emb.visual_task[row])] == task
         torch.testing.assert_close(bank.text[rows.index(row)], canonical[task].float())
@@ -46,9 +57,9 @@ def test_a_rebuilt_bank_equals_the_one_training_saved(visual_policy, tmp_path):
     copy = tmp_path / "ckpt"
     shutil.copytree(visual_policy, copy)
     (copy / BANK_FILE).unlink()
-    with pytest.raises(FileNotFoundError, match=r"python -m robomutual\.policy\.goal_bank"):
+    with pytest.raises(FileNotFoundError, match=r"robomutual goal-bank --policy="):
         Policy.from_pretrained(copy, projection=ProjectionConfig("bank"))
-    rebuild_goal_bank(copy)
+    main(["goal-bank", f"--policy={copy}"])
     saved, rebuilt = GoalBank.load(visual_policy), GoalBank.load(copy)
     torch.testing.assert_close(rebuilt.visual, saved.visual)
     torch.testing.assert_close(rebuilt.text, saved.text)
@@ -59,23 +70,48 @@ def _frames():
     return np.zeros((32, 32, 3), np.uint8), np.full((32, 32, 3), 255, np.uint8)
 
 
+@pytest.mark.parametrize("trained", ["visual", "text"])
 @pytest.mark.parametrize("mode", ["bank", "paired"])
-def test_projection_moves_only_prompts_of_the_other_modality(visual_policy, mode):
-    plain = Policy.from_pretrained(visual_policy)
-    projected = Policy.from_pretrained(visual_policy, projection=ProjectionConfig(mode, temperature=0.05))
-    bank = GoalBank.load(visual_policy)
-    text = TextPrompt("move the square to the left")
+def test_projection_moves_only_prompts_of_the_other_modality(visual_policy, text_policy, trained, mode):
+    checkpoint = visual_policy if trained == "visual" else text_policy
+    plain = Policy.from_pretrained(checkpoint)
+    projected = Policy.from_pretrained(checkpoint, projection=ProjectionConfig(mode, temperature=0.05))
+    bank = GoalBank.load(checkpoint)
+    other = "text" if trained == "visual" else "visual"
+    prompts = {"text": TextPrompt("move the square to the left"), "visual": VisualPrompt(*_frames())}
     # the policy's own modality passes unchanged
-    torch.testing.assert_close(projected.goal_vector(VisualPrompt(*_frames())), plain.goal_vector(VisualPrompt(*_frames())))
-    # a text prompt: softmax over cosines with the collapsed training goals (bank) or the demos' own texts (paired)
+    torch.testing.assert_close(projected.goal_vector(prompts[trained]), plain.goal_vector(prompts[trained]))
+    # the other: softmax over cosines with the collapsed training goals (bank) or the same demos' embeddings in the
+    # prompt's modality (paired), mixing the training goals
     with torch.no_grad():
-        values = plain.model.goal_vectors(bank.visual, "visual")
-        keys = values if mode == "bank" else plain.model.goal_vectors(bank.text, "text")
-    want = memory_projection(plain.goal_vector(text), keys, values, 0.05)
-    torch.testing.assert_close(projected.goal_vector(text), want)
-    assert not torch.allclose(want, plain.goal_vector(text))
-    # it lands inside the training goals' span: a convex mix of them, renormalised
-    assert float((projected.goal_vector(text) @ values.T).max()) > float((plain.goal_vector(text) @ values.T).max())
+        values = plain.model.goal_vectors(getattr(bank, trained), trained)
+        keys = values if mode == "bank" else plain.model.goal_vectors(getattr(bank, other), other)
+    as_is = plain.goal_vector(prompts[other])
+    want = memory_projection(as_is, keys, values, 0.05)
+    torch.testing.assert_close(projected.goal_vector(prompts[other]), want)
+    assert not torch.allclose(want, as_is)
+    # it lands nearer the training goals than the prompt as it is
+    assert float((want @ values.T).max()) > float((as_is @ values.T).max())
+
+
+def test_a_bank_is_rebuilt_only_from_the_demos_training_read(visual_policy, tiny_data, tmp_path):
+    import json
+    import shutil
+
+    import h5py
+
+    copy = tmp_path / "ckpt"
+    shutil.copytree(visual_policy, copy)
+    data = tmp_path / "episodes"
+    shutil.copytree(tiny_data["episodes"], data)
+    first = sorted(data.glob("*.hdf5"))[0]
+    with h5py.File(first, "a") as f:  # a demo regenerated since training: other actions, same name
+        actions = f["data/demo_0/actions"]
+        actions[...] = actions[...] + 0.5
+    meta = json.loads((copy / "config.json").read_text())
+    (copy / "config.json").write_text(json.dumps({**meta, "dataset": str(data)}))
+    with pytest.raises(IncompatibleError, match="is not the demo the embedding file embedded"):
+        rebuild_goal_bank(copy)
 
 
 def test_projection_is_refused_without_a_bank_and_for_a_policy_of_both_modalities(visual_policy):

@@ -124,6 +124,12 @@ class EvalConfig(RunConfig):
             raise InputError(f"control={self.control!r} is not one of {CONTROLS}")
         if self.batch_envs < 0:
             raise InputError(f"batch_envs={self.batch_envs} must be >= 0 (0: the per-worker loop)")
+        if self.offline and (self.projection.mode != "none" or self.bf16 != "auto"):
+            raise InputError("--offline judges the policy's losses with the held-out demos' own goals of both "
+                             "modalities, unprojected and in fp32: leave --projection.mode and --bf16 unset")
+        if self.server and self.bf16 != "auto":
+            raise InputError(f"--bf16={self.bf16} sets how the process holding the policy computes: start the server "
+                             "with it (`robomutual serve --bf16=...`)")
         if self.server and self.projection.mode != "none":
             raise InputError(f"--projection.mode={self.projection.mode} projects in the process that holds the "
                              "policy: start the server with it (`robomutual serve --projection.mode=...`)")

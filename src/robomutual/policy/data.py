@@ -63,6 +63,17 @@ def demo_embedding_rows(refs: list[EpisodeRef], embeddings: EmbeddingSet, datase
     return rows
 
 
+def check_fingerprint(agent_frames: np.ndarray, actions: np.ndarray, embeddings: EmbeddingSet, goal_row: int,
+                      key: str, dataset: str | Path, keys: DataKeys) -> None:
+    """Refuse a demo that is not the one the embedding file embedded under its name (``demo_fingerprint``)."""
+    if demo_fingerprint(agent_frames[0], agent_frames[-1], actions) != embeddings.visual_fingerprint[goal_row]:
+        raise IncompatibleError(f"demo {key} of {dataset} is not the demo the embedding file embedded under "
+                                "that name (its length, first/last frame or actions differ): the embeddings "
+                                "come from another dataset, or were made with other dataset keys (this read: "
+                                f"{keys.describe()}); re-run `robomutual embed --dataset={dataset}` with the "
+                                "keys training uses")
+
+
 @dataclass
 class ChunkDataset:
     agent: np.ndarray | DiskFrames  # (N, S, S, 3) uint8, every frame of every demo
@@ -110,13 +121,7 @@ class ChunkDataset:
                 raise InputError(f"{ref.path}:{ref.demo} has no wrist camera (read with {keys.describe()}); name it "
                                  "with --keys.wrist=<key>, or pass --keys.wrist=none to train a single-view policy")
             agent_frames = demo.frames("agent")
-            recorded = embeddings.visual_fingerprint[goal_row]
-            if demo_fingerprint(agent_frames[0], agent_frames[-1], demo.actions()) != recorded:
-                raise IncompatibleError(f"demo {key} of {dataset} is not the demo the embedding file embedded under "
-                                        "that name (its length, first/last frame or actions differ): the embeddings "
-                                        "come from another dataset, or were made with other dataset keys (this read: "
-                                        f"{keys.describe()}); re-run `robomutual embed --dataset={dataset}` with the "
-                                        "keys training uses")
+            check_fingerprint(agent_frames, demo.actions(), embeddings, goal_row, key, dataset, keys)
             store("agent", _resize_uint8(agent_frames, image_size))
             del agent_frames
             if not keys.single_view:

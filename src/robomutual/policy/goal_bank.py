@@ -5,7 +5,7 @@ Robo-MUTUAL closes the gap by collapse (and trains through it with corruption); 
 still arrives where no training goal ever was: on the quickstart's encoder a canonical instruction's cosine with its
 own task's mean training goal is 0.55 after centralize, where the training goals sit at 0.88. The projection of
 DeCap (Li et al., ICLR 2023; ``gap.ops.memory_projection``) replaces the prompt's goal vector with a softmax-weighted
-mix of the training goals, so it arrives among them (``docs/results.md``, "Prompt projection"):
+mix of the training goals, so it arrives among them (``docs/method.md``, "Prompt projection"):
 
 - ``bank``: the weights are the prompt's cosines with the training goals themselves (after the policy's collapse):
   only the encoder's cross-modal alignment is used, and only the goals the policy was trained on;
@@ -15,13 +15,13 @@ mix of the training goals, so it arrives among them (``docs/results.md``, "Promp
   visual-trained policy's demos have instructions where its dataset records them.
 
 ``goal_bank.safetensors``: the raw encoder embeddings of every training demo's visual goal ("visual", (M, D)) and
-its instruction ("text", (M, D)), row i for demo i, and their tasks in the header.
+its instruction ("text", (M, D)), row i for demo i, and their tasks and demo names in the header.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -42,9 +42,11 @@ class GoalBank:
     visual: torch.Tensor  # (M, D) raw visual-goal embedding of each training demo
     text: torch.Tensor  # (M, D) raw embedding of each training demo's instruction
     tasks: list[str]  # (M,) each demo's task
+    demos: list[str] = field(default_factory=list)  # (M,) each demo's name in the embedding file (provenance)
 
     def __post_init__(self) -> None:
-        if self.visual.shape != self.text.shape or self.visual.ndim != 2 or len(self.tasks) != self.visual.shape[0]:
+        if (self.visual.shape != self.text.shape or self.visual.ndim != 2 or len(self.tasks) != self.visual.shape[0]
+                or (self.demos and len(self.demos) != len(self.tasks))):
             raise InputError(f"a goal bank needs visual and text rows of one shape (M, D) and M tasks; got "
                              f"{tuple(self.visual.shape)}, {tuple(self.text.shape)} and {len(self.tasks)} tasks")
 
@@ -54,26 +56,31 @@ class GoalBank:
         goal_rows = torch.tensor([g for g, _ in rows], dtype=torch.long)
         text_rows = torch.tensor([t for _, t in rows], dtype=torch.long)
         tasks = [embeddings.task_names[int(t)] for t in embeddings.visual_task[goal_rows]]
-        return cls(embeddings.visual[goal_rows].float(), embeddings.text[text_rows].float(), tasks)
+        demos = [embeddings.visual_episode[int(g)] for g in goal_rows] if embeddings.visual_episode else []
+        return cls(embeddings.visual[goal_rows].float(), embeddings.text[text_rows].float(), tasks, demos)
 
     def save(self, folder: str | Path) -> Path:
         return write_tagged(Path(folder) / BANK_FILE, {"visual": self.visual, "text": self.text}, FORMAT_KEY,
-                            {"format_version": FORMAT_VERSION, "tasks": self.tasks})
+                            {"format_version": FORMAT_VERSION, "tasks": self.tasks, "demos": self.demos})
 
     @classmethod
     def load(cls, folder: str | Path) -> GoalBank:
         tensors, meta = read_tagged(Path(folder) / BANK_FILE, FORMAT_KEY, FORMAT_VERSION, ("visual", "text"),
-                                    "goal bank", f"`python -m robomutual.policy.goal_bank {folder}` (from the "
-                                    "training data the checkpoint records)")
-        return cls(tensors["visual"], tensors["text"], list(meta["tasks"]))
+                                    "goal bank", f"`robomutual goal-bank --policy={folder}` (from the training "
+                                    "data the checkpoint records)")
+        return cls(tensors["visual"], tensors["text"], list(meta["tasks"]), list(meta.get("demos", [])))
 
 
 def rebuild_goal_bank(checkpoint: str | Path) -> Path:
     """Write the goal bank of a checkpoint saved before banks were kept, from the dataset and embedding file its
-    config.json records (read with its recorded dataset keys): the same rows training read."""
-    from robomutual.data.episodes import index_episodes
+    config.json records (read with its recorded dataset keys; relative paths from the current folder, as training
+    read them): the same rows training read. The embedding file must come from the checkpoint's encoder and every
+    demo must be the one it embedded (fingerprints), so that a dataset regenerated or extended since training
+    cannot put demos the policy never trained on into its bank."""
+    from robomutual.data.episodes import demo_for, index_episodes
+    from robomutual.encoders.identity import EncoderIdentity
     from robomutual.policy.checkpoint import meta_keys
-    from robomutual.policy.data import demo_embedding_rows
+    from robomutual.policy.data import check_fingerprint, demo_embedding_rows
 
     checkpoint = Path(checkpoint)
     meta = json.loads((checkpoint / "config.json").read_text())
@@ -81,7 +88,17 @@ def rebuild_goal_bank(checkpoint: str | Path) -> Path:
     if not dataset or not embeddings_path:
         raise IncompatibleError(f"{checkpoint}/config.json records no training dataset and embedding file")
     embeddings = EmbeddingSet.load(embeddings_path)
-    rows = demo_embedding_rows(index_episodes(dataset, meta_keys(checkpoint)), embeddings, dataset)
+    recorded = EncoderIdentity.from_dict(meta["encoder"])
+    if embeddings.encoder != recorded:
+        raise IncompatibleError(f"{embeddings_path} was embedded by encoder {embeddings.encoder.to_dict()}, but the "
+                                f"policy in {checkpoint} was trained on {recorded.to_dict()}")
+    keys = meta_keys(checkpoint)
+    refs = index_episodes(dataset, keys)
+    rows = demo_embedding_rows(refs, embeddings, dataset)
+    for ref, (goal_row, _) in zip(refs, rows, strict=True):
+        demo = demo_for(ref)
+        check_fingerprint(demo.frames("agent"), demo.actions(), embeddings, goal_row,
+                          f"{Path(ref.path).name}:{ref.demo}", dataset, keys)
     return GoalBank.from_rows(embeddings, rows).save(checkpoint)
 
 
@@ -111,9 +128,16 @@ class PromptProjector:
         return memory_projection(goal, self.keys, self.values, self.config.temperature)
 
 
-if __name__ == "__main__":
-    import sys
+@dataclass
+class GoalBankConfig:
+    # Policy checkpoint folder saved without a goal_bank.safetensors (trained before banks were kept).
+    policy: str | None = None
 
-    if len(sys.argv) != 2:
-        raise SystemExit("usage: python -m robomutual.policy.goal_bank <policy checkpoint folder>")
-    print(f"goal bank -> {rebuild_goal_bank(sys.argv[1])}")
+
+def goal_bank_command(cfg: GoalBankConfig) -> Path:
+    """The `goal-bank` verb: ``rebuild_goal_bank`` for ``--policy``."""
+    if not cfg.policy:
+        raise InputError("--policy is required: a checkpoint folder of `robomutual train`")
+    path = rebuild_goal_bank(cfg.policy)
+    print(f"goal bank -> {path}")
+    return path

@@ -56,12 +56,13 @@ class Policy:
         """``device``: where the model and the encoder run (``runtime.resolve_device`` resolves "auto"); noise is
         drawn from a CPU generator either way, so a seed gives the same draws on any device. ``projection`` (mode
         other than none) projects prompts of the other modality into ``goal_bank``, the checkpoint's. ``bf16``:
-        autocast of the view encoders (``runtime.inference_bf16``: auto is on for GPUs with bf16, off on CPUs)."""
+        autocast of the view encoders (``runtime.inference_bf16``: auto is on for GPUs that compute bf16, the
+        checkpoint's own setting on CPUs)."""
         self.executor = ChunkExecutor(execution, ensemble_decay)
         model.reducer.stats.check_compatible(encoder.dim, encoder.identity)
         self.device = torch.device(device)
         self.model, self.encoder = model.to(self.device).eval(), encoder.to(self.device).eval()
-        self.model.inference_bf16 = inference_bf16(bf16, self.device)
+        self.model.inference_bf16 = inference_bf16(bf16, self.device, model.cfg.bf16 and model.cfg.bf16_inference)
         self.execution, self.sampler = execution, sampler
         self.projection = projection or ProjectionConfig()
         self.projector = None

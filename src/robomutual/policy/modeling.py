@@ -31,7 +31,9 @@ class RoboMutualPolicy(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.reducer = reducer
-        self.inference_bf16 = False  # bf16 autocast of the view encoders when acting (not saved: a run setting)
+        # bf16 autocast of the view encoders (and a frozen tower) when acting: the checkpoint's own setting until
+        # Policy sets it from --bf16 (a run setting, not saved)
+        self.inference_bf16 = cfg.bf16 and cfg.bf16_inference
         self.action_norm, self.state_norm = action_norm, state_norm
         if action_norm.low.numel() != cfg.action_dim or state_norm.low.numel() != cfg.state_dim:
             raise InputError(f"normalisation has {action_norm.low.numel()} action / {state_norm.low.numel()} state dims, "
@@ -67,7 +69,11 @@ class RoboMutualPolicy(nn.Module):
     def view_inputs(self, images: torch.Tensor) -> torch.Tensor:
         """uint8 (B, H, W, 3) -> what a view encoder takes: the normalised image, or the frozen tower's features."""
         x = self.prepare_images(images)
-        return self.tower(x) if self.tower is not None else x
+        if self.tower is None:
+            return x
+        # the features training caches stay fp32 (as the tower was run before); acting may autocast it (--bf16)
+        with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=not self.training and self.inference_bf16):
+            return self.tower(x).float()
 
     def batch_views(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor | None]:
         """A training batch's view inputs: its cached frozen features where it has them, else from its images
@@ -114,16 +120,17 @@ class RoboMutualPolicy(nn.Module):
     def features(self, agent: torch.Tensor, wrist: torch.Tensor | None, cond: torch.Tensor) -> torch.Tensor:
         """The views' FiLM features from their ``view_inputs`` (``wrist`` None for a single-view policy); ``cond``
         is the projected goal (``project_goal``)."""
-        # bf16 autocast speeds training up 2x on AMX CPUs, but at batch 1 (acting) it is 2.6x slower than fp32;
-        # when acting, `inference_bf16` (set by Policy from --bf16, on by default on GPUs) turns it on too
-        bf16 = (self.cfg.bf16 and (self.training or self.cfg.bf16_inference)) or (
-            not self.training and self.inference_bf16)
-        with torch.autocast(agent.device.type, dtype=torch.bfloat16, enabled=bf16):
+        with torch.autocast(agent.device.type, dtype=torch.bfloat16, enabled=self._bf16()):
             views = [self.agent_encoder(agent, cond)]
             if self.wrist_encoder is not None:
                 views.append(self.wrist_encoder(wrist, cond))
             feats = torch.cat(views, dim=-1)
         return feats.float()
+
+    def _bf16(self) -> bool:
+        # bf16 autocast speeds training up 2x on AMX CPUs, but at batch 1 (acting) it is 2.6x slower than fp32:
+        # training follows the config, acting `inference_bf16` (Policy sets it from --bf16: on GPUs by default)
+        return self.cfg.bf16 if self.training else self.inference_bf16
 
     def project_goal(self, goal: torch.Tensor) -> torch.Tensor:
         return self.goal_proj(goal)
