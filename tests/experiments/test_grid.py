@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -220,3 +221,21 @@ def test_the_stage_jobs_resources_and_template_are_its_own():
     assert stage.additional_parameters == {"account": "robots", "qos": "long"}
     assert spec.slurm.timeout_min == 90 and spec.slurm.additional_parameters["qos"] == "high"  # the groups' unchanged
     assert spec.ray.runtime_env == {"working_dir": ".", "env_vars": {"MUJOCO_GL": "egl"}}
+
+
+def test_a_suite_plans_only_the_stages_of_its_own_selected_cells(tmp_path):
+    """A selection need not be every suite x method: with ambiguous's robomutual cells and mt10's narrow ones, each
+    suite embeds with (and fits statistics for) its own cells' encoder only, as GridRunner computes them (the
+    stage job fails when the plan lists a stage the runner never marks)."""
+    from robomutual.experiments.plan import plan_grid
+    from robomutual.experiments.runner import select_cells
+
+    text = TINY_GRID.format(data=tmp_path / "data").replace('name = "tiny"', 'name = "tiny"\nsuites = ["ambiguous", "mt10"]')
+    grid = parse_grid(tomllib.loads(text))
+    cells = select_cells(grid.cells, "ambiguous/robomutual/*,mt10/narrow/*")
+    markers = {s.marker for s in plan_grid(grid, cells).stages}
+    embedded = {m for m in markers if "/embeddings_" in m}
+    assert embedded == {"shared/ambiguous/embeddings_broad.done.json", "shared/mt10/embeddings_narrow.done.json"}
+    assert {"shared/encoders/broad/done.json", "shared/encoders/narrow/done.json"} <= markers
+    everything = {s.marker for s in plan_grid(grid).stages}
+    assert "shared/mt10/embeddings_broad.done.json" in everything - markers

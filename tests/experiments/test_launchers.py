@@ -267,6 +267,10 @@ def test_slurm_submits_one_job_per_training_group_from_the_template(tmp_path, da
         again.submit(again.tasks(list(groups.values())))
     assert f"{seed0} (job 4242_0, PENDING)" in str(info.value) and seed1 not in str(info.value)
     assert "scancel 4242_0" in str(info.value) and len(list(record.iterdir())) == 1  # nothing submitted
+    # a local re-run beside the queued job would train the same policy into the same folder: refused too
+    pool = make_launcher(ExperimentConfig(grid=str(grid_file), launcher="local", workers=2), grid, root)
+    with pytest.raises(InputError, match=r"--launcher=local.*scancel 4242_0"):
+        pool.check_before_work([seed0])
     queue.write_text("4242_0 COMPLETED\n")  # ended: the re-run submits what is left
     again.submit(again.tasks([groups[seed0]]))
     assert len(list(record.iterdir())) == 2 and set(json.loads(launcher.jobs_file.read_text())) == set(groups)

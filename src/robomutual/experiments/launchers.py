@@ -215,7 +215,9 @@ class Launcher:
         raise NotImplementedError
 
     def check_before_work(self, training_ids: list[str]) -> None:
-        """Refuse, before any shared stage is computed, what this launcher cannot run (default: nothing)."""
+        """Refuse, before any shared stage is computed, what this launcher cannot run: by default a run while SLURM
+        jobs of an earlier detached submission of the grid still queue or run."""
+        refuse_while_jobs_run(Path(self.template.root) / "slurm", training_ids, launcher=self.template.launcher)
 
     def prepare_stages(self, cells: list[Cell], missing: list[Stage]) -> None:
         """Have the shared stages ``cells`` need computed before any of their groups runs: by default as a stage
@@ -522,19 +524,7 @@ class SlurmLauncher(Launcher):
         """Refuse the run while a group's job, or the stage job, from an earlier submission is still pending or
         running: a second job would train the same policy (or compute the same stage) at the same time, into the
         same folder. Nothing is submitted then."""
-        submitted = recorded_slurm_jobs(self.folder)
-        if not submitted:
-            return
-        alive = queued_slurm_jobs()
-        labels = [STAGE_JOB, *training_ids]
-        clash = sorted({(g, submitted[g]) for g in labels if submitted.get(g) in alive})
-        if clash:
-            listed = ", ".join(f"{label} (job {job}, {alive[job]})" for label, job in clash)
-            raise InputError(
-                f"{len(clash)} job(s) of an earlier submission are still queued or running: {listed}. Nothing was "
-                "submitted: wait for them (a re-run then submits only what is left) or cancel them with "
-                f"scancel {' '.join(job for _, job in clash)}"
-            )
+        refuse_while_jobs_run(self.folder, training_ids)
 
     def executor(self, parameters: dict, table: str):
         """A submitit executor for jobs of ``parameters`` (checked by submitit: a bad one is named with ``table``)."""
@@ -565,8 +555,17 @@ class SlurmLauncher(Launcher):
                                               "submitted": utc_stamp()})
             groups.update_parameters(
                 slurm_additional_parameters=after_job(self.spec.slurm.additional_parameters, self.stage_job_id))
-        with groups.batch():
-            jobs = [groups.submit(run_group, t) for t in tasks]
+        else:  # an earlier run's stage job is not this run's: --status must not show it as the current one
+            self.stage_job_file.unlink(missing_ok=True)
+        try:
+            with groups.batch():
+                jobs = [groups.submit(run_group, t) for t in tasks]
+        except Exception as exc:
+            if self.stage_job_id is None:
+                raise
+            raise InputError(f"sbatch refused the group jobs ({exc}) after the shared-stage job {self.stage_job_id} "
+                             f"was submitted: it runs alone now (and bars a re-run while it does); cancel it with "
+                             f"scancel {self.stage_job_id}, fix [launcher.slurm] and re-run") from exc
         self.job_ids = [job.job_id for job in jobs]
         submitted = json.loads(self.jobs_file.read_text()) if self.jobs_file.is_file() else {}
         submitted.update({t.training_id: job.job_id for t, job in zip(tasks, jobs, strict=True)})
@@ -615,6 +614,27 @@ class SlurmLauncher(Launcher):
 LIVE_SLURM_STATES = {"PENDING", "RUNNING", "CONFIGURING", "COMPLETING", "REQUEUED", "REQUEUE_HOLD", "REQUEUE_FED",
                      "RESIZING", "SUSPENDED", "STOPPED", "SIGNALING", "STAGE_OUT", "SPECIAL_EXIT", "RESV_DEL_HOLD",
                      "POWER_UP_NODE"}
+
+
+def refuse_while_jobs_run(folder: Path, training_ids: list[str], launcher: str = "slurm") -> None:
+    """Refuse a run while a SLURM job recorded in ``folder`` (the grid's slurm/) for one of ``training_ids``, or the
+    stage job, is still pending or running, whichever launcher the new run uses (a local re-run of a detached
+    grid would otherwise train the same policies beside its queued jobs)."""
+    submitted = recorded_slurm_jobs(folder)
+    if not submitted:
+        return
+    if launcher != "slurm" and shutil.which("squeue") is None:
+        return  # the grid folder came from a cluster: no job of it can be running on this machine
+    alive = queued_slurm_jobs()
+    labels = [STAGE_JOB, *training_ids]
+    clash = sorted({(g, submitted[g]) for g in labels if submitted.get(g) in alive})
+    if clash:
+        listed = ", ".join(f"{label} (job {job}, {alive[job]})" for label, job in clash)
+        raise InputError(
+            f"{len(clash)} SLURM job(s) of an earlier submission of this grid are still queued or running: {listed}. "
+            f"Nothing was run (--launcher={launcher}): wait for them (a re-run then does only what is left) or "
+            f"cancel them with scancel {' '.join(job for _, job in clash)}"
+        )
 
 
 def queued_slurm_jobs() -> dict[str, str]:

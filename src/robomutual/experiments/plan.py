@@ -106,8 +106,6 @@ def plan_grid(grid: Grid, cells: list[Cell] | None = None) -> Plan:
     used_suites = sorted({c.suite for c in cells}, key=grid.suites.index)
     methods = {c.method: grid.methods[c.method] for c in cells}
     encoders = sorted({"broad" if m.captions else m.encoder for m in methods.values()})
-    # what each policy trains on: its encoder's embeddings, or the captioned ones
-    kinds = sorted({"captioned" if m.captions else m.encoder for m in methods.values()})
     for suite in used_suites:
         if suite in grid.data.datasets:
             for path in {grid.data.datasets[suite], grid.data.prompt_datasets.get(suite, grid.data.datasets[suite])}:
@@ -132,13 +130,17 @@ def plan_grid(grid: Grid, cells: list[Cell] | None = None) -> Plan:
             PretrainConfig(datasets=["<corpus>"], encoder=grid.encoder.config, **grid.encoder.pretrain)
             plan.add_stage(f"encoder {kind}: pretrained {grid.encoder.pretrain['steps']} steps", marker)
     for suite in used_suites:
-        for kind in encoders:
+        # a suite's stages serve only the methods of its own cells (a selection need not be every suite x method)
+        suite_methods = [grid.methods[c.method] for c in cells if c.suite == suite]
+        suite_encoders = sorted({"broad" if m.captions else m.encoder for m in suite_methods})
+        suite_kinds = sorted({"captioned" if m.captions else m.encoder for m in suite_methods})
+        for kind in suite_encoders:
             plan.add_stage(f"embeddings: {suite} with the {kind} encoder", f"shared/{suite}/embeddings_{kind}.done.json")
-        if "captioned" in kinds:
+        if "captioned" in suite_kinds:
             _check_captioner(grid, suite)
             plan.add_stage(f"captions: {suite} ({grid.captions.captioner} captioner)",
                            f"shared/{suite}/embeddings_captioned.done.json")
-        for kind in kinds:
+        for kind in suite_kinds:
             marker = _gap_stats_marker(grid, suite, kind)
             where = f"{suite}'s embeddings" if marker.startswith(f"shared/{suite}/") else f"the {kind} encoder's corpus"
             plan.add_stage(f"gap statistics: {kind} policies, fitted on {where}", marker)

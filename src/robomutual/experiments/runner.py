@@ -576,6 +576,10 @@ def run_experiment(cfg: ExperimentConfig) -> Path:
     launcher = make_launcher(cfg, grid, root)
     if launcher is not None:  # e.g. SLURM jobs of an earlier submission still queued: refused before any work
         launcher.check_before_work(sorted({c.training_id for c in cells}))
+    else:  # the jobs of an earlier detached SLURM submission bar a local run too
+        from robomutual.experiments.launchers import refuse_while_jobs_run
+
+        refuse_while_jobs_run(root / "slurm", sorted({c.training_id for c in cells}), launcher="local")
     runner = GridRunner(grid, root, threads, cfg.progress)
     launcher_info = launcher.info if launcher else (lambda: {"launcher": "local", "workers": 1})
     # the session's time counts from here, the import's regenerated shared stages included
