@@ -15,8 +15,8 @@ evaluates each in the quickstart's protocol (held-out prompt demos, 120 steps, r
   over cross-modal cosines) and, for the text-trained policy, ``paired`` (over the training demos' visual goals);
 - for the visual-trained policy, the held-out paraphrases as they are and projected.
 
-First, offline (``margins.md``): for held-out prompts (the canonical instructions, the held-out paraphrases, the
-held-out prompt demos' visual goals), the margin of the goal vector the policy would see over the sibling task: its
+First, offline (``margins.md``): for the training paraphrases (on which the default temperature was chosen) and
+the held-out prompts (the canonical instructions, the held-out paraphrases, the held-out prompt demos' goals), the margin of the goal vector the policy would see over the sibling task: its
 cosine with its own task's mean training goal minus its cosine with the sibling's, as it is and projected, at
 several temperatures. Then it prints and writes (``results.md``, ``results.json``) each condition's success and the kept fraction
 (cross - blind) / (same - blind) with a 95% paired bootstrap interval over episodes (within each task; with several
@@ -93,7 +93,7 @@ def _sibling_margins(goals: torch.Tensor, tasks: torch.Tensor, prototypes: torch
 
 @torch.no_grad()
 def offline_margins(encoder: MultimodalEncoder, shared: Path, data: BenchmarkData,
-                    temperatures: tuple[float, ...] = (0.01, 0.02, 0.05, 0.1)) -> str:
+                    temperatures: tuple[float, ...] = (0.002, 0.005, 0.01, 0.02, 0.05)) -> str:
     """The margins table (see the module docstring) with the policy's collapse (corpus statistics, centralize)."""
     train_set = EmbeddingSet.load(shared / "embeddings.safetensors")
     reducer = GapReducer(QuickstartConfig().gap, GapStats.load(shared / "gap_stats_corpus.safetensors"))
@@ -111,6 +111,10 @@ def offline_margins(encoder: MultimodalEncoder, shared: Path, data: BenchmarkDat
                      if train_set.text_is_canonical[i]}
     texts = reduce(train_set.text[[canonical_row[i] for i in range(len(names))]], "text")
     text_task = torch.arange(len(names))
+    # the training paraphrases (in the embedding file, never evaluated): the signal the default temperature is
+    # chosen on, so that no evaluation prompt chooses it
+    trained = [i for i in range(len(train_set.instructions)) if not train_set.text_is_canonical[i]]
+    train_paraphrases, train_paraphrase_task = reduce(train_set.text[trained], "text"), train_set.text_task[trained]
     held = [(names.index(n), p) for n in names for p in specs[n].eval_paraphrases]
     paraphrases = reduce(encoder.encode_text([p for _, p in held]), "text")
     paraphrase_task = torch.tensor([i for i, _ in held])
@@ -120,6 +124,8 @@ def offline_margins(encoder: MultimodalEncoder, shared: Path, data: BenchmarkDat
     text_protos = texts  # one canonical instruction per task: its own prototype
     demo_texts = texts[goal_task]  # each training demo's instruction (the paired memory's values)
     rows = [  # (label, queries, their tasks, keys, values, prototypes of the trained modality)
+        ("training paraphrases -> visual goals (bank; selects T)", train_paraphrases, train_paraphrase_task, goals,
+         goals, visual_protos),
         ("canonical text -> visual goals (bank)", texts, text_task, goals, goals, visual_protos),
         ("held-out paraphrases -> visual goals (bank)", paraphrases, paraphrase_task, goals, goals, visual_protos),
         ("held-out visual goals -> instructions (bank)", visual_prompts, visual_prompt_task, demo_texts, demo_texts,

@@ -30,13 +30,15 @@ def test_quickstart_tiny_end_to_end(tiny_run):
     assert checks["num_prompt_demos"] == 2 and 0 <= checks["collapsed/visual_to_text_top1"] <= 1
     assert 0 <= checks["raw/visual_to_visual_family_top1"] <= 1
     assert set(checks["collapsed/visual_to_visual_family_top1_per_task"]) == {"drawer-open", "drawer-close"}
-    assert set(report["eval"]) == {"visual", "text", "paraphrase", "wrong (visual)", "blind"}
+    assert set(report["eval"]) == {"visual", "text", "paraphrase", "text, projected", "paraphrase, projected",
+                                   "wrong (visual)", "blind"}
     for label, result in report["eval"].items():
         assert result["success_any"]["n"] == 2, label
     gain = report["prompt_gain"]["visual_minus_blind"]  # estimate, low, high: the paired episodes' difference
     visual, blind = (report["eval"][c]["success_any"]["pc_success"] for c in ("visual", "blind"))
     assert gain[0] == pytest.approx(visual - blind) and gain[1] <= gain[0] <= gain[2]
-    assert set(report["prompt_gain"]) == {"visual_minus_blind", "kept_text", "kept_paraphrase"}
+    assert set(report["prompt_gain"]) == {"visual_minus_blind", "kept_text", "kept_paraphrase", "kept_text, projected",
+                                          "kept_paraphrase, projected"}
     markdown = (run_dir / "report.md").read_text()
     assert "What the prompt buys" in markdown and "Lowest task with visual prompts" in markdown
     assert "| visual |" in markdown and "| blind |" in markdown and "| centralize |" in markdown

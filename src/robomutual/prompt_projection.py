@@ -18,8 +18,9 @@ class ProjectionConfig:
     # training goals, weighted by cross-modal cosines) | paired (weighted by same-modality cosines with the
     # training demos' other-modality embeddings)
     mode: str = "none"
-    # Softmax temperature of the weights (smaller: nearer the single most similar training goal).
-    temperature: float = 0.02
+    # Softmax temperature of the weights (smaller: nearer the single most similar training goal). 0.005: where the
+    # margin of the training paraphrases over their sibling task peaks (flat from 0.002 to 0.01; docs/method.md).
+    temperature: float = 0.005
 
     def __post_init__(self) -> None:
         if self.mode not in PROJECTIONS:

@@ -6,7 +6,8 @@
 3. the gap statistics, fitted on the corpus (the paper's D_O, never the evaluation texts); the embedding cache
    of the training demos; the encoder checks on the held-out prompt demos; the gap figures;
 4. the policy, trained on VISUAL goals only;
-5. evaluation with visual prompts, text prompts, held-out paraphrases, and the wrong / blind controls;
+5. evaluation with visual prompts, text prompts, held-out paraphrases (both also projected into the policy's
+   training goals, ``robomutual.policy.goal_bank``), and the wrong / blind controls;
 6. report.md with the results table (95% Wilson intervals), the targets, and the figures.
 
 Evaluation texts (the held-out paraphrases, ``TaskSpec.eval_paraphrases``) reach nothing but evaluation.
@@ -43,20 +44,27 @@ from robomutual.pretrain.train import (
     keep_encoder_size,
     pretrain,
 )
+from robomutual.prompt_projection import ProjectionConfig
 from robomutual.runs import RunConfig, make_run_dir
 from robomutual.runtime import configure_threads, native_bf16
 
-CONDITIONS = {  # label -> (prompt kind, control, output folder)
-    "visual": ("visual", "matched", "visual"),
-    "text": ("text", "matched", "text"),
-    "paraphrase": ("paraphrase", "matched", "paraphrase"),
-    "wrong (visual)": ("visual", "wrong", "wrong_visual"),
-    "blind": ("visual", "blind", "blind"),
+CONDITIONS = {  # label -> (prompt kind, control, output folder, projection of the other modality's prompts)
+    "visual": ("visual", "matched", "visual", "none"),
+    "text": ("text", "matched", "text", "none"),
+    "paraphrase": ("paraphrase", "matched", "paraphrase", "none"),
+    # the same texts projected into the policy's training goals (robomutual.policy.goal_bank; beyond the paper)
+    "text, projected": ("text", "matched", "text_projected", "bank"),
+    "paraphrase, projected": ("paraphrase", "matched", "paraphrase_projected", "bank"),
+    "wrong (visual)": ("visual", "wrong", "wrong_visual", "none"),
+    "blind": ("visual", "blind", "blind", "none"),
 }
+# the labels whose kept fraction (cross - blind) / (visual - blind) the report shows
+CROSS_MODAL = ("text", "paraphrase", "text, projected", "paraphrase, projected")
 # The targets (issue 27), checked in the report: condition -> (what, threshold as a share of visual or absolute)
 TARGETS = {"visual": (">=", 80.0), "text": (">= x visual", 0.9), "paraphrase": (">= x visual", 0.8),
            "wrong (visual)": ("<= x visual", 0.2)}
 VISUAL_MINUS_BLIND_TARGET = 35.0  # points: what the prompt buys over no prompt
+KEPT_TARGET = 0.8  # of what the prompt buys, the share a change of modality or wording keeps (issue 28)
 TASK_TARGET = 50.0  # every task's success with visual prompts
 ENCODER_TARGETS = {"collapsed/visual_to_text_top1": 0.80, "raw/visual_to_visual_family_top1": 0.95}
 # Noise draws per observation in the policy's loss: the image encoders run once per sample, the denoiser learns from
@@ -199,12 +207,13 @@ def quickstart(cfg: QuickstartConfig) -> Path:
 
     t = _stage(5, "evaluation: " + ", ".join(CONDITIONS))
     results = {}
-    for label, (prompt, control, folder_name) in CONDITIONS.items():
+    for label, (prompt, control, folder_name, projection) in CONDITIONS.items():
         folder = evaluate(EvalConfig(policy=str(train_dir / "checkpoints" / "last"), tasks=tasks, prompt=prompt,
                                      control=control, prompt_dataset=str(prompts_dir), episodes=cfg.eval_episodes,
                                      max_steps=cfg.eval_max_steps, image_size=size, execution=cfg.eval_execution,
                                      early_stop=cfg.eval_early_stop, workers=cfg.workers, seed=cfg.seed,
-                                     output_dir=run_dir / "eval" / folder_name))
+                                     output_dir=run_dir / "eval" / folder_name,
+                                     projection=ProjectionConfig(projection)))
         results[label] = json.loads((folder / "eval_info.json").read_text())
     plot_success(results, run_dir / "success.png")
     if not cfg.eval_early_stop:
@@ -256,15 +265,16 @@ def _nan_to_none(value: object) -> object:
 def prompt_gain(results: dict[str, dict], seed: int) -> dict[str, list[float]]:
     """What the prompt buys over the blind control, with 95% paired bootstrap intervals over the episodes (every
     condition runs the same (task, episode) initial states): visual minus blind in points, and the kept fraction
-    (cross - blind) / (visual - blind) of text prompts and held-out paraphrases. A kept fraction is NaN (undefined)
+    (cross - blind) / (visual - blind) of text prompts and held-out paraphrases, as they are and projected into the
+    policy's training goals. A kept fraction is NaN (undefined)
     unless the gain's interval lies above 0: a ratio over a gain that may be 0 has no meaningful interval."""
     outcomes = {label: {(e["task"], e["episode"]): bool(e["success_any"]) for e in info["per_episode"]}
-                for label, info in results.items() if label in ("visual", "text", "paraphrase", "blind")}
+                for label, info in results.items() if label in ("visual", "blind", *CROSS_MODAL)}
     if "visual" not in outcomes or "blind" not in outcomes:
         return {}
     out = {"visual_minus_blind": list(paired_bootstrap(outcomes, lambda r: r["visual"] - r["blind"], seed=seed))}
     gain_above_zero = out["visual_minus_blind"][1] > 0
-    for label in ("text", "paraphrase"):
+    for label in CROSS_MODAL:
         if label in outcomes:
             out[f"kept_{label}"] = (list(paired_bootstrap(outcomes, kept_fraction(label, "visual", "blind"), seed=seed))
                                     if gain_above_zero else [float("nan")] * 3)
@@ -321,12 +331,14 @@ def _markdown(cfg: QuickstartConfig, report: dict, gap: dict) -> str:
         est, low, high = gain["visual_minus_blind"]
         lines.append(f"| visual minus blind (points) | {est:+.1f} | {low:+.1f} to {high:+.1f} | >= "
                      f"{VISUAL_MINUS_BLIND_TARGET:.0f}: {'met' if est >= VISUAL_MINUS_BLIND_TARGET else 'MISSED'} |")
-        for label in ("text", "paraphrase"):
+        for label in CROSS_MODAL:
             if f"kept_{label}" in gain:
                 est, low, high = gain[f"kept_{label}"]
                 shown = (f"{est:.2f} | {low:.2f} to {high:.2f}" if high == high
                          else "undefined | (visual minus blind is not above 0)")
-                lines.append(f"| kept fraction, {label}: ({label} - blind) / (visual - blind) | {shown} | |")
+                target = (f">= {KEPT_TARGET:.1f}: {'met' if est >= KEPT_TARGET else 'MISSED'}" if est == est
+                          else f">= {KEPT_TARGET:.1f}")
+                lines.append(f"| kept fraction, {label}: ({label} - blind) / (visual - blind) | {shown} | {target} |")
     worst = min(ev["visual"]["per_task"].items(), key=lambda kv: kv[1])
     lines += ["", f"Lowest task with visual prompts: {worst[0]} {worst[1]:.0f}% (target: every task >= "
                   f"{TASK_TARGET:.0f}%: {'met' if worst[1] >= TASK_TARGET else 'MISSED'})."]
