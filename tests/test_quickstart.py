@@ -105,3 +105,18 @@ def test_policy_flags_keep_the_quickstart_profile_and_noise_draws():
     frozen = parse("--policy.profile=cpu_frozen", "--policy.bf16=false")
     assert frozen.policy.backbone == "frozen" and frozen.policy.noise_samples == NOISE_SAMPLES
     assert parse("--policy.noise_samples=2").policy.noise_samples == 2
+
+
+def test_the_quickstarts_training_config_keeps_which_policy_fields_were_set():
+    """policy_train_config changes only the modality and the gap: a dataclasses.replace would mark every policy field
+    as set by the caller, and training then refuses, e.g., a frozen tower's image size it adopts otherwise."""
+    from pathlib import Path
+
+    from robomutual.presets import explicit_fields
+    from robomutual.quickstart import QuickstartConfig, policy_train_config
+
+    cfg = QuickstartConfig()
+    made = policy_train_config(cfg, *(Path(n) for n in "abcde"), 1, modality="text").policy
+    assert explicit_fields(made) == explicit_fields(cfg.policy) == {"profile", "noise_samples"}
+    assert made.train_modality == "text" and cfg.policy.train_modality == "visual" and made.gap == cfg.gap
+    assert {**vars(made), "train_modality": "visual"} == vars(cfg.policy)
