@@ -37,14 +37,15 @@ from robomutual.encoders.multimodal import MultimodalEncoder
 from robomutual.envs.benchmark_data import BenchmarkData
 from robomutual.envs.tasks import suite_tasks
 from robomutual.eval.metrics import kept_fraction, paired_bootstrap
-from robomutual.eval.run import EvalConfig, evaluate
+from robomutual.eval.prompts import other_task_in_family
+from robomutual.eval.run import evaluate
 from robomutual.gap.ops import l2_normalize, memory_projection
 from robomutual.gap.reducer import GapReducer
 from robomutual.gap.report import fit_stats
 from robomutual.gap.stats import GapStats
 from robomutual.policy.train import train
 from robomutual.prompt_projection import ProjectionConfig
-from robomutual.quickstart import QuickstartConfig, policy_train_config
+from robomutual.quickstart import QuickstartConfig, policy_eval_config, policy_train_config
 from robomutual.runtime import configure_threads
 
 # label -> (prompt, control, projection mode) per training modality; the first is the policy's own modality
@@ -63,11 +64,8 @@ def evaluate_condition(qs: QuickstartConfig, data: BenchmarkData, checkpoint: Pa
                        control: str, mode: str, episodes: int, temperature: float) -> dict:
     info_path = folder / "eval_info.json"
     if not info_path.is_file():
-        evaluate(EvalConfig(policy=str(checkpoint), prompt=prompt, control=control, prompt_dataset=str(data.prompts),
-                            episodes=episodes, max_steps=qs.eval_max_steps, image_size=qs.image_size,
-                            execution=qs.eval_execution, early_stop=qs.eval_early_stop, workers=qs.workers,
-                            seed=qs.seed, videos_per_task=0, output_dir=folder,
-                            projection=ProjectionConfig(mode, temperature)))
+        evaluate(policy_eval_config(qs, checkpoint, data.prompts, prompt, control, folder,
+                                    ProjectionConfig(mode, temperature), episodes=episodes, videos_per_task=0))
     return json.loads(info_path.read_text())
 
 
@@ -100,8 +98,7 @@ def offline_margins(encoder: MultimodalEncoder, shared: Path, data: BenchmarkDat
     prompts = embed_dataset(encoder, data.prompts, paraphrases=False)
     specs = {s.name: s for s in suite_tasks("ambiguous")}
     names = train_set.task_names
-    family = {i: specs[n].family for i, n in enumerate(names)}
-    sibling = {i: next(j for j in family if family[j] == family[i] and j != i) for i in family}
+    sibling = {i: names.index(other_task_in_family(specs[n], list(specs.values()), 0)) for i, n in enumerate(names)}
 
     def reduce(x: torch.Tensor, modality: str) -> torch.Tensor:
         return l2_normalize(reducer.collapse(x.float(), modality))

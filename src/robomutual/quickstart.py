@@ -208,12 +208,8 @@ def quickstart(cfg: QuickstartConfig) -> Path:
     t = _stage(5, "evaluation: " + ", ".join(CONDITIONS))
     results = {}
     for label, (prompt, control, folder_name, projection) in CONDITIONS.items():
-        folder = evaluate(EvalConfig(policy=str(train_dir / "checkpoints" / "last"), tasks=tasks, prompt=prompt,
-                                     control=control, prompt_dataset=str(prompts_dir), episodes=cfg.eval_episodes,
-                                     max_steps=cfg.eval_max_steps, image_size=size, execution=cfg.eval_execution,
-                                     early_stop=cfg.eval_early_stop, workers=cfg.workers, seed=cfg.seed,
-                                     output_dir=run_dir / "eval" / folder_name,
-                                     projection=ProjectionConfig(projection)))
+        folder = evaluate(policy_eval_config(cfg, train_dir / "checkpoints" / "last", prompts_dir, prompt, control,
+                                             run_dir / "eval" / folder_name, ProjectionConfig(projection), tasks=tasks))
         results[label] = json.loads((folder / "eval_info.json").read_text())
     plot_success(results, run_dir / "success.png")
     if not cfg.eval_early_stop:
@@ -249,6 +245,17 @@ def policy_train_config(cfg: QuickstartConfig, demos_dir: Path, embeddings_path:
                        save_every=cfg.policy_steps, early_frames=cfg.policy_early_frames,
                        early_fraction=cfg.policy_early_fraction, output_dir=output_dir, threads=threads,
                        seed=cfg.seed)
+
+
+def policy_eval_config(cfg: QuickstartConfig, checkpoint: Path, prompts_dir: Path, prompt: str, control: str,
+                       output_dir: Path, projection: ProjectionConfig, tasks: list[str] | None = None,
+                       **overrides: object) -> EvalConfig:
+    """The quickstart's evaluation of one condition (its episodes, steps, execution, early stop and seed), held-out
+    prompt demos from ``prompts_dir``; benchmarks reuse it with ``overrides`` (e.g. more episodes, no videos)."""
+    settings = dict(tasks=tasks, episodes=cfg.eval_episodes, max_steps=cfg.eval_max_steps, image_size=cfg.image_size,
+                    execution=cfg.eval_execution, early_stop=cfg.eval_early_stop, workers=cfg.workers, seed=cfg.seed)
+    return EvalConfig(policy=str(checkpoint), prompt=prompt, control=control, prompt_dataset=str(prompts_dir),
+                      output_dir=output_dir, projection=projection, **{**settings, **overrides})
 
 
 def _nan_to_none(value: object) -> object:

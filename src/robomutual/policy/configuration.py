@@ -136,6 +136,11 @@ class PolicyConfig:
             if int(getattr(self, name)) < 1:
                 raise InputError(f"{name}={getattr(self, name)} must be >= 1")
 
+    @property
+    def acts_in_bf16(self) -> bool:
+        """Whether the checkpoint itself asks for bf16 when acting (the default of --bf16=auto on a CPU)."""
+        return self.bf16 and self.bf16_inference
+
     def to_dict(self) -> dict:
         out = {f.name: getattr(self, f.name) for f in fields(self)}
         out["gap"] = dict(vars(self.gap))

@@ -97,7 +97,8 @@ def rebuild_goal_bank(checkpoint: str | Path) -> Path:
     rows = demo_embedding_rows(refs, embeddings, dataset)
     for ref, (goal_row, _) in zip(refs, rows, strict=True):
         demo = demo_for(ref)
-        check_fingerprint(demo.frames("agent"), demo.actions(), embeddings, goal_row,
+        # the fingerprint reads the first and last frames only: the others are not decoded
+        check_fingerprint(demo.frames("agent", [0, demo.length - 1]), demo.actions(), embeddings, goal_row,
                           f"{Path(ref.path).name}:{ref.demo}", dataset, keys)
     return GoalBank.from_rows(embeddings, rows).save(checkpoint)
 

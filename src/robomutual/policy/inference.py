@@ -62,7 +62,7 @@ class Policy:
         model.reducer.stats.check_compatible(encoder.dim, encoder.identity)
         self.device = torch.device(device)
         self.model, self.encoder = model.to(self.device).eval(), encoder.to(self.device).eval()
-        self.model.inference_bf16 = inference_bf16(bf16, self.device, model.cfg.bf16 and model.cfg.bf16_inference)
+        self.model.inference_bf16 = inference_bf16(bf16, self.device, model.cfg.acts_in_bf16)
         self.execution, self.sampler = execution, sampler
         self.projection = projection or ProjectionConfig()
         self.projector = None

@@ -33,7 +33,7 @@ class RoboMutualPolicy(nn.Module):
         self.reducer = reducer
         # bf16 autocast of the view encoders (and a frozen tower) when acting: the checkpoint's own setting until
         # Policy sets it from --bf16 (a run setting, not saved)
-        self.inference_bf16 = cfg.bf16 and cfg.bf16_inference
+        self.inference_bf16 = cfg.acts_in_bf16
         self.action_norm, self.state_norm = action_norm, state_norm
         if action_norm.low.numel() != cfg.action_dim or state_norm.low.numel() != cfg.state_dim:
             raise InputError(f"normalisation has {action_norm.low.numel()} action / {state_norm.low.numel()} state dims, "
