@@ -3,12 +3,14 @@
     python benchmarks/ladder_state.py --name rung0                      # the quickstart's budget before 2026-12-18
     python benchmarks/ladder_state.py --name rung0_k8_emaw --noise_samples 8 --ema 0.9999 --ema_power 0.75  # today's
     python benchmarks/ladder_state.py --name rung0_c16x8 --chunk 16 --execute 8
+    python benchmarks/ladder_state.py --name rung0_x0 --noise_samples 8 --ema 0.9999 --ema_power 0.75 --lr 1e-3 \\
+        --prediction sample                                            # one action head against another (--head)
 
 Replays the scripted experts from the seeds the training demos are generated with (episode_seed(seed, task,
 attempt), keeping the first ``--demos`` successful episodes of each task: the same demos as the image dataset,
-without rendering), and trains the quickstart's diffusion denoiser (residual MLP, DDPM T=25, chunk, min-max
-actions, the same steps, batch, learning-rate schedule and early-frame oversampling) on Meta-World's 39-d
-observation (hand, gripper, object poses, the goal position) plus the task as a one-hot vector (an oracle
+without rendering), and trains the quickstart's residual MLP with the package's action head (``--head``: by
+default the paper's DDPM T=25 epsilon denoiser; chunk, min-max actions, the same steps, batch, learning-rate
+schedule and early-frame oversampling) on Meta-World's 39-d observation (hand, gripper, object poses, the goal position) plus the task as a one-hot vector (an oracle
 prompt: the observation alone does not tell reach from pick-place or faucet-open from faucet-close at the
 start). No images and no encoder: where this policy fails, the demos, the action representation, the chunking or
 the episode length are at fault, not vision or prompting.
@@ -38,7 +40,7 @@ from robomutual.envs.tasks import suite_tasks
 from robomutual.eval.metrics import wilson_interval
 from robomutual.eval.run import eval_seed
 from robomutual.policy.configuration import PolicyConfig
-from robomutual.policy.diffusion import add_noise, make_scheduler
+from robomutual.policy.heads import make_head
 from robomutual.policy.networks import ResidualMLPDenoiser
 from robomutual.policy.normalization import MinMax
 from robomutual.runtime import configure_threads
@@ -74,17 +76,19 @@ def expert_demos(specs, num_demos: int, seed: int) -> list[dict]:
 
 
 class StatePolicy(torch.nn.Module):
-    """The quickstart's denoiser on (normalised 39-d observation ++ one-hot task) instead of image features."""
+    """The quickstart's residual MLP and the package's action head (``--head``) on (normalised 39-d observation ++
+    one-hot task) instead of image features."""
 
     def __init__(self, cfg: PolicyConfig, obs_dim: int, num_tasks: int, obs_norm, action_norm: MinMax,
                  head: torch.nn.Module | None = None, head_dim: int = 0):
         """``obs_norm`` has ``normalize``; the first 4 entries of an observation are the robot state (hand, gripper).
-        ``head`` (optional) maps the normalised observation to ``head_dim`` features before the denoiser."""
+        ``head`` (optional) maps the normalised observation to ``head_dim`` features before the network."""
         super().__init__()
         self.cfg, self.num_tasks, self.obs_norm, self.action_norm = cfg, num_tasks, obs_norm, action_norm
         self.head = head if head is not None else torch.nn.Identity()
-        self.denoiser = ResidualMLPDenoiser(cfg, (head_dim or obs_dim) + num_tasks)
-        self.scheduler = make_scheduler("ddpm", cfg.diffusion_steps, cfg.beta_min, cfg.beta_max)
+        self.action_head = make_head(cfg)
+        self.denoiser = ResidualMLPDenoiser(cfg, (head_dim or obs_dim) + num_tasks,
+                                            noisy_input=self.action_head.noisy_input)
 
     def inputs(self, obs: torch.Tensor, task: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = self.obs_norm.normalize(obs)
@@ -92,20 +96,17 @@ class StatePolicy(torch.nn.Module):
 
     def loss(self, obs, task, actions, generator, noise_samples: int = 1) -> torch.Tensor:
         feats, state = self.inputs(obs, task)
-        # several noise draws per observation: the denoiser sees K x the samples per (costly) observation encoding
+        # several noise draws per observation: the network sees K x the samples per (costly) observation encoding
         feats, state, actions = (x.repeat_interleave(noise_samples, 0) for x in (feats, state, actions))
-        noisy, noise, t = add_noise(self.scheduler, self.action_norm.normalize(actions), generator)
-        return (self.denoiser(feats, t, noisy, state) - noise).pow(2).mean()
+        predict = lambda t, noisy: self.denoiser(feats, t, noisy, state)  # noqa: E731
+        return self.action_head.loss(predict, self.action_norm.normalize(actions), generator).mean()
 
     @torch.no_grad()
     def sample(self, obs, task, generator) -> torch.Tensor:
         feats, state = self.inputs(obs, task)
-        scheduler = make_scheduler("ddpm", self.cfg.diffusion_steps, self.cfg.beta_min, self.cfg.beta_max)
-        scheduler.set_timesteps(self.cfg.diffusion_steps)
-        x = torch.randn(obs.shape[0], self.cfg.chunk, self.cfg.action_dim, generator=generator)
-        for t in scheduler.timesteps:
-            eps = self.denoiser(feats, torch.full((x.shape[0],), int(t)), x, state)
-            x = scheduler.step(eps, int(t), x, generator=generator).prev_sample
+        predict = lambda t, noisy: self.denoiser(feats, t, noisy, state)  # noqa: E731
+        x = self.action_head.sample(predict, obs.shape[0], (self.cfg.chunk, self.cfg.action_dim), generator,
+                                    obs.device)
         return self.action_norm.unnormalize(x.clamp(-1, 1))
 
 
@@ -121,7 +122,9 @@ def train_policy(demos, num_tasks, args, make_model=None) -> StatePolicy:
         early.append(offset + np.arange(min(n, 12)))
         offset += n
     chunk_rows, early = torch.from_numpy(np.concatenate(chunk_rows)), torch.from_numpy(np.concatenate(early))
-    cfg = PolicyConfig(profile="custom", chunk=args.chunk, action_dim=4, state_dim=4)
+    cfg = PolicyConfig(profile="custom", chunk=args.chunk, action_dim=4, state_dim=4, head=args.head,
+                       prediction=args.prediction, flow_steps=args.flow_steps, flow_time=args.flow_time,
+                       regression_loss=args.regression_loss, mlp_width=args.mlp_width, noise_samples=args.noise_samples)
     model = (make_model(cfg, obs, actions) if make_model is not None else
              StatePolicy(cfg, obs.shape[1], num_tasks, MinMax.fit(obs, "obs"), MinMax.fit(actions, "action")))
     # the demos' distinct gripper commands (the experts' are a few levels: -1, 0, 1), for --snap_gripper
@@ -150,14 +153,26 @@ def privileged(steps: list[tuple[dict, dict]]) -> torch.Tensor:
     return torch.from_numpy(np.stack([info["expert_obs"] for _, info in steps]).astype(np.float32))
 
 
-def evaluate(model: StatePolicy, specs, args, observe=privileged, render: bool = False) -> dict:
+def episode_seeds(namespace: str):
+    """(seed, task key, episode) -> the reset seed. ``evaluation``: ``robomutual eval``'s episodes (what the ladder's
+    tables and the quickstart report); ``validation``: a namespace of its own, disjoint from the demos' and the
+    evaluation's, on which a choice between recipes (the quickstart's head) is made without seeing evaluation
+    episodes."""
+    if namespace == "evaluation":
+        return eval_seed
+    return lambda seed, key, episode: episode_seed(seed, f"validate:{key}", episode)
+
+
+def evaluate(model: StatePolicy, specs, args, observe=privileged, render: bool = False,
+             namespace: str = "evaluation") -> dict:
     """Each task's episodes in lockstep; ``observe([(observation, info), ...]) -> (B, obs_dim)`` is what the policy
     sees, called only for the environments whose chunk is used up (and only those steps render their cameras)."""
+    seed_of = episode_seeds(namespace)
     g = torch.Generator().manual_seed(args.seed + 7)
     tasks, success = [], []
     for task_id, spec in enumerate(tqdm(specs, desc="evaluate", mininterval=10)):
         envs = [MetaWorldTaskEnv(spec, render_images=render, max_steps=args.max_steps) for _ in range(args.episodes)]
-        obs = [env.reset(seed=eval_seed(args.seed, spec.key, ep)) for ep, env in enumerate(envs)]
+        obs = [env.reset(seed=seed_of(args.seed, spec.key, ep)) for ep, env in enumerate(envs)]
         done, won = np.zeros(len(envs), bool), np.zeros(len(envs), bool)
         queue: list[list[np.ndarray]] = [[] for _ in envs]
         for _ in range(args.max_steps):
@@ -209,6 +224,12 @@ def common_parser(doc: str) -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--noise_samples", type=int, default=1, help="noise draws per observation in a batch")
     p.add_argument("--chunk", type=int, default=6)
+    p.add_argument("--head", default="ddpm", help="the action head (PolicyConfig.head): ddpm | flow | regression")
+    p.add_argument("--prediction", default="epsilon", help="ddpm head: epsilon | sample (x0) | v_prediction")
+    p.add_argument("--flow_steps", type=int, default=10, help="flow head: Euler steps when acting")
+    p.add_argument("--flow_time", default="uniform", help="flow head: uniform | beta noise levels in training")
+    p.add_argument("--regression_loss", default="mse", help="regression head: mse | l1")
+    p.add_argument("--mlp_width", type=int, default=256, help="width of the residual MLP")
     p.add_argument("--execute", type=int, default=0, help="steps executed per chunk (0: the whole chunk)")
     p.add_argument("--ema", type=float, default=0.0, help="EMA decay of the evaluated weights (0: off)")
     p.add_argument("--snap_gripper", action="store_true",
@@ -217,6 +238,9 @@ def common_parser(doc: str) -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=20, help="per task")
     p.add_argument("--max_steps", type=int, default=120)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--episodes_from", default="evaluation",
+                   help="comma-separated seed namespaces to evaluate on, each reported: evaluation (robomutual eval's "
+                        "episodes) | validation (disjoint from them: where a choice between recipes is made)")
     return p
 
 
@@ -235,6 +259,9 @@ def select_tasks(args: argparse.Namespace) -> list:
 def parse(p: argparse.ArgumentParser) -> argparse.Namespace:
     args = p.parse_args()
     args.execute = args.execute or args.chunk
+    args.episodes_from = args.episodes_from.split(",")
+    if not set(args.episodes_from) <= {"evaluation", "validation"}:
+        p.error(f"--episodes_from={','.join(args.episodes_from)}: each must be evaluation or validation")
     if args.ema_power > 0 and args.ema == 0:
         p.error("--ema_power needs --ema > 0 (the largest decay)")
     if not 1 <= args.execute <= args.chunk:
@@ -261,10 +288,13 @@ def main() -> None:
     t_demos = time.perf_counter() - start
     model = train_policy(demos, len(specs), args)
     t_train = time.perf_counter() - start - t_demos
-    result = {"name": args.name, **evaluate(model, specs, args), "seconds": {
-        "demos": round(t_demos), "train": round(t_train), "eval": round(time.perf_counter() - start - t_demos - t_train)},
-        "args": {k: str(v) for k, v in vars(args).items()}}
-    record(result, args.results)
+    for namespace in args.episodes_from:
+        t_eval = time.perf_counter()
+        result = {"name": args.name, "episodes_from": namespace, **evaluate(model, specs, args, namespace=namespace),
+                  "seconds": {"demos": round(t_demos), "train": round(t_train),
+                              "eval": round(time.perf_counter() - t_eval)},
+                  "args": {k: str(v) for k, v in vars(args).items()}}
+        record(result, args.results)
 
 
 if __name__ == "__main__":

@@ -86,25 +86,34 @@ def test_no_evaluation_text_reaches_the_corpus_statistics_or_policy(tiny_run):
     torch.testing.assert_close(model.reducer.visual_mean, stats.visual_mean)
 
 
-def test_policy_flags_keep_the_quickstart_profile_and_noise_draws():
-    """draccus rebuilds the policy config from the --policy.* flags alone; the quickstart's noise draws must
-    survive an unrelated policy flag, and an explicit value must win."""
+def test_policy_flags_keep_the_quickstart_profile_head_and_noise_draws():
+    """draccus rebuilds the policy config from the --policy.* flags alone; the quickstart's profile, head and the
+    head's noise draws must survive an unrelated policy flag, an explicit value must win, and another head brings
+    its own defaults."""
     from draccus.argparsing import ArgumentParser
 
-    from robomutual.quickstart import NOISE_SAMPLES, POLICY_PROFILE, QuickstartConfig
+    from robomutual.quickstart import HEAD_DEFAULTS, POLICY_HEAD, POLICY_PROFILE, QuickstartConfig
 
     def parse(*flags: str) -> QuickstartConfig:
         return ArgumentParser(QuickstartConfig).parse_args(list(flags))
 
-    assert NOISE_SAMPLES > 1
-    assert parse().policy.noise_samples == NOISE_SAMPLES
+    draws = HEAD_DEFAULTS[POLICY_HEAD["head"]]["noise_samples"]
+    default = parse().policy
+    assert {k: getattr(default, k) for k in POLICY_HEAD} == POLICY_HEAD and default.noise_samples == draws
     flagged = parse("--policy.bf16=false")
-    assert flagged.policy.noise_samples == NOISE_SAMPLES and flagged.policy.bf16 is False
+    assert flagged.policy.noise_samples == draws and flagged.policy.bf16 is False
+    assert flagged.policy.head == POLICY_HEAD["head"]
     # ... and its profile, and another profile when the caller names one
-    assert parse().policy.profile == flagged.policy.profile == POLICY_PROFILE
+    assert default.profile == flagged.policy.profile == POLICY_PROFILE
     frozen = parse("--policy.profile=cpu_frozen", "--policy.bf16=false")
-    assert frozen.policy.backbone == "frozen" and frozen.policy.noise_samples == NOISE_SAMPLES
-    assert parse("--policy.noise_samples=2").policy.noise_samples == 2
+    assert frozen.policy.backbone == "frozen" and frozen.policy.noise_samples == draws
+    # another head: its own noise draws, none of the default head's settings
+    assert HEAD_DEFAULTS["ddpm"]["noise_samples"] > 1 and HEAD_DEFAULTS["regression"]["noise_samples"] == 1
+    ddpm = parse("--policy.head=ddpm").policy
+    assert (ddpm.head, ddpm.prediction, ddpm.noise_samples) == ("ddpm", "epsilon", HEAD_DEFAULTS["ddpm"]["noise_samples"])
+    assert parse("--policy.head=ddpm", "--policy.noise_samples=2").policy.noise_samples == 2
+    regression = parse("--policy.head=regression").policy
+    assert (regression.head, regression.noise_samples) == ("regression", 1)
 
 
 def test_the_quickstarts_training_config_keeps_which_policy_fields_were_set():
@@ -113,10 +122,10 @@ def test_the_quickstarts_training_config_keeps_which_policy_fields_were_set():
     from pathlib import Path
 
     from robomutual.presets import explicit_fields
-    from robomutual.quickstart import QuickstartConfig, policy_train_config
+    from robomutual.quickstart import POLICY_HEAD, QuickstartConfig, policy_train_config
 
     cfg = QuickstartConfig()
     made = policy_train_config(cfg, *(Path(n) for n in "abcde"), 1, modality="text").policy
-    assert explicit_fields(made) == explicit_fields(cfg.policy) == {"profile", "noise_samples"}
+    assert explicit_fields(made) == explicit_fields(cfg.policy) == {"profile", "noise_samples", *POLICY_HEAD}
     assert made.train_modality == "text" and cfg.policy.train_modality == "visual" and made.gap == cfg.gap
     assert {**vars(made), "train_modality": "visual"} == vars(cfg.policy)

@@ -46,7 +46,7 @@ from robomutual.pretrain.train import (
 )
 from robomutual.prompt_projection import ProjectionConfig
 from robomutual.runs import RunConfig, make_run_dir
-from robomutual.runtime import configure_threads, native_bf16
+from robomutual.runtime import configure_threads, machine_description, matmul_gflops, native_bf16
 
 CONDITIONS = {  # label -> (prompt kind, control, output folder, projection of the other modality's prompts)
     "visual": ("visual", "matched", "visual", "none"),
@@ -60,20 +60,32 @@ CONDITIONS = {  # label -> (prompt kind, control, output folder, projection of t
 }
 # the labels whose kept fraction (cross - blind) / (visual - blind) the report shows
 CROSS_MODAL = ("text", "paraphrase", "text, projected", "paraphrase, projected")
-# The targets (issue 27), checked in the report: condition -> (what, threshold as a share of visual or absolute)
-TARGETS = {"visual": (">=", 80.0), "text": (">= x visual", 0.9), "paraphrase": (">= x visual", 0.8),
-           "wrong (visual)": ("<= x visual", 0.2)}
-VISUAL_MINUS_BLIND_TARGET = 35.0  # points: what the prompt buys over no prompt
+# The targets (issue 40), checked in the report: condition -> (what, threshold as a share of visual or absolute)
+TARGETS = {"visual": (">=", 85.0), "text": (">= x visual", 0.85), "text, projected": (">= x visual", 0.95),
+           "paraphrase, projected": (">= x visual", 0.85), "wrong (visual)": ("<= x visual", 0.15)}
+VISUAL_MINUS_BLIND_TARGET = 40.0  # points: what the prompt buys over no prompt
 KEPT_TARGET = 0.8  # of what the prompt buys, the share a change of modality or wording keeps (issue 28)
 TASK_TARGET = 50.0  # every task's success with visual prompts
+TIME_TARGET_MIN = 30.0  # the whole first run on fresh data, on a 2-core CPU in fp32
 ENCODER_TARGETS = {"collapsed/visual_to_text_top1": 0.80, "raw/visual_to_visual_family_top1": 0.95}
-# Noise draws per observation in the policy's loss: the image encoders run once per sample, the denoiser learns from
-# 8x the (noise, action) pairs; at rung 0 of the ladder this alone lifted 65.5% to 81.5% (docs/ladder.md)
-NOISE_SAMPLES = 8
 # The trained FiLM convnet. `cpu_frozen` (the encoder's own ResNet, frozen, features cached: 403 s of training instead
 # of 1192 s) matched it with visual prompts (68%) and bought more over blind (+37 vs +26 points), but kept half as
 # much of it with text prompts (kept fraction 0.35 vs 0.69; docs/ladder.md), and cross-modal transfer is the point
 POLICY_PROFILE = "cpu"
+# The action head (robomutual.policy.heads), chosen at rung 0 of the ladder on its VALIDATION episodes (a seed
+# namespace no evaluation uses; docs/ladder.md, "Action heads"): the highest success there, the cheaper head on a tie
+POLICY_HEAD = {"head": "regression"}
+# What each head's quickstart policy adds: noise draws per observation for the heads that draw noise (the image
+# encoders run once per sample, the network learns from 8x the (noise, action) pairs; at rung 0 this alone lifted the
+# epsilon head from 65.5% to 81.5%); the regression head draws none
+HEAD_DEFAULTS = {"ddpm": {"noise_samples": 8}, "flow": {"noise_samples": 8}, "regression": {"noise_samples": 1}}
+
+
+def quickstart_policy(**given: object) -> PolicyConfig:
+    """The quickstart's policy config: POLICY_PROFILE, POLICY_HEAD and the head's defaults, under the fields
+    ``given`` (a --policy.head flag takes that head's defaults; the default head's other settings are dropped)."""
+    head = {"head": given["head"]} if "head" in given else POLICY_HEAD
+    return PolicyConfig(**{"profile": POLICY_PROFILE, **head, **HEAD_DEFAULTS[head["head"]], **given})
 
 
 @dataclass
@@ -102,9 +114,9 @@ class QuickstartConfig(RunConfig):
     # "Encoder recipe"); decisionnce is DecisionNCE's settings.
     pretrain_recipe: str = "scratch"
     gap: GapConfig = field(default_factory=GapConfig)
-    # `profile` defaults to POLICY_PROFILE and `noise_samples` to NOISE_SAMPLES here (see __post_init__)
-    policy: PolicyConfig = field(default_factory=lambda: PolicyConfig(profile=POLICY_PROFILE,
-                                                                      noise_samples=NOISE_SAMPLES))
+    # `profile`, `head` and the head's `noise_samples` default to POLICY_PROFILE, POLICY_HEAD and HEAD_DEFAULTS here
+    # (see __post_init__)
+    policy: PolicyConfig = field(default_factory=quickstart_policy)
     # Policy training steps.
     policy_steps: int = 2500
     # Observations per policy training step (each with policy.noise_samples noise draws).
@@ -132,11 +144,8 @@ class QuickstartConfig(RunConfig):
 
     def __post_init__(self) -> None:
         # draccus rebuilds `policy` from the --policy.* flags alone, so a flag such as --policy.bf16=false would
-        # drop the default factory's profile and noise draws: rebuild with them unless the caller set them
-        explicit = explicit_fields(self.policy)
-        if not {"profile", "noise_samples"} <= explicit:
-            given = {name: getattr(self.policy, name) for name in explicit}
-            self.policy = PolicyConfig(**{"profile": POLICY_PROFILE, "noise_samples": NOISE_SAMPLES, **given})
+        # drop the default factory's profile, head and noise draws: rebuild with the fields the caller set on top
+        self.policy = quickstart_policy(**{name: getattr(self.policy, name) for name in explicit_fields(self.policy)})
         keep_encoder_size(self.encoder)
         if self.pretrain_recipe not in PRETRAIN_RECIPES:  # refused now, not after the data stage
             raise InputError(f"pretrain_recipe={self.pretrain_recipe!r} is not one of {tuple(PRETRAIN_RECIPES)}")
@@ -145,10 +154,11 @@ class QuickstartConfig(RunConfig):
             self.encoder = EncoderConfig(visual="small-cnn", image_size=32, small_cnn_width=8)
             self.pretrain_steps, self.pretrain_batch = 3, 4
             self.gap = GapConfig(delete_k=16)
+            head = {k: getattr(self.policy, k) for k in ("head", "prediction", "noise_samples")}  # the run's
             self.policy = PolicyConfig(profile="custom", backbone="convnet", conv_widths=(8, 16), image_size=32,
                                        chunk=4, mlp_width=64, mlp_blocks=1, diffusion_steps=5, ddim_steps=3,
                                        time_dim=32, bf16=False, channels_last=False, goal_proj_dim=16,
-                                       goal_to_denoiser=True, goal_dropout=0.1)
+                                       goal_to_denoiser=True, goal_dropout=0.1, **head)
             self.policy_steps, self.policy_batch = 2, 4
             self.eval_episodes, self.eval_max_steps = 1, 3
 
@@ -166,7 +176,9 @@ def quickstart(cfg: QuickstartConfig) -> Path:
     size = cfg.image_size
     data = BenchmarkData.at(cfg.data_root, "ambiguous", size)
     demos_dir, prompts_dir, corpus_dir = data.demos, data.prompts, data.corpus
-    report: dict[str, object] = {"seconds": {}}
+    # the machine's speed that day, beside the wall times (the same CPU runs slower when anything else runs)
+    report: dict[str, object] = {"seconds": {}, "machine": {**machine_description(),
+                                                            "fp32_matmul_gflops": round(matmul_gflops(), 1)}}
     seconds = report["seconds"]
 
     t = _stage(1, f"demos of the ambiguous suite -> {data.demos}, held-out prompt demos -> {data.prompts}, "
@@ -296,6 +308,18 @@ def _last_goal_check(train_dir: Path) -> dict[str, float] | None:
     return {k: v for k, v in checked[-1].items() if k.startswith("goal_check/") or k == "step"} if checked else None
 
 
+PREDICTION_NAMES = {"epsilon": "epsilon", "sample": "x0", "v_prediction": "v"}
+
+
+def head_name(policy: PolicyConfig) -> str:
+    """The action head as a reader names it: `ddpm` (epsilon) / `ddpm` (x0) / `flow` (10 Euler steps) / `regression`."""
+    if policy.head == "ddpm":
+        return f"`ddpm` ({PREDICTION_NAMES[policy.prediction]} prediction)"
+    if policy.head == "flow":
+        return f"`flow` ({policy.flow_steps} Euler steps)"
+    return f"`regression` ({policy.regression_loss.upper()})"
+
+
 def _target_text(label: str, rate: float, visual: float) -> str:
     if label not in TARGETS:
         return ""
@@ -311,11 +335,16 @@ def _markdown(cfg: QuickstartConfig, report: dict, gap: dict) -> str:
     ev = report["eval"]
     visual = ev["visual"]["mean_pc_success"]
     protocol = "any step, episodes end once decided" if cfg.eval_early_stop else "any step and last step"
+    total = report["seconds"]["total"] / 60
+    machine = report.get("machine") or {}
+    speed = (f" on {machine['cpu']} ({machine['cores']} cores, fp32 matmul {machine['fp32_matmul_gflops']:.0f} GFLOP/s "
+             f"at the start{', native bf16' if machine.get('native_bf16') else ', no native bf16'})" if machine else "")
     lines = ["# robomutual quickstart report", "",
-             f"Policy trained on **visual goals only** ({cfg.policy_steps} steps, profile `{cfg.policy.profile}`), "
-             f"evaluated on the `ambiguous` suite, {cfg.eval_episodes} episodes per task and condition, "
-             f"{cfg.eval_max_steps} steps, execution `{cfg.eval_execution}`, success at {protocol}. Total time "
-             f"{report['seconds']['total'] / 60:.1f} min.", "",
+             f"Policy trained on **visual goals only** ({cfg.policy_steps} steps, profile `{cfg.policy.profile}`, "
+             f"action head {head_name(cfg.policy)}), evaluated on the `ambiguous` suite, {cfg.eval_episodes} episodes "
+             f"per task and condition, {cfg.eval_max_steps} steps, execution `{cfg.eval_execution}`, success at "
+             f"{protocol}. Total time {total:.1f} min{speed} (target <= {TIME_TARGET_MIN:.0f} min on a first run: "
+             f"{'met' if total <= TIME_TARGET_MIN else 'MISSED'}; a second run reuses the data).", "",
              "## Success (mean over tasks, 95% Wilson interval over episodes)", "",
              "| prompt | success | 95% interval | episodes | vs visual | target |", "|---|---|---|---|---|---|"]
     for label, e in ev.items():

@@ -11,6 +11,7 @@ import os
 import platform
 import random
 import subprocess
+import time
 
 import numpy as np
 import torch
@@ -99,6 +100,18 @@ def machine_description() -> dict:
     machine that spent it: the same cell took 9 min on one 2-core CPU and 33 min on another."""
     return {"cpu": cpu_model(), "cores": available_cores(), "native_bf16": native_bf16(),
             "torch": torch.__version__, "gpus": gpu_names()}
+
+
+def matmul_gflops(seconds: float = 1.0, size: int = 1024) -> float:
+    """The fp32 matrix-multiply rate of this process's threads right now (GFLOP/s): the machine's speed that day,
+    printed beside a wall time (the same 2-core CPU ran 0.5-1x of its quiet speed under other load)."""
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    a @ b  # warm-up (thread pool, allocation)
+    count, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        a @ b
+        count += 1
+    return 2 * size**3 * count / (time.perf_counter() - start) / 1e9
 
 
 def gpu_names() -> list[str]:

@@ -24,6 +24,8 @@ BACKBONES = ("resnet18", "resnet34", "convnet", "frozen")
 FROZEN_ARCHS = ("resnet18", "resnet34", "resnet50")
 FROZEN_LAYERS = ("layer2", "layer3", "layer4")
 MODALITIES = ("visual", "text", "both")
+HEADS = ("ddpm", "flow", "regression")  # robomutual.policy.heads
+PREDICTIONS = ("epsilon", "sample", "v_prediction")  # diffusers' prediction_type names
 
 
 @records_explicit_fields
@@ -56,6 +58,18 @@ class PolicyConfig:
     action_dim: int = 4
     # Actions predicted per call (the action chunk).
     chunk: int = 6
+    # The action head (robomutual.policy.heads): ddpm (diffusion with diffusers' DDPM / DDIM, the paper's) | flow
+    # (flow matching, Euler steps) | regression (the chunk in one deterministic pass: for unimodal data such as
+    # scripted experts; it averages the modes of human demos, docs/method.md)
+    head: str = "ddpm"
+    # ddpm head: what the network predicts: epsilon (the paper's) | sample (the clean chunk x0) | v_prediction
+    prediction: str = "epsilon"
+    # flow head: Euler steps from noise to the chunk when acting
+    flow_steps: int = 10
+    # flow head: how training draws the noise level s: uniform | beta (Beta(1.5, 1), pi0's, noisier levels more often)
+    flow_time: str = "uniform"
+    # regression head: mse | l1 (ACT's)
+    regression_loss: str = "mse"
     # Width of the residual-MLP denoiser.
     mlp_width: int = 256
     # Residual blocks of the denoiser.
@@ -111,6 +125,7 @@ class PolicyConfig:
             raise InputError(f"train_modality={self.train_modality!r} is not one of {MODALITIES}")
         if self.sampler not in ("ddpm", "ddim"):
             raise InputError(f"sampler={self.sampler!r} must be 'ddpm' or 'ddim'")
+        self._check_head()
         if self.augment not in ("rrc", "shift", "none"):
             raise InputError(f"augment={self.augment!r} must be 'rrc', 'shift' or 'none'")
         if not 0.0 <= self.goal_dropout < 1.0:
@@ -135,6 +150,25 @@ class PolicyConfig:
         for name in ("chunk", "diffusion_steps", "mlp_blocks", "image_size", "noise_samples"):
             if int(getattr(self, name)) < 1:
                 raise InputError(f"{name}={getattr(self, name)} must be >= 1")
+
+    def _check_head(self) -> None:
+        if self.head not in HEADS:
+            raise InputError(f"head={self.head!r} is not one of {HEADS}")
+        if self.prediction not in PREDICTIONS:
+            raise InputError(f"prediction={self.prediction!r} is not one of {PREDICTIONS}")
+        if self.flow_time not in ("uniform", "beta"):
+            raise InputError(f"flow_time={self.flow_time!r} must be 'uniform' or 'beta'")
+        if self.regression_loss not in ("mse", "l1"):
+            raise InputError(f"regression_loss={self.regression_loss!r} must be 'mse' or 'l1'")
+        if int(self.flow_steps) < 1:
+            raise InputError(f"flow_steps={self.flow_steps} must be >= 1")
+        # settings of another head are refused rather than ignored
+        if self.head != "ddpm" and (self.prediction != "epsilon" or self.sampler != "ddpm"):
+            raise InputError(f"prediction={self.prediction!r} / sampler={self.sampler!r} belong to the ddpm head; "
+                             f"head={self.head!r} takes neither (leave them at their defaults)")
+        if self.head == "regression" and int(self.noise_samples) != 1:
+            raise InputError(f"noise_samples={self.noise_samples}: the regression head draws no noise, so every "
+                             f"copy of a sample would give the same loss; set noise_samples=1")
 
     @property
     def acts_in_bf16(self) -> bool:

@@ -1,7 +1,7 @@
 """Diffusion over action chunks with diffusers' schedulers and the discrete VP beta schedule of IDQL.
 
 beta_t = 1 - exp(-b_min / T - (b_max - b_min) (2t - 1) / (2 T^2)),  t = 1..T   (T = 25, b_min 0.1, b_max 10)
-Training: DDPM epsilon prediction. Sampling: DDPM ancestral over all T steps, or DDIM over fewer; samples
+Training: DDPM with epsilon (the paper's), x0 or v prediction (policy.heads). Sampling: DDPM ancestral over all T steps, or DDIM over fewer; samples
 clipped to [-1, 1] (actions are min-max normalised to that range).
 """
 
@@ -18,10 +18,12 @@ def vp_betas(steps: int, beta_min: float, beta_max: float) -> np.ndarray:
     return 1.0 - alpha
 
 
-def make_scheduler(kind: str, steps: int, beta_min: float, beta_max: float):
+def make_scheduler(kind: str, steps: int, beta_min: float, beta_max: float, prediction: str = "epsilon"):
+    """A diffusers DDPM / DDIM scheduler on the VP schedule; ``prediction`` is its prediction_type (epsilon |
+    sample | v_prediction)."""
     betas = vp_betas(steps, beta_min, beta_max)
     common = {"num_train_timesteps": steps, "trained_betas": betas.tolist(), "clip_sample": True,
-              "clip_sample_range": 1.0, "prediction_type": "epsilon"}
+              "clip_sample_range": 1.0, "prediction_type": prediction}
     if kind == "ddpm":
         return DDPMScheduler(**common, variance_type="fixed_small")
     # "trailing" starts at the noisiest step T-1 (24, 21, ..., 1 for T=25, 10 steps). "leading" (diffusers'

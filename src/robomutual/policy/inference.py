@@ -27,6 +27,7 @@ from robomutual.errors import InputError
 from robomutual.policy.checkpoint import load_policy
 from robomutual.policy.execution import ChunkExecutor
 from robomutual.policy.goal_bank import GoalBank, PromptProjector
+from robomutual.policy.heads import check_sampler
 from robomutual.policy.modeling import RoboMutualPolicy
 from robomutual.prompt_projection import ProjectionConfig
 from robomutual.runtime import inference_bf16
@@ -58,6 +59,7 @@ class Policy:
         other than none) projects prompts of the other modality into ``goal_bank``, the checkpoint's. ``bf16``:
         autocast of the view encoders (``runtime.inference_bf16``: auto is on for GPUs that compute bf16, the
         checkpoint's own setting on CPUs)."""
+        check_sampler(model.cfg, sampler)
         self.executor = ChunkExecutor(execution, ensemble_decay)
         model.reducer.stats.check_compatible(encoder.dim, encoder.identity)
         self.device = torch.device(device)

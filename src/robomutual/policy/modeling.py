@@ -1,8 +1,9 @@
-"""``RoboMutualPolicy``: observation + goal embedding -> action chunk, by diffusion.
+"""``RoboMutualPolicy``: observation + goal embedding -> action chunk, through the configured action head.
 
 goal embedding (cache or encoder) -> GapReducer (collapse; corrupt when training; normalise) -> [goal dropout to
 a learned null goal] -> [projection + LayerNorm] -> FiLM in both view encoders -> features ++ state [++ goal] ->
-residual-MLP denoiser -> DDPM / DDIM over a chunk of normalised actions.
+residual MLP -> the action head (``policy.heads``: DDPM / DDIM, flow matching, or chunk regression) over a chunk of
+normalised actions.
 
 With ``backbone='frozen'`` each view first passes through ``tower`` (the encoder's ResNet, frozen), whose output a
 training run computes once per frame (``view_inputs``; batches then carry ``agent_features`` / ``wrist_features``
@@ -21,7 +22,7 @@ from robomutual.encoders.visual import IMAGENET_MEAN, IMAGENET_STD
 from robomutual.errors import InputError
 from robomutual.gap.reducer import GapReducer
 from robomutual.policy.configuration import PolicyConfig
-from robomutual.policy.diffusion import add_noise, make_scheduler
+from robomutual.policy.heads import check_sampler, make_head
 from robomutual.policy.networks import FrozenTower, GoalProjection, ResidualMLPDenoiser, image_encoder
 from robomutual.policy.normalization import MinMax
 
@@ -49,10 +50,12 @@ class RoboMutualPolicy(nn.Module):
         # a single-view policy (a dataset with one camera) has no wrist encoder and ignores a wrist image it is given
         self.wrist_encoder = image_encoder(cfg, cond, frozen_shape) if cfg.wrist_view else None
         views = 2 if cfg.wrist_view else 1
-        self.denoiser = ResidualMLPDenoiser(cfg, views * self.agent_encoder.out_dim, cond if cfg.goal_to_denoiser else 0)
+        self.head = make_head(cfg)
+        # named `denoiser` whatever the head (the regression head's reads no noise): checkpoints keep their keys
+        self.denoiser = ResidualMLPDenoiser(cfg, views * self.agent_encoder.out_dim, cond if cfg.goal_to_denoiser else 0,
+                                            noisy_input=self.head.noisy_input)
         self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
-        self.train_scheduler = make_scheduler("ddpm", cfg.diffusion_steps, cfg.beta_min, cfg.beta_max)
 
     # --- inputs --------------------------------------------------------------------------------------
     def prepare_images(self, images: torch.Tensor) -> torch.Tensor:
@@ -135,18 +138,23 @@ class RoboMutualPolicy(nn.Module):
     def project_goal(self, goal: torch.Tensor) -> torch.Tensor:
         return self.goal_proj(goal)
 
-    def denoise(self, feats: torch.Tensor, t: torch.Tensor, noisy: torch.Tensor, state: torch.Tensor,
+    def denoise(self, feats: torch.Tensor, t: torch.Tensor | None, noisy: torch.Tensor | None, state: torch.Tensor,
                 cond: torch.Tensor) -> torch.Tensor:
         return self.denoiser(feats, t, noisy, state, cond if self.cfg.goal_to_denoiser else None)
 
+    def predictor(self, feats: torch.Tensor, state: torch.Tensor, cond: torch.Tensor):
+        """The network with its conditioning bound, as the head calls it: (t, noisy chunk) -> output."""
+        return lambda t, noisy: self.denoise(feats, t, noisy, state, cond)
+
     # --- training ------------------------------------------------------------------------------------
     def compute_loss(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
-        """Epsilon-prediction MSE on one batch: agent/wrist uint8 images, state, action chunk, goal embedding."""
+        """The head's loss on one batch: agent/wrist uint8 images, state, action chunk, goal embedding."""
         return self.per_sample_loss(batch, generator).mean()
 
     def per_sample_loss(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None,
                         goal: torch.Tensor | None = None) -> torch.Tensor:
-        """(B,) epsilon MSE per sample; ``goal`` overrides the batch's goal with already reduced vectors."""
+        """(B,) the head's loss per sample (averaged over its noise draws); ``goal`` overrides the batch's goal with
+        already reduced vectors."""
         if goal is None:
             goal = self.drop_goals(self.goal_vectors(batch["goal"], batch["goal_is_text"], generator), generator)
         cond = self.project_goal(goal)
@@ -158,9 +166,7 @@ class RoboMutualPolicy(nn.Module):
             # K noise draws per observation: the denoiser learns from K x the samples per image encoding (the costly
             # part of a step), and the encoder's gradient averages over K noise levels
             feats, state, cond, x0 = (x.repeat_interleave(k, 0) for x in (feats, state, cond, x0))
-        noisy, noise, t = add_noise(self.train_scheduler, x0, generator)
-        eps = self.denoise(feats, t, noisy, state, cond)
-        return (eps - noise).pow(2).flatten(1).mean(1).view(-1, k).mean(1)
+        return self.head.loss(self.predictor(feats, state, cond), x0, generator).view(-1, k).mean(1)
 
     def forward(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
         return self.compute_loss(batch, generator)
@@ -175,33 +181,18 @@ class RoboMutualPolicy(nn.Module):
         ``generator`` may be one per row (a sequence of B): each row then draws its initial noise and its DDPM
         step noise from its own generator, in the order and shapes a batch of one draws them, so a row's
         chunk does not depend on the other rows of its batch (the policy server batches clients this way).
+        ``sampler`` (ddpm | ddim) overrides the ddpm head's; other heads refuse it.
         """
-        sampler = sampler or self.cfg.sampler
+        check_sampler(self.cfg, sampler)
         device = self.pixel_mean.device  # the model's: inputs come from numpy on the CPU
         agent, state, goal = agent.to(device), state.to(device), goal.to(device)
         wrist = None if wrist is None or self.wrist_encoder is None else wrist.to(device)
-        rows = list(generator) if isinstance(generator, Sequence) else None
-        if rows is not None and len(rows) != agent.shape[0]:
-            raise InputError(f"{len(rows)} generators for a batch of {agent.shape[0]}: give one per row or one in all")
-        scheduler = make_scheduler(sampler, self.cfg.diffusion_steps, self.cfg.beta_min, self.cfg.beta_max)
-        scheduler.set_timesteps(self.cfg.ddim_steps if sampler == "ddim" else self.cfg.diffusion_steps)
+        if isinstance(generator, Sequence) and len(generator) != agent.shape[0]:
+            raise InputError(f"{len(generator)} generators for a batch of {agent.shape[0]}: give one per row or one "
+                             f"in all")
         cond = self.project_goal(goal)
         feats = self.features(self.view_inputs(agent), self.wrist_inputs(wrist), cond)
         state = self.state_norm.normalize(state)
-        shape = (self.cfg.chunk, self.cfg.action_dim)
-        if rows is None:
-            where = generator.device if generator is not None else agent.device
-            x = torch.randn(agent.shape[0], *shape, generator=generator, device=where).to(agent.device)
-        else:
-            x = torch.cat([torch.randn(1, *shape, generator=g, device=g.device).to(agent.device) for g in rows])
-        for t in scheduler.timesteps:
-            steps = torch.full((x.shape[0],), int(t), device=x.device)
-            eps = self.denoise(feats, steps, x, state, cond)  # fp32: bf16 makes the small MLP slower on CPU
-            # DDPM draws its step noise from `generator` (diffusers moves CPU draws to the sample's device);
-            # DDIM with eta=0 draws none
-            if rows is not None and sampler == "ddpm":
-                x = torch.cat([scheduler.step(eps[i:i + 1], int(t), x[i:i + 1], generator=g).prev_sample
-                               for i, g in enumerate(rows)])
-            else:
-                x = scheduler.step(eps, int(t), x, generator=None if rows is not None else generator).prev_sample
+        x = self.head.sample(self.predictor(feats, state, cond), agent.shape[0], (self.cfg.chunk, self.cfg.action_dim),
+                             list(generator) if isinstance(generator, Sequence) else generator, agent.device, sampler)
         return self.action_norm.unnormalize(x.clamp(-1, 1))

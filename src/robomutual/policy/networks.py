@@ -215,21 +215,27 @@ class ResidualMLPDenoiser(nn.Module):
     """eps(features, time, noisy chunk, state[, goal]): residual MLP (IDQL's LN-ResNet).
 
     ``goal_dim`` > 0 adds the (projected) goal to the input: a direct path from the prompt to the actions,
-    beside FiLM, for the first steps of an episode where the images of two tasks are identical.
+    beside FiLM, for the first steps of an episode where the images of two tasks are identical. With
+    ``noisy_input`` false (the regression head) the network reads neither a time nor a noisy chunk: it maps the
+    observation and goal to the chunk itself.
     """
 
-    def __init__(self, cfg: PolicyConfig, feature_dim: int, goal_dim: int = 0) -> None:
+    def __init__(self, cfg: PolicyConfig, feature_dim: int, goal_dim: int = 0, noisy_input: bool = True) -> None:
         super().__init__()
-        self.time = FourierTimeEmbedding(cfg.time_fourier_dim, cfg.time_fourier_std, cfg.time_dim)
-        in_dim = feature_dim + cfg.time_dim + cfg.chunk * cfg.action_dim + cfg.state_dim + goal_dim
+        self.time = FourierTimeEmbedding(cfg.time_fourier_dim, cfg.time_fourier_std, cfg.time_dim) if noisy_input else None
+        in_dim = feature_dim + cfg.state_dim + goal_dim
+        if noisy_input:
+            in_dim += cfg.time_dim + cfg.chunk * cfg.action_dim
         self.inp = nn.Linear(in_dim, cfg.mlp_width)
         self.blocks = nn.Sequential(*[ResidualBlock(cfg.mlp_width, cfg.mlp_expansion, cfg.dropout)
                                       for _ in range(cfg.mlp_blocks)])
         self.out = nn.Sequential(nn.Mish(), nn.Linear(cfg.mlp_width, cfg.chunk * cfg.action_dim))
         self.chunk, self.action_dim = cfg.chunk, cfg.action_dim
 
-    def forward(self, features: torch.Tensor, t: torch.Tensor, noisy: torch.Tensor, state: torch.Tensor,
+    def forward(self, features: torch.Tensor, t: torch.Tensor | None, noisy: torch.Tensor | None, state: torch.Tensor,
                 goal: torch.Tensor | None = None) -> torch.Tensor:
-        parts = [features, self.time(t), noisy.flatten(1), state] + ([goal] if goal is not None else [])
-        x = torch.cat(parts, dim=-1)
+        if (self.time is None) != (t is None) or (t is None) != (noisy is None):
+            raise ValueError("a diffusion / flow network takes t and the noisy chunk; a regression network neither")
+        parts = [features] + ([self.time(t), noisy.flatten(1)] if self.time is not None else []) + [state]
+        x = torch.cat(parts + ([goal] if goal is not None else []), dim=-1)
         return self.out(self.blocks(self.inp(x))).view(-1, self.chunk, self.action_dim)

@@ -99,12 +99,16 @@ class PolicyEngine:
 
         model = self.policy.model
         cfg = model.cfg
-        sampler = self.policy.sampler or cfg.sampler
+        # the ddpm head's sampler; a flow head takes flow_steps Euler steps, a regression head one pass
+        sampler = (self.policy.sampler or cfg.sampler) if cfg.head == "ddpm" else None
+        steps = {"ddpm": cfg.ddim_steps if sampler == "ddim" else cfg.diffusion_steps, "flow": cfg.flow_steps,
+                 "regression": 0}[cfg.head]
         return {
             # the checkpoint's last folders only: an absolute path tells a client about the server's file system
             "policy": {"checkpoint": "/".join(self.checkpoint.resolve().parts[1:][-3:]), "checkpoint_id": self._id,
-                       "encoder": self.policy.encoder.identity.to_dict(), "sampler": sampler,
-                       "denoising_steps": cfg.ddim_steps if sampler == "ddim" else cfg.diffusion_steps,
+                       "encoder": self.policy.encoder.identity.to_dict(), "head": cfg.head,
+                       "prediction": cfg.prediction if cfg.head == "ddpm" else None, "sampler": sampler,
+                       "denoising_steps": steps,
                        "default_seed": self.seed, "train_modality": cfg.train_modality,
                        "projection": asdict(self.projection), "bf16": self.policy.model.inference_bf16},
             "observation": observation_spec(cfg.image_size, cfg.state_dim, cfg.wrist_view),
