@@ -105,12 +105,14 @@ def main() -> None:
                  for view in ("agentview", "wrist")]
         return torch.cat([state, *views], -1)
 
-    result = {"name": args.name, "layer": args.layer, "feature_dim": feature_dim,
-              **evaluate(model, specs, args, observe, render=True),
-              "seconds": {"cache": round(t_cache), "train": round(t_train),
-                          "eval": round(time.perf_counter() - start - t_cache - t_train)},
-              "args": {k: str(v) for k, v in vars(args).items()}}
-    record(result, args.results)
+    for namespace in args.episodes_from:
+        t_eval = time.perf_counter()
+        result = {"name": args.name, "episodes_from": namespace, "layer": args.layer, "feature_dim": feature_dim,
+                  **evaluate(model, specs, args, observe, render=True, namespace=namespace),
+                  "seconds": {"cache": round(t_cache), "train": round(t_train),
+                              "eval": round(time.perf_counter() - t_eval)},
+                  "args": {k: str(v) for k, v in vars(args).items()}}
+        record(result, args.results)
 
 
 if __name__ == "__main__":

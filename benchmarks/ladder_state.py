@@ -278,10 +278,33 @@ def record(result: dict, path: Path) -> None:
         f.write(json.dumps(result) + "\n")
 
 
+HEAD_FLAGS = ("head", "prediction", "regression_loss", "flow_time", "mlp_width", "noise_samples")
+
+
+def choose(results: Path, names: list[str]) -> dict:
+    """The rule that picks among finished runs (the quickstart's head): the highest success on VALIDATION episodes,
+    the shorter training on a tie; evaluation episodes are never read. Returns the chosen run's validation record."""
+    runs = [json.loads(line) for line in results.read_text().splitlines()]
+    found = {r["name"]: r for r in runs if r.get("episodes_from") == "validation" and r["name"] in names}
+    missing = sorted(set(names) - set(found))
+    if missing:
+        raise SystemExit(f"--choose: no validation result for {missing} in {results} (run them with "
+                         f"--episodes_from validation)")
+    return max(found.values(), key=lambda r: (r["pc_success"], -r["seconds"]["train"]))
+
+
 def main() -> None:
     p = common_parser(__doc__)
     p.add_argument("--results", type=Path, default=Path("outputs/benchmarks/ladder_state/results.jsonl"))
+    p.add_argument("--choose", default=None,
+                   help="comma-separated run names already in --results: print the one with the highest validation "
+                        "success (the shorter training on a tie) and exit; --name is then only a label")
     args = parse(p)
+    if args.choose:
+        chosen = choose(args.results, args.choose.split(","))
+        print(f"chosen: {chosen['name']} ({chosen['pc_success']:.1f}% on validation episodes; "
+              f"head flags: {json.dumps({k: chosen['args'][k] for k in HEAD_FLAGS})})")
+        return
     specs = select_tasks(args)
     start = time.perf_counter()
     demos = expert_demos(specs, args.demos, args.seed)

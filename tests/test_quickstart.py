@@ -113,7 +113,7 @@ def test_policy_flags_keep_the_quickstart_profile_head_and_noise_draws():
     assert (ddpm.head, ddpm.prediction, ddpm.noise_samples) == ("ddpm", "epsilon", HEAD_DEFAULTS["ddpm"]["noise_samples"])
     assert parse("--policy.head=ddpm", "--policy.noise_samples=2").policy.noise_samples == 2
     regression = parse("--policy.head=regression").policy
-    assert (regression.head, regression.noise_samples) == ("regression", 1)
+    assert (regression.head, regression.noise_samples, regression.mlp_width) == ("regression", 1, 512)
 
 
 def test_the_quickstarts_training_config_keeps_which_policy_fields_were_set():
@@ -122,10 +122,11 @@ def test_the_quickstarts_training_config_keeps_which_policy_fields_were_set():
     from pathlib import Path
 
     from robomutual.presets import explicit_fields
-    from robomutual.quickstart import POLICY_HEAD, QuickstartConfig, policy_train_config
+    from robomutual.quickstart import HEAD_DEFAULTS, POLICY_HEAD, QuickstartConfig, policy_train_config
 
     cfg = QuickstartConfig()
     made = policy_train_config(cfg, *(Path(n) for n in "abcde"), 1, modality="text").policy
-    assert explicit_fields(made) == explicit_fields(cfg.policy) == {"profile", "noise_samples", *POLICY_HEAD}
+    assert explicit_fields(made) == explicit_fields(cfg.policy) == {"profile", *POLICY_HEAD,
+                                                                     *HEAD_DEFAULTS[POLICY_HEAD["head"]]}
     assert made.train_modality == "text" and cfg.policy.train_modality == "visual" and made.gap == cfg.gap
     assert {**vars(made), "train_modality": "visual"} == vars(cfg.policy)

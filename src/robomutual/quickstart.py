@@ -74,11 +74,12 @@ ENCODER_TARGETS = {"collapsed/visual_to_text_top1": 0.80, "raw/visual_to_visual_
 POLICY_PROFILE = "cpu"
 # The action head (robomutual.policy.heads), chosen at rung 0 of the ladder on its VALIDATION episodes (a seed
 # namespace no evaluation uses; docs/ladder.md, "Action heads"): the highest success there, the cheaper head on a tie
-POLICY_HEAD = {"head": "regression"}
+POLICY_HEAD = {"head": "regression", "regression_loss": "l1"}
 # What each head's quickstart policy adds: noise draws per observation for the heads that draw noise (the image
 # encoders run once per sample, the network learns from 8x the (noise, action) pairs; at rung 0 this alone lifted the
-# epsilon head from 65.5% to 81.5%); the regression head draws none
-HEAD_DEFAULTS = {"ddpm": {"noise_samples": 8}, "flow": {"noise_samples": 8}, "regression": {"noise_samples": 1}}
+# epsilon head from 65.5% to 81.5%); the regression head draws none and is a 512-wide MLP, as measured at rung 0
+HEAD_DEFAULTS = {"ddpm": {"noise_samples": 8}, "flow": {"noise_samples": 8},
+                 "regression": {"noise_samples": 1, "mlp_width": 512}}
 
 
 def quickstart_policy(**given: object) -> PolicyConfig:
