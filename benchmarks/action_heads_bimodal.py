@@ -33,13 +33,15 @@ from robomutual.runtime import configure_threads
 HEADS = {"ddpm (epsilon)": {"head": "ddpm"}, "ddpm (x0)": {"head": "ddpm", "prediction": "sample"},
          "flow": {"head": "flow"}, "regression": {"head": "regression"}}
 START, GOAL, RADIUS, SPEED = np.array([0.0, -1.0]), np.array([0.0, 1.0]), 0.35, 0.08
+# every demo and episode starts within this of START, whichever side its demo goes: the start says nothing of the side
+START_NOISE = 0.01
 
 
 def expert_episode(rng: np.random.Generator, max_steps: int) -> tuple[np.ndarray, np.ndarray]:
     """(positions, actions) of one demo: round the obstacle by a waypoint on a side drawn by a coin, then up."""
     side = rng.choice([-1.0, 1.0])
     waypoint = np.array([side * (RADIUS + 0.25), 0.0])
-    p = START + rng.uniform(-0.05, 0.05, 2)
+    p = START + rng.uniform(-START_NOISE, START_NOISE, 2)
     positions, actions = [], []
     for _ in range(max_steps):
         target = waypoint if p[1] < -0.02 else GOAL
@@ -89,7 +91,7 @@ def train(settings: dict, obs: torch.Tensor, chunks: torch.Tensor, args: argpars
 def rollout(cfg: PolicyConfig, head, net, args: argparse.Namespace) -> dict:
     """All episodes in lockstep; an episode fails when it enters the obstacle or runs out of steps."""
     rng = np.random.default_rng(args.seed + 1)
-    p = START + rng.uniform(-0.05, 0.05, (args.episodes, 2))
+    p = START + rng.uniform(-START_NOISE, START_NOISE, (args.episodes, 2))
     done, won, hit = np.zeros(args.episodes, bool), np.zeros(args.episodes, bool), np.zeros(args.episodes, bool)
     side = np.zeros(args.episodes)  # the x where an episode crossed y = 0
     g = torch.Generator().manual_seed(args.seed + 2)
