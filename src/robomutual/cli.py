@@ -49,7 +49,7 @@ def _verbs() -> dict[str, Verb]:
     from robomutual.experiments.report import ReportConfig, report
     from robomutual.experiments.runner import ExperimentConfig, run_experiment
     from robomutual.gap import cli as gap_cli
-    from robomutual.policy.goal_bank import GoalBankConfig, goal_bank_command
+    from robomutual.policy.bank_rebuild import GoalBankConfig, goal_bank_command
     from robomutual.policy.train import TrainConfig, train
     from robomutual.pretrain.train import PretrainConfig, pretrain
     from robomutual.serving.cli import ServeConfig, serve

@@ -10,7 +10,7 @@ import pytest
 pytest.importorskip("libero.libero", reason="the `libero` extra is not installed: pip install 'robomutual[libero]'")
 
 from robomutual.envs.factory import make_env
-from robomutual.envs.libero_env import PROTOCOLS, libero_task_list
+from robomutual.envs.libero_suites import PROTOCOLS, libero_task_list
 from robomutual.envs.tasks import get_task, suite_tasks
 from robomutual.errors import InputError
 

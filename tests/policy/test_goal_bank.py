@@ -11,7 +11,8 @@ from robomutual.data.embeddings import EmbeddingSet
 from robomutual.errors import IncompatibleError, InputError
 from robomutual.gap.ops import memory_projection
 from robomutual.policy import Policy, TextPrompt, VisualPrompt
-from robomutual.policy.goal_bank import BANK_FILE, GoalBank, rebuild_goal_bank
+from robomutual.policy.bank_rebuild import rebuild_goal_bank
+from robomutual.policy.goal_bank import BANK_FILE, GoalBank
 from robomutual.policy.train import TrainConfig, train
 from robomutual.prompt_projection import ProjectionConfig
 from tests.conftest import tiny_policy_config

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from functools import cache
 from importlib import resources
 
+from robomutual.envs.libero_suites import LIBERO_SUITES, PROTOCOLS, libero_task_list
 from robomutual.errors import InputError
 
 SUITES = ("ambiguous", "mt10", "mt50")
@@ -19,7 +20,6 @@ SUITES = ("ambiguous", "mt10", "mt50")
 # policy). The other paraphrases may be used in training (the corpus draws instructions from them).
 EVAL_PARAPHRASES = 2  # built-in: scripted experts generate their demos
 # LIBERO's suites (the `libero` extra): evaluation on users' datasets, tasks read from LIBERO's benchmark
-LIBERO_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
 ALL_SUITES = SUITES + LIBERO_SUITES
 
 
@@ -113,8 +113,6 @@ def suite_tasks(suite: str) -> tuple[TaskSpec, ...]:
                     success_implied_by=tuple(fam.get("success_implied_by", {}).get(name, ()))))
         return tuple(specs)
     if suite in LIBERO_SUITES:
-        from robomutual.envs.libero_env import PROTOCOLS, libero_task_list
-
         # one scene per LIBERO suite: the `wrong` control takes another task of the same suite
         return tuple(TaskSpec(name=name, suite=suite, instruction=text, paraphrases=(), family=suite,
                               max_steps=PROTOCOLS["official"].max_steps) for name, text in libero_task_list(suite))

@@ -27,6 +27,7 @@ import torch
 from robomutual.data.embeddings import EmbeddingSet
 from robomutual.data.keys import DataKeys
 from robomutual.errors import IncompatibleError, InputError
+from robomutual.eval.prompt_keys import prompt_keys
 from robomutual.policy.data import ChunkDataset
 from robomutual.policy.goal_check import sibling_tasks
 
@@ -100,7 +101,6 @@ def offline_evaluate(cfg, run_dir: Path) -> dict:
     from robomutual.embed import embed_dataset
     from robomutual.encoders.identity import EncoderIdentity
     from robomutual.encoders.multimodal import MultimodalEncoder
-    from robomutual.eval.run import prompt_keys
     from robomutual.policy.checkpoint import load_policy
     from robomutual.runtime import resolve_device
 

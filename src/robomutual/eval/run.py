@@ -26,16 +26,15 @@ from pathlib import Path
 
 import numpy as np
 
-from robomutual.data.episodes import dataset_format
 from robomutual.data.keys import DataKeys
 from robomutual.envs.demos import episode_seed
 from robomutual.envs.tasks import get_task, suite_tasks
 from robomutual.errors import InputError
 from robomutual.eval.metrics import summarize
 from robomutual.eval.plots import plot_success
+from robomutual.eval.prompt_keys import prompt_keys
 from robomutual.eval.prompts import CONTROLS, PromptBank, PromptSpec, load_custom_texts, other_task_in_family
 from robomutual.eval.rollout import EpisodeJob, EpisodeResult, WorkerSettings, run_episodes, write_video
-from robomutual.policy.checkpoint import data_reading
 from robomutual.prompt_projection import ProjectionConfig
 from robomutual.runs import RunConfig, make_run_dir
 from robomutual.runtime import BF16_SETTINGS, configure_threads, resolve_device
@@ -148,28 +147,6 @@ class EvalConfig(RunConfig):
 def eval_seed(seed: int, task_key: str, episode: int) -> int:
     """Evaluation episodes draw from their own seed namespace, disjoint from demo generation's."""
     return episode_seed(seed, f"eval:{task_key}", episode)
-
-
-def prompt_keys(cfg: EvalConfig, server_meta: dict | None = None) -> DataKeys:
-    """The keys the prompt dataset is read with: --keys.* where given, else the keys the policy's training data was
-    read with (from its checkpoint, or from the server's metadata), when the prompt dataset has that data's format.
-
-    A policy trained on data of the other format with non-default keys (a LeRobot conversion read with
-    --keys.rotate180, prompted from LIBERO's HDF5 files) is refused unless --keys.* says how to read the prompts:
-    its keys name the other format's features."""
-    if cfg.prompt_dataset is None:  # nothing to read (the prompt bank says what is missing)
-        return cfg.keys
-    reading = data_reading(cfg.policy) if cfg.policy else (server_meta or {}).get("data")
-    if reading is None:  # a server of a robomutual without dataset keys: its policy read the default keys
-        return cfg.keys
-    trained, trained_format = DataKeys.from_dict(reading["keys"]), reading["format"]
-    if trained_format in (None, dataset_format(cfg.prompt_dataset)):
-        return cfg.keys.over(trained)
-    if not trained.reads_like(DataKeys()) and cfg.keys.reads_like(DataKeys()) and cfg.keys.rotate180 is None:
-        raise InputError(f"the policy's data ({trained_format}) was read with {trained.describe()}, but "
-                         f"--prompt_dataset={cfg.prompt_dataset} is {dataset_format(cfg.prompt_dataset)}: say how to "
-                         "read it with --keys.* (e.g. --keys.rotate180=false for LIBERO's own files)")
-    return cfg.keys
 
 
 def make_jobs(cfg: EvalConfig, server_meta: dict | None = None) -> list[EpisodeJob]:

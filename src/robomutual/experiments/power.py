@@ -21,7 +21,13 @@ from scipy.optimize import brentq
 from scipy.stats import nct
 from scipy.stats import t as student_t
 
-from robomutual.experiments.claims import COMPARABLE_MARGIN, Claim, Episodes, shared_episodes, shared_seeds
+from robomutual.experiments.claim_data import (
+    COMPARABLE_MARGIN,
+    Claim,
+    Episodes,
+    shared_episodes,
+    shared_seeds,
+)
 
 TRAIN_EPISODES = 800  # one policy's training, in evaluation episodes of the built-in suite (about 1,100 s / 1.4 s)
 SEEDS = range(2, 11)

@@ -52,7 +52,7 @@ from websockets.http11 import Response
 import robomutual
 from robomutual.errors import InputError
 from robomutual.serving.batcher import Batcher, Job, Overloaded
-from robomutual.serving.cli import ServeConfig
+from robomutual.serving.config import ServeConfig
 from robomutual.serving.protocol import (
     BAD_REQUEST,
     KEYS,

@@ -67,7 +67,7 @@ class StubEngine:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    from robomutual.serving.cli import ServeConfig
+    from robomutual.serving.config import ServeConfig
     from robomutual.serving.server import PolicyServer
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
