@@ -13,22 +13,38 @@ APT_PACKAGES := libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libglvnd0 libosmesa6
 export HF_HUB_OFFLINE := 1
 export MUJOCO_GL ?= egl
 
-.PHONY: quickstart test lint docs system-deps venv clean
+.PHONY: quickstart test lint docs system-deps venv venv-quickstart clean
+
+# What `make quickstart` installs (pyproject's `quickstart` extra): the built-in benchmark's simulator, the text tower,
+# the policy and serving. LIBERO (about 600 MB of assets in the `libero` extra), the cluster launchers and the test
+# tools come with `make test`.
+QUICKSTART_EXTRAS := quickstart
+TEST_EXTRAS := all,cluster,dev
 
 system-deps: $(VENV)/.system-deps
 $(VENV)/.system-deps:
 	$(SUDO) apt-get update
 	DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y --no-install-recommends $(APT_PACKAGES)
+	@# Python 3.11 with its venv module, from apt where the machine has none
+	command -v $(PYTHON) >/dev/null && $(PYTHON) -c "import venv, ensurepip" 2>/dev/null || \
+		DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y --no-install-recommends python3.11 python3.11-venv
 	mkdir -p $(VENV) && touch $@
 
-venv: $(VENV)/.installed
-$(VENV)/.installed: pyproject.toml
-	[ -x $(PY) ] || $(PYTHON) -m venv $(VENV)
+$(PY):
+	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --upgrade pip
-	$(PY) -m pip install -e ".[all,cluster,dev]"
+
+venv: $(VENV)/.installed
+$(VENV)/.installed: pyproject.toml | $(PY)
+	$(PY) -m pip install -e ".[$(TEST_EXTRAS)]"
+	touch $@ $(VENV)/.installed-quickstart
+
+venv-quickstart: $(VENV)/.installed-quickstart
+$(VENV)/.installed-quickstart: pyproject.toml | $(PY)
+	$(PY) -m pip install -e ".[$(QUICKSTART_EXTRAS)]"
 	touch $@
 
-quickstart: system-deps venv
+quickstart: system-deps venv-quickstart
 	$(VENV)/bin/robomutual quickstart $(ARGS)
 
 test: system-deps venv
