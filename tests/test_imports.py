@@ -6,8 +6,6 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-import pytest
-
 SRC = Path(__file__).resolve().parents[1] / "src"
 
 
@@ -90,12 +88,5 @@ def test_the_circle_finder_finds_a_planted_circle_and_nothing_else(tmp_path):
     assert circles(graph) == [["pkg.a", "pkg.b", "pkg.c"]]
 
 
-def test_no_import_circles_outside_experiments():
-    found = [c for c in circles(import_graph()) if not all(m.startswith("robomutual.experiments.") for m in c)]
-    assert found == [], f"import circles: {found}"
-
-
-@pytest.mark.xfail(strict=True, reason="issue 43: experiments' runner, archive, launchers, status and timing still "
-                                       "import each other; a strict xfail fails once the circle is gone")
-def test_no_import_circles_in_experiments():
+def test_no_import_circles_in_the_package():
     assert circles(import_graph()) == []

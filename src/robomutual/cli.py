@@ -46,8 +46,9 @@ def _verbs() -> dict[str, Verb]:
     from robomutual.envs import cli as envs_cli
     from robomutual.eval.run import EvalConfig, evaluate
     from robomutual.experiments.archive import ArchiveConfig, archive
+    from robomutual.experiments.config import ExperimentConfig
+    from robomutual.experiments.experiment import run_experiment
     from robomutual.experiments.report import ReportConfig, report
-    from robomutual.experiments.runner import ExperimentConfig, run_experiment
     from robomutual.gap import cli as gap_cli
     from robomutual.policy.bank_rebuild import GoalBankConfig, goal_bank_command
     from robomutual.policy.train import TrainConfig, train

@@ -227,8 +227,7 @@ def test_a_suite_plans_only_the_stages_of_its_own_selected_cells(tmp_path):
     """A selection need not be every suite x method: with ambiguous's robomutual cells and mt10's narrow ones, each
     suite embeds with (and fits statistics for) its own cells' encoder only, as GridRunner computes them (the
     stage job fails when the plan lists a stage the runner never marks)."""
-    from robomutual.experiments.plan import plan_grid
-    from robomutual.experiments.runner import select_cells
+    from robomutual.experiments.plan import plan_grid, select_cells
 
     text = TINY_GRID.format(data=tmp_path / "data").replace('name = "tiny"', 'name = "tiny"\nsuites = ["ambiguous", "mt10"]')
     grid = parse_grid(tomllib.loads(text))

@@ -22,19 +22,15 @@ import yaml
 from robomutual.cli import main
 from robomutual.errors import InputError
 from robomutual.experiments import runner as runner_module
+from robomutual.experiments.config import ExperimentConfig
+from robomutual.experiments.experiment import make_launcher
 from robomutual.experiments.grid import load_grid, parse_grid
-from robomutual.experiments.launchers import (
-    GridTaskError,
-    GroupOutcome,
-    LocalLauncher,
-    SlurmLauncher,
-    _lost,
-    import_ray,
-    make_launcher,
-    worker_info,
-)
+from robomutual.experiments.group_task import GridTaskError, GroupOutcome, Jobs, worker_info
+from robomutual.experiments.group_task import lost_outcome as _lost
+from robomutual.experiments.launchers import LocalLauncher, import_ray
+from robomutual.experiments.layout import same_grid
 from robomutual.experiments.plan import Stage
-from robomutual.experiments.runner import ExperimentConfig, same_grid
+from robomutual.experiments.slurm_launcher import SlurmLauncher
 from tests.experiments.conftest import TINY_GRID, finished_results
 
 # a convnet policy a few kB large: checkpoints cost nothing, a training step a few milliseconds
@@ -334,7 +330,7 @@ def test_groups_cancelled_after_a_failure_are_reported_as_not_started_not_as_fai
 def test_a_group_counts_as_started_only_by_a_worker_record_written_after_dispatch(tmp_path, data_root):
     # the local pool fails every pending task once a worker dies: those whose worker never wrote its
     # worker.json in this session never started
-    from robomutual.experiments.launchers import _started_since
+    from robomutual.experiments.group_task import started_since as _started_since
 
     grid = load_grid(write_grid(tmp_path, data_root))
     launcher = make_launcher(ExperimentConfig(grid=str(tmp_path / "g.yaml"), workers=2), grid, tmp_path / "out")
@@ -403,9 +399,9 @@ def test_the_stage_job_computes_exactly_the_planned_stages_of_the_selected_cells
     """run_stages computes each stage its cells need once and no other, and those are the plan's stages (which
     --status and the launchers' skipping of a done stage job read): a stage only a method outside the selection
     needs is not computed. Stages are stubbed: a marker is written instead of the work."""
-    from robomutual.experiments.launchers import run_stages
+    from robomutual.experiments.jobs import run_stages
+    from robomutual.experiments.layout import write_json as _write_json
     from robomutual.experiments.plan import plan_grid
-    from robomutual.experiments.runner import _write_json
 
     grid_file = _stage_grid(tmp_path, variant)
     root = tmp_path / "out"
@@ -453,8 +449,8 @@ def test_the_stage_job_computes_exactly_the_planned_stages_of_the_selected_cells
 def test_the_stage_job_fails_when_a_planned_stage_was_not_computed(tmp_path, monkeypatch):
     # the groups would each compute it, at the same time: the stage job fails instead (SLURM: afterok never holds)
     from robomutual.errors import RobomutualError
-    from robomutual.experiments.launchers import run_stages
-    from robomutual.experiments.runner import _write_json
+    from robomutual.experiments.jobs import run_stages
+    from robomutual.experiments.layout import write_json as _write_json
 
     grid_file = _stage_grid(tmp_path, "generated")
     root = tmp_path / "out"
@@ -511,8 +507,10 @@ def test_slurm_submits_the_stage_job_first_and_the_group_jobs_after_it(tmp_path,
     pytest.importorskip("submitit", reason="submitit is not installed (pip install 'robomutual[cluster]')")
     from submitit.core.utils import DelayedSubmission
 
-    from robomutual.experiments.launchers import STAGE_JOB, recorded_slurm_jobs, run_group, run_stages
-    from robomutual.experiments.runner import GridRunner, _write_json
+    from robomutual.experiments.jobs import run_group, run_stages
+    from robomutual.experiments.layout import write_json as _write_json
+    from robomutual.experiments.runner import GridRunner
+    from robomutual.experiments.slurm_jobs import STAGE_JOB, recorded_slurm_jobs
 
     record, queue = _fake_slurm(tmp_path, monkeypatch)
     slurm = {"partition": "gpu-a100", "gpus_per_node": 1, "cpus_per_task": 4, "timeout_min": 90,
@@ -577,7 +575,7 @@ def test_slurm_submits_the_stage_job_first_and_the_group_jobs_after_it(tmp_path,
 def test_detach_submits_and_returns_computing_nothing_on_the_submitting_machine(tmp_path, data_root, monkeypatch,
                                                                                  capsys):
     pytest.importorskip("submitit", reason="submitit is not installed (pip install 'robomutual[cluster]')")
-    from robomutual.experiments.launchers import STAGE_JOB, recorded_slurm_jobs
+    from robomutual.experiments.slurm_jobs import STAGE_JOB, recorded_slurm_jobs
 
     record, _ = _fake_slurm(tmp_path, monkeypatch)
     grid_file = write_grid(tmp_path, data_root)
@@ -671,8 +669,6 @@ RUNTIME_ENV = {"working_dir": ".", "pip": ["einops"], "env_vars": {"MUJOCO_GL": 
 
 def test_ray_runs_the_stage_task_first_the_groups_wait_on_it_and_runtime_env_reaches_ray_init(
         tmp_path, data_root, monkeypatch):
-    from robomutual.experiments import launchers as launchers_module
-
     ray = FakeRay()
     monkeypatch.setitem(sys.modules, "ray", ray)
     ran: list[str] = []
@@ -685,12 +681,14 @@ def test_ray_runs_the_stage_task_first_the_groups_wait_on_it_and_runtime_env_rea
         ran.append(task.training_id)
         return GroupOutcome(task.training_id, [c.id for c in task.cells], worker=worker_info("ray"))
 
-    monkeypatch.setattr(launchers_module, "run_stages", stages)
-    monkeypatch.setattr(launchers_module, "run_group", group)
+    def group_after(stage_result, task):  # as experiments.jobs.run_group_after: the group once the stages are done
+        return group(task)
+
     grid_file = write_grid(tmp_path, data_root, launcher={"num_cpus": 2, "num_gpus": 0.5, "stage_cpus": 8,
                                                           "stage_gpus": 1, "ray": {"runtime_env": RUNTIME_ENV}})
     grid = load_grid(grid_file)
-    launcher = make_launcher(ExperimentConfig(grid=str(grid_file), launcher="ray"), grid, tmp_path / "out")
+    launcher = make_launcher(ExperimentConfig(grid=str(grid_file), launcher="ray"), grid, tmp_path / "out",
+                             Jobs(group=group, stages=stages, group_after=group_after))
     missing = [Stage("encoder broad", "shared/encoders/broad/done.json")]
     launcher.prepare_stages(grid.cells, missing)
     launcher.dispatch(_groups(grid), lambda result: None)
@@ -700,7 +698,7 @@ def test_ray_runs_the_stage_task_first_the_groups_wait_on_it_and_runtime_env_rea
     assert first["function"] is stages and first["args"][0].cells == tuple(grid.cells)
     assert first["options"] == {"num_cpus": 8, "num_gpus": 1, "max_retries": 2, "name": "shared stages"}
     assert first["args"][0].threads == 8
-    assert [g["function"] for g in groups] == [launchers_module.run_group_after] * 2
+    assert [g["function"] for g in groups] == [group_after] * 2
     assert all(g["args"][0] is first["ref"] for g in groups), "a group task does not wait on the stage task"
     assert {(g["options"]["num_cpus"], g["options"]["num_gpus"]) for g in groups} == {(2, 0.5)}
     assert ran == ["stages", *sorted(GROUPS)] and launcher.info()["stage_task"]
@@ -712,7 +710,7 @@ def test_ray_runs_the_stage_task_first_the_groups_wait_on_it_and_runtime_env_rea
     def failing_stages(task):
         raise RuntimeError("boom in the stages")
 
-    monkeypatch.setattr(launchers_module, "run_stages", failing_stages)
+    launcher.jobs = Jobs(group=group, stages=failing_stages, group_after=group_after)
     launcher.prepare_stages(grid.cells, missing)
     with pytest.raises(GridTaskError, match=r"shared stages failed on Ray, so no training group ran.*boom"):
         launcher.dispatch(_groups(grid), lambda result: None)
@@ -722,7 +720,7 @@ def test_ray_runs_the_stage_task_first_the_groups_wait_on_it_and_runtime_env_rea
     ray.submitted.clear()
     launcher.prepare_stages(grid.cells, [])
     launcher.dispatch(_groups(grid), lambda result: None)
-    assert [s["function"] for s in ray.submitted] == [launchers_module.run_group_after] * 2
+    assert [s["function"] for s in ray.submitted] == [group_after] * 2
     assert all(s["args"][0] is None for s in ray.submitted)
 
     # a runtime_env cannot reach a Ray this process already joined: refused, not dropped
@@ -734,7 +732,7 @@ def test_ray_runs_the_stage_task_first_the_groups_wait_on_it_and_runtime_env_rea
 def test_a_group_that_does_not_see_the_stage_jobs_markers_fails_instead_of_computing_them(tmp_path, data_root,
                                                                                            monkeypatch):
     # e.g. a node without the shared filesystem: it would compute the stages itself, beside every other group
-    from robomutual.experiments.launchers import run_group
+    from robomutual.experiments.jobs import run_group
 
     def no_stage_here(marker, work):
         raise AssertionError(f"a group computed {marker}")

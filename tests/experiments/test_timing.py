@@ -42,7 +42,7 @@ def test_a_session_killed_between_cells_keeps_its_time_to_within_a_heartbeat(tmp
 
 
 def test_a_worker_stamps_its_start_in_utc(local_time_not_utc):
-    from robomutual.experiments.launchers import worker_info
+    from robomutual.experiments.group_task import worker_info
 
     _assert_utc_now(worker_info("local")["started"])
 

@@ -11,6 +11,7 @@ made on another machine than the grid's still validates the file.
 
 from __future__ import annotations
 
+import fnmatch
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -151,3 +152,14 @@ def plan_grid(grid: Grid, cells: list[Cell] | None = None) -> Plan:
             raise InputError(f"cell {cell.id}: {exc}") from exc
         plan.groups.setdefault(cell.training_id, []).append(cell.id)
     return plan
+
+
+def select_cells(cells: list[Cell], only: str | None) -> list[Cell]:
+    """The cells whose id matches one of ``only``'s comma-separated shell-style patterns (all without it)."""
+    if not only:
+        return cells
+    patterns = [p.strip() for p in only.split(",") if p.strip()]
+    chosen = [c for c in cells if any(fnmatch.fnmatchcase(c.id, p) for p in patterns)]
+    if not chosen:
+        raise InputError(f"no cell id matches {patterns}; ids look like {cells[0].id!r}")
+    return chosen

@@ -1,30 +1,23 @@
-"""``robomutual experiment <grid file>``: train and evaluate every cell of a grid, sharing what cells share.
-
-    robomutual experiment grids/builtin.toml                       # the whole grid; re-run to resume
-    robomutual experiment grids/builtin.toml --only='ambiguous/robomutual/*'   # a subset (shell-style patterns)
-    robomutual report outputs/experiment/builtin                   # the report again, from finished cells
+"""What computing a grid means: its shared stages and its cells, into the grid folder (``experiments.layout``).
 
 Shared once per grid, under <grid folder>/shared: the datasets (kept under data_root, so the quickstart's are
 reused), the broad and the narrow encoder, each suite's embedding cache, the synthetic captions. Per training
 (method x train modality x seed): one policy, shared by its eval modalities. Per cell: one evaluation and its
 ``result.json``. Every stage writes a marker when it finishes; a re-run skips finished stages and cells, and a
 policy killed mid-training resumes from its last checkpoint, so killing the grid at any point loses at most
-one checkpoint interval.
+one checkpoint interval. The verb that drives it is ``experiments.experiment``; where cells run,
+``experiments.launchers``.
 """
 
 from __future__ import annotations
 
-import fnmatch
 import json
-import os
 import shutil
-import threading
 import time
-from collections import Counter
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -35,7 +28,7 @@ from robomutual.encoders.multimodal import MultimodalEncoder
 from robomutual.envs.benchmark_data import CORPUS_SUITE, BenchmarkData, generate_corpus, prepare_suite
 from robomutual.errors import InputError
 from robomutual.eval.run import evaluate
-from robomutual.experiments.archive import content_digest, environment, finished_cells, import_archive
+from robomutual.experiments.archive import content_digest, environment
 from robomutual.experiments.captions import (
     OpenAICaptioner,
     caption_accuracy,
@@ -45,86 +38,30 @@ from robomutual.experiments.captions import (
     normalize_instruction,
     retrieval_captions,
 )
-from robomutual.experiments.grid import Cell, Grid, load_grid, parse_grid, read_grid_file
-from robomutual.experiments.plan import Stage, cell_episodes, cell_eval_config, cell_policy_config, plan_grid
-from robomutual.experiments.timing import SessionTiming
+from robomutual.experiments.grid import Cell, Grid
+from robomutual.experiments.layout import GridLayout, once, write_json
+from robomutual.experiments.plan import Stage, cell_eval_config, cell_policy_config, plan_grid
 from robomutual.gap.report import fit_stats
 from robomutual.gap.stats import GapStats
 from robomutual.policy.train import TrainConfig, train
 from robomutual.pretrain.train import PretrainConfig, pretrain
-from robomutual.runs import RunConfig
-from robomutual.runtime import configure_threads
-
-if TYPE_CHECKING:
-    from robomutual.experiments.launchers import Launcher
-
-@dataclass
-class ExperimentConfig(RunConfig):
-    # Short name for the run; part of the output folder's name.
-    name: str = "experiment"
-    # The grid file (TOML or YAML); also accepted as the first positional argument.
-    grid: str | None = None
-    # Run only the cells whose id matches one of these comma-separated shell-style patterns
-    # (ids: suite/method/train-x/eval-y/seed-n).
-    only: str | None = None
-    # Show progress bars.
-    progress: bool = True
-    # Where the cells run (robomutual.experiments.launchers): local (this machine) | ray | slurm.
-    launcher: str = "local"
-    # --launcher=local: processes running training groups at once (1: every cell in this process, in turn)
-    workers: int = 1
-    # --launcher=ray: the cluster's address (default: a Ray instance started on this machine)
-    ray_address: str | None = None
-    # CPUs / GPUs one training group needs on Ray or SLURM; default: the grid's [launcher] table (1 CPU, 0 GPU)
-    num_cpus: float | None = None
-    # GPUs one training group needs on Ray or SLURM (fractions share a GPU on Ray); default: the grid's [launcher] table
-    num_gpus: float | None = None
-    # An archive of this grid's finished cells (`robomutual archive`, e.g. from another machine): copied in first,
-    # where this machine regenerates the same inputs (content digests), so the grid resumes from them
-    import_results: str | None = None
-    # With --import_results: the archive's shared stages (the `shared/` folder `robomutual archive` wrote beside the
-    # cells: encoder weights, gap statistics, embedding caches), when they are not inside the archive (a git clone
-    # of one holds its text only); default: <import_results>/shared
-    import_stages: str | None = None
-    # With --import_results: copy the archive in and stop, running no cell (then pick the cells to run with --only;
-    # without this flag, an import goes on to run every selected cell the archive lacks)
-    import_only: bool = False
-    # Print the grid's plan (shared stages, training groups, cells, the inputs it reads as given) after building and
-    # validating every config its cells need, and stop: nothing is generated, trained or written
-    plan: bool = False
-    # --launcher=slurm: submit the shared-stage job and the training groups' jobs (which wait on it) and return at
-    # once, neither waiting for them nor writing the report (--status shows where they stand; re-run or `robomutual
-    # report` once they are done)
-    detach: bool = False
-    # Print where the grid folder stands and stop, running and writing nothing: each shared stage done or not, each
-    # cell finished / failed / policy trained / partly trained / not started, the SLURM jobs recorded and their state
-    status: bool = False
-    # (--output_dir: the grid folder; default outputs/experiment/<grid name>, fixed so that a re-run resumes)
 
 
-def _write_json(path: Path, data: object) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # a tmp file per process and thread: two writers of one record (a heartbeat, an import) never share one
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
-    tmp.replace(path)  # atomic: a killed run never leaves a half-written marker
+class Dispatcher(Protocol):
+    """What ``GridRunner.run`` asks of a launcher (``experiments.launchers``): it is given the groups, and never
+    imports the runner."""
+
+    def prepare_stages(self, cells: list[Cell], missing: list[Stage]) -> None: ...
+
+    def dispatch(self, groups: list[list[Cell]], on_result: Callable[[dict], None]) -> None: ...
 
 
-def once(marker: Path, work: Callable[[], dict]) -> dict:
-    """Run ``work`` unless ``marker`` says it finished; the marker holds what it returned plus its seconds."""
-    if marker.is_file():
-        return json.loads(marker.read_text())
-    start = time.perf_counter()
-    out = dict(work())
-    out["seconds"] = time.perf_counter() - start
-    _write_json(marker, out)
-    return out
+class GridRunner(GridLayout):
+    """Computes a grid's shared stages and cells into its folder (``GridLayout``)."""
 
-
-class GridRunner:
     def __init__(self, grid: Grid, root: Path, threads: int | None = None, show_progress: bool = True) -> None:
-        self.grid, self.root, self.threads, self.show_progress = grid, root, threads, show_progress
-        self.shared = root / "shared"
+        super().__init__(grid, root)
+        self.threads, self.show_progress = threads, show_progress
         self._digests: dict[str, str] = {}
 
     # --- shared stages --------------------------------------------------------------------------------
@@ -281,12 +218,6 @@ class GridRunner:
         return out
 
     # --- cells ----------------------------------------------------------------------------------------
-    def training_dir(self, cell: Cell) -> Path:
-        return self.root / "cells" / cell.training_id
-
-    def cell_dir(self, cell: Cell) -> Path:
-        return self.root / "cells" / cell.id
-
     def compute_shared_stages(self, cells: list[Cell]) -> None:
         """Every shared stage ``cells`` need, computed here unless its marker says it is done (a stage job's work)."""
         for cell in cells:
@@ -368,22 +299,6 @@ class GridRunner:
 
         return GapReducer.load(checkpoint).delete_k
 
-    def episodes_per_task(self, cell: Cell) -> int:
-        return cell_episodes(self.grid, cell)
-
-    def recorded_episodes(self, cell: Cell) -> int:
-        """Episodes per task the cell's finished evaluation ran (its fewest over tasks)."""
-        result = json.loads((self.cell_dir(cell) / "result.json").read_text())
-        if "episodes_per_task" in result:
-            return int(result["episodes_per_task"])
-        info = json.loads((self.cell_dir(cell) / "eval" / "eval_info.json").read_text())  # cells from before the field
-        return min(Counter(episode["task"] for episode in info["per_episode"]).values())
-
-    def finished(self, cell: Cell) -> bool:
-        """Evaluated, with at least the episodes the grid asks of it now."""
-        marker = self.cell_dir(cell) / "result.json"
-        return marker.is_file() and self.recorded_episodes(cell) >= self.episodes_per_task(cell)
-
     def run_cell(self, cell: Cell) -> dict:
         g = self.grid
         marker = self.cell_dir(cell) / "result.json"
@@ -424,10 +339,10 @@ class GridRunner:
                   "eval_info": str(eval_dir / "eval_info.json"), "inputs": inputs,
                   "environment": environment(self.threads or 0),
                   "command": reproduce_command(g, cell)}
-        _write_json(marker, result)
+        write_json(marker, result)
         return result
 
-    def run(self, cells: list[Cell], launcher: Launcher | None = None,
+    def run(self, cells: list[Cell], launcher: Dispatcher | None = None,
             on_result: Callable[[dict], None] | None = None) -> list[dict]:
         """Every cell's result (with a detached launcher, of the cells finished before). The shared stages the cells
         to run need are computed first: here, without a launcher or with the local one, else as the launcher's stage
@@ -491,118 +406,3 @@ def reproduce_command(grid: Grid, cell: Cell) -> str:
     return f"robomutual experiment {source} --only='{cell.id}'"
 
 
-def select_cells(cells: list[Cell], only: str | None) -> list[Cell]:
-    if not only:
-        return cells
-    patterns = [p.strip() for p in only.split(",") if p.strip()]
-    chosen = [c for c in cells if any(fnmatch.fnmatchcase(c.id, p) for p in patterns)]
-    if not chosen:
-        raise InputError(f"no cell id matches {patterns}; ids look like {cells[0].id!r}")
-    return chosen
-
-
-def grid_folder(cfg: ExperimentConfig, grid: Grid) -> Path:
-    return Path(cfg.output_dir) if cfg.output_dir is not None else Path(cfg.output_root) / "experiment" / grid.name
-
-
-def same_grid(recorded: Path, current: Path) -> bool:
-    """Whether a grid file holds the grid a folder was run with: the same text, or the same settings but for the
-    [launcher] table (where cells run changes none of their results), its cells (blocks and seeds may be added or
-    removed) and its episodes, as long as no cell in both is evaluated with fewer episodes than before (a cell asked
-    for more is evaluated again with its kept policy: more episodes need no retraining)."""
-    if recorded.read_text() == current.read_text():
-        return True
-    try:
-        old, new = read_grid_file(recorded), read_grid_file(current)
-        old_grid, new_grid = parse_grid(old, recorded), parse_grid(new, current)
-    except Exception:  # a recorded copy that no longer parses is another version
-        return False
-    old_cells = {c.id: c.episodes or old_grid.eval.episodes for c in old_grid.cells}
-    new_cells = {c.id: c.episodes or new_grid.eval.episodes for c in new_grid.cells}
-    if any(new_cells[k] < v for k, v in old_cells.items() if k in new_cells):
-        return False
-    for data in (old, new):
-        for key in ("launcher", "cells", "seeds"):
-            data.pop(key, None)
-        data.get("eval", {}).pop("episodes", None)
-    return old == new
-
-
-def check_same_grid(root: Path, grid_file: str) -> None:
-    """Refuse a grid folder that holds results of another version of the grid file."""
-    recorded = root / "grid_source" / Path(grid_file).name
-    if recorded.is_file() and not same_grid(recorded, Path(grid_file)):
-        raise InputError(f"{root} holds results of a different version of {grid_file} (kept in {recorded}); "
-                         "pass another --output_dir or remove that folder")
-
-
-def run_experiment(cfg: ExperimentConfig) -> Path:
-    from robomutual.experiments.launchers import check_launcher, make_launcher
-    from robomutual.experiments.report import write_report
-
-    if not cfg.grid:
-        raise InputError("a grid file is required: `robomutual experiment grids/builtin.toml`")
-    if cfg.import_stages and not cfg.import_results:
-        raise InputError("--import_stages names an archive's shared stages: it needs --import_results=<archive>")
-    if cfg.import_only and not cfg.import_results:
-        raise InputError("--import_only copies an archive in and runs no cell: it needs --import_results=<archive> "
-                         "(written by `robomutual archive`)")
-    if cfg.status and (cfg.plan or cfg.import_results or cfg.detach):
-        raise InputError("--status reads the grid folder and runs nothing: drop --plan, --import_results and --detach")
-    if cfg.detach and cfg.import_only:
-        raise InputError("--import_only runs no cell, so it submits no job to --detach from: drop one of them")
-    grid = load_grid(cfg.grid)
-    cells = select_cells(grid.cells, cfg.only)
-    plan = plan_grid(grid, cells)  # every cell's configs validated before any work
-    if cfg.plan:
-        print("\n".join([f"[experiment {grid.name}] plan of {cfg.grid}:", *plan.lines()]), flush=True)
-        return Path(cfg.grid)
-    root = grid_folder(cfg, grid)
-    if cfg.status:
-        from robomutual.experiments.status import status_lines
-
-        check_same_grid(root, cfg.grid)
-        print("\n".join(status_lines(grid, root, cells, plan)), flush=True)
-        return root
-    check_launcher(cfg)
-    threads = configure_threads(cfg.threads)
-    root.mkdir(parents=True, exist_ok=True)
-    check_same_grid(root, cfg.grid)
-    recorded = root / "grid_source" / Path(cfg.grid).name
-    recorded.parent.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(cfg.grid, recorded)
-    _write_json(root / "grid.json", {"name": grid.name, "source": str(cfg.grid), "cells": len(grid.cells),
-                                     "methods": {k: m.to_dict() for k, m in grid.methods.items()}})
-    launcher = make_launcher(cfg, grid, root)
-    if launcher is not None:  # e.g. SLURM jobs of an earlier submission still queued: refused before any work
-        launcher.check_before_work(sorted({c.training_id for c in cells}))
-    else:  # the jobs of an earlier detached SLURM submission bar a local run too
-        from robomutual.experiments.launchers import refuse_while_jobs_run
-
-        refuse_while_jobs_run(root / "slurm", sorted({c.training_id for c in cells}), launcher="local")
-    runner = GridRunner(grid, root, threads, cfg.progress)
-    launcher_info = launcher.info if launcher else (lambda: {"launcher": "local", "workers": 1})
-    # the session's time counts from here, the import's regenerated shared stages included
-    with SessionTiming(root / "timing.json", len(cells), launcher_info) as timing:
-        if cfg.import_results:
-            import_archive(runner, cfg.import_results, cells, cfg.grid, merge_timing=timing.merge,
-                           stages=cfg.import_stages)
-        if cfg.import_only:
-            left = [c for c in cells if not runner.finished(c)]
-            groups = sorted({c.training_id for c in left})
-            print(f"[experiment {grid.name}] --import_only: {len(cells) - len(left)} of {len(cells)} cells finished, "
-                  f"{len(left)} left to run in {len(groups)} training groups (run them with --only, without "
-                  f"--import_only): {', '.join(groups) or 'none'}", flush=True)
-        else:
-            runner.run(cells, launcher, on_result=timing.cell_finished)
-    if cfg.detach and launcher.info()["workers"]:  # with nothing left to submit, the report is written as usual
-        print(f"[experiment {grid.name}] submitted; the jobs run on without this process: `robomutual experiment "
-              f"{cfg.grid} --status --output_dir={root}` shows where they stand, `robomutual report {root}` writes "
-              "the report once they are done", flush=True)
-        return root
-    if cfg.import_only and not finished_cells(root):
-        print(f"[experiment {grid.name}] no finished cell here yet, so no report", flush=True)
-        return root
-    report = write_report(root)
-    print(f"[experiment {grid.name}] report -> {report}")
-    return root

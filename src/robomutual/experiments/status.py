@@ -19,22 +19,23 @@ from pathlib import Path
 
 from robomutual.errors import InputError
 from robomutual.experiments.grid import Cell, Grid
-from robomutual.experiments.launchers import FAILURE_RECORD, queued_slurm_jobs, recorded_slurm_jobs
+from robomutual.experiments.group_task import FAILURE_RECORD
+from robomutual.experiments.layout import GridLayout
 from robomutual.experiments.plan import Plan
-from robomutual.experiments.runner import GridRunner
+from robomutual.experiments.slurm_jobs import queued_slurm_jobs, recorded_slurm_jobs
 
 CELL_STATES = ("finished", "re-evaluate", "failed", "trained", "partial", "not started")
 
 
-def cell_state(runner: GridRunner, cell: Cell) -> tuple[str, str]:
+def cell_state(layout: GridLayout, cell: Cell) -> tuple[str, str]:
     """The cell's state (one of CELL_STATES) and a note on it, from its files alone."""
-    result = runner.cell_dir(cell) / "result.json"
+    result = layout.cell_dir(cell) / "result.json"
     if result.is_file():
-        if runner.finished(cell):
+        if layout.finished(cell):
             return "finished", ""
-        return "re-evaluate", (f"evaluated with {runner.recorded_episodes(cell)} episodes per task, "
-                               f"{runner.episodes_per_task(cell)} asked: a re-run evaluates it again")
-    training = runner.training_dir(cell)
+        return "re-evaluate", (f"evaluated with {layout.recorded_episodes(cell)} episodes per task, "
+                               f"{layout.episodes_per_task(cell)} asked: a re-run evaluates it again")
+    training = layout.training_dir(cell)
     failure = training / FAILURE_RECORD
     if failure.is_file():
         record = json.loads(failure.read_text())
@@ -45,7 +46,7 @@ def cell_state(runner: GridRunner, cell: Cell) -> tuple[str, str]:
     last = training / "train" / "checkpoints" / "last"
     if last.exists():
         step = last.resolve().name
-        steps = runner.grid.policy.steps_for(cell.train)
+        steps = layout.grid.policy.steps_for(cell.train)
         return "partial", f"its policy's last checkpoint is at step {int(step) if step.isdigit() else step} of {steps}"
     return "not started", ""
 
@@ -66,8 +67,8 @@ def stage_lines(root: Path, plan: Plan) -> list[str]:
     return lines
 
 
-def cell_lines(runner: GridRunner, cells: list[Cell]) -> list[str]:
-    states = {c.id: cell_state(runner, c) for c in cells}
+def cell_lines(layout: GridLayout, cells: list[Cell]) -> list[str]:
+    states = {c.id: cell_state(layout, c) for c in cells}
     counts = [f"{sum(s == state for s, _ in states.values())} {state}" for state in CELL_STATES]
     lines = [f"cells: {', '.join(counts)}"]
     width = max(len(c.id) for c in cells)
@@ -131,5 +132,5 @@ def status_lines(grid: Grid, root: Path, cells: list[Cell], plan: Plan) -> list[
     head = f"[experiment {grid.name}] status of {root} ({len(cells)} of {len(grid.cells)} cells selected)"
     if not root.is_dir():
         head += ": no grid folder yet, nothing has run"
-    runner = GridRunner(grid, root, threads=None, show_progress=False)
-    return [head, *stage_lines(root, plan), *cell_lines(runner, cells), *slurm_lines(root)]
+    layout = GridLayout(grid, root)
+    return [head, *stage_lines(root, plan), *cell_lines(layout, cells), *slurm_lines(root)]

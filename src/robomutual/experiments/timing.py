@@ -16,6 +16,8 @@ import uuid
 from collections.abc import Callable
 from pathlib import Path
 
+from robomutual.experiments.archive import _merge_timing
+from robomutual.experiments.layout import write_json
 from robomutual.runtime import machine_description
 
 HEARTBEAT_S = 60.0
@@ -37,7 +39,6 @@ class SessionTiming:
 
     def record(self, key: str = "last_seen", finished_cell: bool = False) -> None:
         """Write this session's time so far, stamped under ``key`` (last_seen | last_cell | finished | stopped)."""
-        from robomutual.experiments.runner import _write_json  # atomic, as every grid record is
 
         with self._lock:
             self.session["cells_finished"] += finished_cell
@@ -48,7 +49,7 @@ class SessionTiming:
             # read again each time: an import merges the archive's sessions into the file meanwhile
             timing = json.loads(self.path.read_text()) if self.path.is_file() else {"sessions": []}
             others = [s for s in timing["sessions"] if s.get("id") != self.session["id"]]
-            _write_json(self.path, {**timing, "sessions": [*others, self.session]})
+            write_json(self.path, {**timing, "sessions": [*others, self.session]})
 
     def cell_finished(self, result: dict | None = None) -> None:
         self.record("last_cell", finished_cell=True)
@@ -56,8 +57,6 @@ class SessionTiming:
     def merge(self, source: Path) -> None:
         """Merge another timing.json's sessions (an archive's) into the file, under the lock the heartbeat
         writes with: neither write loses the other's."""
-        from robomutual.experiments.archive import _merge_timing
-
         with self._lock:
             _merge_timing(source, self.path)
 

@@ -1,0 +1,109 @@
+"""The grid folder's layout: where each stage's marker and each cell's files live, and what a finished cell is.
+
+    <grid folder>/grid_source/<grid file>     the version of the grid file the folder was run with
+    <grid folder>/shared/...                  the shared stages (data, encoders, embedding caches, captions)
+    <grid folder>/cells/<training id>/        one trained policy (train/, train.done.json, worker.json, failed.json)
+    <grid folder>/cells/<cell id>/            one evaluation (eval/, result.json)
+
+Every other module of ``experiments`` reads these paths from here (the runner computes into them, the launchers'
+workers, the archive, the report and ``--status`` read them) instead of from the runner.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from pathlib import Path
+
+from robomutual.errors import InputError
+from robomutual.experiments.config import ExperimentConfig
+from robomutual.experiments.grid import Cell, Grid, parse_grid, read_grid_file
+from robomutual.experiments.plan import cell_episodes
+
+
+def write_json(path: Path, data: object) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # a tmp file per process and thread: two writers of one record (a heartbeat, an import) never share one
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
+    tmp.replace(path)  # atomic: a killed run never leaves a half-written marker
+
+
+def once(marker: Path, work: Callable[[], dict]) -> dict:
+    """Run ``work`` unless ``marker`` says it finished; the marker holds what it returned plus its seconds."""
+    if marker.is_file():
+        return json.loads(marker.read_text())
+    start = time.perf_counter()
+    out = dict(work())
+    out["seconds"] = time.perf_counter() - start
+    write_json(marker, out)
+    return out
+
+
+class GridLayout:
+    """The folders and records of one grid's run in ``root``."""
+
+    def __init__(self, grid: Grid, root: Path) -> None:
+        self.grid, self.root = grid, root
+        self.shared = root / "shared"
+
+    def training_dir(self, cell: Cell) -> Path:
+        return self.root / "cells" / cell.training_id
+
+    def cell_dir(self, cell: Cell) -> Path:
+        return self.root / "cells" / cell.id
+
+    def episodes_per_task(self, cell: Cell) -> int:
+        return cell_episodes(self.grid, cell)
+
+    def recorded_episodes(self, cell: Cell) -> int:
+        """Episodes per task the cell's finished evaluation ran (its fewest over tasks)."""
+        result = json.loads((self.cell_dir(cell) / "result.json").read_text())
+        if "episodes_per_task" in result:
+            return int(result["episodes_per_task"])
+        info = json.loads((self.cell_dir(cell) / "eval" / "eval_info.json").read_text())  # cells from before the field
+        return min(Counter(episode["task"] for episode in info["per_episode"]).values())
+
+    def finished(self, cell: Cell) -> bool:
+        """Evaluated, with at least the episodes the grid asks of it now."""
+        marker = self.cell_dir(cell) / "result.json"
+        return marker.is_file() and self.recorded_episodes(cell) >= self.episodes_per_task(cell)
+
+
+def grid_folder(cfg: ExperimentConfig, grid: Grid) -> Path:
+    return Path(cfg.output_dir) if cfg.output_dir is not None else Path(cfg.output_root) / "experiment" / grid.name
+
+
+def same_grid(recorded: Path, current: Path) -> bool:
+    """Whether a grid file holds the grid a folder was run with: the same text, or the same settings but for the
+    [launcher] table (where cells run changes none of their results), its cells (blocks and seeds may be added or
+    removed) and its episodes, as long as no cell in both is evaluated with fewer episodes than before (a cell asked
+    for more is evaluated again with its kept policy: more episodes need no retraining)."""
+    if recorded.read_text() == current.read_text():
+        return True
+    try:
+        old, new = read_grid_file(recorded), read_grid_file(current)
+        old_grid, new_grid = parse_grid(old, recorded), parse_grid(new, current)
+    except Exception:  # a recorded copy that no longer parses is another version
+        return False
+    old_cells = {c.id: c.episodes or old_grid.eval.episodes for c in old_grid.cells}
+    new_cells = {c.id: c.episodes or new_grid.eval.episodes for c in new_grid.cells}
+    if any(new_cells[k] < v for k, v in old_cells.items() if k in new_cells):
+        return False
+    for data in (old, new):
+        for key in ("launcher", "cells", "seeds"):
+            data.pop(key, None)
+        data.get("eval", {}).pop("episodes", None)
+    return old == new
+
+
+def check_same_grid(root: Path, grid_file: str) -> None:
+    """Refuse a grid folder that holds results of another version of the grid file."""
+    recorded = root / "grid_source" / Path(grid_file).name
+    if recorded.is_file() and not same_grid(recorded, Path(grid_file)):
+        raise InputError(f"{root} holds results of a different version of {grid_file} (kept in {recorded}); "
+                         "pass another --output_dir or remove that folder")
