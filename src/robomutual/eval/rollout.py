@@ -346,11 +346,11 @@ def run_episodes(jobs: list[EpisodeJob], settings: WorkerSettings, workers: int,
             for result in pool.imap_unordered(run_episode, ordered, chunksize=1):
                 results.append(result)
                 bar.update(1)
-            if settings.server:
-                # let the workers exit on their own (rather than be terminated) so that their finalizers close
-                # their server connections
-                pool.close()
-                pool.join()
+            # let the workers exit on their own rather than be terminated (what leaving the `with` does): their
+            # finalizers then close their server connections and release the semaphores they made (terminated,
+            # they left the resource tracker to warn of "leaked semaphore objects" after every evaluation)
+            pool.close()
+            pool.join()
     bar.close()
     return sorted(results, key=lambda r: (r.task, r.episode))
 
