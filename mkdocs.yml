@@ -43,5 +43,6 @@ nav:
   - Results:
       - Results: results.md
       - The diagnostic ladder: ladder.md
+  - Architecture: architecture.md
   - CLI reference: cli.md
   - Changelog: changelog.md
