@@ -80,9 +80,7 @@ def run_episodes_batched(jobs: list[EpisodeJob], settings: WorkerSettings, envs:
 
     if envs < 1:
         raise InputError(f"batch_envs={envs} must be >= 1")
-    if settings.server:
-        raise InputError("--batch_envs batches the policy in this process: pass --policy, not --server (a server "
-                         "batches its clients itself: run several eval workers against it)")
+    # EvalConfig refuses --batch_envs with --server: this path loads the policy here
     torch.set_num_threads(threads)
     policy = Policy.from_pretrained(settings.policy_path, encoder_dir=settings.encoder_dir, sampler=settings.sampler,
                                     execution=settings.execution, device=settings.device,
@@ -119,10 +117,9 @@ def run_episodes_batched(jobs: list[EpisodeJob], settings: WorkerSettings, envs:
             asking = [slot for slot in active if slot.executor.will_predict]
             chunks = {}
             if asking:
-                out = sample_rows(model, [torch.as_tensor(s.obs["agentview"])[None] for s in asking],
-                                  [torch.as_tensor(s.obs["wrist"])[None] if "wrist" in s.obs else None for s in asking],
-                                  [torch.as_tensor(s.obs["state"], dtype=torch.float32)[None] for s in asking],
-                                  [s.goal for s in asking], [s.generator for s in asking], policy.sampler).cpu()
+                agents, wrists, states = zip(*(policy.observation_tensors(s.obs) for s in asking), strict=True)
+                out = sample_rows(model, agents, wrists, states, [s.goal for s in asking],
+                                  [s.generator for s in asking], policy.sampler).cpu()
                 chunks = {id(s): out[i] for i, s in enumerate(asking)}
             for slot in active:
                 action = slot.executor.step(lambda slot=slot, chunks=chunks: chunks[id(slot)])

@@ -132,17 +132,23 @@ class Policy:
             goal = self._goal
         def predict() -> torch.Tensor:
             # checked only where the observation is read: a step that plays a queued action needs none
-            needed = ("agentview", "wrist", "state") if self.model.cfg.wrist_view else ("agentview", "state")
-            for key in needed:
-                if key not in observation:
-                    raise InputError(f"observation lacks {key!r}; it has {sorted(observation)}")
-            wrist = torch.as_tensor(observation["wrist"])[None] if self.model.cfg.wrist_view else None
-            return self.model.sample_chunk(
-                torch.as_tensor(observation["agentview"])[None], wrist,
-                torch.as_tensor(observation["state"], dtype=torch.float32)[None], goal, sampler=self.sampler,
-                generator=self.generator)[0].cpu()
+            agent, wrist, state = self.observation_tensors(observation)
+            return self.model.sample_chunk(agent, wrist, state, goal, sampler=self.sampler,
+                                           generator=self.generator)[0].cpu()
 
         return self.executor.step(predict)
+
+    def observation_tensors(self, observation: dict[str, np.ndarray]
+                            ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+        """One observation as the model's batch of one: agent view, wrist view (None for a single-view policy) and
+        state; refuses an observation without a key the policy reads."""
+        needed = ("agentview", "wrist", "state") if self.model.cfg.wrist_view else ("agentview", "state")
+        for key in needed:
+            if key not in observation:
+                raise InputError(f"observation lacks {key!r}; it has {sorted(observation)}")
+        wrist = torch.as_tensor(observation["wrist"])[None] if self.model.cfg.wrist_view else None
+        return (torch.as_tensor(observation["agentview"])[None], wrist,
+                torch.as_tensor(observation["state"], dtype=torch.float32)[None])
 
     @property
     def will_predict(self) -> bool:
