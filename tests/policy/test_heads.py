@@ -185,3 +185,16 @@ def test_a_trained_policy_keeps_its_head_through_the_checkpoint(tiny_data, tmp_p
     if head["head"] != "ddpm":
         with pytest.raises(InputError, match="leave --sampler out"):
             Policy.from_pretrained(ckpt, sampler="ddim")
+
+
+def test_resume_refuses_a_changed_head_instead_of_dropping_it(tiny_data, tmp_path):
+    common = dict(dataset=str(tiny_data["episodes"]), embeddings=str(tiny_data["embeddings"]),
+                  encoder_dir=str(tiny_data["encoder"]), steps=2, batch_size=8, warmup_steps=1, progress=False,
+                  threads=1)
+    run = train(TrainConfig(**common, policy=tiny_policy_config(head="regression"), output_dir=tmp_path / "run"))
+    with pytest.raises(InputError, match=r"head='flow' \(the checkpoint's: 'regression'\)"):
+        train(TrainConfig(**{**common, "steps": 4}, policy=tiny_policy_config(head="flow"), resume=str(run),
+                          output_dir=tmp_path / "again"))
+    # the same flags as the checkpoint's resume as before
+    train(TrainConfig(**{**common, "steps": 4}, policy=tiny_policy_config(head="regression"), resume=str(run),
+                      output_dir=tmp_path / "same"))

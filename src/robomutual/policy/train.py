@@ -138,6 +138,22 @@ def configure_frozen_tower(pcfg: PolicyConfig, encoder: MultimodalEncoder | None
     pcfg.frozen_arch, pcfg.image_size = arch, size
 
 
+# policy fields a run derives from its data or encoder (and a profile's name, which is resolved into the fields)
+DERIVED_POLICY_FIELDS = frozenset({"profile", "action_dim", "state_dim", "wrist_view", "frozen_arch", "image_size"})
+
+
+def check_resumed_policy(given: PolicyConfig, saved: PolicyConfig, resume: str) -> None:
+    """Refuse a --resume whose --policy.* flags ask for another policy than the checkpoint holds (another head, a
+    changed chunk...): the run continues the checkpoint's, so a changed setting would be silently dropped."""
+    changed = sorted(name for name in explicit_fields(given) - DERIVED_POLICY_FIELDS
+                     if getattr(given, name) != getattr(saved, name))
+    if changed:
+        said = ", ".join(f"{name}={getattr(given, name)!r} (the checkpoint's: {getattr(saved, name)!r})"
+                         for name in changed)
+        raise InputError(f"--resume={resume} continues the checkpoint's policy, but the command asks for {said}: "
+                         "drop those flags, or train a new run without --resume")
+
+
 def cache_frozen_features(model: RoboMutualPolicy, data: ChunkDataset, fit_standardization: bool,
                           device: torch.device | str = "cpu", progress: bool = True) -> None:
     """The frozen tower's features of every training frame, computed once into ``data``; on a fresh policy also the
@@ -194,6 +210,7 @@ def train(cfg: TrainConfig) -> Path:
         model, _ = load_policy(ckpt, expected_encoder=embeddings.encoder)
         state = load_training_state(ckpt)
         start_step = int(state["step"])
+        check_resumed_policy(cfg.policy, model.cfg, cfg.resume)
         cfg.policy = model.cfg
     warn_if_emulated_bf16(cfg.policy.bf16, info.device)
     if cfg.resume and not meta_keys(ckpt).reads_like(cfg.keys):
