@@ -15,7 +15,7 @@ from robomutual.eval.metrics import summarize, wilson_interval
 from robomutual.eval.run import EvalConfig, evaluate, make_jobs
 from robomutual.policy.train import TrainConfig, train
 from robomutual.prompt_projection import ProjectionConfig
-from tests.conftest import tiny_policy_config
+from tests.conftest import tiny_policy_config, write_square_episodes
 
 TASKS = ["drawer-open", "drawer-close"]
 
@@ -136,9 +136,14 @@ def test_offline_eval_reports_losses_and_action_errors_per_goal_and_modality(tin
                             steps=300, batch_size=16, warmup_steps=5, lr=2e-3, output_dir=tmp_path / "train",
                             progress=False, threads=1))
     out = tmp_path / "offline"
+    # held-out demos of the same tasks (another seed); the training demos themselves are refused
+    write_square_episodes(tmp_path / "held_out", num_tasks=2, demos=3, length=8, size=32, seed=7)
     assert main(["eval", "--offline=true", f"--policy={run / 'checkpoints' / 'last'}",
-                 f"--prompt_dataset={tiny_data['episodes']}", "--offline_frames=16", "--offline_early_frames=3",
+                 f"--prompt_dataset={tmp_path / 'held_out'}", "--offline_frames=16", "--offline_early_frames=3",
                  f"--output_dir={out}"]) == 0
+    with pytest.raises(InputError, match="6 of the 6 prompt demos are demos the policy trained on"):
+        evaluate(EvalConfig(offline=True, policy=str(run / "checkpoints" / "last"),
+                            prompt_dataset=str(tiny_data["episodes"]), offline_frames=16, output_dir=tmp_path / "y"))
     report = json.loads((out / "offline_eval.json").read_text())
     for part in ("all_steps", "early_steps"):
         for modality in MODALITIES:

@@ -28,6 +28,7 @@ from robomutual.data.embeddings import EmbeddingSet
 from robomutual.data.keys import DataKeys
 from robomutual.errors import IncompatibleError, InputError
 from robomutual.eval.prompt_keys import prompt_keys
+from robomutual.eval.prompt_overlap import check_prompts_held_out
 from robomutual.policy.data import ChunkDataset
 from robomutual.policy.goal_check import sibling_tasks
 
@@ -115,6 +116,10 @@ def offline_evaluate(cfg, run_dir: Path) -> dict:
                                 f"({meta['encoder']}); pass that encoder's folder as --encoder_dir")
     keys: DataKeys = prompt_keys(cfg)
     embeddings: EmbeddingSet = embed_dataset(encoder, cfg.prompt_dataset, paraphrases=False, keys=keys)
+    # judged on training demos, own / sibling / null would measure memory, not what the prompt buys
+    check_prompts_held_out(cfg.policy, dict(zip(embeddings.visual_episode, embeddings.visual_fingerprint,
+                                                strict=True)), refuse=True, why="an offline judgement of held-out "
+                           "prompts")
     # images, not cached features: sampling chunks needs them (a frozen tower recomputes its features from them)
     data = ChunkDataset.load(cfg.prompt_dataset, embeddings, model.cfg.chunk, model.cfg.image_size, keys)
     report = {"frames_per_task": cfg.offline_frames, "early_frames": cfg.offline_early_frames,

@@ -33,6 +33,7 @@ from robomutual.errors import InputError
 from robomutual.eval.metrics import summarize
 from robomutual.eval.plots import plot_success
 from robomutual.eval.prompt_keys import prompt_keys
+from robomutual.eval.prompt_overlap import check_prompts_held_out, prompt_fingerprints
 from robomutual.eval.prompts import CONTROLS, PromptBank, PromptSpec, load_custom_texts, other_task_in_family
 from robomutual.eval.rollout import EpisodeJob, EpisodeResult, WorkerSettings, run_episodes, write_video
 from robomutual.prompt_projection import ProjectionConfig
@@ -251,6 +252,12 @@ def evaluate(cfg: EvalConfig) -> Path:
                          "or --server (a ws:// address of `robomutual serve`)")
     server_meta = _server_metadata(cfg) if cfg.server else None
     jobs = make_jobs(cfg, server_meta)
+    if cfg.policy and cfg.prompt_dataset and cfg.prompt == "visual" and cfg.control != "blind":
+        # projection turns a training demo's frames into a lookup of its own bank row: refused; as they are, a
+        # training demo's goal inflates visual success: said loudly
+        check_prompts_held_out(cfg.policy, prompt_fingerprints(cfg.prompt_dataset, prompt_keys(cfg, server_meta)),
+                               refuse=cfg.projection.mode != "none", why=f"--projection.mode={cfg.projection.mode}"
+                               if cfg.projection.mode != "none" else "else they score goals the policy was fit on")
     shown = replace(cfg, server_token="<redacted>") if cfg.server_token else cfg  # saved files keep no secret
     run_dir = make_run_dir("eval", shown)
     if server_meta is not None:
