@@ -113,7 +113,8 @@ def test_policy_flags_keep_the_quickstart_profile_head_and_noise_draws():
     assert (ddpm.head, ddpm.prediction, ddpm.noise_samples) == ("ddpm", "epsilon", HEAD_DEFAULTS["ddpm"]["noise_samples"])
     assert parse("--policy.head=ddpm", "--policy.noise_samples=2").policy.noise_samples == 2
     regression = parse("--policy.head=regression").policy
-    assert (regression.head, regression.noise_samples, regression.mlp_width) == ("regression", 1, 512)
+    assert (regression.head, regression.noise_samples, regression.mlp_width, regression.regression_loss) == (
+        "regression", 1, 512, "l1")
 
 
 def test_the_quickstarts_training_config_keeps_which_policy_fields_were_set():

@@ -74,12 +74,17 @@ ENCODER_TARGETS = {"collapsed/visual_to_text_top1": 0.80, "raw/visual_to_visual_
 POLICY_PROFILE = "cpu"
 # The action head (robomutual.policy.heads), chosen at rung 0 of the ladder on its VALIDATION episodes (a seed
 # namespace no evaluation uses; docs/ladder.md, "Action heads"): the highest success there, the cheaper head on a tie
-POLICY_HEAD = {"head": "regression", "regression_loss": "l1"}
+POLICY_HEAD = {"head": "regression"}
 # What each head's quickstart policy adds: noise draws per observation for the heads that draw noise (the image
 # encoders run once per sample, the network learns from 8x the (noise, action) pairs; at rung 0 this alone lifted the
-# epsilon head from 65.5% to 81.5%); the regression head draws none and is a 512-wide MLP, as measured at rung 0
+# epsilon head from 65.5% to 81.5%); the regression head draws none and is a 512-wide MLP with the L1 loss, as chosen
+# at rung 0
 HEAD_DEFAULTS = {"ddpm": {"noise_samples": 8}, "flow": {"noise_samples": 8},
-                 "regression": {"noise_samples": 1, "mlp_width": 512}}
+                 "regression": {"noise_samples": 1, "mlp_width": 512, "regression_loss": "l1"}}
+
+
+# the fields that say which head a policy has and how it is trained and sampled (--tiny keeps them)
+HEAD_FIELDS = ("head", "prediction", "noise_samples", "regression_loss", "flow_steps", "flow_time", "sampler")
 
 
 def quickstart_policy(**given: object) -> PolicyConfig:
@@ -155,7 +160,7 @@ class QuickstartConfig(RunConfig):
             self.encoder = EncoderConfig(visual="small-cnn", image_size=32, small_cnn_width=8)
             self.pretrain_steps, self.pretrain_batch = 3, 4
             self.gap = GapConfig(delete_k=16)
-            head = {k: getattr(self.policy, k) for k in ("head", "prediction", "noise_samples")}  # the run's
+            head = {k: getattr(self.policy, k) for k in HEAD_FIELDS}  # the run's head, as the full run has it
             self.policy = PolicyConfig(profile="custom", backbone="convnet", conv_widths=(8, 16), image_size=32,
                                        chunk=4, mlp_width=64, mlp_blocks=1, diffusion_steps=5, ddim_steps=3,
                                        time_dim=32, bf16=False, channels_last=False, goal_proj_dim=16,
@@ -409,7 +414,7 @@ def _markdown(cfg: QuickstartConfig, report: dict, gap: dict) -> str:
     check = report.get("goal_check")
     if check:
         null = f", null goal {check['goal_check/null']:.4f}" if "goal_check/null" in check else ""
-        lines += ["", f"Goal check at step {check['step']} (denoising loss on early frames): own goal "
+        lines += ["", f"Goal check at step {check['step']} (the action head's loss on early frames): own goal "
                       f"{check['goal_check/own']:.4f}, sibling's goal {check['goal_check/sibling']:.4f}{null}; "
                       f"gap {check['goal_check/gap']:.4f} (a policy that ignores its goal has none)."]
     lines += ["", "## Encoder and modality gap (training demos)", "",

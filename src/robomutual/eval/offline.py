@@ -6,7 +6,7 @@ For frames of the held-out demos (at most ``offline_frames`` per task, drawn at 
 separately the first ``offline_early_frames`` steps, where the tasks of one scene start alike), in both prompt
 modalities (a demo's own visual goal, its task's instruction):
 
-- the denoising loss with the demo's own goal, its SIBLING task's goal (the task whose first frames look most
+- the action head's loss (denoising, or the regression head's L1 / MSE) with the demo's own goal, its SIBLING task's goal (the task whose first frames look most
   alike, as in the training-time goal check) and the learned null goal ("no prompt"), same noise for all three;
 - the action error of sampled chunks against the demo's own next actions (mean absolute error per action entry,
   in the dataset's units) with each of the three goals.
@@ -66,7 +66,7 @@ def _goal_sets(model, data: ChunkDataset, rows: torch.Tensor, modality: str, rng
 @torch.no_grad()
 def judge(model, data: ChunkDataset, rows: torch.Tensor, seed: int, batch: int = 128,
           sampler: str | None = None) -> dict[str, dict]:
-    """Per modality, goal and task: mean denoising loss and mean absolute action error of sampled chunks."""
+    """Per modality, goal and task: the action head's mean loss and mean absolute action error of sampled chunks."""
     siblings = sibling_tasks(data) if len(set(data.demo_task)) > 1 else None
     tasks = [data.demo_task[d] for d in data.frame_demo[rows].tolist()]
     out: dict[str, dict] = {}
@@ -135,7 +135,7 @@ def offline_evaluate(cfg, run_dir: Path) -> dict:
 
 def markdown(report: dict, cfg) -> str:
     lines = ["# Offline evaluation", "", f"Policy `{cfg.policy}` on the held-out demos `{cfg.prompt_dataset}`: the "
-             "denoising loss and the mean absolute action error of sampled chunks with the demo's own goal, its "
+             "action head's loss and the mean absolute action error of sampled chunks with the demo's own goal, its "
              "sibling task's goal and the null goal (lower is better; a policy that reads its prompt has `own` "
              "below the other two)."]
     for part, title in (("all_steps", f"every step (up to {report['frames_per_task']} frames per task)"),
@@ -172,7 +172,7 @@ def plot(report: dict, path: Path) -> None:
                    width, label=goal)
         ax.set_xticks(np.arange(len(tasks)), tasks, rotation=60, ha="right", fontsize=7)
         ax.set_title(f"{modality} prompts")
-    axes[0].set_ylabel("denoising loss (held-out demos)")
+    axes[0].set_ylabel("action head's loss (held-out demos)")
     axes[0].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

@@ -348,11 +348,22 @@ def run_episodes(jobs: list[EpisodeJob], settings: WorkerSettings, workers: int,
                 bar.update(1)
             # let the workers exit on their own rather than be terminated (what leaving the `with` does): their
             # finalizers then close their server connections and release the semaphores they made (terminated,
-            # they left the resource tracker to warn of "leaked semaphore objects" after every evaluation)
+            # they left the resource tracker to warn of "leaked semaphore objects" after every evaluation); one
+            # that hangs while exiting is terminated after a grace period
             pool.close()
-            pool.join()
+            _join(pool, grace_s=60.0)
     bar.close()
     return sorted(results, key=lambda r: (r.task, r.episode))
+
+
+def _join(pool, grace_s: float) -> None:
+    """Wait up to ``grace_s`` for a closed pool's workers to exit (leaving the pool's `with` then terminates any
+    that is left)."""
+    import time
+
+    deadline = time.monotonic() + grace_s
+    for process in list(getattr(pool, "_pool", [])):  # the workers (multiprocessing keeps them in Pool._pool)
+        process.join(timeout=max(0.0, deadline - time.monotonic()))
 
 
 def write_video(frames: list[np.ndarray], path: Path, fps: int = 20) -> Path:

@@ -36,6 +36,8 @@ from robomutual.eval.prompt_keys import prompt_keys
 from robomutual.eval.prompt_overlap import check_prompts_held_out, prompt_fingerprints
 from robomutual.eval.prompts import CONTROLS, PromptBank, PromptSpec, load_custom_texts, other_task_in_family
 from robomutual.eval.rollout import EpisodeJob, EpisodeResult, WorkerSettings, run_episodes, write_video
+from robomutual.policy.checkpoint import checkpoint_policy_config
+from robomutual.policy.heads import check_sampler
 from robomutual.prompt_projection import ProjectionConfig
 from robomutual.runs import RunConfig, make_run_dir
 from robomutual.runtime import BF16_SETTINGS, configure_threads, resolve_device
@@ -223,6 +225,10 @@ def _server_metadata(cfg: EvalConfig) -> dict:
     with PolicyClient(cfg.server, token=cfg.server_token) as client:
         meta = client.metadata
     served = meta.get("policy", {}).get("sampler")
+    head = meta.get("policy", {}).get("head", "ddpm")
+    if cfg.sampler and head != "ddpm":
+        raise InputError(f"--sampler={cfg.sampler} chooses a ddpm head's sampler, but the server at {cfg.server} "
+                         f"serves a {head!r} head: leave --sampler out")
     if cfg.sampler and cfg.sampler != served:
         raise InputError(f"--sampler={cfg.sampler} but the server at {cfg.server} samples with {served!r}; "
                          "leave --sampler out or restart the server with `robomutual serve --sampler=...`")
@@ -251,13 +257,17 @@ def evaluate(cfg: EvalConfig) -> Path:
         raise InputError("pass one of --policy (a checkpoint folder of `robomutual train`, evaluated in process) "
                          "or --server (a ws:// address of `robomutual serve`)")
     server_meta = _server_metadata(cfg) if cfg.server else None
+    if cfg.policy and cfg.sampler:  # here, not in the pool's initializer: a worker that fails to start is respawned
+        check_sampler(checkpoint_policy_config(cfg.policy), cfg.sampler)
     jobs = make_jobs(cfg, server_meta)
     if cfg.policy and cfg.prompt_dataset and cfg.prompt == "visual" and cfg.control != "blind":
-        # projection turns a training demo's frames into a lookup of its own bank row: refused; as they are, a
-        # training demo's goal inflates visual success: said loudly
+        # projected into a text-trained policy's goals, a training demo's frames look up their own bank row:
+        # refused; used as they are (or by a visual-trained policy, which never projects them), a training demo's
+        # goal is one the policy was fit on: said loudly (the grid's LIBERO protocol without prompt datasets does it)
+        projects = cfg.projection.mode != "none" and checkpoint_policy_config(cfg.policy).train_modality == "text"
         check_prompts_held_out(cfg.policy, prompt_fingerprints(cfg.prompt_dataset, prompt_keys(cfg, server_meta)),
-                               refuse=cfg.projection.mode != "none", why=f"--projection.mode={cfg.projection.mode}"
-                               if cfg.projection.mode != "none" else "else they score goals the policy was fit on")
+                               refuse=projects, why=f"--projection.mode={cfg.projection.mode} would look them up in "
+                               "the policy's goal bank" if projects else "they score goals the policy was fit on")
     shown = replace(cfg, server_token="<redacted>") if cfg.server_token else cfg  # saved files keep no secret
     run_dir = make_run_dir("eval", shown)
     if server_meta is not None:

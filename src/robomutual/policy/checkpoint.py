@@ -42,6 +42,14 @@ def save_policy(folder: Path, model: RoboMutualPolicy, weights: dict[str, torch.
     return folder
 
 
+def checkpoint_policy_config(folder: str | Path) -> PolicyConfig:
+    """The policy's configuration as the checkpoint records it, read without building the model."""
+    path = Path(folder) / "config.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing: {folder} is not a complete policy checkpoint")
+    return PolicyConfig.from_dict(json.loads(path.read_text())["policy"])
+
+
 def meta_keys(folder: str | Path) -> DataKeys:
     """The dataset keys a policy checkpoint was trained with (the defaults for one saved before they were recorded)."""
     return DataKeys.from_dict(data_reading(folder)["keys"])

@@ -2,8 +2,8 @@
 
 In a family of the `ambiguous` suite both tasks start from the same pixels, so on the first frames of a demo
 only the goal says which way to go. ``GoalCheck`` takes a fixed set of such early frames and compares the
-denoising loss with each demo's OWN goal against the loss with the goal of its SIBLING task (same noise, same
-diffusion steps): a policy that ignores its goal shows no gap; one that uses it has ``sibling - own`` > 0.
+action head's loss (denoising for the ddpm and flow heads, the chunk's L1 / MSE for regression) with each demo's OWN
+goal against the loss with the goal of its SIBLING task (same noise and steps, where the head draws them): a policy that ignores its goal shows no gap; one that uses it has ``sibling - own`` > 0.
 This is the number to tune on before spending rollouts. ``own`` is the demo's own goal, which training saw with
 these very frames; ``task`` is the goal of ANOTHER demo of the same task (how a prompt arrives at evaluation),
 so ``task`` well below ``sibling`` says the policy reads the task from the goal, not only the demo.
@@ -36,7 +36,7 @@ def sibling_tasks(data: ChunkDataset) -> dict[str, str]:
 
 
 class GoalCheck:
-    """Own-goal vs sibling-goal denoising loss on ``samples`` early frames (steps < ``early_frames``)."""
+    """Own-goal vs sibling-goal loss of the action head on ``samples`` early frames (steps < ``early_frames``)."""
 
     def __init__(self, data: ChunkDataset, modality: str, early_frames: int = 8, samples: int = 64,
                  seed: int = 0) -> None:

@@ -38,7 +38,7 @@ from robomutual.errors import IncompatibleError, InputError
 from robomutual.gap.reducer import GapReducer
 from robomutual.gap.stats import GapStats
 from robomutual.policy.augment import augment
-from robomutual.policy.checkpoint import load_policy, meta_keys, save_policy
+from robomutual.policy.checkpoint import checkpoint_policy_config, load_policy, meta_keys, save_policy
 from robomutual.policy.configuration import FROZEN_ARCHS, PolicyConfig
 from robomutual.policy.data import ChunkDataset
 from robomutual.policy.frames import FRAME_STORES
@@ -138,18 +138,21 @@ def configure_frozen_tower(pcfg: PolicyConfig, encoder: MultimodalEncoder | None
     pcfg.frozen_arch, pcfg.image_size = arch, size
 
 
-# policy fields a run derives from its data or encoder (and a profile's name, which is resolved into the fields)
-DERIVED_POLICY_FIELDS = frozenset({"profile", "action_dim", "state_dim", "wrist_view", "frozen_arch", "image_size"})
+# policy fields a run derives from its data (and a profile's name, which is resolved into the fields); a frozen
+# tower's architecture and image size follow its encoder
+DERIVED_POLICY_FIELDS = frozenset({"profile", "action_dim", "state_dim", "wrist_view"})
+FROZEN_TOWER_FIELDS = frozenset({"frozen_arch", "image_size"})
 
 
 def check_resumed_policy(given: PolicyConfig, saved: PolicyConfig, resume: str) -> None:
     """Refuse a --resume whose --policy.* flags ask for another policy than the checkpoint holds (another head, a
-    changed chunk...): the run continues the checkpoint's, so a changed setting would be silently dropped."""
-    changed = sorted(name for name in explicit_fields(given) - DERIVED_POLICY_FIELDS
-                     if getattr(given, name) != getattr(saved, name))
+    changed chunk...): the run continues the checkpoint's, so a changed setting would be silently dropped. Values
+    are compared as the checkpoint saves them (a grid file's list of conv_widths is the saved tuple)."""
+    derived = DERIVED_POLICY_FIELDS | (FROZEN_TOWER_FIELDS if saved.backbone == "frozen" else frozenset())
+    ours, theirs = given.to_dict(), saved.to_dict()
+    changed = sorted(name for name in explicit_fields(given) - derived if ours[name] != theirs[name])
     if changed:
-        said = ", ".join(f"{name}={getattr(given, name)!r} (the checkpoint's: {getattr(saved, name)!r})"
-                         for name in changed)
+        said = ", ".join(f"{name}={ours[name]!r} (the checkpoint's: {theirs[name]!r})" for name in changed)
         raise InputError(f"--resume={resume} continues the checkpoint's policy, but the command asks for {said}: "
                          "drop those flags, or train a new run without --resume")
 
@@ -202,6 +205,8 @@ def train(cfg: TrainConfig) -> Path:
         embeddings.encoder.require_same(encoder.identity, f"the encoder in {cfg.encoder_dir}")
     if not cfg.resume:
         configure_frozen_tower(cfg.policy, encoder)
+    else:  # refused before a run folder is made
+        check_resumed_policy(cfg.policy, checkpoint_policy_config(resolve_checkpoint(cfg.resume)), cfg.resume)
     run_dir = shared_run_dir(lambda: make_run_dir("train", cfg), info)
 
     start_step, state = 0, None
@@ -210,7 +215,6 @@ def train(cfg: TrainConfig) -> Path:
         model, _ = load_policy(ckpt, expected_encoder=embeddings.encoder)
         state = load_training_state(ckpt)
         start_step = int(state["step"])
-        check_resumed_policy(cfg.policy, model.cfg, cfg.resume)
         cfg.policy = model.cfg
     warn_if_emulated_bf16(cfg.policy.bf16, info.device)
     if cfg.resume and not meta_keys(ckpt).reads_like(cfg.keys):
