@@ -6,7 +6,7 @@ For frames of the held-out demos (at most ``offline_frames`` per task, drawn at 
 separately the first ``offline_early_frames`` steps, where the tasks of one scene start alike), in both prompt
 modalities (a demo's own visual goal, its task's instruction):
 
-- the denoising loss with the demo's own goal, its SIBLING task's goal (the task whose first frames look most
+- the action head's loss (denoising, or the regression head's L1 / MSE) with the demo's own goal, its SIBLING task's goal (the task whose first frames look most
   alike, as in the training-time goal check) and the learned null goal ("no prompt"), same noise for all three;
 - the action error of sampled chunks against the demo's own next actions (mean absolute error per action entry,
   in the dataset's units) with each of the three goals.
@@ -27,6 +27,8 @@ import torch
 from robomutual.data.embeddings import EmbeddingSet
 from robomutual.data.keys import DataKeys
 from robomutual.errors import IncompatibleError, InputError
+from robomutual.eval.prompt_keys import prompt_keys
+from robomutual.eval.prompt_overlap import check_prompts_held_out
 from robomutual.policy.data import ChunkDataset
 from robomutual.policy.goal_check import sibling_tasks
 
@@ -64,7 +66,7 @@ def _goal_sets(model, data: ChunkDataset, rows: torch.Tensor, modality: str, rng
 @torch.no_grad()
 def judge(model, data: ChunkDataset, rows: torch.Tensor, seed: int, batch: int = 128,
           sampler: str | None = None) -> dict[str, dict]:
-    """Per modality, goal and task: mean denoising loss and mean absolute action error of sampled chunks."""
+    """Per modality, goal and task: the action head's mean loss and mean absolute action error of sampled chunks."""
     siblings = sibling_tasks(data) if len(set(data.demo_task)) > 1 else None
     tasks = [data.demo_task[d] for d in data.frame_demo[rows].tolist()]
     out: dict[str, dict] = {}
@@ -100,7 +102,6 @@ def offline_evaluate(cfg, run_dir: Path) -> dict:
     from robomutual.embed import embed_dataset
     from robomutual.encoders.identity import EncoderIdentity
     from robomutual.encoders.multimodal import MultimodalEncoder
-    from robomutual.eval.run import prompt_keys
     from robomutual.policy.checkpoint import load_policy
     from robomutual.runtime import resolve_device
 
@@ -115,6 +116,10 @@ def offline_evaluate(cfg, run_dir: Path) -> dict:
                                 f"({meta['encoder']}); pass that encoder's folder as --encoder_dir")
     keys: DataKeys = prompt_keys(cfg)
     embeddings: EmbeddingSet = embed_dataset(encoder, cfg.prompt_dataset, paraphrases=False, keys=keys)
+    # judged on training demos, own / sibling / null would measure memory, not what the prompt buys
+    check_prompts_held_out(cfg.policy, dict(zip(embeddings.visual_episode, embeddings.visual_fingerprint,
+                                                strict=True)), refuse=True, why="an offline judgement of held-out "
+                           "prompts")
     # images, not cached features: sampling chunks needs them (a frozen tower recomputes its features from them)
     data = ChunkDataset.load(cfg.prompt_dataset, embeddings, model.cfg.chunk, model.cfg.image_size, keys)
     report = {"frames_per_task": cfg.offline_frames, "early_frames": cfg.offline_early_frames,
@@ -130,7 +135,7 @@ def offline_evaluate(cfg, run_dir: Path) -> dict:
 
 def markdown(report: dict, cfg) -> str:
     lines = ["# Offline evaluation", "", f"Policy `{cfg.policy}` on the held-out demos `{cfg.prompt_dataset}`: the "
-             "denoising loss and the mean absolute action error of sampled chunks with the demo's own goal, its "
+             "action head's loss and the mean absolute action error of sampled chunks with the demo's own goal, its "
              "sibling task's goal and the null goal (lower is better; a policy that reads its prompt has `own` "
              "below the other two)."]
     for part, title in (("all_steps", f"every step (up to {report['frames_per_task']} frames per task)"),
@@ -167,7 +172,7 @@ def plot(report: dict, path: Path) -> None:
                    width, label=goal)
         ax.set_xticks(np.arange(len(tasks)), tasks, rotation=60, ha="right", fontsize=7)
         ax.set_title(f"{modality} prompts")
-    axes[0].set_ylabel("denoising loss (held-out demos)")
+    axes[0].set_ylabel("action head's loss (held-out demos)")
     axes[0].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

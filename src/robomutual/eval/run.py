@@ -26,16 +26,18 @@ from pathlib import Path
 
 import numpy as np
 
-from robomutual.data.episodes import dataset_format
 from robomutual.data.keys import DataKeys
 from robomutual.envs.demos import episode_seed
 from robomutual.envs.tasks import get_task, suite_tasks
 from robomutual.errors import InputError
 from robomutual.eval.metrics import summarize
 from robomutual.eval.plots import plot_success
+from robomutual.eval.prompt_keys import prompt_keys
+from robomutual.eval.prompt_overlap import check_prompts_held_out, prompt_fingerprints
 from robomutual.eval.prompts import CONTROLS, PromptBank, PromptSpec, load_custom_texts, other_task_in_family
 from robomutual.eval.rollout import EpisodeJob, EpisodeResult, WorkerSettings, run_episodes, write_video
-from robomutual.policy.checkpoint import data_reading
+from robomutual.policy.checkpoint import checkpoint_policy_config
+from robomutual.policy.heads import check_sampler
 from robomutual.prompt_projection import ProjectionConfig
 from robomutual.runs import RunConfig, make_run_dir
 from robomutual.runtime import BF16_SETTINGS, configure_threads, resolve_device
@@ -150,28 +152,6 @@ def eval_seed(seed: int, task_key: str, episode: int) -> int:
     return episode_seed(seed, f"eval:{task_key}", episode)
 
 
-def prompt_keys(cfg: EvalConfig, server_meta: dict | None = None) -> DataKeys:
-    """The keys the prompt dataset is read with: --keys.* where given, else the keys the policy's training data was
-    read with (from its checkpoint, or from the server's metadata), when the prompt dataset has that data's format.
-
-    A policy trained on data of the other format with non-default keys (a LeRobot conversion read with
-    --keys.rotate180, prompted from LIBERO's HDF5 files) is refused unless --keys.* says how to read the prompts:
-    its keys name the other format's features."""
-    if cfg.prompt_dataset is None:  # nothing to read (the prompt bank says what is missing)
-        return cfg.keys
-    reading = data_reading(cfg.policy) if cfg.policy else (server_meta or {}).get("data")
-    if reading is None:  # a server of a robomutual without dataset keys: its policy read the default keys
-        return cfg.keys
-    trained, trained_format = DataKeys.from_dict(reading["keys"]), reading["format"]
-    if trained_format in (None, dataset_format(cfg.prompt_dataset)):
-        return cfg.keys.over(trained)
-    if not trained.reads_like(DataKeys()) and cfg.keys.reads_like(DataKeys()) and cfg.keys.rotate180 is None:
-        raise InputError(f"the policy's data ({trained_format}) was read with {trained.describe()}, but "
-                         f"--prompt_dataset={cfg.prompt_dataset} is {dataset_format(cfg.prompt_dataset)}: say how to "
-                         "read it with --keys.* (e.g. --keys.rotate180=false for LIBERO's own files)")
-    return cfg.keys
-
-
 def make_jobs(cfg: EvalConfig, server_meta: dict | None = None) -> list[EpisodeJob]:
     tasks = [get_task(cfg.suite, t) for t in cfg.tasks] if cfg.tasks else list(suite_tasks(cfg.suite))
     custom = load_custom_texts(cfg.instructions) if cfg.instructions else None
@@ -245,6 +225,10 @@ def _server_metadata(cfg: EvalConfig) -> dict:
     with PolicyClient(cfg.server, token=cfg.server_token) as client:
         meta = client.metadata
     served = meta.get("policy", {}).get("sampler")
+    head = meta.get("policy", {}).get("head", "ddpm")
+    if cfg.sampler and head != "ddpm":
+        raise InputError(f"--sampler={cfg.sampler} chooses a ddpm head's sampler, but the server at {cfg.server} "
+                         f"serves a {head!r} head: leave --sampler out")
     if cfg.sampler and cfg.sampler != served:
         raise InputError(f"--sampler={cfg.sampler} but the server at {cfg.server} samples with {served!r}; "
                          "leave --sampler out or restart the server with `robomutual serve --sampler=...`")
@@ -273,7 +257,17 @@ def evaluate(cfg: EvalConfig) -> Path:
         raise InputError("pass one of --policy (a checkpoint folder of `robomutual train`, evaluated in process) "
                          "or --server (a ws:// address of `robomutual serve`)")
     server_meta = _server_metadata(cfg) if cfg.server else None
+    if cfg.policy and cfg.sampler:  # here, not in the pool's initializer: a worker that fails to start is respawned
+        check_sampler(checkpoint_policy_config(cfg.policy), cfg.sampler)
     jobs = make_jobs(cfg, server_meta)
+    if cfg.policy and cfg.prompt_dataset and cfg.prompt == "visual" and cfg.control != "blind":
+        # projected into a text-trained policy's goals, a training demo's frames look up their own bank row:
+        # refused; used as they are (or by a visual-trained policy, which never projects them), a training demo's
+        # goal is one the policy was fit on: said loudly (the grid's LIBERO protocol without prompt datasets does it)
+        projects = cfg.projection.mode != "none" and checkpoint_policy_config(cfg.policy).train_modality == "text"
+        check_prompts_held_out(cfg.policy, prompt_fingerprints(cfg.prompt_dataset, prompt_keys(cfg, server_meta)),
+                               refuse=projects, why=f"--projection.mode={cfg.projection.mode} would look them up in "
+                               "the policy's goal bank" if projects else "they score goals the policy was fit on")
     shown = replace(cfg, server_token="<redacted>") if cfg.server_token else cfg  # saved files keep no secret
     run_dir = make_run_dir("eval", shown)
     if server_meta is not None:
