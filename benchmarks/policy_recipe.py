@@ -38,6 +38,9 @@ def main() -> None:
     p.add_argument("--train", default='{"early_fraction": 0.25}', help="JSON of further TrainConfig fields")
     p.add_argument("--episodes", type=int, default=0, help="per task and condition (0: no evaluation)")
     p.add_argument("--conditions", default="visual:matched,visual:wrong")
+    p.add_argument("--eval_seed", type=int, default=0,
+                   help="evaluation seed (episodes' initial states and prompt demos): 0 is the quickstart's evaluation; "
+                        "choose between recipes on another (e.g. 1000), whose episodes no reported evaluation uses")
     p.add_argument("--data_root", type=Path, default=Path("data"))
     p.add_argument("--out", type=Path, default=Path("outputs/benchmarks/policy_recipe"))
     p.add_argument("--results", type=Path, default=Path("outputs/benchmarks/policy_recipe/results.jsonl"))
@@ -70,7 +73,7 @@ def main() -> None:
         folder = evaluate(EvalConfig(policy=str(train_dir / "checkpoints" / "last"), prompt=prompt, control=control,
                                      prompt_dataset=str(args.data_root / "ambiguous_prompts_96px"),
                                      episodes=args.episodes, max_steps=120, image_size=96, execution="receding",
-                                     early_stop=True, workers=2, videos_per_task=0,
+                                     early_stop=True, workers=2, videos_per_task=0, seed=args.eval_seed,
                                      output_dir=run / "eval" / condition.replace(":", "_")))
         info = json.loads((folder / "eval_info.json").read_text())
         agg = info["aggregated"]

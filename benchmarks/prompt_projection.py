@@ -3,7 +3,7 @@
     robomutual quickstart                      # once: data/ambiguous_96px, its prompt demos and the corpus
     python benchmarks/encoder_recipe.py --name base400 --extra '{"recipe": "scratch"}'   # the quickstart's encoder
     python benchmarks/prompt_projection.py --encoder outputs/benchmarks/encoder_recipe/base400/encoder \\
-        --seeds 0 --episodes 20
+        --seeds 0 --episodes 20 --head ddpm                # the tables of 2026-12-20 (the epsilon head)
 
 For each seed, trains the quickstart's policy (its profile, budget, EMA and early-frame sampling:
 ``quickstart.policy_train_config``) on visual goals and on text, with gap statistics fitted on the corpus, then
@@ -45,7 +45,7 @@ from robomutual.gap.report import fit_stats
 from robomutual.gap.stats import GapStats
 from robomutual.policy.train import train
 from robomutual.prompt_projection import ProjectionConfig
-from robomutual.quickstart import QuickstartConfig, policy_eval_config, policy_train_config
+from robomutual.quickstart import QuickstartConfig, policy_eval_config, policy_train_config, quickstart_policy
 from robomutual.runtime import configure_threads
 
 # label -> (prompt, control, projection mode) per training modality; the first is the policy's own modality
@@ -154,6 +154,9 @@ def main() -> None:
     p.add_argument("--temperature", type=float, default=ProjectionConfig().temperature)
     p.add_argument("--modalities", nargs="+", default=["visual", "text"], choices=list(CONDITIONS))
     p.add_argument("--offline_only", action="store_true", help="the margins table only, no training or rollouts")
+    p.add_argument("--head", default=None, choices=["ddpm", "flow", "regression"],
+                   help="the policy's action head with the quickstart's defaults for it (default: the quickstart's "
+                        "own; the tables of 2026-12-20 were measured with ddpm, epsilon prediction)")
     p.add_argument("--data_root", type=Path, default=Path("data"))
     p.add_argument("--out", type=Path, default=Path("outputs/benchmarks/prompt_projection"))
     args = p.parse_args()
@@ -174,9 +177,12 @@ def main() -> None:
     pooled: dict[str, dict[str, dict]] = {m: {label: {} for label in CONDITIONS[m]} for m in args.modalities}
     rates: dict[str, dict[str, list[float]]] = {m: {label: [] for label in CONDITIONS[m]} for m in args.modalities}
     for seed in args.seeds:
-        qs = QuickstartConfig(seed=seed, threads=threads)
+        policy = quickstart_policy(**({"head": args.head} if args.head else {}))
+        qs = QuickstartConfig(seed=seed, threads=threads, policy=policy)
         for modality in args.modalities:
-            run = shared / f"seed{seed}" / modality
+            # the epsilon head's runs keep the folders they had before heads existed
+            head = "" if (policy.head, policy.prediction) == ("ddpm", "epsilon") else f"{policy.head}_"
+            run = shared / f"{head}seed{seed}" / modality
             checkpoint = run / "train" / "checkpoints" / "last"
             if not checkpoint.is_dir():
                 train(policy_train_config(qs, data.demos, shared / "embeddings.safetensors", args.encoder,
