@@ -5,8 +5,8 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 from robomutual.errors import InputError
-from robomutual.experiments.grid import LauncherSpec
 from robomutual.experiments.group_task import GridTaskError, GroupOutcome, GroupTask, Jobs, lost_outcome
+from robomutual.experiments.launcher_spec import LauncherSpec
 from robomutual.experiments.launchers import Launcher, import_ray
 
 # Ray re-runs a task whose worker process or node died (never one that raised): the retry resumes the policy

@@ -9,8 +9,9 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from robomutual.errors import InputError
-from robomutual.experiments.grid import Cell, LauncherSpec, SlurmSpec
+from robomutual.experiments.grid import Cell
 from robomutual.experiments.group_task import GridTaskError, GroupOutcome, GroupTask, Jobs, lost_outcome
+from robomutual.experiments.launcher_spec import LauncherSpec, SlurmSpec
 from robomutual.experiments.launchers import Launcher, import_submitit
 from robomutual.experiments.layout import write_json
 from robomutual.experiments.slurm_jobs import refuse_while_jobs_run
