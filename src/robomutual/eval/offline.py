@@ -30,7 +30,7 @@ from robomutual.errors import IncompatibleError, InputError
 from robomutual.eval.prompt_keys import prompt_keys
 from robomutual.eval.prompt_overlap import check_prompts_held_out
 from robomutual.policy.data import ChunkDataset
-from robomutual.policy.goal_check import sibling_tasks
+from robomutual.policy.goal_check import sibling_demos, sibling_tasks
 
 GOALS = ("own", "sibling", "null")
 MODALITIES = ("visual", "text")
@@ -55,8 +55,7 @@ def _goal_sets(model, data: ChunkDataset, rows: torch.Tensor, modality: str, rng
     device = model.pixel_mean.device
     out = {"own": model.goal_vectors(data.goal_embeddings(demos, modality).to(device), modality)}
     if siblings is not None:
-        demos_of = {t: [d for d, task in enumerate(data.demo_task) if task == t] for t in set(data.demo_task)}
-        other = torch.tensor([int(rng.choice(demos_of[siblings[data.demo_task[d]]])) for d in demos.tolist()])
+        other = torch.tensor(sibling_demos(data, siblings, demos.tolist(), rng))
         out["sibling"] = model.goal_vectors(data.goal_embeddings(other, modality).to(device), modality)
     if model.null_goal is not None:
         out["null"] = model.blind_goal(len(rows))

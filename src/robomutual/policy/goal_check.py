@@ -35,6 +35,21 @@ def sibling_tasks(data: ChunkDataset) -> dict[str, str]:
     return {t: tasks[int(dist[i].argmin())] for i, t in enumerate(tasks)}
 
 
+def demos_by_task(data: ChunkDataset) -> dict[str, list[int]]:
+    """Task -> its demos' indices, in dataset order."""
+    out: dict[str, list[int]] = {}
+    for d, task in enumerate(data.demo_task):
+        out.setdefault(task, []).append(d)
+    return out
+
+
+def sibling_demos(data: ChunkDataset, siblings: dict[str, str], demos: list[int], rng: np.random.Generator
+                  ) -> list[int]:
+    """For each demo of ``demos``, one demo of its sibling task, drawn from ``rng`` (the goal a wrong prompt gives)."""
+    demos_of = demos_by_task(data)
+    return [int(rng.choice(demos_of[siblings[data.demo_task[d]]])) for d in demos]
+
+
 class GoalCheck:
     """Own-goal vs sibling-goal loss of the action head on ``samples`` early frames (steps < ``early_frames``)."""
 
@@ -48,10 +63,10 @@ class GoalCheck:
         rng = np.random.default_rng(seed)
         early = torch.nonzero(data.frame_step < early_frames).flatten().numpy()
         self.indices = torch.from_numpy(np.sort(rng.choice(early, size=min(samples, early.size), replace=False)))
-        demos_of = {t: [d for d, task in enumerate(data.demo_task) if task == t] for t in self.siblings}
         own_demos = data.frame_demo[self.indices].tolist()
-        sibling_demos = [int(rng.choice(demos_of[self.siblings[data.demo_task[d]]])) for d in own_demos]
-        self.sibling_goal = data.goal_embeddings(torch.tensor(sibling_demos), self.modality)
+        self.sibling_goal = data.goal_embeddings(torch.tensor(sibling_demos(data, self.siblings, own_demos, rng)),
+                                                 self.modality)
+        demos_of = demos_by_task(data)
         # another demo of the same task where the task has one (else the demo itself)
         same_task = [int(rng.choice([o for o in demos_of[data.demo_task[d]] if o != d] or [d])) for d in own_demos]
         self.task_goal = data.goal_embeddings(torch.tensor(same_task), self.modality)
