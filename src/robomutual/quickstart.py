@@ -68,10 +68,12 @@ KEPT_TARGET = 0.8  # of what the prompt buys, the share a change of modality or 
 TASK_TARGET = 50.0  # every task's success with visual prompts
 TIME_TARGET_MIN = 30.0  # the whole first run on fresh data, on a 2-core CPU in fp32
 ENCODER_TARGETS = {"collapsed/visual_to_text_top1": 0.80, "raw/visual_to_visual_family_top1": 0.95}
-# The trained FiLM convnet. `cpu_frozen` (the encoder's own ResNet, frozen, features cached: 403 s of training instead
-# of 1192 s) matched it with visual prompts (68%) and bought more over blind (+37 vs +26 points), but kept half as
-# much of it with text prompts (kept fraction 0.35 vs 0.69; docs/ladder.md), and cross-modal transfer is the point
-POLICY_PROFILE = "cpu"
+# The encoder's own ResNet, frozen, its features cached (`cpu_frozen`), with the regression head: on validation
+# episodes (eval seed 1000, which no reported evaluation uses; docs/ladder.md) it scored visual 73 / text 79 / blind 33
+# against the trained convnet's 76 / 69 / 40 with the same head (100 episodes each: what the prompt buys +40 vs +36,
+# text's kept fraction 1.15 vs 0.81) and trains in 357 s instead of 839. With the epsilon head the convnet had
+# transferred better (kept 0.69 vs 0.35), which is why it was the default until 2026-12-21.
+POLICY_PROFILE = "cpu_frozen"
 # The action head (robomutual.policy.heads), chosen at rung 0 of the ladder on its VALIDATION episodes (a seed
 # namespace no evaluation uses; docs/ladder.md, "Action heads"): the highest success there, the cheaper head on a tie
 POLICY_HEAD = {"head": "regression"}
