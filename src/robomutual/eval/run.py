@@ -257,14 +257,15 @@ def evaluate(cfg: EvalConfig) -> Path:
         raise InputError("pass one of --policy (a checkpoint folder of `robomutual train`, evaluated in process) "
                          "or --server (a ws:// address of `robomutual serve`)")
     server_meta = _server_metadata(cfg) if cfg.server else None
-    if cfg.policy and cfg.sampler:  # here, not in the pool's initializer: a worker that fails to start is respawned
-        check_sampler(checkpoint_policy_config(cfg.policy), cfg.sampler)
+    policy_cfg = checkpoint_policy_config(cfg.policy) if cfg.policy else None  # read once, for both checks below
+    if policy_cfg is not None and cfg.sampler:  # here, not in the pool's initializer: a failed worker is respawned
+        check_sampler(policy_cfg, cfg.sampler)
     jobs = make_jobs(cfg, server_meta)
-    if cfg.policy and cfg.prompt_dataset and cfg.prompt == "visual" and cfg.control != "blind":
+    if policy_cfg is not None and cfg.prompt_dataset and cfg.prompt == "visual" and cfg.control != "blind":
         # projected into a text-trained policy's goals, a training demo's frames look up their own bank row:
         # refused; used as they are (or by a visual-trained policy, which never projects them), a training demo's
         # goal is one the policy was fit on: said loudly (the grid's LIBERO protocol without prompt datasets does it)
-        projects = cfg.projection.mode != "none" and checkpoint_policy_config(cfg.policy).train_modality == "text"
+        projects = cfg.projection.mode != "none" and policy_cfg.train_modality == "text"
         check_prompts_held_out(cfg.policy, prompt_fingerprints(cfg.prompt_dataset, prompt_keys(cfg, server_meta)),
                                refuse=projects, why=f"--projection.mode={cfg.projection.mode} would look them up in "
                                "the policy's goal bank" if projects else "they score goals the policy was fit on")
