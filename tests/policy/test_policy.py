@@ -50,6 +50,29 @@ def test_chunks_pad_with_the_last_action(tiny_data):
     torch.testing.assert_close(chunk, actions[[6, 7, 7, 7, 7, 7]])
 
 
+def test_task_goal_pairing_draws_goals_of_the_frames_task_from_every_demo_of_it(tiny_data):
+    data = _data(tiny_data)
+    rows = torch.arange(len(data)).repeat(40)
+    own = data.batch(rows, "visual")
+    paired = data.batch(rows, "visual", generator=torch.Generator().manual_seed(0), goal_pairing="task")
+    # each goal is the visual goal of some demo: find which, and check it is a demo of the frame's task
+    goals = data.embeddings.visual[data.demo_goal_row]  # (num_demos, D)
+    source = (paired["goal"][:, None] - goals[None]).abs().sum(-1).argmin(1)
+    tasks = np.array(data.demo_task)
+    assert (tasks[source.numpy()] == tasks[data.frame_demo[rows].numpy()]).all()
+    frame_demo = data.frame_demo[rows].numpy()
+    for demo in range(len(tasks)):  # a demo's frames get every demo of its task, not only their own
+        drawn = set(source[frame_demo == demo].tolist())
+        assert drawn == set(np.flatnonzero(tasks == tasks[demo]).tolist()), (demo, drawn)
+    torch.testing.assert_close(own["goal"], goals[data.frame_demo[rows]])  # own pairing: the frame's demo
+    for key in ("state", "actions", "agent", "wrist"):  # only the goal changes
+        assert torch.equal(own[key], paired[key])
+    text = data.batch(rows[:8], "text", goal_pairing="task")  # a text goal is the frame's own instruction
+    torch.testing.assert_close(text["goal"], data.goal_embeddings(data.frame_demo[rows[:8]], "text"))
+    with pytest.raises(InputError, match="goal_pairing='sibling'"):
+        data.batch(rows[:2], "visual", goal_pairing="sibling")
+
+
 def test_film_at_initialisation_ignores_the_goal(tiny_data):
     torch.manual_seed(0)
     data = _data(tiny_data)

@@ -27,6 +27,9 @@ from robomutual.data.keys import DEFAULT_KEYS, DataKeys
 from robomutual.errors import IncompatibleError, InputError
 from robomutual.policy.frames import FRAME_STORES, DiskFrames, DiskFramesWriter
 
+# which demo's visual goal a training frame is paired with (TrainConfig.goal_pairing)
+GOAL_PAIRINGS = ("own", "task")
+
 
 def _resize_uint8(frames: np.ndarray, size: int) -> np.ndarray:
     if frames.shape[1:3] == (size, size):
@@ -185,8 +188,26 @@ class ChunkDataset:
         """Rows of the frames at steps < ``early`` of every demo."""
         return torch.nonzero(self.frame_step < early).flatten()
 
-    def batch(self, indices: torch.Tensor, modality: str, generator: torch.Generator | None = None) -> dict:
-        """The samples at frame rows ``indices``; ``modality`` picks the goal: visual | text | both (half each)."""
+    def same_task_demos(self, demos: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """For each of ``demos``, a demo of the same task drawn uniformly (the demo itself included)."""
+        if getattr(self, "_task_order", None) is None:
+            names = sorted(set(self.demo_task))
+            task_of = torch.tensor([names.index(t) for t in self.demo_task])
+            self._demo_task_index = task_of
+            self._task_order = torch.argsort(task_of, stable=True)  # demos grouped task by task
+            self._task_count = torch.bincount(task_of, minlength=len(names))
+            self._task_start = torch.cumsum(self._task_count, 0) - self._task_count
+        task = self._demo_task_index[demos]
+        draw = (torch.rand(len(demos), generator=generator) * self._task_count[task]).long()
+        return self._task_order[self._task_start[task] + torch.minimum(draw, self._task_count[task] - 1)]
+
+    def batch(self, indices: torch.Tensor, modality: str, generator: torch.Generator | None = None,
+              goal_pairing: str = "own") -> dict:
+        """The samples at frame rows ``indices``; ``modality`` picks the goal: visual | text | both (half each).
+        ``goal_pairing="task"`` gives each visual goal from a demo of the frame's task drawn per sample (see
+        TrainConfig.goal_pairing) instead of the frame's own demo."""
+        if goal_pairing not in GOAL_PAIRINGS:
+            raise InputError(f"goal_pairing={goal_pairing!r} is not one of {GOAL_PAIRINGS}")
         demos = self.frame_demo[indices]
         if modality == "visual":
             is_text = torch.zeros(len(indices), dtype=torch.bool)
@@ -194,7 +215,9 @@ class ChunkDataset:
             is_text = torch.ones(len(indices), dtype=torch.bool)
         else:
             is_text = torch.rand(len(indices), generator=generator) < 0.5
-        goal = torch.where(is_text[:, None], self.goal_embeddings(demos, "text"), self.goal_embeddings(demos, "visual"))
+        goal_demos = self.same_task_demos(demos, generator) if goal_pairing == "task" else demos
+        goal = torch.where(is_text[:, None], self.goal_embeddings(demos, "text"),
+                           self.goal_embeddings(goal_demos, "visual"))
         out = {"state": self.state[indices], "actions": self.actions[self.chunk_index[indices]], "goal": goal,
                "goal_is_text": is_text}
         if self.agent_features is not None:

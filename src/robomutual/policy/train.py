@@ -40,7 +40,7 @@ from robomutual.gap.stats import GapStats
 from robomutual.policy.augment import augment
 from robomutual.policy.checkpoint import checkpoint_policy_config, load_policy, meta_keys, save_policy
 from robomutual.policy.configuration import FROZEN_ARCHS, PolicyConfig
-from robomutual.policy.data import ChunkDataset
+from robomutual.policy.data import GOAL_PAIRINGS, ChunkDataset
 from robomutual.policy.frames import FRAME_STORES
 from robomutual.policy.goal_bank import GoalBank
 from robomutual.policy.goal_check import GoalCheck
@@ -89,6 +89,11 @@ class TrainConfig(RunConfig):
     early_frames: int = 12
     # Share of every batch drawn from the first early_frames steps of the demos (0: uniform).
     early_fraction: float = 0.0
+    # Which demo's visual goal a training frame is paired with. own: its own demo's (the paper's hindsight goal).
+    # task: a demo of the same task, drawn per sample (itself included). Evaluation prompts with another demo's
+    # goal, so with own goals the policy can read per-episode details (where the goal marker or the puck is) off
+    # the goal instead of the scene, and those details are wrong at evaluation (docs/ladder.md: goal pairing).
+    goal_pairing: str = "own"
     # memory: every training frame (resized) in RAM, fastest; disk: in files under the run folder, read row by row
     # (the frames' share of memory stays one demo while loading and one batch while training: for datasets bigger
     # than RAM; each DDP process writes its own copy; the files are removed when training ends).
@@ -117,6 +122,8 @@ class TrainConfig(RunConfig):
             raise InputError(f"ema={self.ema} must be in [0, 1)")
         if self.ema_power < 0 or (self.ema_power > 0 and self.ema == 0):
             raise InputError(f"ema_power={self.ema_power} must be >= 0, and needs ema > 0 (the largest decay)")
+        if self.goal_pairing not in GOAL_PAIRINGS:
+            raise InputError(f"goal_pairing={self.goal_pairing!r} is not one of {GOAL_PAIRINGS}")
         if not 0.0 <= self.early_fraction < 1.0 or self.early_frames < 1:
             raise InputError(f"early_fraction={self.early_fraction} must be in [0, 1) and early_frames="
                              f"{self.early_frames} >= 1")
@@ -285,7 +292,7 @@ def train(cfg: TrainConfig) -> Path:
             indices = torch.randint(0, len(data), (local_batch,), generator=g)
             if num_early:
                 indices[:num_early] = early_rows[torch.randint(0, len(early_rows), (num_early,), generator=g)]
-            batch = data.batch(indices, cfg.policy.train_modality, generator=g)
+            batch = data.batch(indices, cfg.policy.train_modality, generator=g, goal_pairing=cfg.goal_pairing)
             if "agent" in batch:  # (a frozen tower's batches carry cached features, never augmented)
                 batch["agent"] = augment(batch["agent"], cfg.policy.augment, g)
                 if "wrist" in batch:
