@@ -244,15 +244,31 @@ def test_the_kept_fraction_claim_tests_what_the_prompt_buys_over_blind(tmp_path)
 
 
 def test_p_values_agree_with_the_intervals_and_holm_adjusts_them():
+    from scipy.stats import norm, ttest_rel
+
     from robomutual.experiments.claims import holm
 
     rng = np.random.default_rng(0)
+    seeds_decided = floor_decided = 0
     for _ in range(40):
         a = _episodes(rng.uniform(0.2, 0.8, (3, 4)), n=20)
         b = _episodes(rng.uniform(0.2, 0.8, (3, 4)), n=20)
         result = check_claim(GREATER, a, b)
         lo, hi = result["ci95"]
         assert (result["p"] < 0.05) == (lo > 0 or hi < 0), result
+        # the p-value against independent formulas: scipy's paired t-test on the per-seed values where the seeds'
+        # interval is the wider one, else the z-test of the episodes' binomial standard error
+        d = a.seed_values() - b.seed_values()
+        t_half = student_t.ppf(0.975, 2) * d.std(ddof=1) / np.sqrt(3)
+        se_episodes = np.sqrt((a.seed_variances() + b.seed_variances()).mean() / 3)
+        if t_half >= 1.959963984540054 * se_episodes:
+            seeds_decided += 1
+            assert result["p"] == pytest.approx(ttest_rel(a.seed_values(), b.seed_values()).pvalue, rel=1e-9)
+            assert hi - lo == pytest.approx(2 * t_half)
+        else:
+            floor_decided += 1
+            assert result["p"] == pytest.approx(2 * norm.sf(abs(d.mean()) / se_episodes), rel=1e-9)
+    assert seeds_decided and floor_decided  # both branches were checked
     adjusted = holm([0.01, 0.04, 0.03, float("nan")])
     assert adjusted[:3] == pytest.approx([0.03, 0.06, 0.06]) and np.isnan(adjusted[3])
     # against the definition: the k-th smallest p times (m - k + 1), made monotone, capped at 1
@@ -299,3 +315,79 @@ def test_dunnett_with_one_comparison_is_the_t_test_and_adjusts_between_raw_and_b
     dunnett(rows, df=9)
     raw = 2 * student_t.sf(2.5, 9)
     assert raw < rows[0]["pooled"]["p_dunnett"] < 4 * raw
+
+
+def test_a_verdict_needs_its_family_adjusted_p_below_5_percent_and_the_gate_reads_the_adjusted_verdict(tmp_path):
+    """Two prompt-use claims at p 0.026 each: each holds alone, neither after Holm (0.053), so the transfer claims
+    they gate (p 0.001 themselves) cannot be told either."""
+    rows = check_claims(_conditions(tmp_path, {("visual", "visual"): 0.59, ("visual", "text"): 0.59,
+                                               ("visual", "blind"): 0.5}, n=100))
+    prompt_use = [r for r in rows if r["group"] == "0"]
+    assert len(prompt_use) == 2
+    for row in prompt_use:
+        assert row["p"] < 0.05 <= row["p_holm"]
+        assert row["verdict"] == UNCLEAR and row["unadjusted_verdict"] == HOLDS
+        assert row["adjustment"] == "Holm over the 2 prompt-use claims" and "p 0.05" in row["test"]
+    transfer = next(r for r in rows if r["claim"].startswith("transfers: trained on visual"))
+    assert transfer["p_holm"] < 0.05 and transfer["verdict"] == UNCLEAR and transfer["measured_verdict"] == HOLDS
+    assert "does not show" in transfer["test"]
+    for row in rows:  # no verdict either way without its adjusted p below 0.05
+        assert row["verdict"] == UNCLEAR or row["p_holm"] < 0.05
+
+
+def test_many_to_one_p_is_scipys_dunnett_on_a_one_way_layout():
+    from scipy.stats import dunnett as scipy_dunnett
+
+    from robomutual.experiments.claims import many_to_one_p
+
+    rng = np.random.default_rng(3)
+    for k, n in ((2, 4), (3, 5), (5, 3)):
+        control = rng.normal(0, 1, n)
+        groups = [rng.normal(0.9 * j, 1, n) for j in range(k)]
+        expected = scipy_dunnett(*groups, control=control).pvalue
+        df = (k + 1) * (n - 1)
+        s2 = sum(((g - g.mean()) ** 2).sum() for g in [control, *groups]) / df
+        for g, p in zip(groups, expected, strict=True):
+            t = (g.mean() - control.mean()) / np.sqrt(2 * s2 / n)
+            assert many_to_one_p(t, k, df) == pytest.approx(p, abs=2e-3)
+
+
+def test_a_pooled_ablation_holds_only_below_its_dunnett_or_holm_p():
+    from robomutual.experiments.claims import _adjust_pooled
+
+    beats = [{"pooled": {"verdict": HOLDS, "p_dunnett": p}} for p in (0.01, 0.07)]
+    comparable = [{"pooled": {"verdict": HOLDS, "p_tost": p}} for p in (0.02, 0.03)]  # Holm: 0.04, 0.04
+    lone = [{"pooled": {"verdict": HOLDS, "p_tost": 0.03}}, {"pooled": {"verdict": HOLDS, "p_tost": 0.04}}]
+    _adjust_pooled([(r, "greater") for r in beats] + [(r, "comparable") for r in comparable])
+    assert [r["pooled"]["verdict"] for r in beats] == [HOLDS, UNCLEAR]
+    assert beats[1]["pooled"]["unadjusted_verdict"] == HOLDS and "Dunnett over 2" in beats[1]["pooled"]["adjustment"]
+    assert [r["pooled"]["verdict"] for r in comparable] == [HOLDS, HOLDS]
+    assert comparable[0]["pooled"]["p_holm"] == pytest.approx(0.04)
+    _adjust_pooled([(r, "comparable") for r in lone])  # Holm: 0.06, 0.06
+    assert [r["pooled"]["verdict"] for r in lone] == [UNCLEAR, UNCLEAR]
+
+
+def _method_cells(tmp_path, rates: dict[tuple[str, str, str], float], seeds=(0, 1, 2), n=200):
+    out = []
+    for (method, train, ev), rate in rates.items():
+        for s in seeds:
+            k = round(rate * n)
+            out.append(_cell(tmp_path, method, train, ev, s, {"x": [1] * k + [0] * (n - k)}))
+    return out
+
+
+@pytest.mark.parametrize("narrow_blind, verdict, why", [(0.72, UNCLEAR, "misled by its prompts"),
+                                                       (0.40, HOLDS, None),
+                                                       (None, UNCLEAR, "no blind control for narrow")])
+def test_a_baseline_claim_counts_only_above_the_baselines_blind_control(tmp_path, narrow_blind, verdict, why):
+    rates = {("robomutual", "visual", "visual"): 0.8, ("robomutual", "visual", "text"): 0.7,
+             ("robomutual", "visual", "blind"): 0.3, ("narrow", "visual", "text"): 0.45}
+    if narrow_blind is not None:
+        rates[("narrow", "visual", "blind")] = narrow_blind
+    rows = check_claims(_method_cells(tmp_path, rates))
+    beats = next(r for r in rows if r["claim"] == "beats the narrow encoder, trained on visual goals, prompted with text")
+    assert beats["p_holm"] < 1e-3 and beats["verdict"] == verdict
+    if why is None:
+        assert beats["beats_baseline_blind"] and beats["baseline_blind_pc"] == pytest.approx(40.0)
+    else:
+        assert beats["measured_verdict"] == HOLDS and why in beats["test"]

@@ -36,9 +36,34 @@ def test_smaller_effects_need_bigger_designs_and_the_spread_is_beyond_binomial()
     assert seed_spread(_sides(0.6, 0.4), np.array([1.0, -1.0])) == 0.0
     # comparable: the effect is the distance to the 10-point margin, so a difference of 9.5 is hard to decide
     comparable = Claim("3", "comparable", ("a", "v", "t"), ("b", "v", "t"), "comparable")
-    near_margin = cheapest_design(comparable, _sides(0.595, 0.5, n=200), 9.5, policies=2)
+    near_margin = cheapest_design(comparable, _sides(0.58, 0.5, n=200), 8.0, policies=2)
     clear = cheapest_design(comparable, _sides(0.5, 0.5, n=200), 0.0, policies=2)
-    assert clear is not None and (near_margin is None or near_margin.cost > clear.cost)
+    assert clear is not None and near_margin is not None and near_margin.cost > clear.cost
+    assert cheapest_design(comparable, _sides(0.595, 0.5, n=200), 9.5, policies=2) is None  # beyond 10 x 100
+
+
+def test_designs_are_sized_for_the_claims_own_test_level():
+    """A "comparable" claim is a TOST at 5% (one-sided tests, a 90% interval): its power uses t_0.95, not the
+    two-sided t_0.975; and a design sized for a multiplicity-adjusted alpha needs more than one at 0.05."""
+    from scipy.stats import nct
+
+    assert power(6.0, 10.0, 5.0, 3, one_sided=True) == pytest.approx(
+        nct.sf(student_t.ppf(0.95, 2), 2, 6.0 / np.sqrt(15.0 / 3)))
+    assert power(6.0, 10.0, 5.0, 3) == pytest.approx(nct.sf(student_t.ppf(0.975, 2), 2, 6.0 / np.sqrt(15.0 / 3)))
+    comparable = Claim("3", "comparable", ("a", "v", "t"), ("b", "v", "t"), "comparable")
+    from robomutual.experiments.power import _binomial_variance
+
+    sides, weights = _sides(0.5, 0.5, n=200), np.array([1.0, -1.0])
+    design = cheapest_design(comparable, sides, 0.0, policies=2)
+    assert design is not None and design.alpha == 0.05
+    binomial = _binomial_variance(sides, weights, design.episodes_per_task)
+    assert design.power == pytest.approx(power(10.0, 0.0, binomial, design.seeds, one_sided=True))
+    assert design.power > power(10.0, 0.0, binomial, design.seeds)  # the two-sided test would have less
+    claim = Claim("2", "a beats b", ("a", "v", "t"), ("b", "v", "t"))
+    at_5 = cheapest_design(claim, _sides(0.6, 0.5), 10.0, policies=2)
+    adjusted = cheapest_design(claim, _sides(0.6, 0.5), 10.0, policies=2, alpha=0.05 / 20)
+    assert at_5 is not None and adjusted is not None and adjusted.cost > at_5.cost and "alpha 0.0025" in \
+        adjusted.describe()
 
 
 def test_the_minimum_detectable_effect_is_detected_at_80_percent():

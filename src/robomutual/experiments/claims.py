@@ -260,30 +260,43 @@ def pool_family(rows: list[dict], kinds: list[str], family_sides: list[list[Epis
     variance = 2 * float((residual ** 2).sum()) / df  # of one claim's per-seed difference
     for row, kind, _ in members:
         level = 0.90 if kind == "comparable" else 0.95
-        half, _, se, by_seeds = _wider(1 - (1 - level) / 2, df, np.sqrt(variance / n_seeds),
-                                       row["_paired"]["se_episodes"])
-        lo, hi = row["statistic"] - half, row["statistic"] + half
+        half, dist, se, by_seeds = _wider(1 - (1 - level) / 2, df, np.sqrt(variance / n_seeds),
+                                          row["_paired"]["se_episodes"])
+        stat = row["statistic"]
+        lo, hi = stat - half, stat + half
         row["pooled"] = {"ci": [lo, hi], "df": df, "level": level, "verdict": _verdict(kind, lo, hi),
                          "members": len(members), "se": se, "test_df": df if by_seeds else 10 ** 6,
                          "floor_decides": not by_seeds}
+        if kind == "comparable":  # TOST against the margin, with the pooled standard error
+            m = COMPARABLE_MARGIN
+            row["pooled"]["p_tost"] = (float(max(dist.sf((stat + m) / se), dist.cdf((stat - m) / se))) if se > 0
+                                       else float(abs(stat) >= m))
     dunnett([r for r, k, _ in members if k == "greater"], df)
+
+
+def many_to_one_p(t: float, comparisons: int, df: float) -> float:
+    """Dunnett's two-sided many-to-one p of a statistic ``t``: P(max_j |T_j| >= |t|) for T multivariate t with
+    ``df`` and correlation 1/2 between the ``comparisons`` (differences with one control at equal sizes, as the
+    pooled family's arms are: they share seeds and episodes). scipy.stats.dunnett computes it from raw samples
+    of a one-way layout, which the pooled arm x seed model is not; tests check this function against it."""
+    k = comparisons
+    if not np.isfinite(t):
+        return 0.0
+    shape = np.full((k, k), 0.5) + 0.5 * np.eye(k)
+    c = abs(t)
+    inside = float(multivariate_t(loc=np.zeros(k), shape=shape, df=df).cdf(
+        np.full(k, c), lower_limit=np.full(k, -c), maxpts=200_000 * k, random_state=0))
+    return min(1.0, max(0.0, 1.0 - inside))
 
 
 def dunnett(rows: list[dict], df: int) -> None:
     """Dunnett's many-to-one adjustment of the pooled "a beats b" tests that share side a (Robo-MUTUAL against each
-    ablation): p = P(max_j |T_j| >= |t|) for T multivariate t with the family's df and correlation 1/2 between
-    comparisons (each is a difference with the same control arm, at equal sizes); a normal (df 10^6) for a claim
-    whose interval the episodes' binomial floor decided, as its interval does. Adds ``p_dunnett`` to ``pooled``."""
-    if not rows:
-        return
-    k = len(rows)
-    shape = np.full((k, k), 0.5) + 0.5 * np.eye(k)
+    ablation, ``many_to_one_p``); a normal (df 10^6) for a claim whose interval the episodes' binomial floor
+    decided, as its interval does. Adds ``p_dunnett`` to ``pooled``."""
     for row in rows:
-        dist = multivariate_t(loc=np.zeros(k), shape=shape, df=row["pooled"].get("test_df", df))
-        c = abs(row["statistic"]) / row["pooled"]["se"] if row["pooled"]["se"] > 0 else np.inf
-        inside = (float(dist.cdf(np.full(k, c), lower_limit=np.full(k, -c), maxpts=200_000 * k, random_state=0))
-                  if np.isfinite(c) else 1.0)
-        row["pooled"]["p_dunnett"] = min(1.0, max(0.0, 1.0 - inside))
+        se = row["pooled"]["se"]
+        t = abs(row["statistic"]) / se if se > 0 else np.inf
+        row["pooled"]["p_dunnett"] = many_to_one_p(t, len(rows), row["pooled"].get("test_df", df))
 
 
 def holm(p_values: list[float]) -> list[float]:
@@ -312,51 +325,124 @@ def _gate(claim: Claim, result: dict, prompt_use: dict[tuple[str, str], dict]) -
     return {**result, "verdict": UNCLEAR, "measured_verdict": result["verdict"], "test": f"{result['test']}; {why}"}
 
 
+def _gate_baseline(claim: Claim, result: dict, prompt_use: dict[tuple[str, str], dict],
+                   baseline_blind: Episodes | None, a: Episodes) -> dict:
+    """A "beats the baseline" claim (group 2) counts only where the win comes from Robo-MUTUAL's prompts: its own
+    prompt-use claim holds (after adjustment), and it also beats the baseline's blind control (a baseline misled by
+    its prompts, below what it does with none, would otherwise make the win look larger than the method is)."""
+    if claim.group != "2" or result["verdict"] != HOLDS:
+        return result
+    train, ev = claim.gate
+    own = prompt_use.get((train, ev))
+    b_method, b_train = claim.b[0], claim.b[1]
+    vs_blind = None
+    if own is None or own["verdict"] != HOLDS:
+        why = f"the blind control does not show that {ev} prompts of policies trained on {train} are used"
+    elif baseline_blind is None:
+        why = (f"no blind control for {b_method} trained on {b_train} (add eval = \"blind\" cells): a baseline misled "
+               "by its prompts would make the win look larger")
+    else:
+        vs_blind = difference_interval(a, baseline_blind)
+        lo = vs_blind["interval"][0] if vs_blind["interval"] is not None else float("nan")
+        if lo > 0:
+            return {**result, "baseline_blind_pc": vs_blind["b_pc"], "beats_baseline_blind": True}
+        why = (f"{'/'.join(claim.a)} does not beat {b_method}/{b_train}/blind ({vs_blind['a_pc']:.1f} vs "
+               f"{vs_blind['b_pc']:.1f}%): the baseline is misled by its prompts, not shown beaten")
+    out = {**result, "verdict": UNCLEAR, "measured_verdict": result["verdict"], "test": f"{result['test']}; {why}"}
+    if vs_blind is not None:
+        out.update(baseline_blind_pc=vs_blind["b_pc"], beats_baseline_blind=False)
+    return out
+
+
 def _collected(results: list[dict] | dict) -> dict[tuple[str, str, str, str], Episodes]:
     """Cell results, or what ``collect`` made of them already (a report reads every cell's episodes once)."""
     return results if isinstance(results, dict) else collect(results)
 
 
+ALPHA = 0.05  # family-wise error rate of each family's verdicts
+
+
+def _adjust(row: dict, p_adjusted: float, family: str) -> None:
+    """A verdict either way stands only when the family's adjusted p is below ALPHA; else "cannot tell", with the
+    unadjusted verdict kept. Records which adjustment decided (``adjustment``)."""
+    row["adjustment"] = family
+    if row["verdict"] in (HOLDS, FAILS) and not p_adjusted < ALPHA:
+        row["unadjusted_verdict"] = row["verdict"]
+        row["verdict"] = UNCLEAR
+        row["test"] += f"; {row['unadjusted_verdict']} unadjusted, but {family} gives p {p_adjusted:.3g} >= {ALPHA:g}"
+
+
+def _adjust_pooled(members: list[tuple[dict, str]]) -> None:
+    """The pooled ablation family's verdicts after multiplicity: Dunnett's many-to-one p for the "beats" claims,
+    Holm over the pooled TOST p-values for the "comparable" ones."""
+    beats = [r for r, k in members if k == "greater" and "p_dunnett" in r["pooled"]]
+    comparable = [r for r, k in members if k == "comparable"]
+    for row in beats:
+        pooled = row["pooled"]
+        pooled["adjustment"] = f"Dunnett over {len(beats)} pooled ablations"
+        if pooled["verdict"] in (HOLDS, FAILS) and not pooled["p_dunnett"] < ALPHA:
+            pooled["unadjusted_verdict"], pooled["verdict"] = pooled["verdict"], UNCLEAR
+    for row, adjusted in zip(comparable, holm([r["pooled"]["p_tost"] for r in comparable]), strict=True):
+        pooled = row["pooled"]
+        pooled["p_holm"], pooled["adjustment"] = adjusted, f"Holm over {len(comparable)} pooled equivalence tests"
+        if pooled["verdict"] in (HOLDS, FAILS) and not adjusted < ALPHA:
+            pooled["unadjusted_verdict"], pooled["verdict"] = pooled["verdict"], UNCLEAR
+
+
 def check_claims(results: list[dict] | dict) -> list[dict]:
-    """Every paper claim whose sides were measured, per suite (gated by the blind control, see above), with raw and
-    Holm-adjusted p-values in two separately adjusted families: the "uses its prompt" claims (group 0), and every
-    other claim of the suite. ``results``: the cells' results, or
-    ``collect`` of them."""
+    """Every paper claim whose sides were measured, per suite, after multiplicity. The claims are tested as a fixed
+    sequence of two families: first the "uses its prompt" claims (group 0), Holm-adjusted among themselves; then
+    every other claim of the suite, Holm-adjusted among themselves, where a claim a prompt-ignoring policy could
+    pass counts only if its "uses its prompt" claim held after the first family's adjustment (the blind gate,
+    above). A verdict either way needs its adjusted p below 0.05 (``adjustment`` names the family). The pooled
+    ablation family (claims 3 a-c) gets Dunnett's many-to-one p for its "beats" claims and Holm for its
+    "comparable" ones. ``results``: the cells' results, or ``collect`` of them."""
     episodes = _collected(results)
     out = []
     for suite in sorted({k[0] for k in episodes}):
         methods = {k[1] for k in episodes if k[0] == suite}
-        prompt_use: dict[tuple[str, str], dict] = {}
         rows, used, used_sides = [], [], []
         for claim in paper_claims(methods):
             conditions = [claim.a, claim.b] + ([claim.c] if claim.c is not None else [])
             sides = [episodes.get((suite, *c)) for c in conditions]
             if any(s is None for s in sides):
                 continue
-            result = check_claim(claim, *sides)
-            if claim.group == "0":
-                prompt_use[(claim.a[1], claim.a[2])] = result
-            row = {"suite": suite, **_gate(claim, result, prompt_use)}
-            if result["_paired"] is not None:
-                row["seed_differences"] = [float(d) for d in result["_paired"]["differences"]]
+            rows.append({"suite": suite, **check_claim(claim, *sides)})
+            used.append(claim)
+            used_sides.append(sides)
+        first = [i for i, c in enumerate(used) if c.group == "0"]
+        rest = [i for i, c in enumerate(used) if c.group != "0"]
+        prompt_use: dict[tuple[str, str], dict] = {}
+        for family, name in ((first, "prompt-use"), (rest, "other")):
+            adjusted = holm([rows[i]["p"] for i in family])
+            for i, p_adjusted in zip(family, adjusted, strict=True):
+                rows[i]["p_holm"] = p_adjusted
+                _adjust(rows[i], p_adjusted, f"Holm over the {len(family)} {name} claims")
+                if name == "prompt-use":
+                    prompt_use[(used[i].a[1], used[i].a[2])] = rows[i]
+                else:
+                    claim = used[i]
+                    rows[i] = _gate(claim, rows[i], prompt_use)
+                    rows[i] = _gate_baseline(claim, rows[i], prompt_use,
+                                             episodes.get((suite, claim.b[0], claim.b[1], "blind")), used_sides[i][0])
+        for row, claim, sides, conditions in zip(rows, used, used_sides,
+                                                 ([c.a, c.b] + ([c.c] if c.c else []) for c in used), strict=True):
+            if row["_paired"] is not None:
+                alpha = ALPHA / len(first if claim.group == "0" else rest)  # Holm's first step in its family
+                row["seed_differences"] = [float(d) for d in row["_paired"]["differences"]]
                 if claim.kind != "comparable":  # a TOST's power is about the margin, not about 0
-                    row["mde"] = minimum_detectable_effect(claim, sides)
+                    row["mde"] = minimum_detectable_effect(claim, sides, alpha)
                 if row["verdict"] == UNCLEAR:
-                    design = cheapest_design(claim, sides, row["statistic"], len({c[:2] for c in conditions}))
+                    design = cheapest_design(claim, sides, row["statistic"], len({c[:2] for c in conditions}), alpha)
                     row["design"] = design.describe() if design is not None else \
                         "more than 10 seeds x 100 episodes per task"
             elif row["verdict"] == UNCLEAR:
                 row["design"] = "no design: fewer than 2 seeds shared by every side (run the same seeds for all arms)"
-            rows.append(row)
-            used.append(claim)
-            used_sides.append(sides)
-        for family in ([r for r in rows if r["group"] == "0"], [r for r in rows if r["group"] != "0"]):
-            for row, adjusted in zip(family, holm([r["p"] for r in family]), strict=True):
-                row["p_holm"] = adjusted
         # the ablations (claim 3 a-c: Robo-MUTUAL visual -> text against each variant) as one family
         ablations = [(r, c.kind, s) for r, c, s in zip(rows, used, used_sides, strict=True)
                      if c.group == "3" and c.kind in ("greater", "comparable") and c.a == ("robomutual", "visual", "text")]
         pool_family([r for r, _, _ in ablations], [k for _, k, _ in ablations], [s for _, _, s in ablations])
+        _adjust_pooled([(r, k) for r, k, _ in ablations if "pooled" in r])
         for row, claim in zip(rows, used, strict=True):  # the blind control gates a pooled verdict as it gates the claim
             control = prompt_use.get(claim.gate)
             if "pooled" in row and claim.needs_prompt_use and (control is None or control["verdict"] != HOLDS):

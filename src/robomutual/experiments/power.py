@@ -5,10 +5,13 @@ A claim's per-seed statistic d_s = sum_i w_i x success_i(s) varies for two reaso
 (which more episodes per task shrink) and the seeds' own spread beyond it (which only more seeds average out;
 ``seed_spread``, estimated from the grid's per-seed differences minus their binomial part, floored at 0). With S
 seeds and n episodes per task per side, the standard error of the mean difference is
-sqrt((sigma_seed^2 + V_binomial(n)) / S), and the claim's two-sided 95% t-test (df S - 1) detects an effect delta
-with power P(noncentral t(S - 1, |delta| / se) > t_0.975); delta is the observed statistic (its distance from 0,
-whichever side it is on: the design decides "holds" or "does not hold"), for "comparable" its distance to the
-margin (TOST). Training one policy costs about ``TRAIN_EPISODES`` evaluation episodes here (REFERENCE section 11), so the
+sqrt((sigma_seed^2 + V_binomial(n)) / S), and the claim's two-sided t-test at level alpha (df S - 1) detects an
+effect delta with power P(noncentral t(S - 1, |delta| / se) > t_(1 - alpha / 2)); delta is the observed statistic
+(its distance from 0, whichever side it is on: the design decides "holds" or "does not hold"). For "comparable"
+delta is its distance to the margin and the test is the claim's TOST (two one-sided tests at alpha, a 90%
+interval at alpha 0.05): the nearer margin's one-sided test, P(noncentral t > t_(1 - alpha)). alpha is the level
+the claim's verdict is held to after multiplicity: ``check_claims`` passes 0.05 / (the claims in its family), the
+first step of Holm's procedure (a design that decides there decides at every later step). Training one policy costs about ``TRAIN_EPISODES`` evaluation episodes here (REFERENCE section 11), so the
 cheapest design is the one with the fewest episode-equivalents.
 """
 
@@ -41,10 +44,11 @@ class Design:
     episodes_per_task: int
     power: float
     cost: int  # episode-equivalents: policies trained x TRAIN_EPISODES + episodes evaluated
+    alpha: float = 0.05  # the level the design was sized for
 
     def describe(self) -> str:
-        return (f"{self.seeds} seeds x {self.episodes_per_task} episodes per task (power {self.power:.2f}, "
-                f"~{self.cost:,} episode-equivalents)")
+        return (f"{self.seeds} seeds x {self.episodes_per_task} episodes per task (power {self.power:.2f} at alpha "
+                f"{self.alpha:.2g}, ~{self.cost:,} episode-equivalents)")
 
 
 def _binomial_variance(sides: list[Episodes], weights: np.ndarray, n: int) -> float:
@@ -76,17 +80,21 @@ def seed_spread(sides: list[Episodes], weights: np.ndarray) -> float:
     return max(0.0, float(values.var(ddof=1)) - _grid_binomial_variance(sides, weights))
 
 
-def power(effect: float, sigma_seed2: float, binomial: float, seeds: int) -> float:
+def power(effect: float, sigma_seed2: float, binomial: float, seeds: int, alpha: float = 0.05,
+          one_sided: bool = False) -> float:
+    """Power of the seeds' t-test (two-sided at ``alpha``, or one-sided at ``alpha`` as each half of a TOST)."""
     se = np.sqrt((sigma_seed2 + binomial) / seeds)
     df = seeds - 1
-    return float(nct.sf(student_t.ppf(0.975, df), df, abs(effect) / se)) if se > 0 else 1.0
+    critical = student_t.ppf(1 - (alpha if one_sided else alpha / 2), df)
+    return float(nct.sf(critical, df, abs(effect) / se)) if se > 0 else 1.0
 
 
-def cheapest_design(claim: Claim, sides: list[Episodes], statistic: float, policies: int) -> Design | None:
+def cheapest_design(claim: Claim, sides: list[Episodes], statistic: float, policies: int,
+                    alpha: float = 0.05) -> Design | None:
     """The cheapest (seeds, episodes per task) reaching 80% power for an effect of ``statistic``'s size (None: not
     within 10 seeds x 100 episodes, a statistic exactly on the boundary, or sides sharing fewer than 2 seeds).
     ``policies``: distinct policies per seed the claim's sides need (one for a transfer claim, two for a baseline
-    comparison)."""
+    comparison). ``alpha``: the level the claim's verdict is held to (see the module's docstring)."""
     paired = _paired(sides)
     if paired is None:
         return None
@@ -101,18 +109,18 @@ def cheapest_design(claim: Claim, sides: list[Episodes], statistic: float, polic
     for n in EPISODES_PER_TASK:
         binomial = _binomial_variance(sides, weights, n)
         for s in SEEDS:
-            pw = power(effect, sigma2, binomial, s)
+            pw = power(effect, sigma2, binomial, s, alpha, one_sided=claim.kind == "comparable")
             if pw >= TARGET_POWER:
                 cost = s * (policies * TRAIN_EPISODES + len(sides) * n * tasks)
                 if best is None or cost < best.cost:
-                    best = Design(s, n, pw, cost)
+                    best = Design(s, n, pw, cost, alpha)
                 break
     return best
 
 
-def minimum_detectable_effect(claim: Claim, sides: list[Episodes]) -> float | None:
-    """The smallest effect (points) the grid's own design detects with 80% power: its shared seeds and episodes per
-    task, its seed spread (None with fewer than 2 shared seeds, or above 100 points)."""
+def minimum_detectable_effect(claim: Claim, sides: list[Episodes], alpha: float = 0.05) -> float | None:
+    """The smallest effect (points) the grid's own design detects with 80% power at ``alpha`` (two-sided): its shared
+    seeds and episodes per task, its seed spread (None with fewer than 2 shared seeds, or above 100 points)."""
     paired = _paired(sides)
     if paired is None:
         return None
@@ -121,7 +129,7 @@ def minimum_detectable_effect(claim: Claim, sides: list[Episodes]) -> float | No
     n_seeds = len(paired[0].seeds)
 
     def short_of_target(effect: float) -> float:
-        return power(effect, sigma2, binomial, n_seeds) - TARGET_POWER
+        return power(effect, sigma2, binomial, n_seeds, alpha) - TARGET_POWER
 
     if short_of_target(100.0) < 0:
         return None

@@ -187,13 +187,14 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
               "not hold: wholly on the other side; cannot tell: otherwise, with fewer than 2 seeds, or (for claims a "
               "policy that ignores its prompt would pass) where the blind control does not show that side a's "
               "prompts are used. p: two-sided against 0 (comparable: TOST's), from the same t or z the interval "
-              "uses; Holm: adjusted within two separate families, the \"uses its prompt\" claims (group 0) and "
-              "all other claims. "
-              "The verdicts are per claim (unadjusted); a claim whose Holm p is above 0.05 could be one of the "
-              "chance findings among the many tested. Pooled: the ablations' seed spread pooled over the family "
+              "uses. Verdicts are after multiplicity: the claims are tested as a fixed sequence of two families, first "
+              "the \"uses its prompt\" claims (group 0), then all other claims (gated by the first family's adjusted "
+              "verdicts), each Holm-adjusted within itself, and a verdict either way stands only where its adjusted p "
+              "is below 0.05 (else cannot tell, with the unadjusted verdict beside it); the p, Holm column names the "
+              "family that decided. Pooled: the ablations' seed spread pooled over the family "
               "(claims 3 a-c against Robo-MUTUAL's visual -> text cells) by a two-way arm x seed model, so each "
               "ablation's interval has the family's degrees of freedom instead of its own (S - 1) unless its "
-              "episodes' binomial floor is wider; it assumes the seeds spread alike for every arm; the ablations that claim to be beaten also get Dunnett's many-to-one adjusted p. The test "
+              "episodes' binomial floor is wider; it assumes the seeds spread alike for every arm; its verdicts are after Dunnett's many-to-one adjustment for the ablations that claim to be beaten and Holm's over the pooled equivalence tests. The test "
               "column gives each claim's per-seed differences and the effect its design (seeds, shared episodes, "
               "the grid's seed spread) detects with 80% power.", ""]
     if claims:
@@ -203,10 +204,13 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
         for c in claims:
             lo, hi = c["ci95"]
             ci = "n/a" if np.isnan(lo) else f"[{lo:+.1f}, {hi:+.1f}]"
-            measured = f" (measured: {c['measured_verdict']})" if "measured_verdict" in c else ""
+            measured = "".join(f" ({what}: {c[key]})" for key, what in (("unadjusted_verdict", "unadjusted"),
+                                                                         ("measured_verdict", "before the gate"))
+                               if key in c)
             kept = (f" (c: {c['c']} {c['c_pc']:.1f}%, kept {c['kept']:.2f})" if c.get("kept") is not None else "")
             p_raw = "n/a" if np.isnan(c["p"]) else f"{c['p']:.3g}"
-            p_holm = "n/a" if np.isnan(c.get("p_holm", float("nan"))) else f"{c['p_holm']:.3g}"
+            p_holm = ("n/a" if np.isnan(c.get("p_holm", float("nan")))
+                      else f"{c['p_holm']:.3g} ({c['adjustment']})" if "adjustment" in c else f"{c['p_holm']:.3g}")
             lines.append(f"| {c['suite']} | {c['group']}. {c['claim']}{kept} | {c['a']} | {c['b']} | {c['a_pc']:.1f} | "
                          f"{c['b_pc']:.1f} | {c['measure']}: {c['statistic']:+.1f} | {ci} | "
                          f"**{c['verdict']}**{measured} | {p_raw} | {p_holm} | {_pooled(c)} | {_test(c)} | "
@@ -215,8 +219,9 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
         if undecided:
             lines += ["", "### What would decide the claims that cannot tell", "",
                       "For each, the cheapest seeds x episodes per task (per side) that would decide it, either way, for "
-                      "an effect of its observed size with 80% power (a 95% t-test over seeds; the seeds' own spread estimated from "
-                      "this grid; one policy's training counted as 800 episodes; `robomutual.experiments.power`). "
+                      "an effect of its observed size with 80% power (a t-test over seeds at the level its family's Holm "
+                      "adjustment first asks, 0.05 / the claims in the family; for comparable, the TOST's one-sided "
+                      "tests at that level; the seeds' own spread estimated from this grid; one policy's training counted as 800 episodes; `robomutual.experiments.power`). "
                       "An estimate from the grid's own noise: a claim whose effect is really smaller needs more.", "",
                       "| suite | claim | statistic | design |", "|---|---|---|---|"]
             lines += [f"| {c['suite']} | {c['group']}. {c['claim']} | {c['statistic']:+.1f} | {c['design']} |"
@@ -247,7 +252,10 @@ def _pooled(claim: dict) -> str:
         return ""
     lo, hi = pooled["ci"]
     gated = " (blind control: prompt use not shown)" if pooled.get("gated") else ""
-    dunnett = f", Dunnett p {pooled['p_dunnett']:.3g}" if "p_dunnett" in pooled else ""
+    dunnett = (f", Dunnett p {pooled['p_dunnett']:.3g}" if "p_dunnett" in pooled
+               else f", Holm p {pooled['p_holm']:.3g}" if "p_holm" in pooled else "")
+    if "unadjusted_verdict" in pooled:
+        dunnett += f" (unadjusted: {pooled['unadjusted_verdict']})"
     how = "the episodes' binomial floor decides" if pooled.get("floor_decides") else f"df {pooled['df']}"
     return f"[{lo:+.1f}, {hi:+.1f}] ({how}): {pooled['verdict']}{gated}{dunnett}"
 
@@ -255,6 +263,8 @@ def _pooled(claim: dict) -> str:
 def _test(claim: dict) -> str:
     """How the claim was tested, with its per-seed differences and the effect its design detects at 80% power."""
     out = claim["test"]
+    if claim.get("beats_baseline_blind"):
+        out += f"; beats the baseline's blind control too ({claim['baseline_blind_pc']:.1f}%)"
     if claim.get("seed_differences"):
         out += "; per seed " + ", ".join(f"{d:+.1f}" for d in claim["seed_differences"])
     if claim.get("mde") is not None:
