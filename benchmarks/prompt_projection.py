@@ -61,7 +61,7 @@ CONDITIONS = {
 
 
 def evaluate_condition(qs: QuickstartConfig, data: BenchmarkData, checkpoint: Path, folder: Path, prompt: str,
-                       control: str, mode: str, episodes: int, temperature: float) -> dict:
+                       control: str, mode: str, episodes: int, temperature: float | str) -> dict:
     info_path = folder / "eval_info.json"
     if not info_path.is_file():
         evaluate(policy_eval_config(qs, checkpoint, data.prompts, prompt, control, folder,
@@ -151,7 +151,8 @@ def main() -> None:
     p.add_argument("--encoder", type=Path, required=True, help="the quickstart's pretrained encoder folder")
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument("--episodes", type=int, default=20, help="evaluation episodes per task and condition")
-    p.add_argument("--temperature", type=float, default=ProjectionConfig().temperature)
+    p.add_argument("--temperature", default=ProjectionConfig().temperature,
+                   help="a number, or auto (chosen on each policy's training demos: goal_bank.choose_temperature)")
     p.add_argument("--modalities", nargs="+", default=["visual", "text"], choices=list(CONDITIONS))
     p.add_argument("--offline_only", action="store_true", help="the margins table only, no training or rollouts")
     p.add_argument("--head", default=None, choices=["ddpm", "flow", "regression"],
@@ -189,7 +190,7 @@ def main() -> None:
                                           shared / "gap_stats_corpus.safetensors", run / "train", threads,
                                           modality=modality))
             for label, (prompt, control, mode) in CONDITIONS[modality].items():
-                folder = run / "eval" / f"{label.replace(', ', '_')}_t{args.temperature:g}" if mode != "none" else (
+                folder = run / "eval" / f"{label.replace(', ', '_')}_t{args.temperature}" if mode != "none" else (
                     run / "eval" / label)
                 info = evaluate_condition(qs, data, checkpoint, folder, prompt, control, mode, args.episodes,
                                           args.temperature)
@@ -198,7 +199,7 @@ def main() -> None:
     report = {"seeds": args.seeds, "episodes_per_task": args.episodes, "temperature": args.temperature,
               "encoder": str(args.encoder), "policies": {}}
     lines = [f"Seeds {args.seeds}, {args.episodes} episodes per task and condition, projection temperature "
-             f"{args.temperature:g}.", ""]
+             f"{args.temperature}.", ""]
     for modality in args.modalities:
         conditions = pooled[modality]
         same = next(iter(CONDITIONS[modality]))

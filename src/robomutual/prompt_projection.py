@@ -18,12 +18,20 @@ class ProjectionConfig:
     # training goals, weighted by cross-modal cosines) | paired (weighted by same-modality cosines with the
     # training demos' other-modality embeddings)
     mode: str = "none"
-    # Softmax temperature of the weights (smaller: nearer the single most similar training goal). 0.005: where the
-    # margin of the training paraphrases over their sibling task peaks (flat from 0.002 to 0.01; docs/method.md).
-    temperature: float = 0.005
+    # Softmax temperature of the weights (smaller: nearer the single most similar training goal), or auto: the
+    # rule of robomutual.policy.goal_bank.choose_temperature, which reads the checkpoint's training demos only
+    # (leave-one-demo-out: the temperature that maximises their other-modality embeddings' projected margin over
+    # the nearest other task), recorded in the checkpoint's goal bank when it is trained.
+    temperature: float | str = "auto"
 
     def __post_init__(self) -> None:
         if self.mode not in PROJECTIONS:
             raise InputError(f"projection mode={self.mode!r} is not one of {PROJECTIONS}")
-        if not float(self.temperature) > 0.0:
-            raise InputError(f"projection temperature={self.temperature!r} must be > 0")
+        if self.temperature == "auto":
+            return
+        try:
+            self.temperature = float(self.temperature)
+        except (TypeError, ValueError):
+            raise InputError(f"projection temperature={self.temperature!r} must be a number > 0 or 'auto'") from None
+        if not self.temperature > 0.0:
+            raise InputError(f"projection temperature={self.temperature!r} must be > 0 (or 'auto')")

@@ -124,3 +124,49 @@ def test_projection_is_refused_without_a_bank_and_for_a_policy_of_both_modalitie
         Policy(plain.model, plain.encoder, projection=ProjectionConfig("bank"), goal_bank=GoalBank.load(visual_policy))
     with pytest.raises(InputError, match="not one of"):
         ProjectionConfig("decap")
+
+
+def _margin_by_loop(queries, keys, values, tasks, temperature):
+    """choose_temperature's score, one demo at a time: project the demo's query into the other demos' memory and
+    take its cosine with its task's mean goal minus the best other task's."""
+    names = sorted(set(tasks))
+    protos = {t: torch.nn.functional.normalize(values[[i for i, u in enumerate(tasks) if u == t]].mean(0), dim=0)
+              for t in names}
+    margins = []
+    for i in range(len(tasks)):
+        rest = [j for j in range(len(tasks)) if j != i]
+        w = torch.softmax(keys[rest] @ queries[i] / temperature, 0)
+        p = torch.nn.functional.normalize(w @ values[rest], dim=0)
+        margins.append(float(p @ protos[tasks[i]]) - max(float(p @ protos[t]) for t in names if t != tasks[i]))
+    return float(np.mean(margins))
+
+
+@pytest.mark.parametrize("trained", ["visual", "text"])
+@pytest.mark.parametrize("mode", ["bank", "paired"])
+def test_the_auto_temperature_is_chosen_on_the_training_demos_and_recorded(visual_policy, text_policy, trained,
+                                                                           mode):
+    from robomutual.policy.goal_bank import TEMPERATURE_GRID, choose_temperature
+
+    checkpoint = visual_policy if trained == "visual" else text_policy
+    policy, bank = Policy.from_pretrained(checkpoint), GoalBank.load(checkpoint)
+    other = "text" if trained == "visual" else "visual"
+    with torch.no_grad():
+        values = policy.model.goal_vectors(getattr(bank, trained), trained)
+        queries = policy.model.goal_vectors(getattr(bank, other), other)
+    keys = values if mode == "bank" else queries
+    scores = [_margin_by_loop(queries, keys, values, bank.tasks, t) for t in TEMPERATURE_GRID]
+    best = next(t for t, score in zip(TEMPERATURE_GRID, scores, strict=True) if score >= max(scores) - 1e-6)
+    assert choose_temperature(policy.model, bank, mode) == best, scores
+    assert bank.temperatures[mode] == best  # training recorded it in the checkpoint's bank
+    auto = Policy.from_pretrained(checkpoint, projection=ProjectionConfig(mode))  # the default is auto
+    assert auto.projector.temperature == best
+    fixed = Policy.from_pretrained(checkpoint, projection=ProjectionConfig(mode, temperature="0.05"))
+    assert fixed.projector.temperature == 0.05
+
+
+def test_a_projection_temperature_is_a_positive_number_or_auto():
+    assert ProjectionConfig("bank").temperature == "auto"
+    assert ProjectionConfig("bank", temperature="0.01").temperature == 0.01
+    for bad in ("hot", "0", -1.0):
+        with pytest.raises(InputError, match="temperature"):
+            ProjectionConfig("bank", temperature=bad)

@@ -42,6 +42,8 @@ class GoalBank:
     text: torch.Tensor  # (M, D) raw embedding of each training demo's instruction
     tasks: list[str]  # (M,) each demo's task
     demos: list[str] = field(default_factory=list)  # (M,) each demo's name in the embedding file (provenance)
+    # projection mode -> the temperature choose_temperature picked for it when the policy was trained
+    temperatures: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if (self.visual.shape != self.text.shape or self.visual.ndim != 2 or len(self.tasks) != self.visual.shape[0]
@@ -60,14 +62,83 @@ class GoalBank:
 
     def save(self, folder: str | Path) -> Path:
         return write_tagged(Path(folder) / BANK_FILE, {"visual": self.visual, "text": self.text}, FORMAT_KEY,
-                            {"format_version": FORMAT_VERSION, "tasks": self.tasks, "demos": self.demos})
+                            {"format_version": FORMAT_VERSION, "tasks": self.tasks, "demos": self.demos,
+                             "temperatures": self.temperatures})
 
     @classmethod
     def load(cls, folder: str | Path) -> GoalBank:
         tensors, meta = read_tagged(Path(folder) / BANK_FILE, FORMAT_KEY, FORMAT_VERSION, ("visual", "text"),
                                     "goal bank", f"`robomutual goal-bank --policy={folder}` (from the training "
                                     "data the checkpoint records)")
-        return cls(tensors["visual"], tensors["text"], list(meta["tasks"]), list(meta.get("demos", [])))
+        return cls(tensors["visual"], tensors["text"], list(meta["tasks"]), list(meta.get("demos", [])),
+                   {k: float(v) for k, v in meta.get("temperatures", {}).items()})
+
+    def with_temperatures(self, model: torch.nn.Module) -> GoalBank:
+        """This bank with the temperatures ``choose_temperature`` picks for ``model`` in each projection mode its
+        training modality allows (none for a policy trained on both)."""
+        if model.cfg.train_modality not in ("visual", "text"):
+            return self
+        chosen = {mode: choose_temperature(model, self, mode) for mode in ("bank", "paired")}
+        return GoalBank(self.visual, self.text, self.tasks, self.demos, chosen)
+
+
+# the temperatures choose_temperature tries: the range where the softmax goes from one training goal to the mean
+TEMPERATURE_GRID = (0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1)
+MARGIN_TIE = 1e-6  # mean margins closer than this are a tie (float32 noise is about 1e-7)
+
+
+@torch.no_grad()
+def projection_memory(model: torch.nn.Module, bank: GoalBank, mode: str) -> tuple[torch.Tensor, torch.Tensor,
+                                                                                  torch.Tensor]:
+    """(queries, keys, values) of a projection into ``model``'s training goals: values the training demos' goal
+    vectors in the trained modality, keys those (bank) or the same demos' other modality (paired), and queries
+    the demos' other-modality goal vectors (what choose_temperature projects)."""
+    trained = model.cfg.train_modality
+    other = "text" if trained == "visual" else "visual"
+    device = next(model.parameters()).device
+    was_training = model.reducer.training
+    model.reducer.eval()  # the goal vectors the policy acts on: no training-time corruption noise
+    try:
+        values = model.goal_vectors(getattr(bank, trained).to(device), trained)
+        queries = model.goal_vectors(getattr(bank, other).to(device), other)
+    finally:
+        model.reducer.train(was_training)
+    keys = values if mode == "bank" else queries
+    return queries, keys, values
+
+
+@torch.no_grad()
+def choose_temperature(model: torch.nn.Module, bank: GoalBank, mode: str,
+                       grid: tuple[float, ...] = TEMPERATURE_GRID) -> float:
+    """The projection temperature, from the policy's training demos alone (``--projection.temperature=auto``).
+
+    Leave one demo out: each training demo's embedding in the modality the policy was NOT trained on (its
+    instruction for a visual-trained policy, its visual goal for a text-trained one) is projected into the other
+    demos' training goals (``mode``'s keys and values without the demo's own row, which paired mode would
+    otherwise find exactly), and scored by its margin over the nearest other task: its cosine with its own task's
+    mean training goal minus the largest cosine with another task's. The grid's temperature with the highest mean
+    margin is chosen (the smaller on a tie). No evaluation prompt or rollout enters."""
+    if mode not in ("bank", "paired"):
+        raise InputError(f"choose_temperature needs projection mode bank or paired, got {mode!r}")
+    queries, keys, values = projection_memory(model, bank, mode)
+    names = sorted(set(bank.tasks))
+    if len(names) < 2:
+        raise InputError("choosing a projection temperature needs training demos of at least 2 tasks (a margin over "
+                         "another task); pass --projection.temperature=<number>")
+    task = torch.tensor([names.index(t) for t in bank.tasks], device=values.device)
+    prototypes = torch.nn.functional.normalize(
+        torch.stack([values[task == i].mean(0) for i in range(len(names))]), dim=-1)
+    own = torch.eye(len(task), dtype=torch.bool, device=values.device)
+    scores = []
+    for temperature in grid:
+        logits = (queries @ keys.T / temperature).masked_fill(own, -float("inf"))  # leave the demo itself out
+        projected = torch.nn.functional.normalize(torch.softmax(logits, -1) @ values, dim=-1)
+        cosines = projected @ prototypes.T  # (M, tasks)
+        own_cos = cosines.gather(1, task[:, None]).squeeze(1)
+        other_cos = cosines.masked_fill(torch.nn.functional.one_hot(task, len(names)).bool(), -float("inf")).amax(1)
+        scores.append(float((own_cos - other_cos).mean()))
+    # the smallest temperature within float noise of the best mean margin
+    return next(t for t, score in zip(grid, scores, strict=True) if score >= max(scores) - MARGIN_TIE)
 
 
 class PromptProjector:
@@ -81,16 +152,17 @@ class PromptProjector:
         if config.mode == "none":
             raise InputError("PromptProjector needs projection mode bank or paired")
         self.trained, self.config = trained, config
-        device = next(model.parameters()).device
-        with torch.no_grad():
-            self.values = model.goal_vectors(getattr(bank, trained).to(device), trained)
-            other = "text" if trained == "visual" else "visual"
-            self.keys = (self.values if config.mode == "bank"
-                         else model.goal_vectors(getattr(bank, other).to(device), other))
+        _, self.keys, self.values = projection_memory(model, bank, config.mode)
+        if config.temperature != "auto":
+            self.temperature = float(config.temperature)
+        elif config.mode in bank.temperatures:  # chosen when the policy was trained, on its training demos
+            self.temperature = bank.temperatures[config.mode]
+        else:  # a checkpoint saved before the rule: the same rule on the same training demos, now
+            self.temperature = choose_temperature(model, bank, config.mode)
 
     def __call__(self, goal: torch.Tensor, modality: str) -> torch.Tensor:
         """``goal`` (N, D') reduced unit vectors of ``modality``; those of the training modality are returned as
         they are."""
         if modality == self.trained:
             return goal
-        return memory_projection(goal, self.keys, self.values, self.config.temperature)
+        return memory_projection(goal, self.keys, self.values, self.temperature)

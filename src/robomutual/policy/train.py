@@ -271,8 +271,10 @@ def train(cfg: TrainConfig) -> Path:
         step = start_step
 
         # every training demo's goal in both modalities: where prompts of the other modality can be projected
+        # with the projection temperatures the rule picks on them (goal_bank.choose_temperature), recorded
         goal_bank = GoalBank.from_rows(data.embeddings, list(zip(data.demo_goal_row.tolist(),
                                                                  data.demo_text_row.tolist(), strict=True)))
+        goal_bank = goal_bank.with_temperatures(model)
 
         def write(folder: Path) -> None:
             serve = ema if ema is not None else model

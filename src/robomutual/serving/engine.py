@@ -110,7 +110,9 @@ class PolicyEngine:
                        "prediction": cfg.prediction if cfg.head == "ddpm" else None, "sampler": sampler,
                        "denoising_steps": steps,
                        "default_seed": self.seed, "train_modality": cfg.train_modality,
-                       "projection": asdict(self.projection), "bf16": self.policy.model.inference_bf16},
+                       "projection": {**asdict(self.projection), "temperature": self.policy.projector.temperature
+                                      if self.policy.projector is not None else None},
+                       "bf16": self.policy.model.inference_bf16},
             "observation": observation_spec(cfg.image_size, cfg.state_dim, cfg.wrist_view),
             # how the training data was read: a client reading its visual prompts from a dataset reads them likewise
             "data": data_reading(self.checkpoint),
