@@ -139,6 +139,8 @@ class QuickstartConfig(RunConfig):
     policy_early_frames: int = 12
     # Share of every batch drawn from the first policy_early_frames steps of the demos.
     policy_early_fraction: float = 0.25
+    # which demo's visual goal a training frame gets: own | task (TrainConfig.goal_pairing)
+    policy_goal_pairing: str = "own"
     # Evaluation episodes per task and condition.
     eval_episodes: int = 10
     # the scripted experts take ~55 steps; every success of the policies measured while tuning came by step 80
@@ -263,7 +265,8 @@ def policy_train_config(cfg: QuickstartConfig, demos_dir: Path, embeddings_path:
                        batch_size=cfg.policy_batch, warmup_steps=min(500, cfg.policy_steps // 10),
                        ema=cfg.policy_ema, ema_power=cfg.policy_ema_power if cfg.policy_ema > 0 else 0.0,
                        save_every=cfg.policy_steps, early_frames=cfg.policy_early_frames,
-                       early_fraction=cfg.policy_early_fraction, output_dir=output_dir, threads=threads,
+                       early_fraction=cfg.policy_early_fraction, goal_pairing=cfg.policy_goal_pairing,
+                       output_dir=output_dir, threads=threads,
                        seed=cfg.seed)
 
 

@@ -57,6 +57,15 @@ def test_seed_reproduces_across_worker_counts(tmp_path):
     assert not np.array_equal(read(tmp_path / "a"), read(tmp_path / "c"))
 
 
+def test_a_finished_file_of_another_seed_is_refused_not_reused(tmp_path):
+    from robomutual.errors import InputError
+
+    run_jobs(_jobs(tmp_path, tasks=TASKS[:1], num_demos=1), workers=1, show_progress=False)
+    with pytest.raises(InputError, match="'seed': 0.*'seed': 1"):
+        run_jobs(_jobs(tmp_path, tasks=TASKS[:1], num_demos=1, seed=1), workers=1, show_progress=False)
+    run_jobs(_jobs(tmp_path, tasks=TASKS[:1], num_demos=1), workers=1, show_progress=False)  # the same seed resumes
+
+
 def test_resume_skips_finished_tasks_and_redoes_partial_ones(tmp_path):
     jobs = _jobs(tmp_path, num_demos=1)
     run_jobs(jobs[:1], workers=1, show_progress=False)  # first task done

@@ -58,7 +58,10 @@ class TaskJob:
         """What the file records about how it was made; a finished file made otherwise is not reused."""
         agent = (f"random:{','.join(self.cameras)}:policy_share={CORPUS_POLICY_CAMERA_SHARE}" if self.corpus
                  else AGENT_CAMERA)
-        return {"type": "metaworld", "suite": self.spec.suite, "task": self.spec.name, "image_size": self.image_size,
+        # the seed too: a finished file of another seed has other demos, and reusing it would make a "new seed"
+        # replicate train on the old seed's data
+        return {"type": "metaworld", "suite": self.spec.suite, "task": self.spec.name, "seed": self.seed,
+                "image_size": self.image_size,
                 "max_steps": self.max_steps, "agent_camera": agent,
                 "wrist_camera": None if self.corpus else WRIST_CAMERA, "visible_sites": list(self.spec.visible_sites)}
 
