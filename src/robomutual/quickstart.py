@@ -121,6 +121,9 @@ class QuickstartConfig(RunConfig):
     # (same-instruction masking, a learned temperature, (first, last) frame pairs, mild augmentation: docs/results.md,
     # "Encoder recipe"); decisionnce is DecisionNCE's settings.
     pretrain_recipe: str = "scratch"
+    # bf16 autocast in pretraining: auto (where the CPU computes bf16 natively: AVX512-BF16 or AMX) | true | false
+    # (false: the fp32 path a CPU without native bf16 takes; it was 0.47x as fast emulated, docs/results.md)
+    pretrain_bf16: str = "auto"
     gap: GapConfig = field(default_factory=GapConfig)
     # `profile`, `head` and the head's `noise_samples` default to POLICY_PROFILE, POLICY_HEAD and HEAD_DEFAULTS here
     # (see __post_init__)
@@ -157,6 +160,8 @@ class QuickstartConfig(RunConfig):
         # drop the default factory's profile, head and noise draws: rebuild with the fields the caller set on top
         self.policy = quickstart_policy(**{name: getattr(self.policy, name) for name in explicit_fields(self.policy)})
         keep_encoder_size(self.encoder)
+        if self.pretrain_bf16 not in ("auto", "true", "false"):
+            raise InputError(f"pretrain_bf16={self.pretrain_bf16!r} must be auto, true or false")
         if self.pretrain_recipe not in PRETRAIN_RECIPES:  # refused now, not after the data stage
             raise InputError(f"pretrain_recipe={self.pretrain_recipe!r} is not one of {tuple(PRETRAIN_RECIPES)}")
         if self.tiny:
@@ -199,9 +204,11 @@ def quickstart(cfg: QuickstartConfig) -> Path:
     seconds["data"] = time.perf_counter() - t
 
     t = _stage(2, f"DecisionNCE pretraining, {cfg.pretrain_steps} steps")
+    pretrain_in_bf16 = not cfg.tiny and (cfg.pretrain_bf16 == "true" or (cfg.pretrain_bf16 == "auto" and native_bf16()))
+    report["machine"]["pretrain_precision"] = "bf16" if pretrain_in_bf16 else "fp32"
     pretrain_dir = pretrain(PretrainConfig(datasets=[str(corpus_dir)], encoder=cfg.encoder, steps=cfg.pretrain_steps,
                                            batch_size=cfg.pretrain_batch, output_dir=run_dir / "pretrain",
-                                           bf16=not cfg.tiny and native_bf16(), channels_last=not cfg.tiny,
+                                           bf16=pretrain_in_bf16, channels_last=not cfg.tiny,
                                            threads=threads,
                                            seed=cfg.seed, preload=True, num_workers=0, recipe=cfg.pretrain_recipe))
     seconds["pretrain"] = time.perf_counter() - t
@@ -349,7 +356,9 @@ def _markdown(cfg: QuickstartConfig, report: dict, gap: dict) -> str:
     total = report["seconds"]["total"] / 60
     machine = report.get("machine") or {}
     speed = (f" on {machine['cpu']} ({machine['cores']} cores, fp32 matmul {machine['fp32_matmul_gflops']:.0f} GFLOP/s "
-             f"at the start{', native bf16' if machine.get('native_bf16') else ', no native bf16'})" if machine else "")
+             f"at the start{', native bf16' if machine.get('native_bf16') else ', no native bf16'}"
+             f"{'; pretraining in ' + machine['pretrain_precision'] if 'pretrain_precision' in machine else ''})"
+             if machine else "")
     lines = ["# robomutual quickstart report", "",
              f"Policy trained on **visual goals only** ({cfg.policy_steps} steps, profile `{cfg.policy.profile}`, "
              f"action head {head_name(cfg.policy)}), evaluated on the `ambiguous` suite, {cfg.eval_episodes} episodes "
