@@ -1,0 +1,77 @@
+"""The quickstart over several seeds: each condition's success as the mean with the seeds' range (issue 41).
+
+    for s in 0 1 2; do robomutual quickstart --seed=$s --output_dir=outputs/qs_seed$s --data_root=data_seed$s; done
+    python benchmarks/quickstart_seeds.py outputs/qs_seed0 outputs/qs_seed1 outputs/qs_seed2
+
+Each run is a whole replicate (its own demos, prompt demos, corpus, encoder, policy and evaluation episodes: the
+quickstart's ``--seed`` seeds them all; give each seed its own ``--data_root``, since demo files record their seed
+and a folder of another seed's files is refused). Reads each run's ``report.json`` and prints a Markdown table:
+success per condition (100 episodes each per seed), the prompt's gain over the blind control, the kept fractions
+of the visual prompts' gain (as it is and projected), the wrong control as a ratio of visual success, and each
+stage's wall time. The range is the seeds' min and max, not an interval.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+CONDITIONS = ("visual", "text", "text, projected", "paraphrase", "paraphrase, projected", "wrong (visual)", "blind")
+KEPT = ("kept_text", "kept_text, projected", "kept_paraphrase", "kept_paraphrase, projected")
+
+
+def _cell(values: list[float], digits: int = 1) -> str:
+    mean = sum(values) / len(values)
+    each = " / ".join(f"{v:.{digits}f}" for v in values)
+    return f"{mean:.{digits}f} [{min(values):.{digits}f}, {max(values):.{digits}f}] ({each})"
+
+
+def seeds_table(reports: list[dict]) -> str:
+    rows = ["| what | mean [seeds' min, max] (each seed) |", "|---|---|"]
+    for condition in CONDITIONS:
+        values = [r["eval"][condition]["mean_pc_success"] for r in reports if condition in r["eval"]]
+        if len(values) == len(reports):
+            rows.append(f"| {condition} (%) | {_cell(values)} |")
+    wrong = [r["eval"]["wrong (visual)"]["mean_pc_success"] / r["eval"]["visual"]["mean_pc_success"]
+             for r in reports if r["eval"]["visual"]["mean_pc_success"] > 0]
+    if len(wrong) == len(reports):
+        rows.append(f"| wrong / visual | {_cell(wrong, 2)} |")
+    rows.append(f"| visual - blind (points) | {_cell([r['prompt_gain']['visual_minus_blind'][0] for r in reports])} |")
+    for key in KEPT:
+        values = [r["prompt_gain"][key][0] for r in reports if r["prompt_gain"].get(key)]
+        if len(values) == len(reports):
+            rows.append(f"| {key.replace('_', ' ')} (of visual - blind) | {_cell(values, 2)} |")
+    for stage in ("data", "pretrain", "train", "eval", "total"):
+        rows.append(f"| {stage} (min) | {_cell([r['seconds'][stage] / 60 for r in reports])} |")
+    return "\n".join(rows)
+
+
+def per_task_table(reports: list[dict], conditions: tuple[str, ...] = ("visual", "text", "blind")) -> str:
+    """Success per task and condition, the mean over the seeds (10 episodes per task and seed)."""
+    tasks = sorted(reports[0]["eval"]["visual"]["per_task"])
+    rows = ["| condition | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]
+    for condition in conditions:
+        means = [sum(r["eval"][condition]["per_task"][t] for r in reports) / len(reports) for t in tasks]
+        rows.append(f"| {condition} | " + " | ".join(f"{m:.0f}" for m in means) + " |")
+    return "\n".join(rows)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("runs", nargs="+", type=Path, help="quickstart run folders (each with report.json)")
+    args = p.parse_args()
+    reports = []
+    for run in args.runs:
+        path = run / "report.json"
+        if not path.is_file():
+            raise SystemExit(f"{path} does not exist: pass the folders of finished quickstart runs")
+        reports.append(json.loads(path.read_text()))
+    print(f"{len(reports)} quickstart runs: {', '.join(str(r) for r in args.runs)}\n")
+    print(seeds_table(reports))
+    print(f"\nPer task, the mean over the {len(reports)} runs:\n")
+    print(per_task_table(reports))
+
+
+if __name__ == "__main__":
+    main()
