@@ -60,3 +60,38 @@ def test_the_readme_is_a_front_page():
     assert len(lines) <= 200
     assert [i + 1 for i, line in enumerate(lines) if len(line) > 400] == []
     assert any(line.startswith("make quickstart") for line in lines) and any(line.startswith("make test") for line in lines)
+
+
+def _sections(text: str) -> list[tuple[str, list[str]]]:
+    """(heading, lines) of each section of a Markdown file (## and ### headings)."""
+    out: list[tuple[str, list[str]]] = [("", [])]
+    for line in text.splitlines():
+        if line.startswith("## ") or line.startswith("### "):
+            out.append((line, []))
+        else:
+            out[-1][1].append(line)
+    return out
+
+
+def test_every_measured_number_in_the_readmes_tables_has_its_command():
+    """A README table row that reports a measurement (a percentage, a decimal, a time) names the command that
+    produced it: in a code span (`make ...`, `python ...`, `robomutual ...`) in the text between the previous
+    table or heading and its table, in the row itself, or by a link in the row to the docs page whose table has
+    the command (docs/results.md, docs/ladder.md)."""
+    import re
+
+    measured = re.compile(r"\d+(\.\d+)?\s?%|\b\d+\.\d+\b|\b\d+(\.\d+)? (ms|min|s)\b")
+    command = re.compile(r"`(make|python|robomutual) [^`]+`")
+    linked = re.compile(r"\]\((docs/)?(results|ladder)\.md[^)]*\)")
+    missing, prose, in_table = [], [], False
+    for line in (ROOT / "README.md").read_text().splitlines():
+        is_row = line.startswith("|")
+        if line.startswith("#") or (in_table and not is_row):  # a heading or a table's end starts new prose
+            prose = []
+        in_table = is_row
+        if not is_row:
+            prose.append(line)
+        elif not line.startswith("|---") and measured.search(line):
+            if not (command.search("\n".join(prose)) or command.search(line) or linked.search(line)):
+                missing.append(line[:100])
+    assert missing == [], "README table rows with numbers but no command before their table, in the row, or a link"

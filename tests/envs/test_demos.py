@@ -61,7 +61,7 @@ def test_a_finished_file_of_another_seed_is_refused_not_reused(tmp_path):
     from robomutual.errors import InputError
 
     run_jobs(_jobs(tmp_path, tasks=TASKS[:1], num_demos=1), workers=1, show_progress=False)
-    with pytest.raises(InputError, match="'seed': 0.*'seed': 1"):
+    with pytest.raises(InputError, match=r"'seed': 0.*'seed': 1"):
         run_jobs(_jobs(tmp_path, tasks=TASKS[:1], num_demos=1, seed=1), workers=1, show_progress=False)
     run_jobs(_jobs(tmp_path, tasks=TASKS[:1], num_demos=1), workers=1, show_progress=False)  # the same seed resumes
 
