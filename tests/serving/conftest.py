@@ -43,7 +43,8 @@ class ServerProcess:
                                      text=True, env=server_env(), cwd=REPO)
         self.lines: list[str] = []
         self._lines: queue.Queue[str | None] = queue.Queue()
-        threading.Thread(target=self._pump, daemon=True).start()
+        self._pumping = threading.Thread(target=self._pump, daemon=True)
+        self._pumping.start()
         deadline = time.monotonic() + start_timeout
         while True:
             try:
@@ -70,6 +71,12 @@ class ServerProcess:
     @property
     def log(self) -> str:
         return "".join(self.lines)
+
+    def final_log(self, timeout: float = 10.0) -> list[str]:
+        """Every line the process printed, once it has exited (``lines`` may still lag behind its pipe)."""
+        self.proc.wait(timeout=timeout)
+        self._pumping.join(timeout)
+        return self.lines
 
     def wait_for_line(self, pattern: str, after: int = 0, timeout: float = 30.0) -> int:
         """The index of the first output line from ``after`` on that matches ``pattern`` (a regex)."""

@@ -33,7 +33,8 @@ obs = {k: np.load(f"{folder}/{k.replace('/', '_')}.npy") for k in
        ("observation/image", "observation/wrist_image", "observation/state")}
 policy = WebsocketClientPolicy(host=url, api_key=token)
 meta = policy.get_server_metadata()
-reply = policy.infer({**obs, "prompt": "move the square to the left"})
+# a sensor of this robot that the policy does not read (issue 42: openpi's server ignores such keys, and so does ours)
+reply = policy.infer({**obs, "prompt": "move the square to the left", "observation/joint_velocity": np.zeros(7)})
 np.save(f"{folder}/actions.npy", reply["actions"])
 try:
     policy.infer({**obs, "observation/image": obs["observation/image"][..., 0], "prompt": "go"})
@@ -84,7 +85,8 @@ def test_openpi_websocket_client_gets_metadata_and_actions(openpi_python, tiny_c
         assert out["meta"]["protocol_version"] == 1 and out["meta"]["action"]["chunk"] == 4
         assert out["timing"] == ["batch_size", "infer_ms", "queue_ms"] and out["again"] == [4, 4]
         assert out["error"].startswith("Error in inference server:\nbad request: 'observation/image'")
-        # a fresh connection starts an episode at the server's default seed: openpi's client and ours agree
+        # a fresh connection starts an episode at the server's default seed: openpi's client and ours agree (the
+        # extra key openpi's client sent changed nothing)
         with PolicyClient(server.url, token="tok3n") as ours:
             expected = ours.infer(obs, "move the square to the left")["actions"]
         assert np.array_equal(np.load(tmp_path / "actions.npy"), expected)

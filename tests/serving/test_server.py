@@ -620,3 +620,32 @@ def test_a_large_frame_decodes_off_the_event_loop():
         ws.close()
     finally:
         server.stop()
+
+
+def test_unknown_keys_are_ignored_and_logged_once_per_connection():
+    """What an openpi client of another robot sends: its own sensors beside our keys (issue 42)."""
+    server = stub_server().wait_ready()
+    extra = {"observation/joint_position": np.zeros(7, np.float64), "calibration": list(range(100)),
+             "images": {"cam_high": np.zeros((4, 4, 3), np.uint8)}}
+    try:
+        for connection in range(2):
+            ws = _raw(server.url)
+            for step in range(3):
+                obs = _stub_obs(10 * connection + step)
+                ws.send(packb({**build_request(obs, "go"), **extra}))
+                reply = ws.recv(timeout=10)
+                assert not isinstance(reply, str), reply
+                assert np.array_equal(unpackb(reply)["actions"][0], obs["state"])  # its own request's answer
+            missing = {k: v for k, v in build_request(_stub_obs(), "go").items() if k != "observation/state"}
+            ws.send(packb({**missing, **extra}))  # still refused, naming what was not read
+            reply = ws.recv(timeout=10)
+            assert reply.startswith("bad request: missing key 'observation/state'") and "'calibration'" in reply
+            ws.close()
+        with PolicyClient(server.url) as client:  # a request with only our keys logs nothing
+            client.infer(_stub_obs(), "go")
+    finally:
+        server.stop()
+    told = [line for line in server.final_log() if "the policy does not read" in line]
+    assert len(told) == 2, told  # once per connection, not once per request
+    assert all("'calibration'" in line and "'images'" in line and "'observation/joint_position'" in line
+               for line in told)

@@ -13,6 +13,7 @@ import msgpack
 
 from robomutual.serving.protocol import (
     GOAL_FIRST,
+    KEYS,
     OBS_IMAGE,
     OBS_STATE,
     PROMPT,
@@ -20,7 +21,7 @@ from robomutual.serving.protocol import (
     build_request,
     parse_request,
 )
-from robomutual.serving.wire import WireError, packb, unpackb
+from robomutual.serving.wire import WireError, packb, unpack_request, unpackb
 
 
 # openpi_client/msgpack_numpy.py (openpi-client 0.1.2), verbatim apart from names: the format to match
@@ -152,7 +153,9 @@ def _good(**over):
     (_good(reset=1), "'reset' must be a bool"),
     (_good(**{OBS_STATE: np.array([0, np.nan, 0, np.inf], np.float32)}), r"'observation/state' has NaN or inf at index \[1, 3\]"),
     (_good(**{OBS_STATE: np.array([0, 1e300, 0, 0], np.float64)}), r"'observation/state' has NaN or inf at index \[1\]"),
-    (_good(**{"observation/wrist": np.zeros(1)}), r"unknown key\(s\) \['observation/wrist'\]"),
+    # a misspelt key is not read, and the refusal for the key it should have been names it
+    (_good(**{"observation/wrist": np.zeros(1), OBS_STATE: None}),
+     r"missing key 'observation/state'.*other keys, 'observation/wrist', are not read"),
 ])
 def test_bad_requests_name_the_key(msg, message):
     with pytest.raises(RequestError, match=message):
@@ -168,12 +171,81 @@ def test_a_good_request_survives_the_wire():
     assert np.array_equal(request.agent, obs["agentview"]) and request.wrist.shape == (4, 4, 3)
 
 
-def test_an_unknown_key_is_refused_before_its_value_is_decoded():
-    frame = b"\x81" + msgpack.packb("nonsense") + b"\xc1"  # the value is not even msgpack (0xc1 is never used)
-    with pytest.raises(WireError, match="unknown key 'nonsense'"):
-        unpackb(frame, keys=("observation/image",))
-    with pytest.raises(WireError, match="not valid msgpack"):
-        unpackb(frame)  # decoding the value fails: so above it was never decoded
+# what openpi clients of other robots send beside our keys (DROID's and ALOHA's observation layouts)
+OTHER_ROBOTS = {"observation/exterior_image_1_left": np.zeros((8, 8, 3), np.uint8),
+                "observation/joint_position": np.zeros(7, np.float64),
+                "images": {"cam_high": np.zeros((4, 4, 3), np.uint8), "cam_low": np.zeros((4, 4, 3), np.uint8)},
+                "calibration": list(range(100))}  # more elements than a request's list may hold
+
+
+def test_unknown_keys_are_read_as_absent_and_named():
+    plain = _good()
+    frame = packb({**OTHER_ROBOTS, **plain})
+    msg, skipped = unpack_request(frame, KEYS)
+    assert set(msg) == set(plain) and set(skipped) == set(OTHER_ROBOTS)
+    request = parse_request(msg, state_dim=4, ignored=skipped)
+    alone = parse_request(unpackb(packb(plain)), state_dim=4)
+    assert request.ignored == tuple(sorted(OTHER_ROBOTS)) and alone.ignored == ()
+    for name in ("agent", "wrist", "state"):
+        assert np.array_equal(getattr(request, name), getattr(alone, name))
+    assert (request.kind, request.text, request.reset, request.seed) == (alone.kind, alone.text, alone.reset,
+                                                                         alone.seed)
+    # a fully decoded map (the in-process path) ignores them too
+    assert parse_request({**plain, "observation/joint_position": 0}, state_dim=4).ignored == (
+        "observation/joint_position",)
+
+
+@pytest.mark.parametrize("value", [
+    msgpack.packb([[]] * 65),  # beyond max_array_len
+    msgpack.packb([[[[]] * 60] * 60] * 2),  # 7k lists: beyond the frame's 256 maps/lists
+    msgpack.packb(msgpack.ExtType(1, b"p")),  # an extension type
+    b"\xdb\x00\x00\x00\x02\xff\xfe",  # a str that is not UTF-8
+    b"\x91" * 1000 + b"\x00",  # nested 1000 deep
+])
+def test_an_unknown_keys_value_is_skipped_not_decoded(value):
+    frame = b"\x82" + msgpack.packb("nonsense") + value + msgpack.packb(OBS_STATE) + packb(np.zeros(4, np.float32))
+    with pytest.raises(WireError):
+        unpackb(frame)  # decoded, the value is refused: so below it was never decoded
+    msg, skipped = unpack_request(frame, KEYS)
+    assert skipped == ("nonsense",) and set(msg) == {OBS_STATE}
+
+
+def test_an_unknown_value_costs_no_memory_beyond_the_frame():
+    import tracemalloc
+
+    frame = packb({**_good(), "observation/point_cloud": np.zeros(8 * 2**20, np.uint8)})
+
+    def peak(decode) -> int:
+        tracemalloc.start()
+        try:
+            decode(frame)
+            return tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+
+    # the unpacker copies the frame once (msgpack's buffer); decoding the value would copy its 8 MB again
+    assert peak(lambda f: unpack_request(f, KEYS)) < 1.25 * len(frame)
+    assert peak(unpackb) > 1.9 * len(frame)  # (so the measure does see a copy of the value)
+
+
+@pytest.mark.parametrize(("value", "message"), [
+    (b"\xc1", "starts no msgpack value"),
+    (b"\xc6\xff\xff\xff\xff\x00", "ends inside the request map"),  # declares 4 GB of bin, holds 1 byte
+    (b"\x91" * 2000 + b"\x00", "deeper than msgpack's decoder allows"),
+])
+def test_an_unknown_value_must_still_be_msgpack(value, message):
+    frame = b"\x81" + msgpack.packb("nonsense") + value
+    with pytest.raises(WireError, match=message):
+        unpack_request(frame, KEYS)
+
+
+def test_the_bounds_hold_for_the_keys_that_are_read():
+    for value, message in [([[]] * 65, "exceeds max_array_len"), ({"x": msgpack.ExtType(1, b"p")}, "extension"),
+                           (_deep(40), "nested deeper than 16")]:
+        with pytest.raises(WireError, match=message):
+            unpack_request(msgpack.packb({OBS_STATE: value, "other": 1}), KEYS)
+    with pytest.raises(WireError, match="key 'other' appears twice"):
+        unpack_request(b"\x82\xa5other\x01\xa5other\x02", KEYS)  # unread keys may not repeat either
 
 
 def test_a_frame_of_millions_of_empty_lists_is_refused_without_decoding_them():

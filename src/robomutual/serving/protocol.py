@@ -14,6 +14,10 @@ A request is one msgpack map (``serving.wire``) per control step:
     reset                    bool: this observation starts a new episode (default false)
     seed                     int >= 0: the new episode's noise seed (only with reset; default the server's --seed)
 
+Any other key is ignored, as openpi's server ignores what its policy does not read (openpi clients send their own
+robot's sensors): the server skips its value undecoded and logs the names once per connection. A refusal for a
+missing key names the ignored ones, so a misspelt key is still found.
+
 Episodes: a connection's first request starts an episode, and so does every request with ``reset: true``.
 Starting an episode re-seeds the connection's noise generator (as ``Policy.reset`` does in process) and
 records that request's observation/image as the start frame of ``goal/image`` prompts. openpi's clients
@@ -27,6 +31,7 @@ stays open.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -73,6 +78,15 @@ class Request:
     goal: np.ndarray | None = None
     reset: bool = False
     seed: int | None = None
+    ignored: tuple[str, ...] = ()  # keys the request carried that the server does not read (sorted)
+
+
+def _ignored_hint(ignored: tuple[str, ...]) -> str:
+    """A missing key's refusal names the keys that were ignored: one of them may be the missing one misspelt."""
+    if not ignored:
+        return ""
+    names = ", ".join(f"{k!r:.60}" for k in ignored[:8]) + (f" and {len(ignored) - 8} more" if len(ignored) > 8 else "")
+    return f" (the request's other keys, {names}, are not read)"
 
 
 def _image(msg: dict[str, Any], key: str) -> np.ndarray:
@@ -120,16 +134,17 @@ def _seed(msg: dict[str, Any], reset: bool) -> int | None:
     return int(value)
 
 
-def parse_request(msg: dict[str, Any], state_dim: int, wrist_view: bool = True) -> Request:
+def parse_request(msg: dict[str, Any], state_dim: int, wrist_view: bool = True,
+                  ignored: Sequence[str] = ()) -> Request:
     """Check a decoded request and return it; a ``RequestError`` names the first bad key. ``wrist_view`` False (a
-    single-view policy): the wrist image may be left out."""
-    unknown = sorted(set(msg) - set(KEYS))
-    if unknown:
-        raise RequestError(f"unknown key(s) {unknown}; a request has {list(KEYS)}")
+    single-view policy): the wrist image may be left out. Keys other than ``KEYS`` are not read: those of ``msg``
+    and ``ignored`` (the ones ``wire.unpack_request`` skipped) are returned in ``Request.ignored``."""
+    unread = tuple(sorted({*ignored, *(k for k in msg if k not in KEYS)}))
     needed = (OBS_IMAGE, OBS_WRIST, OBS_STATE) if wrist_view else (OBS_IMAGE, OBS_STATE)
     for key in needed:
         if key not in msg:
-            raise RequestError(f"missing key {key!r}; a request needs {list(needed)} and a prompt")
+            raise RequestError(f"missing key {key!r}; a request needs {list(needed)} and a prompt"
+                               + _ignored_hint(unread))
     wrist = _image(msg, OBS_WRIST) if OBS_WRIST in msg else None
     agent, state = _image(msg, OBS_IMAGE), _state(msg, state_dim)
     reset = _flag(msg, RESET)
@@ -138,9 +153,10 @@ def parse_request(msg: dict[str, Any], state_dim: int, wrist_view: bool = True) 
     if len(given) != 1:
         what = "no prompt" if not given else f"several prompts ({', '.join(given)})"
         raise RequestError(f"{what}: send exactly one of {PROMPT!r} (text), {GOAL_FIRST!r} + {GOAL_LAST!r} "
-                           f"(a demonstration's first and last frame) or {GOAL_IMAGE!r} (the goal state)")
+                           f"(a demonstration's first and last frame) or {GOAL_IMAGE!r} (the goal state)"
+                           + (_ignored_hint(unread) if not given else ""))
     kind = given[0]
-    common = dict(agent=agent, wrist=wrist, state=state, kind=kind, reset=reset, seed=seed)
+    common = dict(agent=agent, wrist=wrist, state=state, kind=kind, reset=reset, seed=seed, ignored=unread)
     if kind == "text":
         text = msg[PROMPT]
         if not isinstance(text, str) or not text.strip():
@@ -152,7 +168,8 @@ def parse_request(msg: dict[str, Any], state_dim: int, wrist_view: bool = True) 
     if kind == "visual":
         missing = [k for k in (GOAL_FIRST, GOAL_LAST) if k not in msg]
         if missing:
-            raise RequestError(f"missing key {missing[0]!r}: a visual prompt needs both {GOAL_FIRST!r} and {GOAL_LAST!r}")
+            raise RequestError(f"missing key {missing[0]!r}: a visual prompt needs both {GOAL_FIRST!r} and "
+                               f"{GOAL_LAST!r}" + _ignored_hint(unread))
         first, last = _image(msg, GOAL_FIRST), _image(msg, GOAL_LAST)
         if first.shape != last.shape:
             raise RequestError(f"{GOAL_FIRST!r} {tuple(first.shape)} and {GOAL_LAST!r} {tuple(last.shape)} "

@@ -63,7 +63,7 @@ from robomutual.serving.protocol import (
     parse_request,
 )
 from robomutual.serving.spec import Engine
-from robomutual.serving.wire import packb, unpackb
+from robomutual.serving.wire import packb, unpack_request
 
 log = logging.getLogger(__name__)
 # a connection counts as a client that may send soon for this long after its last request (a robot asks for a chunk
@@ -104,11 +104,13 @@ def _close_reason(text: str) -> str:
 
 @dataclass
 class _Pending:
-    """A connection's request in flight: its job and the future its handler awaits."""
+    """A connection's request in flight (its job and the future its handler awaits), and what the connection's
+    handler and watcher share."""
 
     job: Job | None = None
     reply: asyncio.Future | None = None
     closed: bool = False  # the client left (set by the connection's watcher)
+    told_unread: bool = False  # its unread keys were logged (once per connection: a robot sends them every step)
 
 
 def _settle(reply: asyncio.Future, future: Future) -> None:
@@ -221,16 +223,28 @@ class PolicyServer:
             return OVERLOADED + "the server is stopping; connect again (to its replacement) and resend"
         self.in_flight += 1
         try:
-            return await self._answer(session, frame, pending)
+            return await self._answer(ws, session, frame, pending)
         except Exception as exc:
             return _server_error("request failed", exc)
         finally:
             self.in_flight -= 1
 
     def _parse(self, frame: bytes) -> Any:
-        return parse_request(unpackb(frame, KEYS), self.engine.state_dim, self.engine.wrist_view)  # unknown keys: refused undecoded
+        msg, skipped = unpack_request(frame, KEYS)  # the values of other keys are skipped undecoded
+        return parse_request(msg, self.engine.state_dim, self.engine.wrist_view, ignored=skipped)
 
-    async def _answer(self, session: Any, frame: bytes | str, pending: _Pending) -> bytes | str | None:
+    @staticmethod
+    def _tell_unread(ws: ServerConnection, request: Any, pending: _Pending) -> None:
+        """Log the keys the server does not read, once per connection (openpi's server ignores them silently; a
+        log line shows an operator a misspelt key that a request with every needed key would otherwise hide)."""
+        if request.ignored and not pending.told_unread:
+            pending.told_unread = True
+            names = ", ".join(f"{k!r:.60}" for k in request.ignored[:16])
+            log.warning("%s sends key(s) the policy does not read, ignored: %s%s", _peer(ws), names,
+                        f" and {len(request.ignored) - 16} more" if len(request.ignored) > 16 else "")
+
+    async def _answer(self, ws: ServerConnection, session: Any, frame: bytes | str,
+                      pending: _Pending) -> bytes | str | None:
         if isinstance(frame, str):
             return BAD_REQUEST + "requests are binary msgpack frames; this was a text frame"
         loop = asyncio.get_running_loop()
@@ -241,6 +255,7 @@ class PolicyServer:
                 request = self._parse(frame)
         except InputError as exc:
             return BAD_REQUEST + str(exc)
+        self._tell_unread(ws, request, pending)
         reply: asyncio.Future[Future | None] = loop.create_future()
 
         def done(future: Future) -> None:  # on the worker thread

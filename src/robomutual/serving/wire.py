@@ -7,6 +7,10 @@ Python object other than numbers, strings, bytes, lists, maps and plain numeric 
 
 Decoding is done in two passes (plain msgpack, then arrays) instead of openpi's ``object_hook``, so that an
 error can name the key whose array is bad ("'observation/image': ...") rather than just the dtype.
+
+A request's map is read key by key (``unpack_request``): the value of a key the server does not read (another
+robot's sensors, which openpi clients send and openpi's server ignores) is skipped in place, never built, so it
+costs neither memory nor the element limits below, only the time to step over its bytes.
 """
 
 from __future__ import annotations
@@ -122,11 +126,18 @@ def _decode(value: Any, where: str, depth: int = 1) -> Any:
     return value
 
 
-def unpackb(frame: bytes, keys: Collection[str] | None = None) -> dict[str, Any]:
-    """Decode one request frame: a msgpack map with string keys; arrays become read-only numpy arrays.
+def _problem(exc: Exception) -> str:
+    """What msgpack found wrong, in words (its FormatError and StackError carry no message)."""
+    if isinstance(exc, msgpack.StackError):
+        return "it nests deeper than msgpack's decoder allows (1024 levels)"
+    if isinstance(exc, msgpack.FormatError):
+        return "a byte there starts no msgpack value (0xc1 is never used)"
+    return f"{type(exc).__name__}: {exc}"
 
-    The map is read key by key: with ``keys``, a key outside them is refused before its value is decoded.
-    """
+
+def _read_map(frame: bytes, keys: Collection[str] | None) -> tuple[dict[str, Any], list[str]]:
+    """The frame's top-level map, undecoded beyond msgpack (arrays are still openpi's dicts), and the keys outside
+    ``keys`` whose values were skipped unread (None: every key is read)."""
     containers = 0
 
     def count(value: Any) -> Any:  # msgpack calls this for every map and list it builds: a total budget
@@ -143,6 +154,7 @@ def unpackb(frame: bytes, keys: Collection[str] | None = None) -> dict[str, Any]
                                 object_hook=count, list_hook=count)
     unpacker.feed(frame)
     raw: dict[str, Any] = {}
+    skipped: list[str] = []
     try:
         try:
             size = unpacker.read_map_header()
@@ -151,22 +163,41 @@ def unpackb(frame: bytes, keys: Collection[str] | None = None) -> dict[str, Any]
         if size > MAX_CONTAINER_LEN:  # (the header is read raw: the unpacker's own limit does not apply to it)
             raise WireError(f"the frame is not valid msgpack (a map of {size} keys exceeds max_map_len "
                             f"{MAX_CONTAINER_LEN})")
+        seen: set[str] = set()
         for _ in range(size):
             key = unpacker.unpack()
             if not isinstance(key, str):
                 raise WireError(f"request keys must be strings, got {key!r:.40}")
-            if keys is not None and key not in keys:
-                raise WireError(f"unknown key {key!r:.60}; a request has {list(keys)}")
-            if key in raw:
+            if key in seen:
                 raise WireError(f"key {key!r:.60} appears twice in the request map")
-            raw[key] = unpacker.unpack()
+            seen.add(key)
+            if keys is None or key in keys:
+                raw[key] = unpacker.unpack()
+            else:  # stepped over in C: no object is built, so its size and shape cost nothing but reading
+                unpacker.skip()
+                skipped.append(key)
     except msgpack.OutOfData:
         raise WireError("the frame is not valid msgpack (it ends inside the request map)") from None
     except WireError:
         raise
     except (ValueError, msgpack.UnpackException) as exc:  # FormatError, StackError and the limits are ValueErrors
-        raise WireError(f"the frame is not valid msgpack ({type(exc).__name__}: {exc})") from exc
+        raise WireError(f"the frame is not valid msgpack ({_problem(exc)})") from exc
     if unpacker.tell() != len(frame):  # anything after the map (complete or not) is not one request
         raise WireError(f"the frame is not valid msgpack ({len(frame) - unpacker.tell()} bytes after the request map)")
+    return raw, skipped
+
+
+def unpackb(frame: bytes) -> dict[str, Any]:
+    """Decode one frame: a msgpack map with string keys; arrays become read-only numpy arrays."""
+    raw, _ = _read_map(frame, None)
     return {k: _decode(v, k) for k, v in raw.items()}  # depth 1: values of the request map
 
+
+def unpack_request(frame: bytes, keys: Collection[str]) -> tuple[dict[str, Any], tuple[str, ...]]:
+    """Decode the ``keys`` of one request frame, and name the other keys, whose values are skipped undecoded.
+
+    Every bound holds for the keys that are read (the element limits, the nesting depth, refused dtypes and
+    extension types); the skipped values only have to be well-formed msgpack within the frame.
+    """
+    raw, skipped = _read_map(frame, keys)
+    return {k: _decode(v, k) for k, v in raw.items()}, tuple(skipped)
