@@ -15,3 +15,13 @@ class InputError(RobomutualError, ValueError):
 
 class IncompatibleError(RobomutualError, ValueError):
     """Two artefacts that must belong together do not (another encoder, another dimension)."""
+
+
+def short_repr(value: object, limit: int = 60) -> str:
+    """How an error shows a value it did not expect: one line of at most ``limit`` characters (a value a client
+    sent may be megabytes, or an array whose repr spans lines); an array by its dtype and shape alone."""
+    dtype, shape = getattr(value, "dtype", None), getattr(value, "shape", None)
+    if dtype is not None and isinstance(shape, tuple):  # numpy arrays and scalars, without importing numpy
+        return f"{type(value).__name__} {dtype} {shape}"
+    text = repr(value).replace("\n", " ")
+    return text if len(text) <= limit else text[:limit - 3] + "..."

@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from robomutual.errors import InputError
+from robomutual.errors import InputError, short_repr
 
 PROTOCOL_VERSION = 1
 
@@ -85,7 +85,7 @@ def _ignored_hint(ignored: tuple[str, ...]) -> str:
     """A missing key's refusal names the keys that were ignored: one of them may be the missing one misspelt."""
     if not ignored:
         return ""
-    names = ", ".join(f"{k!r:.60}" for k in ignored[:8]) + (f" and {len(ignored) - 8} more" if len(ignored) > 8 else "")
+    names = ", ".join(short_repr(k) for k in ignored[:8]) + (f" and {len(ignored) - 8} more" if len(ignored) > 8 else "")
     return f" (the request's other keys, {names}, are not read)"
 
 
@@ -119,7 +119,7 @@ def _state(msg: dict[str, Any], state_dim: int) -> np.ndarray:
 def _flag(msg: dict[str, Any], key: str) -> bool:
     value = msg.get(key, False)
     if not isinstance(value, bool | np.bool_):
-        raise RequestError(f"{key!r} must be a bool, got {type(value).__name__} {value!r}")
+        raise RequestError(f"{key!r} must be a bool, got {type(value).__name__} {short_repr(value)}")
     return bool(value)
 
 
@@ -128,7 +128,7 @@ def _seed(msg: dict[str, Any], reset: bool) -> int | None:
         return None
     value = msg[SEED]
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or not 0 <= int(value) < 2**63:
-        raise RequestError(f"{SEED!r} must be an int in [0, 2**63), got {type(value).__name__} {value!r}")
+        raise RequestError(f"{SEED!r} must be an int in [0, 2**63), got {type(value).__name__} {short_repr(value)}")
     if not reset:
         raise RequestError(f"{SEED!r} is read only when a request starts an episode: send it with {RESET!r}: true")
     return int(value)
@@ -160,7 +160,8 @@ def parse_request(msg: dict[str, Any], state_dim: int, wrist_view: bool = True,
     if kind == "text":
         text = msg[PROMPT]
         if not isinstance(text, str) or not text.strip():
-            raise RequestError(f"{PROMPT!r} must be a non-empty string, got {type(text).__name__} {text!r}")
+            raise RequestError(f"{PROMPT!r} must be a non-empty string, got {type(text).__name__} "
+                               f"{short_repr(text)}")
         if len(text) > MAX_PROMPT_CHARS:
             raise RequestError(f"{PROMPT!r} has {len(text)} characters; at most {MAX_PROMPT_CHARS} are accepted (the "
                                "text tower reads only the first 64-77 tokens): send the instruction alone")

@@ -50,7 +50,7 @@ from websockets.http11 import Request as HttpRequest
 from websockets.http11 import Response
 
 import robomutual
-from robomutual.errors import InputError
+from robomutual.errors import InputError, short_repr
 from robomutual.serving.batcher import Batcher, Job, Overloaded
 from robomutual.serving.config import ServeConfig
 from robomutual.serving.protocol import (
@@ -239,7 +239,7 @@ class PolicyServer:
         log line shows an operator a misspelt key that a request with every needed key would otherwise hide)."""
         if request.ignored and not pending.told_unread:
             pending.told_unread = True
-            names = ", ".join(f"{k!r:.60}" for k in request.ignored[:16])
+            names = ", ".join(short_repr(k) for k in request.ignored[:16])
             log.warning("%s sends key(s) the policy does not read, ignored: %s%s", _peer(ws), names,
                         f" and {len(request.ignored) - 16} more" if len(request.ignored) > 16 else "")
 

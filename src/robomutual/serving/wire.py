@@ -22,7 +22,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from robomutual.errors import InputError
+from robomutual.errors import InputError, short_repr
 
 _REFUSED_KINDS = {"O": "object", "V": "void/structured", "c": "complex", "M": "datetime", "m": "timedelta"}
 MAX_DEPTH = 16  # maps/lists inside the request map; deeper frames are refused before Python's recursion limit
@@ -70,11 +70,13 @@ def _dtype(raw: Any, where: str) -> np.dtype:
     try:
         dtype = np.dtype(raw)
     except (TypeError, ValueError, SyntaxError, OverflowError) as exc:  # "f4,," is parsed as a tuple: SyntaxError
-        raise WireError(f"{where}: {raw!r} is not a numpy dtype ({type(exc).__name__}: {exc}); send a dtype string "
+        raise WireError(f"{where}: {short_repr(raw)} is not a numpy dtype ({type(exc).__name__}: "
+                        f"{short_repr(str(exc), 120)[1:-1]}); send a dtype string "
                         "such as '|u1' or '<f4'") from exc
     _check_dtype(dtype, where)
     if dtype.itemsize == 0:
-        raise WireError(f"{where}: dtype {raw!r} has no size (itemsize 0); send a sized dtype such as '|u1' or '<f4'")
+        raise WireError(f"{where}: dtype {short_repr(raw)} has no size (itemsize 0); send a sized dtype such as "
+                        "'|u1' or '<f4'")
     return dtype
 
 
@@ -85,7 +87,8 @@ def _array(obj: dict, where: str) -> np.ndarray:
         raise WireError(f"{where}: array data must be msgpack bin bytes, got {type(data).__name__}")
     if not isinstance(shape, list | tuple) or len(shape) > MAX_NDIM or not all(
             isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape):
-        raise WireError(f"{where}: array shape must be a list of at most {MAX_NDIM} non-negative ints, got {shape!r}")
+        raise WireError(f"{where}: array shape must be a list of at most {MAX_NDIM} non-negative ints, got "
+                        f"{short_repr(shape, 200)}")
     expected = math.prod(shape) * dtype.itemsize
     if len(data) != expected:
         raise WireError(f"{where}: {len(data)} bytes of data for shape {tuple(shape)} of {dtype.str} "
@@ -109,6 +112,14 @@ def _scalar(obj: dict, where: str) -> np.generic:
         raise WireError(f"{where}: {value!r} is not a {dtype.str} scalar ({type(exc).__name__}: {exc})") from exc
 
 
+def _path(where: str, key: Any) -> str:
+    """Where a nested value is, for errors: a client's map keys may be long, and nested 16 deep."""
+    if not isinstance(key, str):
+        return where
+    path = f"{where}/{key[:40]}"
+    return path if len(path) <= 200 else "..." + path[-197:]
+
+
 def _decode(value: Any, where: str, depth: int = 1) -> Any:
     if isinstance(value, dict | list) and depth > MAX_DEPTH:
         raise WireError(f"{where}: nested deeper than {MAX_DEPTH} maps/lists; a request is a flat map of named "
@@ -118,7 +129,7 @@ def _decode(value: Any, where: str, depth: int = 1) -> Any:
             return _array(value, where)
         if b"__npgeneric__" in value:
             return _scalar(value, where)
-        return {k: _decode(v, f"{where}/{k}" if isinstance(k, str) else where, depth + 1) for k, v in value.items()}
+        return {k: _decode(v, _path(where, k), depth + 1) for k, v in value.items()}
     if isinstance(value, list):
         return [_decode(v, f"{where}[{i}]", depth + 1) for i, v in enumerate(value)]
     if isinstance(value, msgpack.ExtType | msgpack.Timestamp):  # msgpack decodes extension -1 as a Timestamp
@@ -132,7 +143,7 @@ def _problem(exc: Exception) -> str:
         return "it nests deeper than msgpack's decoder allows (1024 levels)"
     if isinstance(exc, msgpack.FormatError):
         return "a byte there starts no msgpack value (0xc1 is never used)"
-    return f"{type(exc).__name__}: {exc}"
+    return f"{type(exc).__name__}: {short_repr(str(exc), 200)[1:-1]}"
 
 
 def _read_map(frame: bytes, keys: Collection[str] | None) -> tuple[dict[str, Any], list[str]]:
