@@ -150,12 +150,12 @@ class InProcessServer:
     """A ``PolicyServer`` on a thread of the test process (real sockets), for tests that look at its engine
     or at what ``run()`` raised."""
 
-    def __init__(self, engine, ready: bool = True, **flags) -> None:
+    def __init__(self, engine, ready: bool = True, server_cls=None, **flags) -> None:
         from robomutual.serving.cli import ServeConfig
         from robomutual.serving.server import PolicyServer
 
         self.engine = engine
-        self.server = PolicyServer(engine, ServeConfig(port=0, **flags))
+        self.server = (server_cls or PolicyServer)(engine, ServeConfig(port=0, **flags))
         self.error: BaseException | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None

@@ -124,7 +124,11 @@ class PolicyServer:
 
     def __init__(self, engine: Engine, cfg: ServeConfig) -> None:
         self.engine, self.cfg = engine, cfg
-        self.connections = 0
+        # connections admitted at the handshake whose handler has not started yet, and handlers running: a
+        # connection is counted from the handshake check on (see _admit)
+        self._handshaking: set[ServerConnection] = set()
+        self._handlers = 0
+        self._handshake_ends: set[asyncio.Future] = set()  # (tasks are weakly held by the loop)
         self.in_flight = 0  # requests being answered (parsed, queued or running)
         self._decoder = ThreadPoolExecutor(max_workers=1, thread_name_prefix="robomutual-decode")
         self.draining = False  # a stop signal came: finish what is in flight, accept nothing new
@@ -139,6 +143,26 @@ class PolicyServer:
                                active_clients=self.active_clients, initializer=engine.load)
         self._metadata: dict[str, Any] | None = None
         self.port: int | None = None
+
+    @property
+    def connections(self) -> int:
+        """Connections counted against --max_connections: admitted at the handshake, not yet ended."""
+        return len(self._handshaking) + self._handlers
+
+    def _admit(self, connection: ServerConnection) -> None:
+        """Count a connection at the handshake check itself, in the same step: counted only once its handler started,
+        every handshake that arrived before would pass the check against the same count, and simultaneous
+        handshakes could open more than --max_connections. A handshake that then fails (no WebSocket upgrade, the
+        client gone) never gets a handler: its count ends when its connection closes."""
+        self._handshaking.add(connection)
+        ended = asyncio.ensure_future(connection.wait_closed())
+        self._handshake_ends.add(ended)
+
+        def release(_: asyncio.Future) -> None:
+            self._handshake_ends.discard(ended)
+            self._handshaking.discard(connection)  # (a no-op once its handler took the count over)
+
+        ended.add_done_callback(release)
 
     def active_clients(self) -> int:
         """Connections that sent a request in the last ACTIVE_WINDOW_S: the ones a batch may wait for. (An idle
@@ -213,6 +237,7 @@ class PolicyServer:
             if not self.ready.is_set():
                 return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "loading\n")
             return _json_response(200, self.metadata())
+        self._admit(connection)  # in the step that checked the limit: no other handshake runs in between
         return None  # the WebSocket handshake goes on (a plain GET elsewhere gets websockets' 426)
 
     async def _reply(self, ws: ServerConnection, session: Any, frame: bytes | str,
@@ -299,7 +324,8 @@ class PolicyServer:
             pending.reply.set_result(None)
 
     async def _handle(self, ws: ServerConnection) -> None:
-        self.connections += 1
+        self._handshaking.discard(ws)  # the handler holds the connection's count from here until it returns
+        self._handlers += 1
         watcher: asyncio.Future | None = None
         try:
             await self._settled.wait()
@@ -326,7 +352,7 @@ class PolicyServer:
                 watcher.cancel()
             with self._activity:
                 self._last_request.pop(id(ws), None)
-            self.connections -= 1
+            self._handlers -= 1
 
     async def _drain(self, timeout: float = 5.0) -> None:
         """Give the handlers that waited for the model the time to close their connections themselves."""
