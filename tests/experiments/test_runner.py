@@ -9,6 +9,8 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 from robomutual.cli import main
 from robomutual.experiments.captions import caption_vocabulary
 from robomutual.runtime import cpu_model
@@ -154,3 +156,50 @@ def test_more_episodes_reevaluate_with_the_kept_policy(tmp_path, capsys, monkeyp
     assert main(run) == 0 and "evaluated again" not in capsys.readouterr().out  # now finished
     grid.write_text(grid.read_text().replace("[eval]\nepisodes = 2", "[eval]\nepisodes = 1"))
     assert main(run) == 1 and "different version" in capsys.readouterr().err
+
+
+class _Embedded(Exception):
+    """Raised by the stand-in for the encoder's work: the device was seen, nothing more is needed."""
+
+
+def test_the_stages_embed_on_the_device_the_runner_resolves(tiny_data, tmp_path, monkeypatch):
+    """A stage job given GPUs embeds on one (issue 42): each stage that runs the encoder moves it to the device
+    `resolve_device` gives for the runner's setting. The device here is torch's `meta` (no data, no compute), so
+    a stage that ignored it would show the CPU."""
+    import torch
+
+    import robomutual.experiments.runner as runner_module
+    from robomutual.encoders.multimodal import MultimodalEncoder
+    from robomutual.experiments.grid import parse_grid
+    from robomutual.experiments.runner import GridRunner
+
+    episodes = str(tiny_data["episodes"])
+    grid = parse_grid({"name": "g", "seeds": [0], "data": {"datasets": {"ambiguous": episodes}, "corpus": episodes},
+                       "encoder": {"visual": "small-cnn", "image_size": 32, "small_cnn_width": 8, "steps": 0,
+                                   "narrow_overrides": {"small_cnn_width": 16}},
+                       "cells": [{"train": "text", "eval": "text", "method": ["robomutual", "synthetic"]}]})
+    runner = GridRunner(grid, tmp_path, threads=1, show_progress=False)
+    runner.embeddings("ambiguous", "broad")  # the captions stage reads it (embedded for real: nothing patched yet)
+    runner.device = "cuda:3"  # what the stages below must ask for (the patched resolver gives `meta` for it)
+    asked, seen = [], []
+
+    def resolve(name):
+        asked.append(name)
+        return torch.device("meta")
+
+    def encoder_at_work(*args, **kwargs):
+        encoder = next(a for a in (*args, *kwargs.values()) if isinstance(a, MultimodalEncoder))
+        seen.append({p.device.type for p in encoder.parameters()} | {encoder.pixel_mean.device.type})
+        raise _Embedded
+
+    monkeypatch.setattr(runner_module, "resolve_device", resolve)
+    for name in ("embed_dataset", "retrieval_captions"):
+        monkeypatch.setattr(runner_module, name, encoder_at_work)
+    stages = {"embeddings": lambda: runner.embeddings("ambiguous", "narrow"),
+              "gap statistics": lambda: runner.gap_stats("ambiguous", "broad"),
+              "captions": lambda: runner.embeddings("ambiguous", "captioned")}
+    for stage, run in stages.items():
+        with pytest.raises(_Embedded):
+            run()
+        assert asked[-1:] == ["cuda:3"] and seen[-1:] == [{"meta"}], (stage, asked, seen)
+    assert len(seen) == len(stages)

@@ -99,7 +99,9 @@ def retrieval_captions(embeddings: EmbeddingSet, encoder: MultimodalEncoder, voc
     The means are the visual goals' and the vocabulary's own, so no true instruction enters anywhere.
     """
     embeddings.encoder.require_same(encoder.identity, "the captioning encoder")
-    vocab = torch.cat([encoder.encode_text(vocabulary[i:i + 256]) for i in range(0, len(vocabulary), 256)]).float()
+    # on the CPU, beside the cached visual goals (the encoder may run on a GPU)
+    vocab = torch.cat([encoder.encode_text(vocabulary[i:i + 256])
+                       for i in range(0, len(vocabulary), 256)]).float().cpu()
     visual = l2_normalize(centralize(embeddings.visual.float(), embeddings.visual.float().mean(0)))
     text = l2_normalize(centralize(vocab, vocab.mean(0)))
     return [vocabulary[i] for i in (visual @ text.T).argmax(1).tolist()]

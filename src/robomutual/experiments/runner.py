@@ -45,6 +45,7 @@ from robomutual.gap.report import fit_stats
 from robomutual.gap.stats import GapStats
 from robomutual.policy.train import TrainConfig, train
 from robomutual.pretrain.train import PretrainConfig, pretrain
+from robomutual.runtime import resolve_device
 
 
 class Dispatcher(Protocol):
@@ -59,10 +60,19 @@ class Dispatcher(Protocol):
 class GridRunner(GridLayout):
     """Computes a grid's shared stages and cells into its folder (``GridLayout``)."""
 
-    def __init__(self, grid: Grid, root: Path, threads: int | None = None, show_progress: bool = True) -> None:
+    def __init__(self, grid: Grid, root: Path, threads: int | None = None, show_progress: bool = True,
+                 device: str = "auto") -> None:
         super().__init__(grid, root)
         self.threads, self.show_progress = threads, show_progress
+        # where the stages run the encoder (runtime.resolve_device: auto is CUDA when torch sees a GPU); training
+        # and evaluation pick theirs the same way
+        self.device = device
         self._digests: dict[str, str] = {}
+
+    def _encoder(self, encoder_dir: Path) -> MultimodalEncoder:
+        """The saved encoder on the stage's device: a stage job given GPUs embeds on one, not on its CPUs (the
+        embedding files are saved from the CPU either way)."""
+        return MultimodalEncoder.load(encoder_dir).to(resolve_device(self.device))
 
     # --- shared stages --------------------------------------------------------------------------------
     def data(self, suite: str) -> BenchmarkData:
@@ -154,7 +164,7 @@ class GridRunner(GridLayout):
         encoder_dir = self.encoder_dir(kind)
 
         def fit_on_corpus() -> dict:
-            encoder = MultimodalEncoder.load(encoder_dir)
+            encoder = self._encoder(encoder_dir)
             corpus = self.encoder_corpus(kind)
             sets = [embed_dataset(encoder, f) for f in corpus]
             GapStats.fit(torch.cat([e.visual for e in sets]), torch.cat([e.text for e in sets]),
@@ -173,7 +183,7 @@ class GridRunner(GridLayout):
         encoder_dir = self.encoder_dir(kind)
 
         def work() -> dict:
-            embed_dataset(MultimodalEncoder.load(encoder_dir), demos).save(path)
+            embed_dataset(self._encoder(encoder_dir), demos).save(path)
             return {"embeddings": str(path)}
 
         once(path.with_suffix(".done.json"), work)
@@ -184,7 +194,7 @@ class GridRunner(GridLayout):
         encoder_dir = self.encoder_dir("broad")
 
         def work() -> dict:
-            encoder = MultimodalEncoder.load(encoder_dir)
+            encoder = self._encoder(encoder_dir)
             emb = EmbeddingSet.load(broad)
             accuracy: dict = {}
             if self.grid.captions.captioner == "openai":
