@@ -17,11 +17,16 @@ class IncompatibleError(RobomutualError, ValueError):
     """Two artefacts that must belong together do not (another encoder, another dimension)."""
 
 
+def short_text(text: str, limit: int = 120) -> str:
+    """``text`` in one line of at most ``limit`` characters: what an error quotes of a client's input (it may be
+    megabytes, or span lines) or of a library's message about it."""
+    text = text.replace("\r", " ").replace("\n", " ")
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
 def short_repr(value: object, limit: int = 60) -> str:
-    """How an error shows a value it did not expect: one line of at most ``limit`` characters (a value a client
-    sent may be megabytes, or an array whose repr spans lines); an array by its dtype and shape alone."""
+    """How an error shows a value it did not expect: ``short_text`` of its repr; an array by its dtype and shape."""
     dtype, shape = getattr(value, "dtype", None), getattr(value, "shape", None)
     if dtype is not None and isinstance(shape, tuple):  # numpy arrays and scalars, without importing numpy
         return f"{type(value).__name__} {dtype} {shape}"
-    text = repr(value).replace("\n", " ")
-    return text if len(text) <= limit else text[:limit - 3] + "..."
+    return short_text(repr(value), limit)

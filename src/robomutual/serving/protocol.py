@@ -85,8 +85,9 @@ def _ignored_hint(ignored: tuple[str, ...]) -> str:
     """A missing key's refusal names the keys that were ignored: one of them may be the missing one misspelt."""
     if not ignored:
         return ""
-    names = ", ".join(short_repr(k) for k in ignored[:8]) + (f" and {len(ignored) - 8} more" if len(ignored) > 8 else "")
-    return f" (the request's other keys, {names}, are not read)"
+    names = ", ".join(short_repr(k) for k in ignored[:8])
+    more = f" and {len(ignored) - 8} more" if len(ignored) > 8 else ""
+    return f" (the request's other keys, {names}{more}, are not read)"
 
 
 def _image(msg: dict[str, Any], key: str) -> np.ndarray:

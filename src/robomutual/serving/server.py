@@ -59,6 +59,7 @@ from robomutual.serving.protocol import (
     OVERLOADED,
     PROTOCOL_VERSION,
     SERVER_ERROR,
+    Request,
     RequestError,
     parse_request,
 )
@@ -254,12 +255,12 @@ class PolicyServer:
         finally:
             self.in_flight -= 1
 
-    def _parse(self, frame: bytes) -> Any:
+    def _parse(self, frame: bytes) -> Request:
         msg, skipped = unpack_request(frame, KEYS)  # the values of other keys are skipped undecoded
         return parse_request(msg, self.engine.state_dim, self.engine.wrist_view, ignored=skipped)
 
     @staticmethod
-    def _tell_unread(ws: ServerConnection, request: Any, pending: _Pending) -> None:
+    def _tell_unread(ws: ServerConnection, request: Request, pending: _Pending) -> None:
         """Log the keys the server does not read, once per connection (openpi's server ignores them silently; a
         log line shows an operator a misspelt key that a request with every needed key would otherwise hide)."""
         if request.ignored and not pending.told_unread:

@@ -22,7 +22,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from robomutual.errors import InputError, short_repr
+from robomutual.errors import InputError, short_repr, short_text
 
 _REFUSED_KINDS = {"O": "object", "V": "void/structured", "c": "complex", "M": "datetime", "m": "timedelta"}
 MAX_DEPTH = 16  # maps/lists inside the request map; deeper frames are refused before Python's recursion limit
@@ -71,7 +71,7 @@ def _dtype(raw: Any, where: str) -> np.dtype:
         dtype = np.dtype(raw)
     except (TypeError, ValueError, SyntaxError, OverflowError) as exc:  # "f4,," is parsed as a tuple: SyntaxError
         raise WireError(f"{where}: {short_repr(raw)} is not a numpy dtype ({type(exc).__name__}: "
-                        f"{short_repr(str(exc), 120)[1:-1]}); send a dtype string "
+                        f"{short_text(str(exc))}); send a dtype string "
                         "such as '|u1' or '<f4'") from exc
     _check_dtype(dtype, where)
     if dtype.itemsize == 0:
@@ -143,7 +143,7 @@ def _problem(exc: Exception) -> str:
         return "it nests deeper than msgpack's decoder allows (1024 levels)"
     if isinstance(exc, msgpack.FormatError):
         return "a byte there starts no msgpack value (0xc1 is never used)"
-    return f"{type(exc).__name__}: {short_repr(str(exc), 200)[1:-1]}"
+    return f"{type(exc).__name__}: {short_text(str(exc), 200)}"
 
 
 def _read_map(frame: bytes, keys: Collection[str] | None) -> tuple[dict[str, Any], list[str]]:
@@ -201,7 +201,7 @@ def _read_map(frame: bytes, keys: Collection[str] | None) -> tuple[dict[str, Any
 def unpackb(frame: bytes) -> dict[str, Any]:
     """Decode one frame: a msgpack map with string keys; arrays become read-only numpy arrays."""
     raw, _ = _read_map(frame, None)
-    return {k: _decode(v, k) for k, v in raw.items()}  # depth 1: values of the request map
+    return {k: _decode(v, k[:40]) for k, v in raw.items()}  # depth 1: values of the request map
 
 
 def unpack_request(frame: bytes, keys: Collection[str]) -> tuple[dict[str, Any], tuple[str, ...]]:
@@ -211,4 +211,4 @@ def unpack_request(frame: bytes, keys: Collection[str]) -> tuple[dict[str, Any],
     extension types); the skipped values only have to be well-formed msgpack within the frame.
     """
     raw, skipped = _read_map(frame, keys)
-    return {k: _decode(v, k) for k, v in raw.items()}, tuple(skipped)
+    return {k: _decode(v, k[:40]) for k, v in raw.items()}, tuple(skipped)
