@@ -60,15 +60,15 @@ def _until(condition, timeout: float = 30.0) -> None:
 
 
 def test_sigterm_answers_every_queued_request_then_closes_with_1001():
-    # one request at a time, 1 s each: at the signal one runs and two wait in the queue
-    server = stub_server("--delay_ms=1000", "--max_batch=1", "--drain_s=30", "--log_batches").wait_ready()
+    # one request at a time, 1.5 s each: at the signal one runs and two wait in the queue
+    server = stub_server("--delay_ms=1500", "--max_batch=1", "--drain_s=30", "--log_batches").wait_ready()
     clients = []
     try:
         clients = [_connect(server.url) for _ in range(3)]
         for tag, ws in enumerate(clients, start=1):
             ws.send(_frame(tag))
         server.wait_for_line(r"stub: batch \[1\.0\]")
-        time.sleep(0.3)  # (the other two were sent with the first: they are parsed and queued by now)
+        time.sleep(0.5)  # (the other two were sent with the first: they are parsed and queued by now)
         server.proc.send_signal(signal.SIGTERM)
         assert _answer(clients[0]) == 1.0
         clients[0].send(_frame(9))  # a request after the signal: refused, the connection still open

@@ -43,6 +43,18 @@ def _connect(url: str) -> ClientConnection:
     return ws
 
 
+def _connect_when_free(url: str, timeout: float = 20.0) -> ClientConnection:
+    """A connection, once the server has a free slot: a client's close returns when the close handshake is done,
+    a moment before the server's handler has ended and given the slot back."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return _connect(url)
+        except InvalidStatus as exc:
+            assert exc.response.status_code == 503 and time.monotonic() < deadline, "a slot never came back"
+            time.sleep(0.05)
+
+
 def _try_connect(url: str) -> ClientConnection | int:
     """A connection, or the HTTP status that refused it."""
     try:
@@ -146,7 +158,6 @@ class Ledger:
         self.sent: list[int] = []
         self.answered: list[int] = []
         self.abandoned: list[int] = []  # sent by a client that left before its reply
-        self.refused_connects = 0
 
     def add(self, name: str, tag: int) -> None:
         with self.lock:
@@ -209,17 +220,7 @@ def _leaving(url, c, ledger, start, idle_may_go):
         time.sleep(rng.uniform(0.0, 0.05))
         ws.socket.shutdown(socket.SHUT_RDWR)
         ws.close()
-        deadline = time.monotonic() + 20
-        while True:  # its slot comes back once the server saw the connection go
-            try:
-                ws = _connect(url)
-                break
-            except InvalidStatus as exc:
-                assert exc.response.status_code == 503
-                assert time.monotonic() < deadline, "the slot of a connection that left never came back"
-                with ledger.lock:
-                    ledger.refused_connects += 1
-                time.sleep(0.05)
+        ws = _connect_when_free(url)  # its slot comes back once the server saw the connection go
     _ask(ws, 400_000 + 100 * c + LEAVES, ledger)  # and is served on its new connection
     _no_more_frames(ws)
 
@@ -258,7 +259,7 @@ def test_64_connections_busy_idle_slow_and_leaving():
         assert len(ledger.answered) == len(answered) == len(ledger.sent)  # every request answered, once
         assert len(answered) == BUSY * BUSY_REQUESTS + IDLE + SLOW * SLOW_REQUESTS + LEAVING
         # every connection slot came back: 64 open at once again, and the 65th refused
-        fresh = [_connect(server.url) for _ in range(64)]
+        fresh = [_connect_when_free(server.url) for _ in range(64)]
         assert _try_connect(server.url) == 503
         for ws in fresh:
             ws.close()
