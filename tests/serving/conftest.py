@@ -43,7 +43,8 @@ class ServerProcess:
                                      text=True, env=server_env(), cwd=REPO)
         self.lines: list[str] = []
         self._lines: queue.Queue[str | None] = queue.Queue()
-        threading.Thread(target=self._pump, daemon=True).start()
+        self._pumping = threading.Thread(target=self._pump, daemon=True)
+        self._pumping.start()
         deadline = time.monotonic() + start_timeout
         while True:
             try:
@@ -70,6 +71,12 @@ class ServerProcess:
     @property
     def log(self) -> str:
         return "".join(self.lines)
+
+    def final_log(self, timeout: float = 10.0) -> list[str]:
+        """Every line the process printed, once it has exited (``lines`` may still lag behind its pipe)."""
+        self.proc.wait(timeout=timeout)
+        self._pumping.join(timeout)
+        return self.lines
 
     def wait_for_line(self, pattern: str, after: int = 0, timeout: float = 30.0) -> int:
         """The index of the first output line from ``after`` on that matches ``pattern`` (a regex)."""
@@ -143,12 +150,12 @@ class InProcessServer:
     """A ``PolicyServer`` on a thread of the test process (real sockets), for tests that look at its engine
     or at what ``run()`` raised."""
 
-    def __init__(self, engine, ready: bool = True, **flags) -> None:
+    def __init__(self, engine, ready: bool = True, server_cls=None, **flags) -> None:
         from robomutual.serving.cli import ServeConfig
         from robomutual.serving.server import PolicyServer
 
         self.engine = engine
-        self.server = PolicyServer(engine, ServeConfig(port=0, **flags))
+        self.server = (server_cls or PolicyServer)(engine, ServeConfig(port=0, **flags))
         self.error: BaseException | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None

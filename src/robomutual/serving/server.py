@@ -50,7 +50,7 @@ from websockets.http11 import Request as HttpRequest
 from websockets.http11 import Response
 
 import robomutual
-from robomutual.errors import InputError
+from robomutual.errors import InputError, short_repr
 from robomutual.serving.batcher import Batcher, Job, Overloaded
 from robomutual.serving.config import ServeConfig
 from robomutual.serving.protocol import (
@@ -59,11 +59,12 @@ from robomutual.serving.protocol import (
     OVERLOADED,
     PROTOCOL_VERSION,
     SERVER_ERROR,
+    Request,
     RequestError,
     parse_request,
 )
 from robomutual.serving.spec import Engine
-from robomutual.serving.wire import packb, unpackb
+from robomutual.serving.wire import packb, unpack_request
 
 log = logging.getLogger(__name__)
 # a connection counts as a client that may send soon for this long after its last request (a robot asks for a chunk
@@ -104,11 +105,13 @@ def _close_reason(text: str) -> str:
 
 @dataclass
 class _Pending:
-    """A connection's request in flight: its job and the future its handler awaits."""
+    """A connection's request in flight (its job and the future its handler awaits), and what the connection's
+    handler and watcher share."""
 
     job: Job | None = None
     reply: asyncio.Future | None = None
     closed: bool = False  # the client left (set by the connection's watcher)
+    told_unread: bool = False  # its unread keys were logged (once per connection: a robot sends them every step)
 
 
 def _settle(reply: asyncio.Future, future: Future) -> None:
@@ -122,7 +125,11 @@ class PolicyServer:
 
     def __init__(self, engine: Engine, cfg: ServeConfig) -> None:
         self.engine, self.cfg = engine, cfg
-        self.connections = 0
+        # connections admitted at the handshake whose handler has not started yet, and handlers running: a
+        # connection is counted from the handshake check on (see _admit)
+        self._handshaking: set[ServerConnection] = set()
+        self._handlers = 0
+        self._handshake_ends: set[asyncio.Future] = set()  # (tasks are weakly held by the loop)
         self.in_flight = 0  # requests being answered (parsed, queued or running)
         self._decoder = ThreadPoolExecutor(max_workers=1, thread_name_prefix="robomutual-decode")
         self.draining = False  # a stop signal came: finish what is in flight, accept nothing new
@@ -137,6 +144,26 @@ class PolicyServer:
                                active_clients=self.active_clients, initializer=engine.load)
         self._metadata: dict[str, Any] | None = None
         self.port: int | None = None
+
+    @property
+    def connections(self) -> int:
+        """Connections counted against --max_connections: admitted at the handshake, not yet ended."""
+        return len(self._handshaking) + self._handlers
+
+    def _admit(self, connection: ServerConnection) -> None:
+        """Count a connection at the handshake check itself, in the same step: counted only once its handler started,
+        every handshake that arrived before would pass the check against the same count, and simultaneous
+        handshakes could open more than --max_connections. A handshake that then fails (no WebSocket upgrade, the
+        client gone) never gets a handler: its count ends when its connection closes."""
+        self._handshaking.add(connection)
+        ended = asyncio.ensure_future(connection.wait_closed())
+        self._handshake_ends.add(ended)
+
+        def release(_: asyncio.Future) -> None:
+            self._handshake_ends.discard(ended)
+            self._handshaking.discard(connection)  # (a no-op once its handler took the count over)
+
+        ended.add_done_callback(release)
 
     def active_clients(self) -> int:
         """Connections that sent a request in the last ACTIVE_WINDOW_S: the ones a batch may wait for. (An idle
@@ -211,6 +238,7 @@ class PolicyServer:
             if not self.ready.is_set():
                 return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "loading\n")
             return _json_response(200, self.metadata())
+        self._admit(connection)  # in the step that checked the limit: no other handshake runs in between
         return None  # the WebSocket handshake goes on (a plain GET elsewhere gets websockets' 426)
 
     async def _reply(self, ws: ServerConnection, session: Any, frame: bytes | str,
@@ -221,16 +249,28 @@ class PolicyServer:
             return OVERLOADED + "the server is stopping; connect again (to its replacement) and resend"
         self.in_flight += 1
         try:
-            return await self._answer(session, frame, pending)
+            return await self._answer(ws, session, frame, pending)
         except Exception as exc:
             return _server_error("request failed", exc)
         finally:
             self.in_flight -= 1
 
-    def _parse(self, frame: bytes) -> Any:
-        return parse_request(unpackb(frame, KEYS), self.engine.state_dim, self.engine.wrist_view)  # unknown keys: refused undecoded
+    def _parse(self, frame: bytes) -> Request:
+        msg, skipped = unpack_request(frame, KEYS)  # the values of other keys are skipped undecoded
+        return parse_request(msg, self.engine.state_dim, self.engine.wrist_view, ignored=skipped)
 
-    async def _answer(self, session: Any, frame: bytes | str, pending: _Pending) -> bytes | str | None:
+    @staticmethod
+    def _tell_unread(ws: ServerConnection, request: Request, pending: _Pending) -> None:
+        """Log the keys the server does not read, once per connection (openpi's server ignores them silently; a
+        log line shows an operator a misspelt key that a request with every needed key would otherwise hide)."""
+        if request.ignored and not pending.told_unread:
+            pending.told_unread = True
+            names = ", ".join(short_repr(k) for k in request.ignored[:16])
+            log.warning("%s sends key(s) the policy does not read, ignored: %s%s", _peer(ws), names,
+                        f" and {len(request.ignored) - 16} more" if len(request.ignored) > 16 else "")
+
+    async def _answer(self, ws: ServerConnection, session: Any, frame: bytes | str,
+                      pending: _Pending) -> bytes | str | None:
         if isinstance(frame, str):
             return BAD_REQUEST + "requests are binary msgpack frames; this was a text frame"
         loop = asyncio.get_running_loop()
@@ -241,6 +281,7 @@ class PolicyServer:
                 request = self._parse(frame)
         except InputError as exc:
             return BAD_REQUEST + str(exc)
+        self._tell_unread(ws, request, pending)
         reply: asyncio.Future[Future | None] = loop.create_future()
 
         def done(future: Future) -> None:  # on the worker thread
@@ -284,7 +325,8 @@ class PolicyServer:
             pending.reply.set_result(None)
 
     async def _handle(self, ws: ServerConnection) -> None:
-        self.connections += 1
+        self._handshaking.discard(ws)  # the handler holds the connection's count from here until it returns
+        self._handlers += 1
         watcher: asyncio.Future | None = None
         try:
             await self._settled.wait()
@@ -311,7 +353,7 @@ class PolicyServer:
                 watcher.cancel()
             with self._activity:
                 self._last_request.pop(id(ws), None)
-            self.connections -= 1
+            self._handlers -= 1
 
     async def _drain(self, timeout: float = 5.0) -> None:
         """Give the handlers that waited for the model the time to close their connections themselves."""
