@@ -14,6 +14,10 @@
    ``--duration`` s each (64x64 images, so that the clients' own encoding does not saturate a small machine):
    throughput, p99, per-client request counts. Targets at 16 clients: throughput >= 4x one client's,
    p99 <= 3x one client's, max/min requests per client <= 1.5.
+4. Against openpi's pattern: the same stub and frames served the way openpi's ``WebsocketPolicyServer`` does
+   (inference on the event loop, one policy call per request, no batching), beside ours in alternating rounds,
+   1 and 16 clients: ratios ours / openpi-style. Targets: p50 at one client <= 1.3x; at 16 clients >= 4x the
+   throughput with p99 <= 0.5x.
 
 Servers run as their own processes; clients here. Prints JSON (ms, requests/s, ratios, targets met).
 """
@@ -123,6 +127,46 @@ def bare_echo_server() -> None:
         await ws.send(reply)  # the "metadata"
         async for _ in ws:
             await ws.send(reply)
+
+    def ready(connection, request):
+        return connection.respond(HTTPStatus.OK, "ready\n") if request.path == "/readyz" else None
+
+    async def main() -> None:
+        async with serve(handler, "127.0.0.1", 0, compression=None, max_size=2**26, process_request=ready) as srv:
+            print(f"listening on ws://127.0.0.1:{srv.sockets[0].getsockname()[1]}", flush=True)
+            await asyncio.Future()
+
+    asyncio.run(main())
+
+
+def openpi_style_server(delay_ms: float) -> None:
+    """openpi's serving pattern over the same stub engine and frames: inference on the event loop, one policy call
+    per request, no batching, no worker thread (openpi's ``WebsocketPolicyServer`` calls ``policy.infer`` inside its
+    connection handler). Parses and answers with robomutual's own wire and protocol code, so only the scheduling
+    differs from ``robomutual serve``."""
+    import asyncio
+    from http import HTTPStatus
+
+    from websockets.asyncio.server import serve
+
+    from robomutual.serving.batcher import Job
+    from robomutual.serving.protocol import KEYS, parse_request
+    from robomutual.serving.stubs import StubEngine
+    from robomutual.serving.wire import unpack_request
+
+    engine = StubEngine(delay_ms)
+
+    async def handler(ws) -> None:
+        await ws.send(packb(engine.metadata()))
+        session = engine.new_session()
+        async for frame in ws:
+            msg, skipped = unpack_request(frame, KEYS)
+            job = Job(session, parse_request(msg, engine.state_dim, engine.wrist_view, ignored=skipped))
+            started = time.perf_counter()
+            result = engine.run_batch([job])[0]  # blocks the event loop, as openpi's server does
+            infer_ms = 1000 * (time.perf_counter() - started)
+            await ws.send(packb({"actions": result.actions, "prompt_cached": result.prompt_cached,
+                                 "server_timing": {"infer_ms": infer_ms, "queue_ms": 0.0, "batch_size": 1}}))
 
     def ready(connection, request):
         return connection.respond(HTTPStatus.OK, "ready\n") if request.path == "/readyz" else None
@@ -266,7 +310,7 @@ def closed_loop(url: str, clients: int, duration: float, image: int) -> dict:
         raise RuntimeError(f"{len(real or errors)} of {clients} clients failed") from (real or errors)[0]
     counts = [len(x) for x in latencies]
     result = {"clients": clients, "requests_per_s": sum(counts) / duration,
-              "p99_ms": percentiles([s for x in latencies for s in x])["p99_ms"],
+              **percentiles([s for x in latencies for s in x]),
               "max_over_min_requests": max(counts) / max(1, min(counts))}
     return result
 
@@ -286,6 +330,41 @@ def concurrency(duration: float, image: int) -> dict:
     return {"rows": list(rows.values()), **ratios, "target_met": met}
 
 
+def against_openpi_style(duration: float, image: int, delay_ms: float = 20.0, rounds: int = 2) -> dict:
+    """``robomutual serve``'s scheduling against openpi's (``openpi_style_server``) on the same 20 ms stub engine and
+    frames, at 1 and 16 closed-loop clients, the two servers measured in alternating rounds (the same machine
+    load): ratios ours / openpi-style. Targets: p50 at one client <= 1.3 x; at 16 clients >= 4 x the throughput with
+    p99 <= 0.5 x."""
+    ours = Server(["-m", "robomutual.serving.stubs", "--port=0", f"--delay_ms={delay_ms:g}", "--max_batch=16"])
+    try:
+        openpi = Server([__file__, f"--openpi_style_server={delay_ms:g}"])
+    except BaseException:
+        ours.stop()
+        raise
+    runs: dict[tuple[str, int], list[dict]] = {}
+    try:
+        for _ in range(rounds):
+            for name, server in (("robomutual", ours), ("openpi_style", openpi)):
+                for clients in (1, 16):
+                    runs.setdefault((name, clients), []).append(closed_loop(server.url, clients, duration, image))
+    finally:
+        ours.stop()
+        openpi.stop()
+
+    def merged(name: str, clients: int) -> dict:  # the median of the rounds, per measure
+        rows = runs[(name, clients)]
+        return {key: float(np.median([r[key] for r in rows])) for key in ("requests_per_s", "p50_ms", "p99_ms")}
+
+    table = {f"{name}_{clients}": merged(name, clients) for name in ("robomutual", "openpi_style") for clients in (1, 16)}
+    ratios = {"p50_1_client": table["robomutual_1"]["p50_ms"] / table["openpi_style_1"]["p50_ms"],
+              "throughput_16_clients": table["robomutual_16"]["requests_per_s"]
+              / table["openpi_style_16"]["requests_per_s"],
+              "p99_16_clients": table["robomutual_16"]["p99_ms"] / table["openpi_style_16"]["p99_ms"]}
+    met = ratios["p50_1_client"] <= 1.3 and ratios["throughput_16_clients"] >= 4 and ratios["p99_16_clients"] <= 0.5
+    return {"ratios_ours_over_openpi_style": ratios, "target_met": met, "measured": table,
+            "engine": f"stub, {delay_ms:g} ms per batch", "rounds": rounds}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--calls", type=int, default=500)
@@ -294,11 +373,14 @@ def main() -> None:
     parser.add_argument("--policy", type=Path, default=None, help="a trained checkpoint for part 2")
     parser.add_argument("--policy_image", type=int, default=224, help="camera size sent to the real policy")
     parser.add_argument("--concurrency_image", type=int, default=64)
-    parser.add_argument("--skip", nargs="*", default=[], choices=["protocol", "policy", "concurrency"])
+    parser.add_argument("--skip", nargs="*", default=[], choices=["protocol", "policy", "concurrency", "openpi"])
     parser.add_argument("--bare_echo_server", action="store_true", help=argparse.SUPPRESS)  # part 1's floor
+    parser.add_argument("--openpi_style_server", type=float, default=None, help=argparse.SUPPRESS)  # part 4's
     args = parser.parse_args()
     if args.bare_echo_server:
         return bare_echo_server()
+    if args.openpi_style_server is not None:
+        return openpi_style_server(args.openpi_style_server)
     out = {}
     if "protocol" not in args.skip:
         out["protocol_echo"] = protocol_overhead(args.calls, args.warmup)
@@ -306,6 +388,8 @@ def main() -> None:
         out["policy_batch1"] = policy_overhead(args.policy, args.calls, args.warmup, args.policy_image)
     if "concurrency" not in args.skip:
         out["concurrency_20ms_stub"] = concurrency(args.duration, args.concurrency_image)
+    if "openpi" not in args.skip:
+        out["against_openpi_style"] = against_openpi_style(args.duration, args.concurrency_image)
     print(json.dumps(out, indent=2))
 
 
