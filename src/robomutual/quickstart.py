@@ -160,6 +160,7 @@ class QuickstartConfig(RunConfig):
         # drop the default factory's profile, head and noise draws: rebuild with the fields the caller set on top
         self.policy = quickstart_policy(**{name: getattr(self.policy, name) for name in explicit_fields(self.policy)})
         keep_encoder_size(self.encoder)
+        self.pretrain_bf16 = str(self.pretrain_bf16).lower()  # the command line's false arrives as 'False'
         if self.pretrain_bf16 not in ("auto", "true", "false"):
             raise InputError(f"pretrain_bf16={self.pretrain_bf16!r} must be auto, true or false")
         if self.pretrain_recipe not in PRETRAIN_RECIPES:  # refused now, not after the data stage
