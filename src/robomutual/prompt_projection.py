@@ -3,6 +3,7 @@ quickstart (torch-free, so that configs load without it; the projection itself i
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from robomutual.errors import InputError
@@ -33,5 +34,5 @@ class ProjectionConfig:
             self.temperature = float(self.temperature)
         except (TypeError, ValueError):
             raise InputError(f"projection temperature={self.temperature!r} must be a number > 0 or 'auto'") from None
-        if not self.temperature > 0.0:
+        if not (self.temperature > 0.0 and math.isfinite(self.temperature)):
             raise InputError(f"projection temperature={self.temperature!r} must be > 0 (or 'auto')")

@@ -128,16 +128,20 @@ def test_projection_is_refused_without_a_bank_and_for_a_policy_of_both_modalitie
 
 def _margin_by_loop(queries, keys, values, tasks, temperature):
     """choose_temperature's score, one demo at a time: project the demo's query into the other demos' memory and
-    take its cosine with its task's mean goal minus the best other task's."""
+    take its cosine with its task's mean goal (without its own) minus the best other task's."""
     names = sorted(set(tasks))
-    protos = {t: torch.nn.functional.normalize(values[[i for i, u in enumerate(tasks) if u == t]].mean(0), dim=0)
-              for t in names}
+
+    def proto(task, leave_out=None):
+        rows = [i for i, u in enumerate(tasks) if u == task and i != leave_out]
+        return torch.nn.functional.normalize(values[rows].mean(0), dim=0)
+
     margins = []
     for i in range(len(tasks)):
         rest = [j for j in range(len(tasks)) if j != i]
         w = torch.softmax(keys[rest] @ queries[i] / temperature, 0)
         p = torch.nn.functional.normalize(w @ values[rest], dim=0)
-        margins.append(float(p @ protos[tasks[i]]) - max(float(p @ protos[t]) for t in names if t != tasks[i]))
+        margins.append(float(p @ proto(tasks[i], leave_out=i)) - max(float(p @ proto(t)) for t in names
+                                                                       if t != tasks[i]))
     return float(np.mean(margins))
 
 
@@ -167,6 +171,6 @@ def test_the_auto_temperature_is_chosen_on_the_training_demos_and_recorded(visua
 def test_a_projection_temperature_is_a_positive_number_or_auto():
     assert ProjectionConfig("bank").temperature == "auto"
     assert ProjectionConfig("bank", temperature="0.01").temperature == 0.01
-    for bad in ("hot", "0", -1.0):
+    for bad in ("hot", "0", -1.0, "inf"):
         with pytest.raises(InputError, match="temperature"):
             ProjectionConfig("bank", temperature=bad)

@@ -76,8 +76,8 @@ class GoalBank:
     def with_temperatures(self, model: torch.nn.Module) -> GoalBank:
         """This bank with the temperatures ``choose_temperature`` picks for ``model`` in each projection mode its
         training modality allows (none for a policy trained on both)."""
-        if model.cfg.train_modality not in ("visual", "text"):
-            return self
+        if model.cfg.train_modality not in ("visual", "text") or len(set(self.tasks)) < 2:
+            return self  # nothing to project into (both), or no other task to take a margin over (one task)
         chosen = {mode: choose_temperature(model, self, mode) for mode in ("bank", "paired")}
         return GoalBank(self.visual, self.text, self.tasks, self.demos, chosen)
 
@@ -116,7 +116,7 @@ def choose_temperature(model: torch.nn.Module, bank: GoalBank, mode: str,
     instruction for a visual-trained policy, its visual goal for a text-trained one) is projected into the other
     demos' training goals (``mode``'s keys and values without the demo's own row, which paired mode would
     otherwise find exactly), and scored by its margin over the nearest other task: its cosine with its own task's
-    mean training goal minus the largest cosine with another task's. The grid's temperature with the highest mean
+    mean training goal (without the demo's own) minus the largest cosine with another task's. The grid's temperature with the highest mean
     margin is chosen (the smaller on a tie). No evaluation prompt or rollout enters."""
     if mode not in ("bank", "paired"):
         raise InputError(f"choose_temperature needs projection mode bank or paired, got {mode!r}")
@@ -126,16 +126,18 @@ def choose_temperature(model: torch.nn.Module, bank: GoalBank, mode: str,
         raise InputError("choosing a projection temperature needs training demos of at least 2 tasks (a margin over "
                          "another task); pass --projection.temperature=<number>")
     task = torch.tensor([names.index(t) for t in bank.tasks], device=values.device)
-    prototypes = torch.nn.functional.normalize(
-        torch.stack([values[task == i].mean(0) for i in range(len(names))]), dim=-1)
+    one_hot = torch.nn.functional.one_hot(task, len(names)).to(values.dtype)  # (M, tasks)
+    sums = one_hot.T @ values  # (tasks, D): each task's training goals summed
+    # each demo's own task's mean without the demo itself (left out of the mean as of the memory), other tasks whole
+    own_prototype = torch.nn.functional.normalize(sums[task] - values, dim=-1)
+    prototypes = torch.nn.functional.normalize(sums, dim=-1)
     own = torch.eye(len(task), dtype=torch.bool, device=values.device)
     scores = []
     for temperature in grid:
         logits = (queries @ keys.T / temperature).masked_fill(own, -float("inf"))  # leave the demo itself out
         projected = torch.nn.functional.normalize(torch.softmax(logits, -1) @ values, dim=-1)
-        cosines = projected @ prototypes.T  # (M, tasks)
-        own_cos = cosines.gather(1, task[:, None]).squeeze(1)
-        other_cos = cosines.masked_fill(torch.nn.functional.one_hot(task, len(names)).bool(), -float("inf")).amax(1)
+        own_cos = (projected * own_prototype).sum(-1)
+        other_cos = (projected @ prototypes.T).masked_fill(one_hot.bool(), -float("inf")).amax(1)
         scores.append(float((own_cos - other_cos).mean()))
     # the smallest temperature within float noise of the best mean margin
     return next(t for t, score in zip(grid, scores, strict=True) if score >= max(scores) - MARGIN_TIE)
