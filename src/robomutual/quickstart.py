@@ -35,6 +35,7 @@ from robomutual.eval.run import EvalConfig, evaluate
 from robomutual.gap.reducer import GapConfig, GapReducer
 from robomutual.gap.report import fit_stats, write_report
 from robomutual.policy.configuration import PolicyConfig
+from robomutual.policy.data import GOAL_PAIRINGS
 from robomutual.policy.train import TrainConfig, train
 from robomutual.presets import explicit_fields
 from robomutual.pretrain.train import (
@@ -163,6 +164,8 @@ class QuickstartConfig(RunConfig):
         self.pretrain_bf16 = str(self.pretrain_bf16).lower()  # the command line's false arrives as 'False'
         if self.pretrain_bf16 not in ("auto", "true", "false"):
             raise InputError(f"pretrain_bf16={self.pretrain_bf16!r} must be auto, true or false")
+        if self.policy_goal_pairing not in GOAL_PAIRINGS:  # refused now, not after the data stage
+            raise InputError(f"policy_goal_pairing={self.policy_goal_pairing!r} is not one of {GOAL_PAIRINGS}")
         if self.pretrain_recipe not in PRETRAIN_RECIPES:  # refused now, not after the data stage
             raise InputError(f"pretrain_recipe={self.pretrain_recipe!r} is not one of {tuple(PRETRAIN_RECIPES)}")
         if self.tiny:

@@ -327,7 +327,7 @@ def test_a_verdict_needs_its_family_adjusted_p_below_5_percent_and_the_gate_read
     for row in prompt_use:
         assert row["p"] < 0.05 <= row["p_holm"]
         assert row["verdict"] == UNCLEAR and row["unadjusted_verdict"] == HOLDS
-        assert row["adjustment"] == "Holm over the 2 prompt-use claims" and "p 0.05" in row["test"]
+        assert row["adjustment"] == "Holm over the 2 prompt-use claims at 0.05" and "p 0.05" in row["test"]
     transfer = next(r for r in rows if r["claim"].startswith("transfers: trained on visual"))
     assert transfer["p_holm"] < 0.05 and transfer["verdict"] == UNCLEAR and transfer["measured_verdict"] == HOLDS
     assert "does not show" in transfer["test"]
@@ -391,3 +391,25 @@ def test_a_baseline_claim_counts_only_above_the_baselines_blind_control(tmp_path
         assert beats["beats_baseline_blind"] and beats["baseline_blind_pc"] == pytest.approx(40.0)
     else:
         assert beats["measured_verdict"] == HOLDS and why in beats["test"]
+
+
+@pytest.mark.parametrize("blind, verdict", [(0.55, UNCLEAR), (0.30, HOLDS)])
+def test_the_other_claims_are_held_to_what_the_prompt_use_family_passes_on(tmp_path, blind, verdict):
+    """Parallel gatekeeping: an ablation claim (not gated by the blind control itself) is decided at 0.05 times the
+    share of the prompt-use claims that held: none held (visual prompts ~ blind), nothing else is decided."""
+    rates = {("robomutual", "visual", "visual"): 0.6, ("robomutual", "visual", "text"): 0.6,
+             ("robomutual", "visual", "blind"): blind, ("no_noise", "visual", "text"): 0.3}
+    rows = {r["claim"]: r for r in check_claims(_method_cells(tmp_path, rates))}
+    ablation = rows["(b) cosine noise beats no noise"]
+    assert ablation["p_holm"] < 1e-4 and ablation["verdict"] == verdict
+    held = sum(r["verdict"] == HOLDS for r in rows.values() if r["group"] == "0")
+    assert ablation["adjustment"].endswith(f"at {0.05 * held / 2:.3g}")
+
+
+def test_a_comparable_claim_can_conclude_not_comparable_after_adjustment(tmp_path):
+    """30 points apart, far beyond the +-10 margin: 'does not hold' stands, its p the non-equivalence test's."""
+    rates = {("robomutual", "visual", "visual"): 0.8, ("robomutual", "visual", "text"): 0.8,
+             ("robomutual", "visual", "blind"): 0.2, ("delete", "visual", "text"): 0.5}
+    rows = {r["claim"]: r for r in check_claims(_method_cells(tmp_path, rates))}
+    comparable = rows["(a) centralize and delete are comparable"]
+    assert comparable["verdict"] == FAILS and comparable["p"] < 1e-3 and comparable["p_holm"] < 0.05

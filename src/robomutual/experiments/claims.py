@@ -20,8 +20,9 @@ With 3 seeds t(2) = 4.3: only differences that are large against the seeds' spre
 (a percentile bootstrap over 3 seeds behaves like a z-interval and calls about 1 in 5 null differences). Verdicts:
 "holds" when the interval lies on the claim's side of zero (inside the margin for "comparable"), "does not hold"
 when it lies wholly on the other side, "cannot tell" otherwise, and always with fewer than 2 seeds per side.
-Each claim also has a p-value and a Holm-adjusted one, within two separately adjusted families (the "uses its prompt" claims, and all others); the
-verdicts themselves are per claim.
+Each claim also has a p-value and a Holm-adjusted one, and a verdict stands only where its adjusted p is below
+its family's level (``check_claims``: the "uses its prompt" claims first, then the others, by parallel
+gatekeeping); otherwise it is "cannot tell", with the unadjusted verdict kept beside it.
 
 Claims that a policy ignoring its prompt would pass (transfer: cross ~ same-modal; paraphrases ~ instructions;
 "comparable" ablations, blind-normalised transfer) count only where the blind control shows the policy uses the
@@ -211,7 +212,7 @@ def check_claim(claim: Claim, *sides: Episodes) -> dict:
         if claim.kind == "comparable":
             dist, se = out["p_of"]
             stat = out["statistic"]
-            p_value = float(max(dist.sf((stat + m) / se), dist.cdf((stat - m) / se))) if se > 0 else float(abs(stat) >= m)
+            p_value = comparable_p(stat, se, dist)
         reason = out["how"]
     a_pc, b_pc = out["pcs"][0], out["pcs"][1]
     ratio = a_pc / b_pc if b_pc > 0 else None
@@ -225,6 +226,18 @@ def check_claim(claim: Claim, *sides: Episodes) -> dict:
         result.update({"c": "/".join(claim.c), "c_pc": c_pc,
                        "kept": (a_pc - c_pc) / (b_pc - c_pc) if b_pc != c_pc else None})
     return result
+
+
+def comparable_p(stat: float, se: float, dist: object) -> float:
+    """A "comparable" claim's p: the smaller of its equivalence test's (TOST, two one-sided tests that the
+    difference is inside +-margin) and its non-equivalence test's (one-sided, that it is beyond the margin on its
+    side): the p of the conclusion either way that its 90% interval can reach, as the verdicts are."""
+    m = COMPARABLE_MARGIN
+    if se <= 0:
+        return 0.0 if abs(stat) != m else 1.0
+    equivalent = max(dist.sf((stat + m) / se), dist.cdf((stat - m) / se))
+    beyond = dist.sf((stat - m) / se) if stat >= 0 else dist.cdf((stat + m) / se)
+    return float(min(equivalent, beyond))
 
 
 def _verdict(kind: str, lo: float, hi: float) -> str:
@@ -268,9 +281,7 @@ def pool_family(rows: list[dict], kinds: list[str], family_sides: list[list[Epis
                          "members": len(members), "se": se, "test_df": df if by_seeds else 10 ** 6,
                          "floor_decides": not by_seeds}
         if kind == "comparable":  # TOST against the margin, with the pooled standard error
-            m = COMPARABLE_MARGIN
-            row["pooled"]["p_tost"] = (float(max(dist.sf((stat + m) / se), dist.cdf((stat - m) / se))) if se > 0
-                                       else float(abs(stat) >= m))
+            row["pooled"]["p_tost"] = comparable_p(stat, se, dist)
     dunnett([r for r, k, _ in members if k == "greater"], df)
 
 
@@ -280,6 +291,8 @@ def many_to_one_p(t: float, comparisons: int, df: float) -> float:
     pooled family's arms are: they share seeds and episodes). scipy.stats.dunnett computes it from raw samples
     of a one-way layout, which the pooled arm x seed model is not; tests check this function against it."""
     k = comparisons
+    if np.isnan(t):
+        return float("nan")
     if not np.isfinite(t):
         return 0.0
     shape = np.full((k, k), 0.5) + 0.5 * np.eye(k)
@@ -336,18 +349,22 @@ def _gate_baseline(claim: Claim, result: dict, prompt_use: dict[tuple[str, str],
     own = prompt_use.get((train, ev))
     b_method, b_train = claim.b[0], claim.b[1]
     vs_blind = None
-    if own is None or own["verdict"] != HOLDS:
+    if own is None:
+        why = f"no blind control for {ev} prompts of policies trained on {train} (add eval = \"blind\" cells)"
+    elif own["verdict"] != HOLDS:
         why = f"the blind control does not show that {ev} prompts of policies trained on {train} are used"
     elif baseline_blind is None:
         why = (f"no blind control for {b_method} trained on {b_train} (add eval = \"blind\" cells): a baseline misled "
                "by its prompts would make the win look larger")
     else:
         vs_blind = difference_interval(a, baseline_blind)
-        lo = vs_blind["interval"][0] if vs_blind["interval"] is not None else float("nan")
-        if lo > 0:
+        if vs_blind["interval"] is None:
+            why = f"{b_method}/{b_train}/blind shares fewer than 2 seeds with {'/'.join(claim.a)}: not compared"
+        elif vs_blind["interval"][0] > 0:
             return {**result, "baseline_blind_pc": vs_blind["b_pc"], "beats_baseline_blind": True}
-        why = (f"{'/'.join(claim.a)} does not beat {b_method}/{b_train}/blind ({vs_blind['a_pc']:.1f} vs "
-               f"{vs_blind['b_pc']:.1f}%): the baseline is misled by its prompts, not shown beaten")
+        else:
+            why = (f"{'/'.join(claim.a)} is not shown to beat {b_method}/{b_train}/blind ({vs_blind['a_pc']:.1f} vs "
+                   f"{vs_blind['b_pc']:.1f}%): the win may come from a baseline misled by its prompts")
     out = {**result, "verdict": UNCLEAR, "measured_verdict": result["verdict"], "test": f"{result['test']}; {why}"}
     if vs_blind is not None:
         out.update(baseline_blind_pc=vs_blind["b_pc"], beats_baseline_blind=False)
@@ -359,44 +376,51 @@ def _collected(results: list[dict] | dict) -> dict[tuple[str, str, str, str], Ep
     return results if isinstance(results, dict) else collect(results)
 
 
-ALPHA = 0.05  # family-wise error rate of each family's verdicts
+ALPHA = 0.05  # the family-wise error rate of all verdicts together (see check_claims: parallel gatekeeping)
 
 
-def _adjust(row: dict, p_adjusted: float, family: str) -> None:
-    """A verdict either way stands only when the family's adjusted p is below ALPHA; else "cannot tell", with the
-    unadjusted verdict kept. Records which adjustment decided (``adjustment``)."""
-    row["adjustment"] = family
-    if row["verdict"] in (HOLDS, FAILS) and not p_adjusted < ALPHA:
+def _adjust(row: dict, p_adjusted: float, family: str, alpha: float) -> None:
+    """A verdict either way stands only when the family's adjusted p is below ``alpha``; else "cannot tell", with
+    the unadjusted verdict kept. Records which adjustment decided (``adjustment``)."""
+    row["adjustment"] = f"{family} at {alpha:.3g}"
+    if row["verdict"] in (HOLDS, FAILS) and not p_adjusted < alpha:
         row["unadjusted_verdict"] = row["verdict"]
         row["verdict"] = UNCLEAR
-        row["test"] += f"; {row['unadjusted_verdict']} unadjusted, but {family} gives p {p_adjusted:.3g} >= {ALPHA:g}"
+        row["test"] += f"; {row['unadjusted_verdict']} unadjusted, but {family} gives p {p_adjusted:.3g} >= {alpha:.3g}"
 
 
-def _adjust_pooled(members: list[tuple[dict, str]]) -> None:
-    """The pooled ablation family's verdicts after multiplicity: Dunnett's many-to-one p for the "beats" claims,
-    Holm over the pooled TOST p-values for the "comparable" ones."""
+def _adjust_pooled(members: list[tuple[dict, str]], alpha: float = ALPHA) -> None:
+    """The pooled ablation family's verdicts after multiplicity, at ``alpha``: Dunnett's many-to-one p for the
+    "beats" claims, Holm over the pooled comparable p-values (``comparable_p``) for the "comparable" ones."""
     beats = [r for r, k in members if k == "greater" and "p_dunnett" in r["pooled"]]
     comparable = [r for r, k in members if k == "comparable"]
     for row in beats:
         pooled = row["pooled"]
-        pooled["adjustment"] = f"Dunnett over {len(beats)} pooled ablations"
-        if pooled["verdict"] in (HOLDS, FAILS) and not pooled["p_dunnett"] < ALPHA:
+        pooled["adjustment"] = f"Dunnett over {len(beats)} pooled ablations at {alpha:.3g}"
+        if pooled["verdict"] in (HOLDS, FAILS) and not pooled["p_dunnett"] < alpha:
             pooled["unadjusted_verdict"], pooled["verdict"] = pooled["verdict"], UNCLEAR
     for row, adjusted in zip(comparable, holm([r["pooled"]["p_tost"] for r in comparable]), strict=True):
         pooled = row["pooled"]
-        pooled["p_holm"], pooled["adjustment"] = adjusted, f"Holm over {len(comparable)} pooled equivalence tests"
-        if pooled["verdict"] in (HOLDS, FAILS) and not adjusted < ALPHA:
+        pooled["p_holm"] = adjusted
+        pooled["adjustment"] = f"Holm over {len(comparable)} pooled comparable tests at {alpha:.3g}"
+        if pooled["verdict"] in (HOLDS, FAILS) and not adjusted < alpha:
             pooled["unadjusted_verdict"], pooled["verdict"] = pooled["verdict"], UNCLEAR
 
 
+def _tested(family: list[int], rows: list[dict]) -> int:
+    """How many claims of a family have a p-value (Holm's count: claims without an interval are not tested)."""
+    return sum(not np.isnan(rows[i]["p"]) for i in family)
+
+
 def check_claims(results: list[dict] | dict) -> list[dict]:
-    """Every paper claim whose sides were measured, per suite, after multiplicity. The claims are tested as a fixed
-    sequence of two families: first the "uses its prompt" claims (group 0), Holm-adjusted among themselves; then
-    every other claim of the suite, Holm-adjusted among themselves, where a claim a prompt-ignoring policy could
-    pass counts only if its "uses its prompt" claim held after the first family's adjustment (the blind gate,
-    above). A verdict either way needs its adjusted p below 0.05 (``adjustment`` names the family). The pooled
-    ablation family (claims 3 a-c) gets Dunnett's many-to-one p for its "beats" claims and Holm for its
-    "comparable" ones. ``results``: the cells' results, or ``collect`` of them."""
+    """Every paper claim whose sides were measured, per suite, after multiplicity, with the family-wise error rate of
+    all verdicts together at ALPHA (parallel gatekeeping, Dmitrienko et al.): the "uses its prompt" claims (group
+    0) first, Holm-adjusted at ALPHA; then every other claim of the suite, Holm-adjusted among themselves at ALPHA
+    times the share of the first family that held (none held: nothing else is decided), where a claim a
+    prompt-ignoring policy could pass also needs its own "uses its prompt" claim to have held (the blind gate,
+    above). A verdict either way needs its adjusted p below its family's level (``adjustment`` names both). The
+    pooled ablation family (claims 3 a-c) is held to the second family's level: Dunnett's many-to-one p for its
+    "beats" claims, Holm for its "comparable" ones. ``results``: the cells' results, or ``collect`` of them."""
     episodes = _collected(results)
     out = []
     for suite in sorted({k[0] for k in episodes}):
@@ -413,11 +437,15 @@ def check_claims(results: list[dict] | dict) -> list[dict]:
         first = [i for i, c in enumerate(used) if c.group == "0"]
         rest = [i for i, c in enumerate(used) if c.group != "0"]
         prompt_use: dict[tuple[str, str], dict] = {}
+        levels = {"prompt-use": ALPHA, "other": ALPHA}
         for family, name in ((first, "prompt-use"), (rest, "other")):
+            if name == "other":  # what the first family passes on: ALPHA times the share of it that held
+                levels["other"] = ALPHA * sum(rows[i]["verdict"] == HOLDS for i in first) / len(first) if first \
+                    else ALPHA
             adjusted = holm([rows[i]["p"] for i in family])
             for i, p_adjusted in zip(family, adjusted, strict=True):
                 rows[i]["p_holm"] = p_adjusted
-                _adjust(rows[i], p_adjusted, f"Holm over the {len(family)} {name} claims")
+                _adjust(rows[i], p_adjusted, f"Holm over the {_tested(family, rows)} {name} claims", levels[name])
                 if name == "prompt-use":
                     prompt_use[(used[i].a[1], used[i].a[2])] = rows[i]
                 else:
@@ -428,7 +456,8 @@ def check_claims(results: list[dict] | dict) -> list[dict]:
         for row, claim, sides, conditions in zip(rows, used, used_sides,
                                                  ([c.a, c.b] + ([c.c] if c.c else []) for c in used), strict=True):
             if row["_paired"] is not None:
-                alpha = ALPHA / len(first if claim.group == "0" else rest)  # Holm's first step in its family
+                family = first if claim.group == "0" else rest  # sized for Holm's first step in its family
+                alpha = levels["prompt-use" if claim.group == "0" else "other"] / max(1, _tested(family, rows))
                 row["seed_differences"] = [float(d) for d in row["_paired"]["differences"]]
                 if claim.kind != "comparable":  # a TOST's power is about the margin, not about 0
                     row["mde"] = minimum_detectable_effect(claim, sides, alpha)
@@ -442,7 +471,7 @@ def check_claims(results: list[dict] | dict) -> list[dict]:
         ablations = [(r, c.kind, s) for r, c, s in zip(rows, used, used_sides, strict=True)
                      if c.group == "3" and c.kind in ("greater", "comparable") and c.a == ("robomutual", "visual", "text")]
         pool_family([r for r, _, _ in ablations], [k for _, k, _ in ablations], [s for _, _, s in ablations])
-        _adjust_pooled([(r, k) for r, k, _ in ablations if "pooled" in r])
+        _adjust_pooled([(r, k) for r, k, _ in ablations if "pooled" in r], levels["other"])
         for row, claim in zip(rows, used, strict=True):  # the blind control gates a pooled verdict as it gates the claim
             control = prompt_use.get(claim.gate)
             if "pooled" in row and claim.needs_prompt_use and (control is None or control["verdict"] != HOLDS):

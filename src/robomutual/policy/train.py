@@ -124,6 +124,9 @@ class TrainConfig(RunConfig):
             raise InputError(f"ema_power={self.ema_power} must be >= 0, and needs ema > 0 (the largest decay)")
         if self.goal_pairing not in GOAL_PAIRINGS:
             raise InputError(f"goal_pairing={self.goal_pairing!r} is not one of {GOAL_PAIRINGS}")
+        if self.goal_pairing != "own" and self.policy.train_modality == "text":
+            raise InputError(f"goal_pairing={self.goal_pairing!r} pairs visual goals, and a text-trained policy has "
+                             "none: drop it, or train on visual goals")
         if not 0.0 <= self.early_fraction < 1.0 or self.early_frames < 1:
             raise InputError(f"early_fraction={self.early_fraction} must be in [0, 1) and early_frames="
                              f"{self.early_frames} >= 1")
