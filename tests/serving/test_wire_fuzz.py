@@ -4,7 +4,6 @@ or reads a request; never a crash, a hang, another error, or an answer later tha
 The frames: arbitrary msgpack structures (extension types, timestamps, bytes and int keys, deep nesting), request
 maps whose values are drawn from what a request holds and from what it must not (bad dtypes, shapes, sizes, other
 robots' keys), a good request truncated, bit-flipped or with bytes spliced in, and headers that declare up to 4 GB
-pytest.importorskip("hypothesis", reason="the `dev` extra is not installed: pip install 'robomutual[dev]'")
 of data the frame does not hold.
 """
 
@@ -19,6 +18,7 @@ import pytest
 
 pytest.importorskip("msgpack", reason="the `serve` extra is not installed: pip install 'robomutual[serve]'")
 pytest.importorskip("websockets", reason="the `serve` extra is not installed: pip install 'robomutual[serve]'")
+pytest.importorskip("hypothesis", reason="the `dev` extra is not installed: pip install 'robomutual[dev]'")
 
 import msgpack
 from hypothesis import HealthCheck, example, given, settings
