@@ -187,11 +187,13 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
               "not hold: wholly on the other side; cannot tell: otherwise, with fewer than 2 seeds, or (for claims a "
               "policy that ignores its prompt would pass) where the blind control does not show that side a's "
               "prompts are used. p: two-sided against 0 (comparable: TOST's), from the same t or z the interval "
-              "uses. Verdicts are after multiplicity: the claims are tested as a fixed sequence of two families, first "
-              "the \"uses its prompt\" claims (group 0), then all other claims (gated by the first family's adjusted "
-              "verdicts), each Holm-adjusted within itself, and a verdict either way stands only where its adjusted p "
-              "is below 0.05 (else cannot tell, with the unadjusted verdict beside it); the p, Holm column names the "
-              "family that decided. Pooled: the ablations' seed spread pooled over the family "
+              "uses (comparable: the nearer of its equivalence and non-equivalence tests). Verdicts are after "
+              "multiplicity, all of them together at a family-wise error rate of 0.05 by parallel gatekeeping: first "
+              "the \"uses its prompt\" claims (group 0), Holm-adjusted at 0.05, then all other claims, Holm-adjusted "
+              "at 0.05 times the share of the first family that held (and gated by their own prompt-use claim where "
+              "they need it); a verdict either way stands only where its adjusted p is below its family's level "
+              "(else cannot tell, with the unadjusted verdict beside it); the p, Holm column names the family and "
+              "level that decided. Pooled: the ablations' seed spread pooled over the family "
               "(claims 3 a-c against Robo-MUTUAL's visual -> text cells) by a two-way arm x seed model, so each "
               "ablation's interval has the family's degrees of freedom instead of its own (S - 1) unless its "
               "episodes' binomial floor is wider; it assumes the seeds spread alike for every arm; its verdicts are after Dunnett's many-to-one adjustment for the ablations that claim to be beaten and Holm's over the pooled equivalence tests. The test "
@@ -220,7 +222,7 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
             lines += ["", "### What would decide the claims that cannot tell", "",
                       "For each, the cheapest seeds x episodes per task (per side) that would decide it, either way, for "
                       "an effect of its observed size with 80% power (a t-test over seeds at the level its family's Holm "
-                      "adjustment first asks, 0.05 / the claims in the family; for comparable, the TOST's one-sided "
+                      "adjustment first asks, its level / the tested claims in it; for comparable, the TOST's one-sided "
                       "tests at that level; the seeds' own spread estimated from this grid; one policy's training counted as 800 episodes; `robomutual.experiments.power`). "
                       "An estimate from the grid's own noise: a claim whose effect is really smaller needs more.", "",
                       "| suite | claim | statistic | design |", "|---|---|---|---|"]
