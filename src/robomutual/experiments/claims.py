@@ -444,15 +444,15 @@ def check_claims(results: list[dict] | dict) -> list[dict]:
                     else ALPHA
             adjusted = holm([rows[i]["p"] for i in family])
             for i, p_adjusted in zip(family, adjusted, strict=True):
-                rows[i]["p_holm"] = p_adjusted
-                _adjust(rows[i], p_adjusted, f"Holm over the {_tested(family, rows)} {name} claims", levels[name])
-                if name == "prompt-use":
-                    prompt_use[(used[i].a[1], used[i].a[2])] = rows[i]
-                else:
+                if name == "other":  # the gates first: their reason says more than the adjustment's
                     claim = used[i]
                     rows[i] = _gate(claim, rows[i], prompt_use)
                     rows[i] = _gate_baseline(claim, rows[i], prompt_use,
                                              episodes.get((suite, claim.b[0], claim.b[1], "blind")), used_sides[i][0])
+                rows[i]["p_holm"] = p_adjusted
+                _adjust(rows[i], p_adjusted, f"Holm over the {_tested(family, rows)} {name} claims", levels[name])
+                if name == "prompt-use":
+                    prompt_use[(used[i].a[1], used[i].a[2])] = rows[i]
         for row, claim, sides, conditions in zip(rows, used, used_sides,
                                                  ([c.a, c.b] + ([c.c] if c.c else []) for c in used), strict=True):
             if row["_paired"] is not None:
