@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import tomllib
 from pathlib import Path
 
@@ -152,6 +153,21 @@ def test_a_block_may_set_its_own_seeds_and_episodes():
         parse_grid({"name": "g", "eval": {"early_stop": True, "success": "last"}, "cells": [{"eval": "text"}]})
     with pytest.raises(InputError, match=r"early_fraction=1\.5"):
         parse_grid({"name": "g", "policy": {"early_fraction": 1.5}, "cells": [{"eval": "text"}]})
+
+
+def test_a_labelled_train_is_partially_labelled_training_with_its_fraction():
+    from robomutual.experiments.plan import cell_policy_config
+
+    grid = parse_grid({"name": "g", "policy": {"ema": 0.9999, "ema_power": 0.75},
+                       "cells": [{"train": ["visual", "labelled:0.1", "text"], "eval": "text"}]})
+    configs = {c.train: cell_policy_config(grid, c) for c in grid.cells}
+    assert (configs["labelled:0.1"].train_modality, configs["labelled:0.1"].text_fraction) == ("labelled", 0.1)
+    assert (configs["visual"].train_modality, configs["visual"].text_fraction) == ("visual", 1.0)
+    assert (grid.policy.ema, grid.policy.ema_power) == (0.9999, 0.75)
+    assert len({c.training_id for c in grid.cells}) == 3  # each fraction is its own policy
+    for bad in ("labelled:1.5", "labelled:some", "partial"):
+        with pytest.raises(InputError, match=re.escape(f"train={bad!r}")):
+            parse_grid({"name": "g", "cells": [{"train": bad, "eval": "text"}]})
 
 
 SHIPPED_GRIDS = sorted(Path(__file__).resolve().parents[2].glob("grids/*.toml")) + \

@@ -265,7 +265,7 @@ def evaluate(cfg: EvalConfig) -> Path:
         # projected into a text-trained policy's goals, a training demo's frames look up their own bank row:
         # refused; used as they are (or by a visual-trained policy, which never projects them), a training demo's
         # goal is one the policy was fit on: said loudly (the grid's LIBERO protocol without prompt datasets does it)
-        projects = cfg.projection.mode != "none" and policy_cfg.train_modality == "text"
+        projects = cfg.projection.mode != "none" and policy_cfg.train_modality in ("text", "labelled")
         check_prompts_held_out(cfg.policy, prompt_fingerprints(cfg.prompt_dataset, prompt_keys(cfg, server_meta)),
                                refuse=projects, why=f"--projection.mode={cfg.projection.mode} would look them up in "
                                "the policy's goal bank" if projects else "they score goals the policy was fit on")

@@ -44,6 +44,24 @@ from robomutual.policy.configuration import PolicyConfig
 from robomutual.runtime import native_bf16
 
 TRAIN_MODALITIES = ("visual", "text")
+# a cell's train may also be "labelled:<fraction>": partially labelled training, that share of each task's demos
+# keeping their instruction (PolicyConfig.train_modality = "labelled", text_fraction = fraction)
+LABELLED_PREFIX = "labelled:"
+
+
+def train_fields(train: str) -> dict[str, object]:
+    """The PolicyConfig fields of a cell's ``train``: visual | text | labelled:<fraction in [0, 1]>."""
+    if train in TRAIN_MODALITIES:
+        return {"train_modality": train}
+    if train.startswith(LABELLED_PREFIX):
+        try:
+            fraction = float(train[len(LABELLED_PREFIX):])
+        except ValueError:
+            fraction = -1.0
+        if 0.0 <= fraction <= 1.0:
+            return {"train_modality": "labelled", "text_fraction": fraction}
+    raise InputError(f"train={train!r} is not one of {TRAIN_MODALITIES} or labelled:<fraction of the demos that "
+                     "keep their instruction, 0-1> (e.g. labelled:0.1)")
 # blind: the control without a prompt (the policy's learned null goal, or a zero goal without goal dropout)
 EVAL_MODALITIES = ("visual", "text", "paraphrase", "blind")
 # 8 corpus tasks in neither the `ambiguous` nor the `mt10` suite: the narrow encoder's whole corpus
@@ -134,6 +152,9 @@ class PolicySpec:
     # recipe, and the built-in grids': 0.25)
     early_frames: int = 12
     early_fraction: float = 0.0
+    # EMA of the weights and its warm-up power (TrainConfig.ema / ema_power; the quickstart's: 0.9999, 0.75)
+    ema: float = 0.0
+    ema_power: float = 0.0
 
     def steps_for(self, train: str) -> int:
         return int(self.steps_by_train.get(train, self.steps))
@@ -243,12 +264,14 @@ def parse_grid(data: dict, source: Path | None = None) -> Grid:
         dataclass_from(EncoderConfig, {**asdict(encoder_config), **narrow_overrides}, f"{where} [encoder] narrow_overrides")
 
     pol = dict(data.get("policy", {}))
-    loop_keys = ("steps", "batch_size", "warmup_steps", "steps_by_train", "early_frames", "early_fraction")
+    loop_keys = ("steps", "batch_size", "warmup_steps", "steps_by_train", "early_frames", "early_fraction", "ema",
+                 "ema_power")
     policy = PolicySpec({k: v for k, v in pol.items() if k not in loop_keys},
                         int(pol.get("steps", 1000)), int(pol.get("batch_size", 64)), pol.get("warmup_steps"),
                         {str(k): int(v) for k, v in pol.get("steps_by_train", {}).items()},
                         int(pol.get("early_frames", PolicySpec.early_frames)),
-                        float(pol.get("early_fraction", PolicySpec.early_fraction)))
+                        float(pol.get("early_fraction", PolicySpec.early_fraction)),
+                        float(pol.get("ema", 0.0)), float(pol.get("ema_power", 0.0)))
     if not 0.0 <= policy.early_fraction < 1.0 or policy.early_frames < 1:
         raise InputError(f"{where} [policy]: early_fraction={policy.early_fraction} must be in [0, 1) and "
                          f"early_frames={policy.early_frames} >= 1")
@@ -295,8 +318,10 @@ def parse_grid(data: dict, source: Path | None = None) -> Grid:
         evals = _as_list(block.get("eval", []), "eval", bw)
         names = _as_list(block.get("method", "robomutual"), "method", bw)
         for train, ev, name in itertools.product(trains, evals, names):
-            if train not in TRAIN_MODALITIES:
-                raise InputError(f"{bw}: train={train!r} is not one of {TRAIN_MODALITIES}")
+            try:
+                train_fields(train)
+            except InputError as exc:
+                raise InputError(f"{bw}: {exc}") from None
             if ev not in EVAL_MODALITIES:
                 raise InputError(f"{bw}: eval={ev!r} is not one of {EVAL_MODALITIES}")
             if name not in methods:

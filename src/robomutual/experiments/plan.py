@@ -17,7 +17,7 @@ from pathlib import Path
 
 from robomutual.errors import InputError
 from robomutual.eval.run import EvalConfig
-from robomutual.experiments.grid import Cell, Grid
+from robomutual.experiments.grid import Cell, Grid, train_fields
 from robomutual.policy.configuration import PolicyConfig
 
 # what an evaluated prompt is, in `robomutual eval`'s terms (the runner uses the same table)
@@ -70,7 +70,9 @@ def cell_episodes(grid: Grid, cell: Cell) -> int:
 def cell_policy_config(grid: Grid, cell: Cell) -> PolicyConfig:
     """The policy a cell's training group trains: the grid's [policy] with the cell's modality and method's gap."""
     policy = grid.policy.policy_config()
-    policy.train_modality, policy.gap = cell.train, grid.methods[cell.method].gap
+    for name, value in train_fields(cell.train).items():
+        setattr(policy, name, value)
+    policy.gap = grid.methods[cell.method].gap
     return policy
 
 

@@ -258,7 +258,7 @@ class GridRunner(GridLayout):
             warmup = g.policy.warmup_steps if g.policy.warmup_steps is not None else min(500, steps // 10)
             train(TrainConfig(dataset=str(dataset), embeddings=str(embeddings), encoder_dir=str(encoder_dir),
                               gap_stats=str(gap_stats), early_frames=g.policy.early_frames,
-                              early_fraction=g.policy.early_fraction,
+                              early_fraction=g.policy.early_fraction, ema=g.policy.ema, ema_power=g.policy.ema_power,
                               policy=policy, steps=steps, batch_size=g.policy.batch_size, warmup_steps=warmup,
                               save_every=max(1, steps // 4), output_dir=out, threads=self.threads, seed=cell.seed,
                               resume=resume, progress=self.show_progress, name=cell.training_id))

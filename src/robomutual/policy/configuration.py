@@ -23,7 +23,7 @@ from robomutual.runtime import native_bf16
 BACKBONES = ("resnet18", "resnet34", "convnet", "frozen")
 FROZEN_ARCHS = ("resnet18", "resnet34", "resnet50")
 FROZEN_LAYERS = ("layer2", "layer3", "layer4")
-MODALITIES = ("visual", "text", "both")
+MODALITIES = ("visual", "text", "both", "labelled")
 HEADS = ("ddpm", "flow", "regression")  # robomutual.policy.heads
 PREDICTIONS = ("epsilon", "sample", "v_prediction")  # diffusers' prediction_type names
 
@@ -96,8 +96,14 @@ class PolicyConfig:
     sampler: str = "ddpm"
     # Steps the ddim sampler takes (at most diffusion_steps).
     ddim_steps: int = 10
-    # goal conditioning: which prompt modality the policy trains on, and how the gap is closed
+    # goal conditioning: which prompt modality the policy trains on, and how the gap is closed. labelled: each demo's
+    # goal is its instruction where it is labelled and its visual goal otherwise (partially labelled data: a demo
+    # is labelled when its instruction is non-empty and the seeded rule of `text_fraction` keeps it)
     train_modality: str = "visual"
+    # train_modality=labelled: the share of each task's demos with an instruction that keep it (the others train on
+    # their visual goals), chosen by a seeded rule (policy.data.labelled_demos: the training seed and the demos'
+    # names) and recorded in the checkpoint. 1.0: every demo with an instruction.
+    text_fraction: float = 1.0
     gap: GapConfig = field(default_factory=GapConfig)
     # > 0: the reduced goal passes through Linear(->goal_proj_dim) + LayerNorm before FiLM (0: the paper's
     # path, the unit goal vector straight into every FiLM MLP)
@@ -123,6 +129,11 @@ class PolicyConfig:
             raise InputError(f"backbone={self.backbone!r} is not one of {BACKBONES}")
         if self.train_modality not in MODALITIES:
             raise InputError(f"train_modality={self.train_modality!r} is not one of {MODALITIES}")
+        if not 0.0 <= float(self.text_fraction) <= 1.0:
+            raise InputError(f"text_fraction={self.text_fraction} must be in [0, 1]")
+        if self.text_fraction != 1.0 and self.train_modality != "labelled":
+            raise InputError(f"text_fraction={self.text_fraction} applies to partially labelled training: add "
+                             "--policy.train_modality=labelled")
         if self.sampler not in ("ddpm", "ddim"):
             raise InputError(f"sampler={self.sampler!r} must be 'ddpm' or 'ddim'")
         self._check_head()

@@ -12,8 +12,9 @@ those features instead of the images.
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +30,27 @@ from robomutual.policy.frames import FRAME_STORES, DiskFrames, DiskFramesWriter
 
 # which demo's visual goal a training frame is paired with (TrainConfig.goal_pairing)
 GOAL_PAIRINGS = ("own", "task")
+
+
+def labelled_demos(names: list[str], tasks: list[str], has_instruction: list[bool], fraction: float,
+                   seed: int) -> list[bool]:
+    """Which demos keep their instruction in partially labelled training (``PolicyConfig.text_fraction``): per task,
+    of its demos that have an instruction, the ``round(fraction x n)`` whose sha256 of ``"<seed>:<name>"`` is
+    smallest (at least one where fraction > 0). A function of the seed and the demos' names only: the same demos
+    in another order, or another dataset holding them, keep the same labels; a demo without an instruction is
+    never labelled."""
+    if not 0.0 <= fraction <= 1.0:
+        raise InputError(f"text_fraction={fraction} must be in [0, 1]")
+    if not len(names) == len(tasks) == len(has_instruction):
+        raise InputError(f"{len(names)} names, {len(tasks)} tasks and {len(has_instruction)} instruction flags differ")
+    labelled = [False] * len(names)
+    for task in sorted(set(tasks)):
+        candidates = [i for i, (t, has) in enumerate(zip(tasks, has_instruction, strict=True)) if t == task and has]
+        keep = 0 if fraction == 0 else max(1, int(fraction * len(candidates) + 0.5))
+        ranked = sorted(candidates, key=lambda i: hashlib.sha256(f"{seed}:{names[i]}".encode()).hexdigest())
+        for i in ranked[:keep]:
+            labelled[i] = True
+    return labelled
 
 
 def _resize_uint8(frames: np.ndarray, size: int) -> np.ndarray:
@@ -89,6 +111,10 @@ class ChunkDataset:
     demo_text_row: torch.Tensor  # (num_demos,) row of the demo's instruction in the embedding file
     demo_task: list[str]
     embeddings: EmbeddingSet
+    demo_names: list[str] = field(default_factory=list)  # (num_demos,) "file:demo", as the embedding file names them
+    demo_has_instruction: list[bool] = field(default_factory=list)  # (num_demos,) a non-empty instruction
+    # (num_demos,) bool: the demos whose goal is their instruction in labelled training (label_demos sets it)
+    demo_labelled: torch.Tensor | None = None
     # (N, F) float16 frozen-tower features of every frame per view, once cache_view_features ran
     agent_features: torch.Tensor | None = None
     wrist_features: torch.Tensor | None = None
@@ -111,6 +137,8 @@ class ChunkDataset:
         refs = index_episodes(dataset, keys)
         rows = demo_embedding_rows(refs, embeddings, dataset)
         agent, wrist, state, actions, chunk_rows, frame_demo, goal_rows, text_rows, tasks = ([] for _ in range(9))
+        names = [f"{Path(ref.path).name}:{ref.demo}" for ref in refs]
+        has_instruction = [bool(ref.instruction.strip()) for ref in refs]
         if frame_store == "disk":  # appended demo by demo: the lists below then never hold frames
             views = ("agent",) if keys.single_view else ("agent", "wrist")
             writers = {view: DiskFramesWriter(Path(store_dir) / f"{view}_{image_size}px.u8") for view in views}
@@ -147,7 +175,14 @@ class ChunkDataset:
         return cls(agent_rows, wrist_rows, torch.from_numpy(np.concatenate(state)),
                    torch.from_numpy(np.concatenate(actions)), torch.from_numpy(np.concatenate(chunk_rows)),
                    torch.from_numpy(np.concatenate(frame_demo)), torch.tensor(goal_rows), torch.tensor(text_rows),
-                   tasks, embeddings)
+                   tasks, embeddings, names, has_instruction)
+
+    def label_demos(self, fraction: float, seed: int) -> list[str]:
+        """Keep the instruction of the demos ``labelled_demos`` picks (the goal of the others is their visual goal
+        in ``batch(..., "labelled")``); returns their names."""
+        flags = labelled_demos(self.demo_names, self.demo_task, self.demo_has_instruction, fraction, seed)
+        self.demo_labelled = torch.tensor(flags, dtype=torch.bool)
+        return [name for name, flag in zip(self.demo_names, flags, strict=True) if flag]
 
     @torch.no_grad()
     def cache_view_features(self, compute: Callable[[torch.Tensor], torch.Tensor], batch: int = 256,
@@ -203,7 +238,8 @@ class ChunkDataset:
 
     def batch(self, indices: torch.Tensor, modality: str, generator: torch.Generator | None = None,
               goal_pairing: str = "own") -> dict:
-        """The samples at frame rows ``indices``; ``modality`` picks the goal: visual | text | both (half each).
+        """The samples at frame rows ``indices``; ``modality`` picks the goal: visual | text | both (half each) |
+        labelled (the instruction for the demos ``label_demos`` kept, the visual goal for the others).
         ``goal_pairing="task"`` gives each visual goal from a demo of the frame's task drawn per sample (see
         TrainConfig.goal_pairing) instead of the frame's own demo."""
         if goal_pairing not in GOAL_PAIRINGS:
@@ -213,6 +249,10 @@ class ChunkDataset:
             is_text = torch.zeros(len(indices), dtype=torch.bool)
         elif modality == "text":
             is_text = torch.ones(len(indices), dtype=torch.bool)
+        elif modality == "labelled":
+            if self.demo_labelled is None:
+                raise InputError("labelled training needs the labelled demos: call label_demos(fraction, seed) first")
+            is_text = self.demo_labelled[demos]
         else:
             is_text = torch.rand(len(indices), generator=generator) < 0.5
         goal_demos = self.same_task_demos(demos, generator) if goal_pairing == "task" else demos

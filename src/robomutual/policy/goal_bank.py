@@ -44,10 +44,13 @@ class GoalBank:
     demos: list[str] = field(default_factory=list)  # (M,) each demo's name in the embedding file (provenance)
     # projection mode -> the temperature choose_temperature picked for it when the policy was trained
     temperatures: dict[str, float] = field(default_factory=dict)
+    # (M,) a partially labelled policy's demos whose training goal was their instruction (empty otherwise)
+    labelled: list[bool] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         if (self.visual.shape != self.text.shape or self.visual.ndim != 2 or len(self.tasks) != self.visual.shape[0]
-                or (self.demos and len(self.demos) != len(self.tasks))):
+                or (self.demos and len(self.demos) != len(self.tasks))
+                or (self.labelled and len(self.labelled) != len(self.tasks))):
             raise InputError(f"a goal bank needs visual and text rows of one shape (M, D) and M tasks; got "
                              f"{tuple(self.visual.shape)}, {tuple(self.text.shape)} and {len(self.tasks)} tasks")
 
@@ -63,7 +66,7 @@ class GoalBank:
     def save(self, folder: str | Path) -> Path:
         return write_tagged(Path(folder) / BANK_FILE, {"visual": self.visual, "text": self.text}, FORMAT_KEY,
                             {"format_version": FORMAT_VERSION, "tasks": self.tasks, "demos": self.demos,
-                             "temperatures": self.temperatures})
+                             "temperatures": self.temperatures, "labelled": self.labelled})
 
     @classmethod
     def load(cls, folder: str | Path) -> GoalBank:
@@ -71,15 +74,17 @@ class GoalBank:
                                     "goal bank", f"`robomutual goal-bank --policy={folder}` (from the training "
                                     "data the checkpoint records)")
         return cls(tensors["visual"], tensors["text"], list(meta["tasks"]), list(meta.get("demos", [])),
-                   {k: float(v) for k, v in meta.get("temperatures", {}).items()})
+                   {k: float(v) for k, v in meta.get("temperatures", {}).items()},
+                   [bool(v) for v in meta.get("labelled", [])])
 
     def with_temperatures(self, model: torch.nn.Module) -> GoalBank:
-        """This bank with the temperatures ``choose_temperature`` picks for ``model`` in each projection mode its
-        training modality allows (none for a policy trained on both)."""
-        if model.cfg.train_modality not in ("visual", "text") or len(set(self.tasks)) < 2:
-            return self  # nothing to project into (both), or no other task to take a margin over (one task)
+        """This bank with the temperatures ``choose_temperature`` picks for ``model`` in each projection mode (none for
+        a policy trained on both modalities, a single task, or a partially labelled one without a labelled demo)."""
+        if model.cfg.train_modality not in ("visual", "text", "labelled") or len(set(self.tasks)) < 2 or (
+                model.cfg.train_modality == "labelled" and not any(self.labelled)):
+            return self  # nothing to project into (both), no other task to take a margin over, or no demo to choose on
         chosen = {mode: choose_temperature(model, self, mode) for mode in ("bank", "paired")}
-        return GoalBank(self.visual, self.text, self.tasks, self.demos, chosen)
+        return GoalBank(self.visual, self.text, self.tasks, self.demos, chosen, self.labelled)
 
 
 # the temperatures choose_temperature tries: the range where the softmax goes from one training goal to the mean
@@ -87,24 +92,58 @@ TEMPERATURE_GRID = (0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1)
 MARGIN_TIE = 1e-6  # mean margins closer than this are a tie (float32 noise is about 1e-7)
 
 
+def trained_on_text(model: torch.nn.Module, bank: GoalBank) -> torch.Tensor:
+    """(M,) bool: which demos' training goal was their instruction (all or none, or the labelled demos of a
+    partially labelled policy)."""
+    trained, m = model.cfg.train_modality, len(bank.tasks)
+    if trained == "labelled":
+        if len(bank.labelled) != m:
+            raise InputError("the goal bank of a partially labelled policy records no labelled demos: retrain it")
+        return torch.tensor(bank.labelled, dtype=torch.bool)
+    if trained not in ("visual", "text"):
+        raise InputError(f"a policy trained on {trained!r} goals has no other modality to project: use "
+                         "--projection.mode=none")
+    return torch.full((m,), trained == "text", dtype=torch.bool)
+
+
 @torch.no_grad()
-def projection_memory(model: torch.nn.Module, bank: GoalBank, mode: str) -> tuple[torch.Tensor, torch.Tensor,
-                                                                                  torch.Tensor]:
-    """(queries, keys, values) of a projection into ``model``'s training goals: values the training demos' goal
-    vectors in the trained modality, keys those (bank) or the same demos' other modality (paired), and queries
-    the demos' other-modality goal vectors (what choose_temperature projects)."""
-    trained = model.cfg.train_modality
-    other = "text" if trained == "visual" else "visual"
+def goal_vectors_of(model: torch.nn.Module, embeddings: torch.Tensor, modality: str | torch.Tensor) -> torch.Tensor:
+    """``model``'s goal vectors of raw embeddings as it acts on them (no training-time corruption noise)."""
     device = next(model.parameters()).device
     was_training = model.reducer.training
-    model.reducer.eval()  # the goal vectors the policy acts on: no training-time corruption noise
+    model.reducer.eval()
     try:
-        values = model.goal_vectors(getattr(bank, trained).to(device), trained)
-        queries = model.goal_vectors(getattr(bank, other).to(device), other)
+        return model.goal_vectors(embeddings.to(device),
+                                  modality.to(device) if isinstance(modality, torch.Tensor) else modality)
     finally:
         model.reducer.train(was_training)
-    keys = values if mode == "bank" else queries
-    return queries, keys, values
+
+
+@torch.no_grad()
+def projection_memory(model: torch.nn.Module, bank: GoalBank, mode: str, prompt: str
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(keys, values, rows) a prompt of modality ``prompt`` is projected with: values the training goal vectors of
+    the demos ``rows`` (each in the modality it trained on), keys those (bank) or the same demos' ``prompt``
+    modality (paired). Every demo is a row, but for a partially labelled policy's text prompts in paired mode only
+    the labelled demos (the others' instructions never reached the policy)."""
+    text_goal = trained_on_text(model, bank)
+    rows = torch.arange(len(bank.tasks))
+    if mode == "paired" and prompt == "text" and model.cfg.train_modality == "labelled":
+        rows = torch.nonzero(text_goal).flatten()
+    goals = torch.where(text_goal[rows, None], bank.text[rows], bank.visual[rows])
+    values = goal_vectors_of(model, goals, text_goal[rows])
+    keys = values if mode == "bank" else goal_vectors_of(model, getattr(bank, prompt)[rows], prompt)
+    return keys, values, rows
+
+
+def rule_queries(model: torch.nn.Module, bank: GoalBank) -> tuple[str, torch.Tensor]:
+    """(modality, demo rows) choose_temperature projects: each demo's embedding in the modality it did NOT train on
+    (instructions of a visual-trained policy, visual goals of a text-trained one, the visual goals of a partially
+    labelled policy's labelled demos)."""
+    trained = model.cfg.train_modality
+    if trained == "labelled":
+        return "visual", torch.nonzero(trained_on_text(model, bank)).flatten()
+    return ("text" if trained == "visual" else "visual"), torch.arange(len(bank.tasks))
 
 
 @torch.no_grad()
@@ -112,49 +151,52 @@ def choose_temperature(model: torch.nn.Module, bank: GoalBank, mode: str,
                        grid: tuple[float, ...] = TEMPERATURE_GRID) -> float:
     """The projection temperature, from the policy's training demos alone (``--projection.temperature=auto``).
 
-    Leave one demo out: each training demo's embedding in the modality the policy was NOT trained on (its
-    instruction for a visual-trained policy, its visual goal for a text-trained one) is projected into the other
-    demos' training goals (``mode``'s keys and values without the demo's own row, which paired mode would
-    otherwise find exactly), and scored by its margin over the nearest other task: its cosine with its own task's
-    mean training goal (without the demo's own) minus the largest cosine with another task's. The grid's temperature with the highest mean
-    margin is chosen (the smaller on a tie). No evaluation prompt or rollout enters."""
+    Leave one demo out: each training demo's embedding in the modality the policy did not train it on
+    (``rule_queries``) is projected into the other demos' training goals (``mode``'s memory without the demo's own
+    row, which paired mode would otherwise find exactly), and scored by its margin over the nearest other task: its
+    cosine with its own task's mean training goal (without the demo's own) minus the largest cosine with another
+    task's. The grid's temperature with the highest mean margin is chosen (the smallest of those within MARGIN_TIE
+    of it). No evaluation prompt or rollout enters."""
     if mode not in ("bank", "paired"):
         raise InputError(f"choose_temperature needs projection mode bank or paired, got {mode!r}")
-    queries, keys, values = projection_memory(model, bank, mode)
+    prompt, query_rows = rule_queries(model, bank)
+    keys, values, rows = projection_memory(model, bank, mode, prompt)
     names = sorted(set(bank.tasks))
-    if len(names) < 2:
+    if len(names) < 2 or len(query_rows) == 0:
         raise InputError("choosing a projection temperature needs training demos of at least 2 tasks (a margin over "
-                         "another task); pass --projection.temperature=<number>")
-    task = torch.tensor([names.index(t) for t in bank.tasks], device=values.device)
-    one_hot = torch.nn.functional.one_hot(task, len(names)).to(values.dtype)  # (M, tasks)
-    sums = one_hot.T @ values  # (tasks, D): each task's training goals summed
-    # each demo's own task's mean without the demo itself (left out of the mean as of the memory), other tasks whole
-    own_prototype = torch.nn.functional.normalize(sums[task] - values, dim=-1)
+                         "another task) and a demo to project; pass --projection.temperature=<number>")
+    device = values.device
+    task_of = torch.tensor([names.index(t) for t in bank.tasks], device=device)
+    memory_task, query_task = task_of[rows.to(device)], task_of[query_rows.to(device)]
+    sums = torch.nn.functional.one_hot(memory_task, len(names)).to(values.dtype).T @ values  # (tasks, D)
     prototypes = torch.nn.functional.normalize(sums, dim=-1)
-    own = torch.eye(len(task), dtype=torch.bool, device=values.device)
+    queries = goal_vectors_of(model, getattr(bank, prompt)[query_rows], prompt)
+    own = (query_rows[:, None] == rows[None]).to(device)  # leave the demo itself out: of the memory and of its
+    own_prototype = torch.nn.functional.normalize(sums[query_task] - own.to(values.dtype) @ values, dim=-1)  # mean
     scores = []
     for temperature in grid:
-        logits = (queries @ keys.T / temperature).masked_fill(own, -float("inf"))  # leave the demo itself out
+        logits = (queries @ keys.T / temperature).masked_fill(own, -float("inf"))
         projected = torch.nn.functional.normalize(torch.softmax(logits, -1) @ values, dim=-1)
         own_cos = (projected * own_prototype).sum(-1)
-        other_cos = (projected @ prototypes.T).masked_fill(one_hot.bool(), -float("inf")).amax(1)
+        other_cos = (projected @ prototypes.T).masked_fill(
+            torch.nn.functional.one_hot(query_task, len(names)).bool(), -float("inf")).amax(1)
         scores.append(float((own_cos - other_cos).mean()))
     # the smallest temperature within float noise of the best mean margin
     return next(t for t, score in zip(grid, scores, strict=True) if score >= max(scores) - MARGIN_TIE)
 
 
 class PromptProjector:
-    """Maps a reduced goal vector of the modality a policy was not trained on into its training goals."""
+    """Maps a reduced goal vector of the modality a policy was not trained on into its training goals (both
+    modalities for a partially labelled policy, whose training goals mix them)."""
 
     def __init__(self, model: torch.nn.Module, bank: GoalBank, config: ProjectionConfig) -> None:
-        trained = model.cfg.train_modality
-        if trained not in ("visual", "text"):
-            raise InputError(f"a policy trained on {trained!r} goals has no other modality to project: use "
-                             "--projection.mode=none")
+        trained_on_text(model, bank)  # refuses a policy with nothing to project into
         if config.mode == "none":
             raise InputError("PromptProjector needs projection mode bank or paired")
-        self.trained, self.config = trained, config
-        _, self.keys, self.values = projection_memory(model, bank, config.mode)
+        self.trained, self.config = model.cfg.train_modality, config
+        projected = ("visual", "text") if self.trained == "labelled" else \
+            ("text" if self.trained == "visual" else "visual",)
+        self.memory = {m: projection_memory(model, bank, config.mode, m)[:2] for m in projected}
         if config.temperature != "auto":
             self.temperature = float(config.temperature)
         elif config.mode in bank.temperatures:  # chosen when the policy was trained, on its training demos
@@ -165,6 +207,7 @@ class PromptProjector:
     def __call__(self, goal: torch.Tensor, modality: str) -> torch.Tensor:
         """``goal`` (N, D') reduced unit vectors of ``modality``; those of the training modality are returned as
         they are."""
-        if modality == self.trained:
+        if modality not in self.memory:
             return goal
-        return memory_projection(goal, self.keys, self.values, self.temperature)
+        keys, values = self.memory[modality]
+        return memory_projection(goal, keys, values, self.temperature)

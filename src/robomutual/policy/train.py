@@ -16,6 +16,7 @@ features of every training frame once, before the first step.
 from __future__ import annotations
 
 import copy
+import json
 import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -132,6 +133,28 @@ class TrainConfig(RunConfig):
                              f"{self.early_frames} >= 1")
 
 
+def label_training_demos(cfg: TrainConfig, data: ChunkDataset, resumed: Path | None, announce: bool
+                         ) -> list[str] | None:
+    """Partially labelled training (``--policy.train_modality=labelled``): mark the demos that keep their
+    instruction (``policy.data.labelled_demos``: the fraction, the training seed and the demos' names), refuse a
+    resumed run whose labelled demos would differ from its checkpoint's, and return their names (None otherwise)."""
+    if cfg.policy.train_modality != "labelled":
+        return None
+    names = data.label_demos(cfg.policy.text_fraction, cfg.seed)
+    if resumed is not None:
+        recorded = json.loads((resumed / "config.json").read_text()).get("labelled_demos")
+        if recorded != names:
+            raise InputError(f"--resume={resumed}: its checkpoint trained with other labelled demos than this run "
+                             f"would ({len(recorded or [])} recorded, {len(names)} now: another --seed or dataset); "
+                             "resume with the run's seed and dataset")
+    if announce:
+        have = sum(data.demo_has_instruction)
+        print(f"labelled training: {len(names)} of {len(data.demo_names)} demos keep their instruction "
+              f"(text_fraction={cfg.policy.text_fraction:g} of the {have} with one, seed {cfg.seed}); the others "
+              "train on their visual goals", flush=True)
+    return names
+
+
 def configure_frozen_tower(pcfg: PolicyConfig, encoder: MultimodalEncoder | None) -> None:
     """A frozen backbone is the encoder's own tower: take its architecture and input size from ``encoder``."""
     if pcfg.backbone != "frozen":
@@ -240,6 +263,7 @@ def train(cfg: TrainConfig) -> Path:
     try:
         data = ChunkDataset.load(cfg.dataset, embeddings, cfg.policy.chunk, cfg.policy.image_size, cfg.keys,
                                  cfg.frame_store, store_dir)
+        labelled = label_training_demos(cfg, data, ckpt if cfg.resume else None, info.is_main)
         served = None  # the checkpoint's served weights: the EMA's, when it trained with EMA
         if state is None:
             model = build_policy(cfg, data, encoder)
@@ -277,13 +301,16 @@ def train(cfg: TrainConfig) -> Path:
         # with the projection temperatures the rule picks on them (goal_bank.choose_temperature), recorded
         goal_bank = GoalBank.from_rows(data.embeddings, list(zip(data.demo_goal_row.tolist(),
                                                                  data.demo_text_row.tolist(), strict=True)))
+        if data.demo_labelled is not None:  # which goal each demo trained on: what projection maps into
+            goal_bank.labelled = data.demo_labelled.tolist()
         goal_bank = goal_bank.with_temperatures(model)
 
         def write(folder: Path) -> None:
             serve = ema if ema is not None else model
             save_policy(folder, serve, serve.state_dict(), embeddings.encoder, cfg.encoder_dir,
                         {"dataset": cfg.dataset, "embeddings": cfg.embeddings, "step": step,
-                         "data_keys": cfg.keys.to_dict(), "data_format": dataset_format(cfg.dataset)}, goal_bank)
+                         "data_keys": cfg.keys.to_dict(), "data_format": dataset_format(cfg.dataset),
+                         **({"labelled_demos": labelled} if labelled is not None else {})}, goal_bank)
             save_training_state(folder, {"step": step, "optimizer": optimizer.state_dict(),
                                          "scheduler": scheduler.state_dict(), "rng": rng_state(),
                                          "raw_model": model.state_dict() if ema is not None else None})
