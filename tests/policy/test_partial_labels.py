@@ -88,8 +88,11 @@ def test_resume_refuses_another_fraction_or_other_labels(tiny_data, tmp_path):
     run = _train(tiny_data, tmp_path / "half", "labelled", 0.5)
     with pytest.raises(InputError, match="text_fraction"):
         _train(tiny_data, tmp_path / "more", "labelled", 0.9, resume=str(run))
+    data = ChunkDataset.load(tiny_data["episodes"], EmbeddingSet.load(tiny_data["embeddings"]), 4, 32)
+    mine = data.label_demos(0.5, seed=0)
+    other_seed = next(s for s in range(1, 100) if data.label_demos(0.5, seed=s) != mine)  # one that labels others
     with pytest.raises(InputError, match="other labelled demos"):
-        _train(tiny_data, tmp_path / "seed", "labelled", 0.5, resume=str(run), seed=7)
+        _train(tiny_data, tmp_path / "seed", "labelled", 0.5, resume=str(run), seed=other_seed)
 
 
 def test_a_partially_labelled_policy_projects_both_modalities_into_the_goals_each_demo_trained_on(tiny_data,
