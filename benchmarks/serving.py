@@ -113,20 +113,13 @@ def timed(fn, calls: int, warmup: int) -> list[float]:
     return out
 
 
-def bare_echo_server() -> None:
-    """websockets alone: answer every frame with one fixed reply, no decoding, no worker thread (the floor)."""
+def serve_forever(handler) -> None:
+    """Serve the WebSocket ``handler`` on a free loopback port with a /readyz that answers 200 (what ``Server``
+    waits for), announcing the address as ``robomutual serve`` does."""
     import asyncio
     from http import HTTPStatus
 
     from websockets.asyncio.server import serve
-
-    reply = packb({"actions": np.zeros((4, 10), np.float32),
-                   "server_timing": {"infer_ms": 0.0, "queue_ms": 0.0, "batch_size": 1}, "prompt_cached": True})
-
-    async def handler(ws) -> None:
-        await ws.send(reply)  # the "metadata"
-        async for _ in ws:
-            await ws.send(reply)
 
     def ready(connection, request):
         return connection.respond(HTTPStatus.OK, "ready\n") if request.path == "/readyz" else None
@@ -139,16 +132,24 @@ def bare_echo_server() -> None:
     asyncio.run(main())
 
 
+def bare_echo_server() -> None:
+    """websockets alone: answer every frame with one fixed reply, no decoding, no worker thread (the floor)."""
+    reply = packb({"actions": np.zeros((4, 10), np.float32),
+                   "server_timing": {"infer_ms": 0.0, "queue_ms": 0.0, "batch_size": 1}, "prompt_cached": True})
+
+    async def handler(ws) -> None:
+        await ws.send(reply)  # the "metadata"
+        async for _ in ws:
+            await ws.send(reply)
+
+    serve_forever(handler)
+
+
 def openpi_style_server(delay_ms: float) -> None:
     """openpi's serving pattern over the same stub engine and frames: inference on the event loop, one policy call
     per request, no batching, no worker thread (openpi's ``WebsocketPolicyServer`` calls ``policy.infer`` inside its
     connection handler). Parses and answers with robomutual's own wire and protocol code, so only the scheduling
     differs from ``robomutual serve``."""
-    import asyncio
-    from http import HTTPStatus
-
-    from websockets.asyncio.server import serve
-
     from robomutual.serving.batcher import Job
     from robomutual.serving.protocol import KEYS, parse_request
     from robomutual.serving.stubs import StubEngine
@@ -168,15 +169,7 @@ def openpi_style_server(delay_ms: float) -> None:
             await ws.send(packb({"actions": result.actions, "prompt_cached": result.prompt_cached,
                                  "server_timing": {"infer_ms": infer_ms, "queue_ms": 0.0, "batch_size": 1}}))
 
-    def ready(connection, request):
-        return connection.respond(HTTPStatus.OK, "ready\n") if request.path == "/readyz" else None
-
-    async def main() -> None:
-        async with serve(handler, "127.0.0.1", 0, compression=None, max_size=2**26, process_request=ready) as srv:
-            print(f"listening on ws://127.0.0.1:{srv.sockets[0].getsockname()[1]}", flush=True)
-            await asyncio.Future()
-
-    asyncio.run(main())
+    serve_forever(handler)
 
 
 def protocol_overhead(calls: int, warmup: int, blocks: int = 5) -> dict:
