@@ -146,6 +146,21 @@ class Worker(threading.Thread):
         return self.value
 
 
+class GatedEngine:
+    """Mixed into a stub engine: its first batch runs, then waits until ``gate`` is set (a request held in
+    inference while the test queues others behind it)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.gate = threading.Event()
+
+    def run_batch(self, jobs):
+        rows = super().run_batch(jobs)
+        if len(self.batches) == 1:
+            assert self.gate.wait(30), "the test never opened the gate"
+        return rows
+
+
 class InProcessServer:
     """A ``PolicyServer`` on a thread of the test process (real sockets), for tests that look at its engine
     or at what ``run()`` raised."""

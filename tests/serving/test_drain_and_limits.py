@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import signal
-import threading
 import time
 import urllib.error
 import urllib.request
@@ -22,7 +21,7 @@ from websockets.sync.client import ClientConnection, connect
 from robomutual.serving.protocol import OVERLOADED, SERVER_ERROR, build_request
 from robomutual.serving.stubs import StubEngine
 from robomutual.serving.wire import packb, unpackb
-from tests.serving.conftest import InProcessServer, stub_server
+from tests.serving.conftest import GatedEngine, InProcessServer, stub_server
 
 
 def _frame(tag: float) -> bytes:
@@ -149,16 +148,11 @@ def test_the_token_is_redacted_from_the_saved_config_but_still_checked(source, t
 
 
 def test_max_queue_requests_wait_and_the_next_is_answered_overloaded_at_once():
-    gate = threading.Event()
-
-    class Gated(StubEngine):
-        def run_batch(self, jobs):
-            rows = super().run_batch(jobs)
-            if len(self.batches) == 1:
-                assert gate.wait(30), "the test never opened the gate"
-            return rows
+    class Gated(GatedEngine, StubEngine):
+        pass
 
     engine = Gated()
+    gate = engine.gate
     server = InProcessServer(engine, max_batch=1, max_queue=3)
     clients = []
     try:

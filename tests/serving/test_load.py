@@ -76,6 +76,15 @@ def _at_once(url: str, n: int) -> list[ClientConnection | int]:
     return [w.result(60) for w in workers]
 
 
+def _admitted_at_once(url: str, n: int) -> int:
+    """How many of ``n`` simultaneous handshakes the server admits (the admitted ones are closed again)."""
+    results = _at_once(url, n)
+    opened = [r for r in results if not isinstance(r, int)]
+    for ws in opened:
+        ws.close()
+    return len(opened)
+
+
 class LateHandler(PolicyServer):
     """A server whose handlers start a while after their handshake: websockets may await between the two (flow
     control on the handshake's response; other versions' hooks), and the limit must hold however late they start."""
@@ -106,11 +115,7 @@ def test_simultaneous_handshakes_never_open_more_than_max_connections(server_cls
         for ws in opened:
             ws.close()
         _wait_for(lambda: server.server.connections == 0)
-        results = _at_once(server.url, 6)  # the slots are free again, and still four of them
-        assert sum(not isinstance(r, int) for r in results) == 4
-        for r in results:
-            if not isinstance(r, int):
-                r.close()
+        assert _admitted_at_once(server.url, 6) == 4  # the slots are free again, and still four of them
     finally:
         server.stop()
     assert server.error is None
@@ -134,11 +139,7 @@ def test_handshakes_that_fail_after_the_check_give_their_slot_back():
             _raw_http(port, upgrade.replace(b"13", b"99"), read=True)  # a version websockets refuses
             _raw_http(port, upgrade, read=False)  # admitted, then gone before its handler ran
         _wait_for(lambda: server.server.connections == 0)
-        results = _at_once(server.url, 3)
-        assert sum(not isinstance(r, int) for r in results) == 2  # both slots are there
-        for r in results:
-            if not isinstance(r, int):
-                r.close()
+        assert _admitted_at_once(server.url, 3) == 2  # both slots are there
     finally:
         server.stop()
     assert server.error is None

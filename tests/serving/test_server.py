@@ -33,6 +33,7 @@ from robomutual.serving.remote import RemotePolicy
 from robomutual.serving.stubs import StubEngine
 from robomutual.serving.wire import packb, unpackb
 from tests.serving.conftest import (
+    GatedEngine,
     InProcessServer,
     ServerProcess,
     Worker,
@@ -281,16 +282,11 @@ def test_the_server_stops_at_once_when_told_to_while_loading():
 
 
 def test_a_request_whose_client_left_while_it_was_queued_is_never_run():
-    gate = threading.Event()
-
-    class Gated(StubEngine):
-        def run_batch(self, jobs):
-            rows = super().run_batch(jobs)
-            if len(self.batches) == 1:
-                assert gate.wait(30), "the test never opened the gate"
-            return rows
+    class Gated(GatedEngine, StubEngine):
+        pass
 
     engine = Gated()
+    gate = engine.gate
     server = InProcessServer(engine, max_batch=1)
     try:
         first = PolicyClient(server.url)
