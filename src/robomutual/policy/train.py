@@ -16,7 +16,6 @@ features of every training frame once, before the first step.
 from __future__ import annotations
 
 import copy
-import json
 import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -133,18 +132,19 @@ class TrainConfig(RunConfig):
                              f"{self.early_frames} >= 1")
 
 
-def label_training_demos(cfg: TrainConfig, data: ChunkDataset, resumed: Path | None, announce: bool
+def label_training_demos(cfg: TrainConfig, data: ChunkDataset, resumed_meta: dict | None, announce: bool
                          ) -> list[str] | None:
     """Partially labelled training (``--policy.train_modality=labelled``): mark the demos that keep their
     instruction (``policy.data.labelled_demos``: the fraction, the training seed and the demos' names), refuse a
-    resumed run whose labelled demos would differ from its checkpoint's, and return their names (None otherwise)."""
+    resumed run whose labelled demos would differ from its checkpoint's (``resumed_meta``: the config.json that
+    load_policy read), and return their names (None otherwise)."""
     if cfg.policy.train_modality != "labelled":
         return None
     names = data.label_demos(cfg.policy.text_fraction, cfg.seed)
-    if resumed is not None:
-        recorded = json.loads((resumed / "config.json").read_text()).get("labelled_demos")
+    if resumed_meta is not None:
+        recorded = resumed_meta.get("labelled_demos")
         if recorded != names:
-            raise InputError(f"--resume={resumed}: its checkpoint trained with other labelled demos than this run "
+            raise InputError(f"--resume={cfg.resume}: its checkpoint trained with other labelled demos than this run "
                              f"would ({len(recorded or [])} recorded, {len(names)} now: another --seed or dataset); "
                              "resume with the run's seed and dataset")
     if announce:
@@ -242,10 +242,10 @@ def train(cfg: TrainConfig) -> Path:
         check_resumed_policy(cfg.policy, checkpoint_policy_config(resolve_checkpoint(cfg.resume)), cfg.resume)
     run_dir = shared_run_dir(lambda: make_run_dir("train", cfg), info)
 
-    start_step, state = 0, None
+    start_step, state, resumed_meta = 0, None, None
     if cfg.resume:
         ckpt = resolve_checkpoint(cfg.resume)
-        model, _ = load_policy(ckpt, expected_encoder=embeddings.encoder)
+        model, resumed_meta = load_policy(ckpt, expected_encoder=embeddings.encoder)
         state = load_training_state(ckpt)
         start_step = int(state["step"])
         cfg.policy = model.cfg
@@ -263,7 +263,7 @@ def train(cfg: TrainConfig) -> Path:
     try:
         data = ChunkDataset.load(cfg.dataset, embeddings, cfg.policy.chunk, cfg.policy.image_size, cfg.keys,
                                  cfg.frame_store, store_dir)
-        labelled = label_training_demos(cfg, data, ckpt if cfg.resume else None, info.is_main)
+        labelled = label_training_demos(cfg, data, resumed_meta, info.is_main)
         served = None  # the checkpoint's served weights: the EMA's, when it trained with EMA
         if state is None:
             model = build_policy(cfg, data, encoder)
