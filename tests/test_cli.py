@@ -10,7 +10,10 @@ import pytest
 from robomutual import cli
 from robomutual.cli import bool_flags, expand_bare_bools, main
 from robomutual.eval.run import EvalConfig
+from robomutual.presets import explicit_fields, preset_field, records_explicit_fields
+from robomutual.pretrain.train import PRETRAIN_IMAGE_SIZE, PretrainConfig
 from robomutual.quickstart import QuickstartConfig
+from robomutual.runs import RunConfig
 
 
 @dataclass
@@ -77,3 +80,51 @@ def test_every_verb_prints_its_help(verb, capsys):
     out = capsys.readouterr().out
     assert out.startswith(f"usage: robomutual {verb}"), out[:200]
     assert "options:" in out and "(default:" in out
+
+
+@records_explicit_fields
+@dataclass
+class Tower:
+    kind: str = "plain"
+    size: int = 96
+
+
+def _small_tower(**given: object) -> Tower:
+    return Tower(**{"size": 64, **given})
+
+
+@dataclass
+class WithPreset(RunConfig):
+    tower: Tower = preset_field(_small_tower)
+    plain: Tower = field(default_factory=lambda: Tower(size=32))
+
+
+def test_flags_of_a_preset_field_go_on_top_of_its_default_not_its_class_default():
+    """draccus builds a nested dataclass from its flags alone: `--tower.kind=wide` would give Tower(kind='wide') at
+    the class's 96; a preset field keeps the factory's 64 (and a field without the marker shows draccus's own
+    behaviour, so the test would fail if the rebuild did nothing)."""
+    cfg = draccus.parse(WithPreset, args=["--tower.kind=wide", "--plain.kind=wide"])
+    assert (cfg.tower.kind, cfg.tower.size) == ("wide", 64)
+    assert (cfg.plain.kind, cfg.plain.size) == ("wide", 96)  # no marker: the class default
+    assert draccus.parse(WithPreset, args=["--tower.size=128"]).tower.size == 128  # an explicit flag wins
+    untouched = draccus.parse(WithPreset, args=[])
+    assert untouched.tower == _small_tower() and explicit_fields(untouched.tower) == {"size"}  # idempotent
+
+
+def test_verb_encoders_keep_their_64_px_under_other_encoder_flags():
+    for config_class in (PretrainConfig, QuickstartConfig):
+        cfg = draccus.parse(config_class, args=["--encoder.visual=resnet34"])
+        assert (cfg.encoder.visual, cfg.encoder.image_size) == ("resnet34", PRETRAIN_IMAGE_SIZE)
+        assert draccus.parse(config_class, args=["--encoder.image_size=96"]).encoder.image_size == 96
+
+
+def test_a_nested_configs_refusal_is_printed_not_raised(capsys):
+    assert main(["quickstart", "--policy.head=nope"]) == 2
+    err = capsys.readouterr().err
+    assert "head='nope' is not one of" in err and "Traceback" not in err
+
+
+def test_a_flag_value_yaml_cannot_read_names_the_fix(capsys):
+    assert main(["eval", "--name=*star"]) == 2
+    err = capsys.readouterr().err
+    assert "not valid YAML" in err and "quote" in err

@@ -16,8 +16,10 @@ import typing
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+import yaml
 from draccus.argparsing import ArgumentParser
 from draccus.help_formatter import SimpleHelpFormatter
+from draccus.utils import ParsingError
 
 from robomutual.errors import RobomutualError
 
@@ -124,6 +126,15 @@ def expand_bare_bools(args: Sequence[str], config_class: type) -> list[str]:
     return out
 
 
+def _our_cause(exc: BaseException) -> RobomutualError | None:
+    """The first of the project's errors in ``exc``'s chain of causes, if any."""
+    while exc is not None:
+        if isinstance(exc, RobomutualError):
+            return exc
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     verbs = _verbs()
@@ -142,7 +153,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     if verb.positional and rest and not rest[0].startswith("-"):
         rest = [f"--{verb.positional}={rest[0]}", *rest[1:]]
     rest = expand_bare_bools(rest, verb.config_class)
-    cfg = ArgumentParser(verb.config_class, formatter_class=_HelpFormatter, prog=f"robomutual {name}").parse_args(rest)
+    try:
+        cfg = ArgumentParser(verb.config_class, formatter_class=_HelpFormatter, prog=f"robomutual {name}").parse_args(rest)
+    except ParsingError as exc:
+        # a nested config's own check (PolicyConfig's head, EncoderConfig's tower) reaches draccus as the cause of
+        # "Couldn't instantiate class ...": show that check's message, not a traceback
+        cause = _our_cause(exc)
+        if cause is None:
+            raise
+        print(f"robomutual {name}: error: {cause}", file=sys.stderr)
+        return 2
+    except yaml.YAMLError as exc:
+        # draccus reads every flag's value as YAML, where a leading * is an alias (--only=*seed-0)
+        problem = " ".join(str(exc).split())
+        print(f"robomutual {name}: error: a flag's value is not valid YAML ({problem}); quote a value that starts "
+              "with * & ! [ or {, as in --only='\"*seed-0\"'", file=sys.stderr)
+        return 2
     try:
         verb.run(cfg)
     except (RobomutualError, FileNotFoundError) as exc:

@@ -3,13 +3,18 @@
 A dataclass decorated with :func:`records_explicit_fields` remembers which fields its caller passed (draccus,
 grid files and ``from_dict`` pass only the fields they have), so ``__post_init__`` can apply a preset with
 :func:`apply_preset` without overriding an explicit flag such as ``--policy.goal_dropout=0``.
+
+A nested config whose default is not its class's own (the quickstart's policy, a verb's 64 px encoder) is declared
+with :func:`preset_field`; :func:`rebuild_presets` (run by every verb config, ``RunConfig.__post_init__``) puts the
+flags given for it on top of that default, where draccus alone would build the nested class from its flags only.
 """
 
 from __future__ import annotations
 
 import functools
-from collections.abc import Mapping
-from dataclasses import fields
+from collections.abc import Callable, Mapping
+from dataclasses import field, fields
+from typing import Any
 
 from robomutual.errors import InputError
 
@@ -31,6 +36,37 @@ def records_explicit_fields(cls: type) -> type:
 def explicit_fields(config: object) -> frozenset[str]:
     """The fields the caller of ``config``'s constructor set (empty for a class without the decorator)."""
     return getattr(config, "_explicit", frozenset())
+
+
+# field metadata key under which preset_field keeps a nested config's default factory
+_PRESET_FACTORY = "robomutual.preset_factory"
+
+
+def preset_field(factory: Callable[..., object]) -> Any:
+    """A dataclass field holding a nested config whose default is ``factory()``.
+
+    ``factory`` takes field overrides as keywords (``factory(bf16=False)``: the default with bf16 off). draccus
+    builds a nested dataclass from its own flags alone, so ``--policy.bf16=false`` would give
+    ``PolicyConfig(bf16=False)`` and drop the default's profile and head; :func:`rebuild_presets` rebuilds it as
+    ``factory(**the fields its caller set)``. The nested class must record its explicit fields.
+    """
+    return field(default_factory=factory, metadata={_PRESET_FACTORY: factory})
+
+
+def rebuild_presets(config: object) -> None:
+    """Rebuild each :func:`preset_field` of ``config`` as its default with the fields its caller set on top.
+
+    Idempotent: the default itself was built from exactly the fields it sets, so rebuilding it gives it back.
+    """
+    for f in fields(config):
+        factory = f.metadata.get(_PRESET_FACTORY)
+        if factory is None:
+            continue
+        value = getattr(config, f.name)
+        if not hasattr(value, "_explicit"):
+            raise TypeError(f"{type(config).__name__}.{f.name}: {type(value).__name__} does not record its explicit "
+                            "fields (@records_explicit_fields), so its flags cannot be told from its defaults")
+        setattr(config, f.name, factory(**{name: getattr(value, name) for name in explicit_fields(value)}))
 
 
 def apply_preset(config: object, presets: Mapping[str, Mapping[str, object]], name: str, what: str) -> None:

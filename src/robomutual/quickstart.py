@@ -37,13 +37,12 @@ from robomutual.gap.report import fit_stats, write_report
 from robomutual.policy.configuration import PolicyConfig
 from robomutual.policy.data import GOAL_PAIRINGS
 from robomutual.policy.train import TrainConfig, train
-from robomutual.presets import explicit_fields
+from robomutual.presets import preset_field
 from robomutual.pretrain.train import (
-    PRETRAIN_IMAGE_SIZE,
     PRETRAIN_RECIPES,
     PretrainConfig,
-    keep_encoder_size,
     pretrain,
+    pretrain_encoder,
 )
 from robomutual.prompt_projection import ProjectionConfig
 from robomutual.runs import RunConfig, make_run_dir
@@ -113,7 +112,7 @@ class QuickstartConfig(RunConfig):
     image_size: int = 96
     # Processes that render demos and run evaluation episodes.
     workers: int = 2
-    encoder: EncoderConfig = field(default_factory=lambda: EncoderConfig(visual="resnet18", image_size=PRETRAIN_IMAGE_SIZE))
+    encoder: EncoderConfig = preset_field(pretrain_encoder)
     # DecisionNCE pretraining steps of the visual tower.
     pretrain_steps: int = 400
     # Frame pairs per pretraining step.
@@ -128,7 +127,7 @@ class QuickstartConfig(RunConfig):
     gap: GapConfig = field(default_factory=GapConfig)
     # `profile`, `head` and the head's `noise_samples` default to POLICY_PROFILE, POLICY_HEAD and HEAD_DEFAULTS here
     # (see __post_init__)
-    policy: PolicyConfig = field(default_factory=quickstart_policy)
+    policy: PolicyConfig = preset_field(quickstart_policy)
     # Policy training steps.
     policy_steps: int = 2500
     # Observations per policy training step (each with policy.noise_samples noise draws).
@@ -157,10 +156,7 @@ class QuickstartConfig(RunConfig):
     data_root: Path = Path("data")
 
     def __post_init__(self) -> None:
-        # draccus rebuilds `policy` from the --policy.* flags alone, so a flag such as --policy.bf16=false would
-        # drop the default factory's profile, head and noise draws: rebuild with the fields the caller set on top
-        self.policy = quickstart_policy(**{name: getattr(self.policy, name) for name in explicit_fields(self.policy)})
-        keep_encoder_size(self.encoder)
+        super().__post_init__()  # the --policy.* and --encoder.* flags on top of the quickstart's policy and encoder
         self.pretrain_bf16 = str(self.pretrain_bf16).lower()  # the command line's false arrives as 'False'
         if self.pretrain_bf16 not in ("auto", "true", "false"):
             raise InputError(f"pretrain_bf16={self.pretrain_bf16!r} must be auto, true or false")

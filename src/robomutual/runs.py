@@ -14,6 +14,7 @@ from pathlib import Path
 import draccus
 
 from robomutual.errors import InputError
+from robomutual.presets import rebuild_presets
 
 
 @dataclass
@@ -30,6 +31,10 @@ class RunConfig:
     threads: int | None = None
     # Seed of every random draw of the run; the same seed and flags reproduce it.
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        # first, so that a verb's own checks see its nested configs with their flags on top of its defaults
+        rebuild_presets(self)
 
 
 def make_run_dir(verb: str, cfg: RunConfig, now: dt.datetime | None = None) -> Path:

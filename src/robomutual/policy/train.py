@@ -225,10 +225,51 @@ def build_policy(cfg: TrainConfig, data: ChunkDataset, encoder: MultimodalEncode
     return model
 
 
-def train(cfg: TrainConfig) -> Path:
-    info = init_distributed()
-    configure_threads(cfg.threads)
-    seed_everything(cfg.seed)
+@dataclass
+class Resumed:
+    """What ``--resume`` continues: the checkpoint, its served policy, its training state and its config.json."""
+
+    checkpoint: Path
+    model: RoboMutualPolicy
+    state: dict
+    meta: dict
+
+    @property
+    def step(self) -> int:
+        return int(self.state["step"])
+
+
+@dataclass
+class RunInputs:
+    """What a training run reads before it makes its folder, each loaded and checked once (``resolve_inputs``)."""
+
+    embeddings: EmbeddingSet
+    encoder: MultimodalEncoder | None
+    resumed: Resumed | None
+
+
+def resume_from(cfg: TrainConfig, embeddings: EmbeddingSet) -> Resumed:
+    """The checkpoint ``cfg.resume`` names, refused where the command asks for another policy or other data keys."""
+    ckpt = resolve_checkpoint(cfg.resume)
+    check_resumed_policy(cfg.policy, checkpoint_policy_config(ckpt), cfg.resume)
+    if not meta_keys(ckpt).reads_like(cfg.keys):
+        raise InputError(f"--resume={cfg.resume}: the run read its dataset with {meta_keys(ckpt).describe()}, this "
+                         f"command with {cfg.keys.describe()}; pass the run's keys")
+    model, meta = load_policy(ckpt, expected_encoder=embeddings.encoder)
+    return Resumed(ckpt, model, load_training_state(ckpt), meta)
+
+
+def configure_views(pcfg: PolicyConfig, keys: DataKeys) -> None:
+    """A fresh policy reads the views the dataset keys name: a wrist view unless --keys.wrist=none."""
+    if "wrist_view" in explicit_fields(pcfg) and pcfg.wrist_view == keys.single_view:
+        raise InputError(f"--policy.wrist_view={pcfg.wrist_view} contradicts the dataset keys "
+                         f"({keys.describe()}): the views follow the keys; use --keys.wrist=none for one view")
+    pcfg.wrist_view = not keys.single_view
+
+
+def resolve_inputs(cfg: TrainConfig) -> RunInputs:
+    """Load what the run reads and settle ``cfg.policy`` once, before any folder is made: a resumed run takes its
+    checkpoint's policy config; a fresh one its frozen tower from the encoder and its views from the keys."""
     if not cfg.dataset or not cfg.embeddings:
         raise InputError("--dataset and --embeddings are required (episode folder and its `robomutual embed` file)")
     embeddings = EmbeddingSet.load(cfg.embeddings)
@@ -236,64 +277,78 @@ def train(cfg: TrainConfig) -> Path:
     if cfg.encoder_dir:
         encoder = MultimodalEncoder.load(cfg.encoder_dir)
         embeddings.encoder.require_same(encoder.identity, f"the encoder in {cfg.encoder_dir}")
-    if not cfg.resume:
-        configure_frozen_tower(cfg.policy, encoder)
-    else:  # refused before a run folder is made
-        check_resumed_policy(cfg.policy, checkpoint_policy_config(resolve_checkpoint(cfg.resume)), cfg.resume)
-    run_dir = shared_run_dir(lambda: make_run_dir("train", cfg), info)
-
-    start_step, state, resumed_meta = 0, None, None
+    resumed = None
     if cfg.resume:
-        ckpt = resolve_checkpoint(cfg.resume)
-        model, resumed_meta = load_policy(ckpt, expected_encoder=embeddings.encoder)
-        state = load_training_state(ckpt)
-        start_step = int(state["step"])
-        cfg.policy = model.cfg
+        resumed = resume_from(cfg, embeddings)
+        cfg.policy = resumed.model.cfg
+    else:
+        configure_frozen_tower(cfg.policy, encoder)
+        configure_views(cfg.policy, cfg.keys)
+    return RunInputs(embeddings, encoder, resumed)
+
+
+def training_model(cfg: TrainConfig, inputs: RunInputs, data: ChunkDataset, device: torch.device,
+                   progress: bool) -> tuple[RoboMutualPolicy, RoboMutualPolicy | None]:
+    """The model the optimizer steps and its EMA copy (None without EMA): fresh, or the resumed checkpoint's (whose
+    saved weights are the EMA's when it trained with one, its raw weights kept in the training state)."""
+    resumed = inputs.resumed
+    served = None
+    if resumed is None:
+        model = build_policy(cfg, data, inputs.encoder)
+    else:
+        model = resumed.model
+        if resumed.state.get("raw_model") is not None:
+            served = {k: v.clone() for k, v in model.state_dict().items()}
+            model.load_state_dict(resumed.state["raw_model"])
+    model.to(device).train()
+    if cfg.policy.channels_last:
+        model.to(memory_format=torch.channels_last)
+    if model.tower is not None:
+        cache_frozen_features(model, data, resumed is None, device, progress)
+    ema = copy.deepcopy(model).eval() if cfg.ema > 0 else None
+    if ema is not None and served is not None:
+        ema.load_state_dict(served)
+    return model, ema
+
+
+def optimization(cfg: TrainConfig, model: RoboMutualPolicy, device: torch.device, resumed: Resumed | None
+                 ) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LRScheduler]:
+    """AdamW over the trainable parameters with warm-up and cosine decay, restored from a resumed run's state."""
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=device.type == "cpu" or None)
+    min_ratio = cfg.min_lr / cfg.lr
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda s: warmup_cosine(s, cfg.steps, cfg.warmup_steps, min_ratio))
+    if resumed is not None:
+        optimizer.load_state_dict(resumed.state["optimizer"])
+        scheduler.load_state_dict(resumed.state["scheduler"])
+        torch.set_rng_state(resumed.state["rng"]["torch"])
+    return optimizer, scheduler
+
+
+def train(cfg: TrainConfig) -> Path:
+    info = init_distributed()
+    configure_threads(cfg.threads)
+    seed_everything(cfg.seed)
+    inputs = resolve_inputs(cfg)  # every refusal comes before the run folder is made
+    embeddings, resumed = inputs.embeddings, inputs.resumed
+    if cfg.batch_size % info.world:
+        raise InputError(f"batch_size={cfg.batch_size} must be divisible by the number of processes ({info.world})")
     warn_if_emulated_bf16(cfg.policy.bf16, info.device)
-    if cfg.resume and not meta_keys(ckpt).reads_like(cfg.keys):
-        raise InputError(f"--resume={cfg.resume}: the run read its dataset with {meta_keys(ckpt).describe()}, this "
-                         f"command with {cfg.keys.describe()}; pass the run's keys")
-    if not cfg.resume:
-        if "wrist_view" in explicit_fields(cfg.policy) and cfg.policy.wrist_view == cfg.keys.single_view:
-            raise InputError(f"--policy.wrist_view={cfg.policy.wrist_view} contradicts the dataset keys "
-                             f"({cfg.keys.describe()}): the views follow the keys; use --keys.wrist=none for one view")
-        cfg.policy.wrist_view = not cfg.keys.single_view
+    run_dir = shared_run_dir(lambda: make_run_dir("train", cfg), info)
     # every process writes its own copy of the frame files: right where ranks share no disk, N copies on one node
     store_dir = run_dir / f"frame_store_rank{info.rank}"
     try:
         data = ChunkDataset.load(cfg.dataset, embeddings, cfg.policy.chunk, cfg.policy.image_size, cfg.keys,
                                  cfg.frame_store, store_dir)
-        labelled = label_training_demos(cfg, data, resumed_meta, info.is_main)
-        served = None  # the checkpoint's served weights: the EMA's, when it trained with EMA
-        if state is None:
-            model = build_policy(cfg, data, encoder)
-        elif state.get("raw_model") is not None:
-            served = {k: v.clone() for k, v in model.state_dict().items()}
-            model.load_state_dict(state["raw_model"])
-        model.to(info.device).train()
-        if cfg.policy.channels_last:
-            model.to(memory_format=torch.channels_last)
-        if model.tower is not None:
-            cache_frozen_features(model, data, state is None, info.device, cfg.progress and info.is_main)
-        ema = copy.deepcopy(model).eval() if cfg.ema > 0 else None
-        if ema is not None and served is not None:
-            ema.load_state_dict(served)
+        labelled = label_training_demos(cfg, data, resumed.meta if resumed else None, info.is_main)
+        model, ema = training_model(cfg, inputs, data, info.device, cfg.progress and info.is_main)
         net = torch.nn.parallel.DistributedDataParallel(model) if info.enabled else model
-        params = [p for p in model.parameters() if p.requires_grad]
-        optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay,
-                                      fused=info.device.type == "cpu" or None)
-        min_ratio = cfg.min_lr / cfg.lr
-        scheduler = torch.optim.lr_scheduler.LambdaLR(
-            optimizer, lambda s: warmup_cosine(s, cfg.steps, cfg.warmup_steps, min_ratio))
-        if state is not None:
-            optimizer.load_state_dict(state["optimizer"])
-            scheduler.load_state_dict(state["scheduler"])
-            torch.set_rng_state(state["rng"]["torch"])
+        optimizer, scheduler = optimization(cfg, model, info.device, resumed)
+        start_step = resumed.step if resumed else 0
 
         loggers = Loggers(run_dir, cfg.name, asdict(cfg), cfg.tensorboard, cfg.wandb, info.is_main)
         progress = TrainingProgress("train", cfg.steps, start_step, cfg.log_every, loggers, cfg.progress and info.is_main)
-        if cfg.batch_size % info.world:
-            raise InputError(f"batch_size={cfg.batch_size} must be divisible by the number of processes ({info.world})")
         local_batch = cfg.batch_size // info.world
         step = start_step
 

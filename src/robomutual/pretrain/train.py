@@ -36,7 +36,7 @@ from robomutual.distributed import DistInfo, gather_with_grad, init_distributed,
 from robomutual.encoders.multimodal import EncoderConfig, MultimodalEncoder
 from robomutual.envs.scenes import metaworld_scenes
 from robomutual.errors import InputError
-from robomutual.presets import apply_preset, explicit_fields, records_explicit_fields
+from robomutual.presets import apply_preset, preset_field, records_explicit_fields
 from robomutual.pretrain.losses import decisionnce_p_loss, decisionnce_t_loss
 from robomutual.pretrain.pairs import FramePairDataset, StepBatchSampler
 from robomutual.runs import RunConfig, make_run_dir
@@ -47,11 +47,9 @@ from robomutual.training import Loggers, TrainingProgress, warmup_cosine
 PRETRAIN_IMAGE_SIZE = 64
 
 
-def keep_encoder_size(encoder: EncoderConfig, size: int = PRETRAIN_IMAGE_SIZE) -> None:
-    """draccus rebuilds a nested ``encoder`` from its --encoder.* flags alone, so ``--encoder.visual=resnet34`` would
-    drop a verb's 64 px default for EncoderConfig's own 96: put it back unless --encoder.image_size was given."""
-    if "image_size" not in explicit_fields(encoder):
-        encoder.image_size = size
+def pretrain_encoder(**given: object) -> EncoderConfig:
+    """The encoder pretraining builds by default (resnet18 at PRETRAIN_IMAGE_SIZE), under the fields ``given``."""
+    return EncoderConfig(**{"visual": "resnet18", "image_size": PRETRAIN_IMAGE_SIZE, **given})
 
 
 # The loss and augmentation fields each --recipe sets (unless the flag is given).
@@ -81,7 +79,8 @@ class PretrainConfig(RunConfig):
     # scratch (what works from random init) | decisionnce (DecisionNCE's settings): sets the six fields marked
     # "recipe" below unless their flag is given; the defaults shown are scratch's
     recipe: str = "scratch"
-    encoder: EncoderConfig = field(default_factory=lambda: EncoderConfig(visual="resnet18", image_size=PRETRAIN_IMAGE_SIZE))
+    # --encoder.* flags are set on top of pretrain_encoder's 64 px, not EncoderConfig's own 96 (presets.preset_field)
+    encoder: EncoderConfig = preset_field(pretrain_encoder)
     # t: DecisionNCE-T (embedding difference vs instruction) | p: DecisionNCE-P (difference of cosines)
     loss: str = "t"
     # recipe. The (initial) logit scale: DecisionNCE's fixed 100 suits a CLIP initialisation; from random init a
@@ -145,8 +144,8 @@ class PretrainConfig(RunConfig):
     progress: bool = True
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         apply_preset(self, PRETRAIN_RECIPES, self.recipe, "recipe")
-        keep_encoder_size(self.encoder)
         if self.loss not in ("t", "p"):
             raise InputError(f"loss={self.loss!r} must be 't' (DecisionNCE-T) or 'p' (DecisionNCE-P)")
         if not 0 < self.logit_scale <= 100:
