@@ -84,7 +84,7 @@ def embed_dataset(encoder: MultimodalEncoder, dataset: str | Path, paraphrases: 
     return EmbeddingSet(
         visual=torch.cat(goals).float().cpu(), visual_task=torch.tensor([task_index[r.task] for r in refs]),
         text=text_emb.float().cpu(), text_task=torch.tensor(text_task), task_names=task_names, instructions=texts,
-        encoder=encoder.identity, visual_episode=[f"{Path(r.path).name}:{r.demo}" for r in refs],
+        encoder=encoder.identity, visual_episode=[r.name for r in refs],
         text_is_canonical=canonical, visual_fingerprint=fingerprints)
 
 

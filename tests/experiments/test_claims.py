@@ -8,17 +8,13 @@ import numpy as np
 import pytest
 from scipy.stats import t as student_t
 
+from robomutual.experiments.claim_data import Claim, Episodes
+from robomutual.experiments.claim_stats import FAILS, HOLDS, UNCLEAR, difference_interval
 from robomutual.experiments.claims import (
-    FAILS,
-    HOLDS,
-    UNCLEAR,
-    Claim,
-    Episodes,
     check_claim,
     check_claims,
     collect,
     condition_intervals,
-    difference_interval,
     paper_claims,
 )
 
@@ -246,7 +242,7 @@ def test_the_kept_fraction_claim_tests_what_the_prompt_buys_over_blind(tmp_path)
 def test_p_values_agree_with_the_intervals_and_holm_adjusts_them():
     from scipy.stats import norm, ttest_rel
 
-    from robomutual.experiments.claims import holm
+    from robomutual.experiments.claim_stats import holm
 
     rng = np.random.default_rng(0)
     seeds_decided = floor_decided = 0
@@ -285,7 +281,7 @@ def test_pooling_a_family_uses_the_two_way_residual_of_its_arms():
     """A control and three ablations on 3 seeds: the pooled variance of a difference is 2 s^2, s^2 the residual
     of the additive arm + seed model over all four arms, with (4 - 1)(3 - 1) = 6 df (independent formula below);
     summing the claims' own squared deviations would reuse the control arm once per claim."""
-    from robomutual.experiments.claims import pool_family
+    from robomutual.experiments.claim_stats import pool_family
 
     control = _episodes([[0.60] * 5, [0.70] * 5, [0.50] * 5], n=1000)
     arms = [_episodes([[r] * 5 for r in rates], n=1000) for rates in ((0.50, 0.62, 0.41), (0.58, 0.66, 0.52),
@@ -306,7 +302,7 @@ def test_pooling_a_family_uses_the_two_way_residual_of_its_arms():
 
 
 def test_dunnett_with_one_comparison_is_the_t_test_and_adjusts_between_raw_and_bonferroni():
-    from robomutual.experiments.claims import dunnett
+    from robomutual.experiments.claim_stats import dunnett
 
     one = [{"statistic": 5.0, "pooled": {"se": 2.0}}]
     dunnett(one, df=9)
@@ -338,7 +334,7 @@ def test_a_verdict_needs_its_family_adjusted_p_below_5_percent_and_the_gate_read
 def test_many_to_one_p_is_scipys_dunnett_on_a_one_way_layout():
     from scipy.stats import dunnett as scipy_dunnett
 
-    from robomutual.experiments.claims import many_to_one_p
+    from robomutual.experiments.claim_stats import many_to_one_p
 
     rng = np.random.default_rng(3)
     for k, n in ((2, 4), (3, 5), (5, 3)):

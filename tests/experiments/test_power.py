@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.stats import t as student_t
 
-from robomutual.experiments.claims import Claim, Episodes
+from robomutual.experiments.claim_data import Claim, Episodes
 from robomutual.experiments.power import cheapest_design, power, seed_spread
 
 

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from robomutual.data.demo import Demo
 from robomutual.encoders.identity import EncoderIdentity
 from robomutual.errors import InputError
 from robomutual.gap.checks import check_embeddings
@@ -40,6 +41,12 @@ def demo_fingerprint(first_frame: np.ndarray, last_frame: np.ndarray, actions: n
         digest.update(f"{array.dtype.str}{array.shape}".encode())  # so that equal bytes of another shape differ
         digest.update(array.tobytes())
     return f"T{len(actions)}:{digest.hexdigest()[:24]}"
+
+
+def fingerprint_of(demo: Demo) -> str:
+    """``demo_fingerprint`` of a demo not yet decoded: only its first and last agent-view frames are read."""
+    frames = demo.frames("agent", [0, demo.length - 1])
+    return demo_fingerprint(frames[0], frames[-1], demo.actions())
 
 
 @dataclass

@@ -32,6 +32,11 @@ class EpisodeRef:
     file_instruction: str
     keys: DataKeys = DEFAULT_KEYS  # how the demo is read (cameras, state, action, instruction, orientation)
 
+    @property
+    def name(self) -> str:
+        """``<file>:<demo>``: the demo's name in embedding files, goal banks and prompt checks."""
+        return f"{Path(self.path).name}:{self.demo}"
+
 
 # Demos opened in this process, by (source, name, keys): index entries are plain data (picklable into workers),
 # and each process re-opens a source the first time it needs it.

@@ -12,7 +12,7 @@ import json
 import sys
 from pathlib import Path
 
-from robomutual.data.embeddings import EmbeddingSet, demo_fingerprint
+from robomutual.data.embeddings import EmbeddingSet, fingerprint_of
 from robomutual.data.episodes import demo_for, index_episodes
 from robomutual.data.keys import DataKeys
 from robomutual.errors import InputError
@@ -20,12 +20,7 @@ from robomutual.errors import InputError
 
 def prompt_fingerprints(prompt_dataset: str | Path, keys: DataKeys) -> dict[str, str]:
     """demo name (file:demo) -> fingerprint of every demo of ``prompt_dataset`` (two frames and the actions each)."""
-    out = {}
-    for ref in index_episodes(prompt_dataset, keys):
-        demo = demo_for(ref)
-        frames = demo.frames("agent", [0, demo.length - 1])
-        out[f"{Path(ref.path).name}:{ref.demo}"] = demo_fingerprint(frames[0], frames[-1], demo.actions())
-    return out
+    return {ref.name: fingerprint_of(demo_for(ref)) for ref in index_episodes(prompt_dataset, keys)}
 
 
 def training_fingerprints(checkpoint: str | Path) -> set[str] | None:

@@ -20,7 +20,8 @@ import numpy as np
 
 from robomutual.errors import InputError
 from robomutual.experiments.aggregate import Aggregate, aggregate
-from robomutual.experiments.claims import Episodes, check_claims, collect, condition_intervals
+from robomutual.experiments.claim_data import Episodes
+from robomutual.experiments.claims import check_claims, collect, condition_intervals
 from robomutual.runs import RunConfig
 
 CONDITIONS = ("visual->text", "visual->visual", "visual->paraphrase", "visual->blind", "text->visual", "text->text",

@@ -7,7 +7,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from robomutual.data.embeddings import EmbeddingSet
+from robomutual.data.embeddings import EmbeddingSet, fingerprint_of
 from robomutual.data.episodes import demo_for, index_episodes
 from robomutual.encoders.identity import EncoderIdentity
 from robomutual.errors import IncompatibleError, InputError
@@ -36,10 +36,8 @@ def rebuild_goal_bank(checkpoint: str | Path) -> Path:
     refs = index_episodes(dataset, keys)
     rows = demo_embedding_rows(refs, embeddings, dataset)
     for ref, (goal_row, _) in zip(refs, rows, strict=True):
-        demo = demo_for(ref)
         # the fingerprint reads the first and last frames only: the others are not decoded
-        check_fingerprint(demo.frames("agent", [0, demo.length - 1]), demo.actions(), embeddings, goal_row,
-                          f"{Path(ref.path).name}:{ref.demo}", dataset, keys)
+        check_fingerprint(fingerprint_of(demo_for(ref)), embeddings, goal_row, ref.name, dataset, keys)
     return GoalBank.from_rows(embeddings, rows).save(checkpoint)
 
 

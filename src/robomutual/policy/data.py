@@ -12,6 +12,7 @@ those features instead of the images.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -76,7 +77,7 @@ def demo_embedding_rows(refs: list[EpisodeRef], embeddings: EmbeddingSet, datase
             canonical.setdefault(embeddings.task_names[task], i)
     rows = []
     for ref in refs:
-        key = f"{Path(ref.path).name}:{ref.demo}"
+        key = ref.name
         if key not in row_of:
             raise IncompatibleError(f"demo {key} has no visual goal in the embedding file; run `robomutual embed "
                                     f"--dataset={dataset}` with the policy's encoder")
@@ -88,10 +89,10 @@ def demo_embedding_rows(refs: list[EpisodeRef], embeddings: EmbeddingSet, datase
     return rows
 
 
-def check_fingerprint(agent_frames: np.ndarray, actions: np.ndarray, embeddings: EmbeddingSet, goal_row: int,
-                      key: str, dataset: str | Path, keys: DataKeys) -> None:
-    """Refuse a demo that is not the one the embedding file embedded under its name (``demo_fingerprint``)."""
-    if demo_fingerprint(agent_frames[0], agent_frames[-1], actions) != embeddings.visual_fingerprint[goal_row]:
+def check_fingerprint(fingerprint: str, embeddings: EmbeddingSet, goal_row: int, key: str, dataset: str | Path,
+                      keys: DataKeys) -> None:
+    """Refuse a demo (its ``demo_fingerprint``) that is not the one the embedding file embedded under its name."""
+    if fingerprint != embeddings.visual_fingerprint[goal_row]:
         raise IncompatibleError(f"demo {key} of {dataset} is not the demo the embedding file embedded under "
                                 "that name (its length, first/last frame or actions differ): the embeddings "
                                 "come from another dataset, or were made with other dataset keys (this read: "
@@ -137,7 +138,7 @@ class ChunkDataset:
         refs = index_episodes(dataset, keys)
         rows = demo_embedding_rows(refs, embeddings, dataset)
         agent, wrist, state, actions, chunk_rows, frame_demo, goal_rows, text_rows, tasks = ([] for _ in range(9))
-        names = [f"{Path(ref.path).name}:{ref.demo}" for ref in refs]
+        names = [ref.name for ref in refs]
         has_instruction = [bool(ref.instruction.strip()) for ref in refs]
         if frame_store == "disk":  # appended demo by demo: the lists below then never hold frames
             views = ("agent",) if keys.single_view else ("agent", "wrist")
@@ -146,13 +147,14 @@ class ChunkDataset:
             lambda view, frames: (agent if view == "agent" else wrist).append(frames))
         offset = 0
         for d, (ref, (goal_row, text_row)) in enumerate(zip(refs, rows, strict=True)):
-            key = f"{Path(ref.path).name}:{ref.demo}"
+            key = ref.name
             demo = demo_for(ref)
             if not keys.single_view and "wrist" not in demo.cameras:
                 raise InputError(f"{ref.path}:{ref.demo} has no wrist camera (read with {keys.describe()}); name it "
                                  "with --keys.wrist=<key>, or pass --keys.wrist=none to train a single-view policy")
             agent_frames = demo.frames("agent")
-            check_fingerprint(agent_frames, demo.actions(), embeddings, goal_row, key, dataset, keys)
+            check_fingerprint(demo_fingerprint(agent_frames[0], agent_frames[-1], demo.actions()), embeddings,
+                              goal_row, key, dataset, keys)
             store("agent", _resize_uint8(agent_frames, image_size))
             del agent_frames
             if not keys.single_view:
@@ -223,18 +225,31 @@ class ChunkDataset:
         """Rows of the frames at steps < ``early`` of every demo."""
         return torch.nonzero(self.frame_step < early).flatten()
 
+    @functools.cached_property
+    def demos_of_task(self) -> dict[str, list[int]]:
+        """Task -> its demos' indices, in dataset order (the demos never change after loading)."""
+        out: dict[str, list[int]] = {}
+        for d, task in enumerate(self.demo_task):
+            out.setdefault(task, []).append(d)
+        return out
+
+    @functools.cached_property
+    def _task_groups(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """demos_of_task as tensors for drawing many at once: each demo's task number (tasks sorted), the demos
+        grouped task by task, each group's size and its start in that order."""
+        groups = [self.demos_of_task[task] for task in sorted(self.demos_of_task)]
+        task_of = torch.empty(len(self.demo_task), dtype=torch.long)
+        for number, group in enumerate(groups):
+            task_of[group] = number
+        count = torch.tensor([len(group) for group in groups])
+        return task_of, torch.tensor([d for group in groups for d in group]), count, torch.cumsum(count, 0) - count
+
     def same_task_demos(self, demos: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """For each of ``demos``, a demo of the same task drawn uniformly (the demo itself included)."""
-        if getattr(self, "_task_order", None) is None:
-            names = sorted(set(self.demo_task))
-            task_of = torch.tensor([names.index(t) for t in self.demo_task])
-            self._demo_task_index = task_of
-            self._task_order = torch.argsort(task_of, stable=True)  # demos grouped task by task
-            self._task_count = torch.bincount(task_of, minlength=len(names))
-            self._task_start = torch.cumsum(self._task_count, 0) - self._task_count
-        task = self._demo_task_index[demos]
-        draw = (torch.rand(len(demos), generator=generator) * self._task_count[task]).long()
-        return self._task_order[self._task_start[task] + torch.minimum(draw, self._task_count[task] - 1)]
+        task_of, order, count, start = self._task_groups
+        task = task_of[demos]
+        draw = (torch.rand(len(demos), generator=generator) * count[task]).long()
+        return order[start[task] + torch.minimum(draw, count[task] - 1)]
 
     def batch(self, indices: torch.Tensor, modality: str, generator: torch.Generator | None = None,
               goal_pairing: str = "own") -> dict:

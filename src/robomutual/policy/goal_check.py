@@ -35,18 +35,10 @@ def sibling_tasks(data: ChunkDataset) -> dict[str, str]:
     return {t: tasks[int(dist[i].argmin())] for i, t in enumerate(tasks)}
 
 
-def demos_by_task(data: ChunkDataset) -> dict[str, list[int]]:
-    """Task -> its demos' indices, in dataset order."""
-    out: dict[str, list[int]] = {}
-    for d, task in enumerate(data.demo_task):
-        out.setdefault(task, []).append(d)
-    return out
-
-
 def sibling_demos(data: ChunkDataset, siblings: dict[str, str], demos: list[int], rng: np.random.Generator
                   ) -> list[int]:
     """For each demo of ``demos``, one demo of its sibling task, drawn from ``rng`` (the goal a wrong prompt gives)."""
-    demos_of = demos_by_task(data)
+    demos_of = data.demos_of_task
     return [int(rng.choice(demos_of[siblings[data.demo_task[d]]])) for d in demos]
 
 
@@ -66,7 +58,7 @@ class GoalCheck:
         own_demos = data.frame_demo[self.indices].tolist()
         self.sibling_goal = data.goal_embeddings(torch.tensor(sibling_demos(data, self.siblings, own_demos, rng)),
                                                  self.modality)
-        demos_of = demos_by_task(data)
+        demos_of = data.demos_of_task
         # another demo of the same task where the task has one (else the demo itself)
         same_task = [int(rng.choice([o for o in demos_of[data.demo_task[d]] if o != d] or [d])) for d in own_demos]
         self.task_goal = data.goal_embeddings(torch.tensor(same_task), self.modality)
