@@ -170,6 +170,22 @@ def test_a_labelled_train_is_partially_labelled_training_with_its_fraction():
             parse_grid({"name": "g", "cells": [{"train": bad, "eval": "text"}]})
 
 
+def test_eval_variants_are_the_wrong_control_and_projection_of_the_same_policy():
+    from robomutual.experiments.plan import cell_eval_config
+
+    grid = parse_grid({"name": "g", "cells": [{"train": "visual", "eval": ["text", "text:bank", "paraphrase:paired",
+                                                                           "visual:wrong", "blind"]}]})
+    configs = {c.eval: cell_eval_config(grid, c, policy="p") for c in grid.cells}
+    got = {ev: (cfg.prompt, cfg.control, cfg.projection.mode) for ev, cfg in configs.items()}
+    assert got == {"text": ("text", "matched", "none"), "text:bank": ("text", "matched", "bank"),
+                   "paraphrase:paired": ("paraphrase", "matched", "paired"), "visual:wrong": ("visual", "wrong", "none"),
+                   "blind": ("visual", "blind", "none")}
+    assert len({c.training_id for c in grid.cells}) == 1  # the variants need no policy of their own
+    for bad in ("blind:bank", "text:nearest", "text:", "audio"):
+        with pytest.raises(InputError, match=re.escape(f"eval={bad!r}")):
+            parse_grid({"name": "g", "cells": [{"eval": bad}]})
+
+
 SHIPPED_GRIDS = sorted(Path(__file__).resolve().parents[2].glob("grids/*.toml")) + \
     sorted(Path(__file__).resolve().parents[2].glob("examples/grids/*.toml"))
 

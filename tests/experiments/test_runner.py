@@ -203,3 +203,30 @@ def test_the_stages_embed_on_the_device_the_runner_resolves(tiny_data, tmp_path,
             run()
         assert asked[-1:] == ["cuda:3"] and seen[-1:] == [{"meta"}], (stage, asked, seen)
     assert len(seen) == len(stages)
+
+
+def test_added_eval_variants_run_with_the_kept_policy_and_reach_the_report(tmp_path, monkeypatch):
+    """Cells added to a grid as projected prompts or a wrong control are evaluated with the finished cell's policy
+    (no training: it would fail here), with the projection or control their name says, and reported beside it."""
+    grid = tmp_path / "tiny.toml"
+    grid.write_text(TINY_GRID.format(data=tmp_path / "data"))
+    out = tmp_path / "grid"
+    run = ["experiment", str(grid), f"--output_dir={out}", "--progress=false", "--threads=1",
+           "--only=ambiguous/robomutual/train-visual/*/seed-0"]
+    assert main(run) == 0
+    grid.write_text(grid.read_text() + '\n[[cells]]\ntrain = "visual"\neval = ["text:bank", "visual:wrong"]\n'
+                    'method = "robomutual"\n')
+    from robomutual.experiments import runner as runner_module
+
+    def train_again(cfg):
+        raise AssertionError("the policy was trained again instead of kept")
+
+    monkeypatch.setattr(runner_module, "train", train_again)
+    assert main(run) == 0
+    cells = out / "cells" / "ambiguous" / "robomutual" / "train-visual"
+    saved = {ev: json.loads((cells / f"eval-{ev}" / "seed-0" / "eval" / "config.json").read_text())["config"]
+             for ev in ("text", "text:bank", "visual:wrong")}
+    assert [(c["prompt"], c["control"], c["projection"]["mode"]) for c in saved.values()] == [
+        ("text", "matched", "none"), ("text", "matched", "bank"), ("visual", "wrong", "none")]
+    report = (out / "report.md").read_text()
+    assert "visual -> text:bank" in report and "visual -> visual:wrong" in report

@@ -64,6 +64,22 @@ def train_fields(train: str) -> dict[str, object]:
                      "keep their instruction, 0-1> (e.g. labelled:0.1)")
 # blind: the control without a prompt (the policy's learned null goal, or a zero goal without goal dropout)
 EVAL_MODALITIES = ("visual", "text", "paraphrase", "blind")
+# A prompt may carry a variant, evaluated with the cell's trained policy (no retraining): "<prompt>:wrong", the wrong
+# control (the prompt of another task of the same family), or "<prompt>:bank" / "<prompt>:paired", the prompt
+# projected onto the policy's training goals (robomutual.policy.goal_bank; ProjectionConfig.mode)
+EVAL_VARIANTS = ("wrong", "bank", "paired")
+
+
+def eval_fields(ev: str) -> dict[str, str]:
+    """The EvalConfig fields of a cell's ``eval`` (see EVAL_MODALITIES, EVAL_VARIANTS): prompt, control, projection."""
+    if ev == "blind":
+        return {"prompt": "visual", "control": "blind", "projection": "none"}
+    prompt, _, variant = ev.partition(":")
+    if prompt in EVAL_MODALITIES and prompt != "blind" and (variant in EVAL_VARIANTS or ev == prompt):
+        return {"prompt": prompt, "control": "wrong" if variant == "wrong" else "matched",
+                "projection": variant if variant in ("bank", "paired") else "none"}
+    raise InputError(f"eval={ev!r} is not one of {EVAL_MODALITIES}, or visual|text|paraphrase:<variant> with a "
+                     f"variant of {EVAL_VARIANTS} (e.g. text:bank, visual:wrong)")
 # 8 corpus tasks in neither the `ambiguous` nor the `mt10` suite: the narrow encoder's whole corpus
 NARROW_TASKS = ("button-press", "coffee-button", "dial-turn", "hammer", "lever-pull", "plate-slide", "sweep",
                 "shelf-place")
@@ -322,8 +338,10 @@ def parse_grid(data: dict, source: Path | None = None) -> Grid:
                 train_fields(train)
             except InputError as exc:
                 raise InputError(f"{bw}: {exc}") from None
-            if ev not in EVAL_MODALITIES:
-                raise InputError(f"{bw}: eval={ev!r} is not one of {EVAL_MODALITIES}")
+            try:
+                eval_fields(ev)
+            except InputError as exc:
+                raise InputError(f"{bw}: {exc}") from None
             if name not in methods:
                 raise InputError(f"{bw}: unknown method {name!r}; known: {sorted(methods)} "
                                  "(or define it under [methods.<name>])")

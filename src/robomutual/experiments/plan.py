@@ -17,12 +17,9 @@ from pathlib import Path
 
 from robomutual.errors import InputError
 from robomutual.eval.run import EvalConfig
-from robomutual.experiments.grid import Cell, Grid, train_fields
+from robomutual.experiments.grid import Cell, Grid, eval_fields, train_fields
 from robomutual.policy.configuration import PolicyConfig
-
-# what an evaluated prompt is, in `robomutual eval`'s terms (the runner uses the same table)
-PROMPT_OF_EVAL = {"visual": ("visual", "matched"), "text": ("text", "matched"),
-                  "paraphrase": ("paraphrase", "matched"), "blind": ("visual", "blind")}
+from robomutual.prompt_projection import ProjectionConfig
 
 
 @dataclass(frozen=True)
@@ -79,8 +76,9 @@ def cell_policy_config(grid: Grid, cell: Cell) -> PolicyConfig:
 def cell_eval_config(grid: Grid, cell: Cell, **run: object) -> EvalConfig:
     """How a cell is evaluated (the grid's [eval] for its suite, prompt, control and seed); ``run``: the paths and
     settings of this run (policy, prompt_dataset, output_dir, ...)."""
-    prompt, control = PROMPT_OF_EVAL[cell.eval]
-    return EvalConfig(suite=cell.suite, tasks=grid.data.tasks, prompt=prompt, control=control,
+    fields = eval_fields(cell.eval)  # what the evaluated prompt is, in `robomutual eval`'s terms
+    return EvalConfig(suite=cell.suite, tasks=grid.data.tasks, prompt=fields["prompt"], control=fields["control"],
+                      projection=ProjectionConfig(mode=fields["projection"]),
                       episodes=cell_episodes(grid, cell), max_steps=grid.eval.max_steps, early_stop=grid.eval.early_stop,
                       image_size=grid.eval.image_size or grid.data.image_size, execution=grid.eval.execution,
                       workers=grid.eval.workers, seed=cell.seed, **run)

@@ -9,6 +9,7 @@ each of the paper's claims whether it holds, from the interval of its difference
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,14 +20,23 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from robomutual.errors import InputError
+from robomutual.experiments import label_sweep
 from robomutual.experiments.aggregate import Aggregate, aggregate
 from robomutual.experiments.claim_data import Episodes
 from robomutual.experiments.claims import check_claims, collect, condition_intervals
+from robomutual.experiments.grid import LABELLED_PREFIX
 from robomutual.runs import RunConfig
 
 CONDITIONS = ("visual->text", "visual->visual", "visual->paraphrase", "visual->blind", "text->visual", "text->text",
               "text->paraphrase", "text->blind")
 MAIN_METHODS = ("robomutual", "narrow", "synthetic", "no_collapse")
+
+
+def conditions_of(keys: Iterable[tuple[str, str, str, str]], suite: str) -> list[str]:
+    """The suite's train->eval conditions in the report's order: CONDITIONS first, then the others measured (projected
+    prompts, wrong controls) by train and eval. Partially labelled trains have their own section (label_sweep)."""
+    measured = {f"{k[2]}->{k[3]}" for k in keys if k[0] == suite and not k[2].startswith(LABELLED_PREFIX)}
+    return [c for c in CONDITIONS if c in measured] + sorted(measured - set(CONDITIONS))
 
 
 @dataclass
@@ -70,7 +80,7 @@ def _panel(ax, aggs: dict, suite: str, methods: list[tuple[str, str]], title: st
     """
     present = [(m, label) for m, label in methods if any(k[0] == suite and k[1] == m for k in aggs)]
     compared = [m for m, _ in present if m != reference]
-    conditions = [c for c in CONDITIONS if any((suite, m, *c.split("->")) in aggs for m in compared)]
+    conditions = [c for c in conditions_of(aggs, suite) if any((suite, m, *c.split("->")) in aggs for m in compared)]
     if not compared or not conditions:
         ax.set_visible(False)
         return []
@@ -155,7 +165,8 @@ def _fmt(a: Aggregate | None, interval: tuple | None) -> str:
 
 
 def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str], intervals: dict,
-             claims: list[dict], episodes: dict[tuple[str, str, str, str], Episodes]) -> str:
+             claims: list[dict], episodes: dict[tuple[str, str, str, str], Episodes],
+             sweep_lines: list[str] = ()) -> str:
     sources = sorted((root / "grid_source").glob("*")) if (root / "grid_source").is_dir() else []
     timing_path = root / "timing.json"
     sessions = json.loads(timing_path.read_text())["sessions"] if timing_path.is_file() else []
@@ -169,7 +180,7 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
              f"Success: mean over tasks of the success rate {_protocol_words(results)}, then mean ± standard "
              "deviation over seeds [95% t-interval over seeds] (n = seeds).", ""]
     for suite in sorted({k[0] for k in aggs}):
-        conditions = [c for c in CONDITIONS if any(k[0] == suite and f"{k[2]}->{k[3]}" == c for k in aggs)]
+        conditions = conditions_of(aggs, suite)
         lines += [f"## {suite}", "", "| method | " + " | ".join(c.replace("->", " -> ") for c in conditions) + " |",
                   "|---|" + "---|" * len(conditions)]
         for method in sorted({k[1] for k in aggs if k[0] == suite}, key=lambda m: (m not in MAIN_METHODS, m)):
@@ -231,6 +242,7 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
                       for c in undecided]
     else:
         lines.append("No claim of the paper has both of its sides in this grid.")
+    lines += list(sweep_lines)  # a labelled-fraction sweep's table and answer (label_sweep), where the grid has one
     lines += _per_task_section(episodes)
     lines += ["", "## Cells", "", "Wall time per cell as it happened: training (shared by the cells of one policy, "
               "counted once per policy in the total) and evaluation, and the CPU the cell finished on (\"not recorded\": a "
@@ -321,11 +333,12 @@ def write_report(root: str | Path) -> Path:
     intervals = condition_intervals(episodes)
     claims = check_claims(episodes)
     figures = write_figures(aggs, root, intervals)
+    sweep_lines, _ = label_sweep.section(episodes, intervals, root)
     (root / "results.json").write_text(json.dumps({
         "aggregates": [{**a.to_dict(), "ci95": intervals[k][1]} for k, a in aggs.items()],
         "claims": claims, "cells": results}, indent=2) + "\n")
     path = root / "report.md"
-    path.write_text(markdown(root, results, aggs, figures, intervals, claims, episodes))
+    path.write_text(markdown(root, results, aggs, figures, intervals, claims, episodes, sweep_lines))
     return path
 
 
