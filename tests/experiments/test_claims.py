@@ -226,6 +226,30 @@ def test_a_cross_modal_claim_is_gated_by_the_cross_modal_control(tmp_path):
     assert "text prompts of policies trained on visual" in transfer["test"]
 
 
+def test_projected_prompts_are_claimed_beside_the_prompt_as_it_is_and_gated_by_their_own_blind_control(tmp_path):
+    """Text as it is at 40%, projected onto the bank at 70%: projection beats it, and transfers (70 >= 0.8 x 80) where
+    projected prompts beat blind (10%); with blind at 70% the transfer claim would pass for a prompt-ignoring
+    policy and is gated, while "beats the prompt as it is" (not a claim such a policy could pass) stands."""
+    rates = {("visual", "visual"): 0.80, ("visual", "text"): 0.40, ("visual", "text:bank"): 0.70,
+             ("visual", "blind"): 0.10}
+    (tmp_path / "used").mkdir()
+    by_claim = {c["claim"]: c for c in check_claims(_conditions(tmp_path / "used", rates, n=400))}
+    beats = by_claim["projection (bank) beats the prompt as it is: trained on visual goals, text prompts"]
+    transfer = by_claim["transfers with projection (bank): trained on visual goals, projected text prompts reach 0.8 x "
+                        "visual prompts"]
+    use = by_claim["uses its prompt across modalities, projected (bank): trained on visual goals, projected text "
+                   "prompts beat the blind control"]
+    assert (beats["a_pc"], beats["b_pc"]) == (pytest.approx(70), pytest.approx(40))
+    assert beats["verdict"] == HOLDS and transfer["verdict"] == HOLDS and use["verdict"] == HOLDS
+    assert transfer["statistic"] == pytest.approx(70 - 0.8 * 80)
+    assert not any("paired" in c for c in by_claim)  # no paired cells: no paired claims
+    (tmp_path / "blind").mkdir()
+    gated = {c["claim"]: c for c in check_claims(_conditions(tmp_path / "blind", {**rates, ("visual", "blind"): 0.70},
+                                                             n=400))}
+    transfer = gated[transfer["claim"]]
+    assert transfer["verdict"] == UNCLEAR and transfer["measured_verdict"] == HOLDS
+
+
 def test_the_kept_fraction_claim_tests_what_the_prompt_buys_over_blind(tmp_path):
     """Raw ratio 0.83 (passes 0.8 x), but of the 30 points visual prompts buy over blind, text keeps 20: 0.67."""
     results = _conditions(tmp_path, {("visual", "visual"): 0.60, ("visual", "text"): 0.50, ("visual", "blind"): 0.30},

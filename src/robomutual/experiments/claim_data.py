@@ -13,7 +13,7 @@ COMPARABLE_MARGIN = 10.0  # percentage points: "comparable performance" in the p
 
 @dataclass(frozen=True)
 class Claim:
-    group: str  # "0" the prompt control, "1" transfer, "2" baselines, "3" ablations
+    group: str  # "0" the prompt control, "1" transfer, "2" baselines, "3" ablations, "4" projection vs as it is
     text: str
     a: Condition
     b: Condition

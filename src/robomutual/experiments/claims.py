@@ -66,6 +66,28 @@ def _cross(method: str, other: str, text: str) -> list[Claim]:
                   (other, "text", "visual"))]
 
 
+def projection_claims() -> list[Claim]:
+    """Robo-MUTUAL's cross-modal prompts projected onto its training goals (a grid's ``<prompt>:bank`` and
+    ``<prompt>:paired`` cells, robomutual.policy.goal_bank) beside the paper's claims on the prompt as it is: their
+    prompt use (the blind gate of the others), transfer at 0.8 x the same-modal prompts, and against the prompt as it
+    is. Claims whose cells a grid lacks are left out, as every claim's."""
+    claims = []
+    for mode in ("bank", "paired"):
+        for train, cross, same in (("visual", "text", "visual"), ("text", "visual", "text")):
+            trained = "visual goals" if train == "visual" else "text"
+            prompts = f"{cross} prompts" if cross == "visual" else "text prompts"
+            projected = ("robomutual", train, f"{cross}:{mode}")
+            claims += [
+                Claim("0", f"uses its prompt across modalities, projected ({mode}): trained on {trained}, projected "
+                      f"{prompts} beat the blind control", projected, ("robomutual", train, "blind")),
+                Claim("1", f"transfers with projection ({mode}): trained on {trained}, projected {prompts} reach 0.8 x "
+                      f"{same} prompts", projected, ("robomutual", train, same), "ratio", 0.8),
+                Claim("4", f"projection ({mode}) beats the prompt as it is: trained on {trained}, {prompts}", projected,
+                      ("robomutual", train, cross)),
+            ]
+    return claims
+
+
 def paper_claims(methods: set[str]) -> list[Claim]:
     """Every claim of the paper a grid with these methods can test (gaussian_* / alpha_* by their names)."""
     claims = [
@@ -284,7 +306,7 @@ def check_claims(results: list[dict] | dict) -> list[dict]:
     for suite in sorted({k[0] for k in episodes}):
         methods = {k[1] for k in episodes if k[0] == suite}
         rows, used, used_sides = [], [], []
-        for claim in paper_claims(methods):
+        for claim in paper_claims(methods) + projection_claims():
             conditions = [claim.a, claim.b] + ([claim.c] if claim.c is not None else [])
             sides = [episodes.get((suite, *c)) for c in conditions]
             if any(s is None for s in sides):
