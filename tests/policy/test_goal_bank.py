@@ -148,8 +148,9 @@ def _margin_by_loop(queries, keys, values, tasks, temperature):
 @pytest.mark.parametrize("trained", ["visual", "text"])
 @pytest.mark.parametrize("mode", ["bank", "paired"])
 def test_the_auto_temperature_is_chosen_on_the_training_demos_and_recorded(visual_policy, text_policy, trained,
-                                                                           mode):
-    from robomutual.policy.goal_bank import TEMPERATURE_GRID, choose_temperature
+                                                                           mode, monkeypatch):
+    from robomutual.policy import goal_bank
+    from robomutual.policy.goal_bank import TEMPERATURE_GRID, choose_temperature, temperature_margins
 
     checkpoint = visual_policy if trained == "visual" else text_policy
     policy, bank = Policy.from_pretrained(checkpoint), GoalBank.load(checkpoint)
@@ -161,6 +162,10 @@ def test_the_auto_temperature_is_chosen_on_the_training_demos_and_recorded(visua
     scores = [_margin_by_loop(queries, keys, values, bank.tasks, t) for t in TEMPERATURE_GRID]
     best = next(t for t, score in zip(TEMPERATURE_GRID, scores, strict=True) if score >= max(scores) - 1e-6)
     assert choose_temperature(policy.model, bank, mode) == best, scores
+    assert temperature_margins(policy.model, bank, mode) == pytest.approx(scores, abs=1e-5)
+    with monkeypatch.context() as patch:  # the queries scored a few at a time, as for a dataset too large at once
+        patch.setattr(goal_bank, "RULE_CHUNK", 3)
+        assert len(bank.tasks) > 3 and temperature_margins(policy.model, bank, mode) == pytest.approx(scores, abs=1e-5)
     assert bank.temperatures[mode] == best  # training recorded it in the checkpoint's bank
     auto = Policy.from_pretrained(checkpoint, projection=ProjectionConfig(mode))  # the default is auto
     assert auto.projector.temperature == best

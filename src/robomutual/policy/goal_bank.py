@@ -146,17 +146,29 @@ def rule_queries(model: torch.nn.Module, bank: GoalBank) -> tuple[str, torch.Ten
     return ("text" if trained == "visual" else "visual"), torch.arange(len(bank.tasks))
 
 
-@torch.no_grad()
+# queries scored at once by choose_temperature (its logits: this many x the training demos)
+RULE_CHUNK = 1024
+
+
 def choose_temperature(model: torch.nn.Module, bank: GoalBank, mode: str,
                        grid: tuple[float, ...] = TEMPERATURE_GRID) -> float:
-    """The projection temperature, from the policy's training demos alone (``--projection.temperature=auto``).
+    """The projection temperature, from the policy's training demos alone (``--projection.temperature=auto``): the
+    grid's temperature with the highest mean margin (``temperature_margins``), the smallest of those within
+    MARGIN_TIE of it."""
+    scores = temperature_margins(model, bank, mode, grid)
+    return next(t for t, score in zip(grid, scores, strict=True) if score >= max(scores) - MARGIN_TIE)
+
+
+@torch.no_grad()
+def temperature_margins(model: torch.nn.Module, bank: GoalBank, mode: str,
+                        grid: tuple[float, ...] = TEMPERATURE_GRID) -> list[float]:
+    """The mean leave-one-demo-out margin of each of ``grid``'s temperatures, from the training demos alone.
 
     Leave one demo out: each training demo's embedding in the modality the policy did not train it on
     (``rule_queries``) is projected into the other demos' training goals (``mode``'s memory without the demo's own
     row, which paired mode would otherwise find exactly), and scored by its margin over the nearest other task: its
     cosine with its own task's mean training goal (without the demo's own) minus the largest cosine with another
-    task's. The grid's temperature with the highest mean margin is chosen (the smallest of those within MARGIN_TIE
-    of it). No evaluation prompt or rollout enters."""
+    task's. No evaluation prompt or rollout enters."""
     if mode not in ("bank", "paired"):
         raise InputError(f"choose_temperature needs projection mode bank or paired, got {mode!r}")
     prompt, query_rows = rule_queries(model, bank)
@@ -171,18 +183,21 @@ def choose_temperature(model: torch.nn.Module, bank: GoalBank, mode: str,
     sums = torch.nn.functional.one_hot(memory_task, len(names)).to(values.dtype).T @ values  # (tasks, D)
     prototypes = torch.nn.functional.normalize(sums, dim=-1)
     queries = goal_vectors_of(model, getattr(bank, prompt)[query_rows], prompt)
-    own = (query_rows[:, None] == rows[None]).to(device)  # leave the demo itself out: of the memory and of its
-    own_prototype = torch.nn.functional.normalize(sums[query_task] - own.to(values.dtype) @ values, dim=-1)  # mean
-    scores = []
-    for temperature in grid:
-        logits = (queries @ keys.T / temperature).masked_fill(own, -float("inf"))
-        projected = torch.nn.functional.normalize(torch.softmax(logits, -1) @ values, dim=-1)
-        own_cos = (projected * own_prototype).sum(-1)
-        other_cos = (projected @ prototypes.T).masked_fill(
-            torch.nn.functional.one_hot(query_task, len(names)).bool(), -float("inf")).amax(1)
-        scores.append(float((own_cos - other_cos).mean()))
-    # the smallest temperature within float noise of the best mean margin
-    return next(t for t, score in zip(grid, scores, strict=True) if score >= max(scores) - MARGIN_TIE)
+    margins: list[list[torch.Tensor]] = [[] for _ in grid]
+    # queries in chunks: the logits are (queries x memory), which for tens of thousands of demos would not fit at once
+    for start in range(0, len(query_rows), RULE_CHUNK):
+        chunk = slice(start, start + RULE_CHUNK)
+        own = (query_rows[chunk, None] == rows[None]).to(device)  # leave the demo itself out: of the memory and of
+        own_prototype = torch.nn.functional.normalize(  # its own task's mean
+            sums[query_task[chunk]] - own.to(values.dtype) @ values, dim=-1)
+        other_task = torch.nn.functional.one_hot(query_task[chunk], len(names)).bool()
+        for i, temperature in enumerate(grid):
+            logits = (queries[chunk] @ keys.T / temperature).masked_fill(own, -float("inf"))
+            projected = torch.nn.functional.normalize(torch.softmax(logits, -1) @ values, dim=-1)
+            own_cos = (projected * own_prototype).sum(-1)
+            other_cos = (projected @ prototypes.T).masked_fill(other_task, -float("inf")).amax(1)
+            margins[i].append(own_cos - other_cos)
+    return [float(torch.cat(m).mean()) for m in margins]
 
 
 class PromptProjector:
