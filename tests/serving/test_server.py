@@ -618,8 +618,9 @@ def test_a_large_frame_decodes_off_the_event_loop():
         server.stop()
 
 
-def test_unknown_keys_are_ignored_and_logged_once_per_connection():
-    """What an openpi client of another robot sends: its own sensors beside our keys (issue 42)."""
+def test_unknown_keys_are_ignored_and_logged_once_per_host_and_key_set():
+    """What an openpi client of another robot sends: its own sensors beside our keys (issue 42). A client that
+    reconnects is not logged again for the same keys within a minute; other keys are."""
     server = stub_server().wait_ready()
     extra = {"observation/joint_position": np.zeros(7, np.float64), "calibration": list(range(100)),
              "images": {"cam_high": np.zeros((4, 4, 3), np.uint8)}}
@@ -639,9 +640,13 @@ def test_unknown_keys_are_ignored_and_logged_once_per_connection():
             ws.close()
         with PolicyClient(server.url) as client:  # a request with only our keys logs nothing
             client.infer(_stub_obs(), "go")
+        ws = _raw(server.url)  # the same host with another key set: logged
+        ws.send(packb({**build_request(_stub_obs(), "go"), "gripper_width": 0.5}))
+        assert not isinstance(ws.recv(timeout=10), str)
+        ws.close()
     finally:
         server.stop()
     told = [line for line in server.final_log() if "the policy does not read" in line]
-    assert len(told) == 2, told  # once per connection, not once per request
-    assert all("'calibration'" in line and "'images'" in line and "'observation/joint_position'" in line
-               for line in told)
+    assert len(told) == 2, told  # once for the first key set (two connections, six requests), once for the other
+    assert "'calibration'" in told[0] and "'images'" in told[0] and "'observation/joint_position'" in told[0]
+    assert "'gripper_width'" in told[1] and "'calibration'" not in told[1]

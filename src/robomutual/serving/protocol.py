@@ -15,7 +15,7 @@ A request is one msgpack map (``serving.wire``) per control step:
     seed                     int >= 0: the new episode's noise seed (only with reset; default the server's --seed)
 
 Any other key is ignored, as openpi's server ignores what its policy does not read (openpi clients send their own
-robot's sensors): the server skips its value undecoded and logs the names once per connection. A refusal for a
+robot's sensors): the server skips its value undecoded and logs the names once per connection (once a minute per host and key set). A refusal for a
 missing key names the ignored ones, so a misspelt key is still found.
 
 Episodes: a connection's first request starts an episode, and so does every request with ``reset: true``.

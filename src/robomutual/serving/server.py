@@ -30,6 +30,7 @@ import contextlib
 import hmac
 import json
 import logging
+import math
 import secrets
 import signal
 import threading
@@ -73,6 +74,8 @@ ACTIVE_WINDOW_S = 2.0
 # frames above this size are decoded off the event loop (two 224 x 224 RGB views are 0.3 MB and decode inline, in
 # well under a millisecond; 640 x 480 ones are 1.8 MB); the thread handoff would cost a small frame more than decoding
 INLINE_DECODE_BYTES = 1024 * 1024
+# A host's unread keys are logged at most once in this many seconds (per set of keys), however often it reconnects.
+UNREAD_LOG_INTERVAL_S = 60.0
 
 
 def _json_response(status: int, body: dict[str, Any]) -> Response:
@@ -111,7 +114,7 @@ class _Pending:
     job: Job | None = None
     reply: asyncio.Future | None = None
     closed: bool = False  # the client left (set by the connection's watcher)
-    told_unread: bool = False  # its unread keys were logged (once per connection: a robot sends them every step)
+    told_unread: bool = False  # its unread keys were considered for the log (a robot sends them every step)
 
 
 def _settle(reply: asyncio.Future, future: Future) -> None:
@@ -131,6 +134,9 @@ class PolicyServer:
         self._handlers = 0
         self._handshake_ends: set[asyncio.Future] = set()  # (tasks are weakly held by the loop)
         self.in_flight = 0  # requests being answered (parsed, queued or running)
+        # (peer host, unread keys) -> when they were last logged: a client that reconnects every step is told once
+        # per UNREAD_LOG_INTERVAL_S, not once per connection
+        self._unread_logged: dict[tuple[str, tuple[str, ...]], float] = {}
         self._decoder = ThreadPoolExecutor(max_workers=1, thread_name_prefix="robomutual-decode")
         self.draining = False  # a stop signal came: finish what is in flight, accept nothing new
         self.ready = asyncio.Event()  # the model loaded and ran once
@@ -259,12 +265,20 @@ class PolicyServer:
         msg, skipped = unpack_request(frame, KEYS)  # the values of other keys are skipped undecoded
         return parse_request(msg, self.engine.state_dim, self.engine.wrist_view, ignored=skipped)
 
-    @staticmethod
-    def _tell_unread(ws: ServerConnection, request: Request, pending: _Pending) -> None:
-        """Log the keys the server does not read, once per connection (openpi's server ignores them silently; a
-        log line shows an operator a misspelt key that a request with every needed key would otherwise hide)."""
+    def _tell_unread(self, ws: ServerConnection, request: Request, pending: _Pending) -> None:
+        """Log the keys the server does not read: at a connection's first request that has them, unless the same
+        host sent the same keys in the last UNREAD_LOG_INTERVAL_S (openpi's server ignores them silently; a log
+        line shows an operator a misspelt key that a request with every needed key would otherwise hide)."""
         if request.ignored and not pending.told_unread:
             pending.told_unread = True
+            address = ws.remote_address
+            told = (str(address[0]) if address else "", request.ignored)
+            now = time.monotonic()
+            if now - self._unread_logged.get(told, -math.inf) < UNREAD_LOG_INTERVAL_S:
+                return
+            if len(self._unread_logged) >= 1024:  # many hosts or key sets: forget the old ones, never grow unbounded
+                self._unread_logged.clear()
+            self._unread_logged[told] = now
             names = ", ".join(short_repr(k) for k in request.ignored[:16])
             log.warning("%s sends key(s) the policy does not read, ignored: %s%s", _peer(ws), names,
                         f" and {len(request.ignored) - 16} more" if len(request.ignored) > 16 else "")
