@@ -9,6 +9,7 @@ of data the frame does not hold.
 
 from __future__ import annotations
 
+import faulthandler
 import re
 import time
 from datetime import timedelta
@@ -35,6 +36,7 @@ STATE_DIM = 10  # the stub engine's
 # a refusal names the problem in a line or two; one that echoes what the client sent must cut it short
 MAX_MESSAGE_CHARS = 2000
 DECODE_BOUND_S = 1.0  # per frame, on a loaded 2-core machine (a frame decodes in microseconds to milliseconds)
+HANG_S = 60.0  # a frame still decoding after this long hangs: the run is stopped with the tracebacks
 FUZZ = settings(max_examples=250, deadline=timedelta(seconds=2), database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
@@ -179,10 +181,15 @@ def parse():
 
 def _check(parse, frame: bytes) -> Request | InputError:
     start = time.perf_counter()
+    # a decoder that never returns (a loop in C code included) ends the test run with every thread's traceback,
+    # rather than hanging it: hypothesis's deadline is only checked once the call returns
+    faulthandler.dump_traceback_later(HANG_S, exit=True)
     try:
         result: Request | InputError = parse(frame)
     except (WireError, RequestError) as exc:  # the refusals; anything else fails the test
         result = exc
+    finally:
+        faulthandler.cancel_dump_traceback_later()
     elapsed = time.perf_counter() - start
     assert elapsed < DECODE_BOUND_S, f"{len(frame)} bytes took {elapsed:.2f} s"
     if isinstance(result, InputError):
