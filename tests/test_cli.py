@@ -109,6 +109,10 @@ def test_flags_of_a_preset_field_go_on_top_of_its_default_not_its_class_default(
     assert draccus.parse(WithPreset, args=["--tower.size=128"]).tower.size == 128  # an explicit flag wins
     untouched = draccus.parse(WithPreset, args=[])
     assert untouched.tower == _small_tower() and explicit_fields(untouched.tower) == {"size"}  # idempotent
+    mutated = Tower(kind="wide")
+    mutated.size = 128  # set after construction: kept, as a flag would be
+    assert WithPreset(tower=mutated).tower == Tower(kind="wide", size=128)
+    assert WithPreset(tower=Tower(kind="wide")).tower == Tower(kind="wide", size=64)
 
 
 def test_verb_encoders_keep_their_64_px_under_other_encoder_flags():

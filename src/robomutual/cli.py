@@ -127,11 +127,12 @@ def expand_bare_bools(args: Sequence[str], config_class: type) -> list[str]:
 
 
 def _our_cause(exc: BaseException) -> RobomutualError | None:
-    """The first of the project's errors in ``exc``'s chain of causes, if any."""
+    """The first of the project's errors in ``exc``'s chain of explicit causes (``raise ... from``), if any: not the
+    implicit context, which may hold an error already handled."""
     while exc is not None:
         if isinstance(exc, RobomutualError):
             return exc
-        exc = exc.__cause__ or exc.__context__
+        exc = exc.__cause__
     return None
 
 

@@ -54,7 +54,8 @@ def preset_field(factory: Callable[..., object]) -> Any:
 
 
 def rebuild_presets(config: object) -> None:
-    """Rebuild each :func:`preset_field` of ``config`` as its default with the fields its caller set on top.
+    """Rebuild each :func:`preset_field` of ``config`` as its default with the fields its caller set on top (passed
+    to the constructor, or changed after it).
 
     Idempotent: the default itself was built from exactly the fields it sets, so rebuilding it gives it back.
     """
@@ -66,7 +67,13 @@ def rebuild_presets(config: object) -> None:
         if not hasattr(value, "_explicit"):
             raise TypeError(f"{type(config).__name__}.{f.name}: {type(value).__name__} does not record its explicit "
                             "fields (@records_explicit_fields), so its flags cannot be told from its defaults")
-        setattr(config, f.name, factory(**{name: getattr(value, name) for name in explicit_fields(value)}))
+        given = {name: getattr(value, name) for name in explicit_fields(value)}
+        # and the fields set after construction (``config.policy.goal_dropout = 0.3``): those that differ from what
+        # the constructor alone gives for the explicit ones (its presets included)
+        baseline = type(value)(**given)
+        given |= {g.name: getattr(value, g.name) for g in fields(value)
+                  if g.name not in given and getattr(value, g.name) != getattr(baseline, g.name)}
+        setattr(config, f.name, factory(**given))
 
 
 def apply_preset(config: object, presets: Mapping[str, Mapping[str, object]], name: str, what: str) -> None:

@@ -243,6 +243,10 @@ def test_projected_prompts_are_claimed_beside_the_prompt_as_it_is_and_gated_by_t
     assert beats["verdict"] == HOLDS and transfer["verdict"] == HOLDS and use["verdict"] == HOLDS
     assert transfer["statistic"] == pytest.approx(70 - 0.8 * 80)
     assert not any("paired" in c for c in by_claim)  # no paired cells: no paired claims
+    (tmp_path / "as_is").mkdir()  # the paper's verdicts are the same without the projected cells
+    as_is = {c["claim"]: c["verdict"] for c in check_claims(_conditions(
+        tmp_path / "as_is", {k: v for k, v in rates.items() if k[1] != "text:bank"}, n=400))}
+    assert as_is == {claim: by_claim[claim]["verdict"] for claim in as_is}
     (tmp_path / "blind").mkdir()
     gated = {c["claim"]: c for c in check_claims(_conditions(tmp_path / "blind", {**rates, ("visual", "blind"): 0.70},
                                                              n=400))}

@@ -168,6 +168,10 @@ def test_a_labelled_train_is_partially_labelled_training_with_its_fraction():
     for bad in ("labelled:1.5", "labelled:some", "partial"):
         with pytest.raises(InputError, match=re.escape(f"train={bad!r}")):
             parse_grid({"name": "g", "cells": [{"train": bad, "eval": "text"}]})
+    for same in (["text", "labelled:1"], ["visual", "labelled:0.0"], ["labelled:0.1", "labelled:0.10"]):
+        with pytest.raises(InputError, match="the same share of labelled demos"):
+            parse_grid({"name": "g", "cells": [{"train": same, "eval": "text"}]})
+    parse_grid({"name": "g", "cells": [{"train": "labelled:0.1", "eval": "text", "method": ["robomutual", "narrow"]}]})
 
 
 def test_eval_variants_are_the_wrong_control_and_projection_of_the_same_policy():
@@ -217,6 +221,14 @@ def test_plan_refuses_cells_that_cannot_run_and_prints_without_working(tmp_path,
     out = capsys.readouterr().out
     assert "shared stages" in out and "training groups" in out
     assert not (tmp_path / "out").exists() and not (tmp_path / "data").exists()  # nothing generated or written
+    # projected visual prompts of a text policy, the prompts being its training demos: refused before training
+    data = read_grid_file("grids/libero_paper.toml")
+    projected = parse_grid({**data, "cells": [{"train": "text", "eval": "visual:bank"}]})
+    with pytest.raises(InputError, match="projected visual prompts of a policy trained on text"):
+        plan_grid(projected)
+    # with prompt demos given, the plan passes it on: evaluation checks by fingerprints that they are held out
+    held_out = {**data["data"], "prompt_datasets": {s: d for s, d in data["data"]["datasets"].items()}}
+    plan_grid(parse_grid({**data, "data": held_out, "cells": [{"train": "text", "eval": "visual:bank"}]}))
 
 
 @pytest.mark.parametrize("launcher, message", [

@@ -6,12 +6,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from robomutual.errors import InputError
 from robomutual.experiments.claim_data import Episodes
 from robomutual.experiments.claim_stats import FAILS, HOLDS, UNCLEAR
 from robomutual.experiments.claims import condition_intervals
+from robomutual.experiments.grid import labelled_fraction
 from robomutual.experiments.label_sweep import (
     TEXT_SHARE,
-    labelled_fraction,
+    pct,
     section,
     smallest_fraction,
     text_claims,
@@ -40,7 +42,9 @@ def _grid(blind_at_30: float = 0.10) -> dict:
 
 def test_fractions_of_train_names():
     assert [labelled_fraction(t) for t in ("visual", "labelled:0.02", "text")] == [0.0, 0.02, 1.0]
-    assert labelled_fraction("both") is None
+    with pytest.raises(InputError):
+        labelled_fraction("both")
+    assert [pct(f) for f in (0.0, 0.001, 0.02, 0.025, 1.0)] == ["0%", "0.1%", "2%", "2.5%", "100%"]
 
 
 def test_text_claim_is_the_ratio_against_the_fully_labelled_policy_and_the_answer_its_smallest_fraction():
@@ -77,5 +81,15 @@ def test_report_section_writes_the_figure_and_states_the_answer(tmp_path):
     lines, figures = section(episodes, condition_intervals(episodes), tmp_path)
     assert (tmp_path / figures["s m labelled fraction"]).stat().st_size > 1000
     answer = next(line for line in lines if line.startswith("**Answer.**"))
-    assert "from 30% of the demos" in answer and "not shown comparable" in answer and "100%" in answer
+    assert "from 30% of the demos" in answer and "comparable (within 10 points) with the visual-only policy's at " \
+        "10%, 30%." in answer and "Measured: 0% (3 seeds), 10% (3 seeds), 30% (3 seeds), 100% (3 seeds)" in answer
     assert sum(line.startswith("| ") and "%" in line.split("|")[1] for line in lines) == 4  # one row per fraction
+
+
+def test_a_sweep_with_cells_missing_says_what_it_cannot_answer_yet(tmp_path):
+    """Only a partially labelled policy finished: neither reference is there, so no answer is claimed."""
+    episodes = {k: v for k, v in _grid().items() if k[2] == "labelled:0.1"}
+    lines, _ = section(episodes, condition_intervals(episodes), tmp_path)
+    answer = next(line for line in lines if line.startswith("**Answer.**"))
+    assert "Not answered yet: the fully labelled policy" in answer
+    assert "Whether visual prompts lose anything is not answered yet" in answer

@@ -50,3 +50,8 @@ class Demo:
         if camera not in self.cameras:
             raise KeyError(f"{self.source}:{self.name} has no {camera!r} camera (it has {self.cameras})")
         return self._frames(camera, indices)
+
+    def endpoints(self, camera: str = "agent") -> tuple[np.ndarray, np.ndarray]:
+        """The first and last frames of ``camera`` (a visual goal's pair; the others are not decoded)."""
+        first, last = self.frames(camera, [0, self.length - 1])
+        return first, last

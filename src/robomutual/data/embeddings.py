@@ -45,8 +45,7 @@ def demo_fingerprint(first_frame: np.ndarray, last_frame: np.ndarray, actions: n
 
 def fingerprint_of(demo: Demo) -> str:
     """``demo_fingerprint`` of a demo not yet decoded: only its first and last agent-view frames are read."""
-    frames = demo.frames("agent", [0, demo.length - 1])
-    return demo_fingerprint(frames[0], frames[-1], demo.actions())
+    return demo_fingerprint(*demo.endpoints(), demo.actions())
 
 
 @dataclass

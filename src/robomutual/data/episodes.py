@@ -34,8 +34,12 @@ class EpisodeRef:
 
     @property
     def name(self) -> str:
-        """``<file>:<demo>``: the demo's name in embedding files, goal banks and prompt checks."""
-        return f"{Path(self.path).name}:{self.demo}"
+        return demo_name(self.path, self.demo)
+
+
+def demo_name(path: str | Path, demo: str) -> str:
+    """``<file>:<demo>``: a demo's name in embedding files, goal banks, prompt checks and evaluation records."""
+    return f"{Path(path).name}:{demo}"
 
 
 # Demos opened in this process, by (source, name, keys): index entries are plain data (picklable into workers),

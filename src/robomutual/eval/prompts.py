@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from robomutual.data.episodes import EpisodeRef, demo_for, index_episodes
+from robomutual.data.episodes import EpisodeRef, demo_for, demo_name, index_episodes
 from robomutual.data.keys import DEFAULT_KEYS, DataKeys
 from robomutual.envs.tasks import TaskSpec
 from robomutual.errors import InputError
@@ -41,7 +41,7 @@ class PromptSpec:
         if self.kind == "text":
             return self.text or ""
         if self.kind == "visual":
-            return f"{Path(self.demo_path).name}:{self.demo}"
+            return demo_name(self.demo_path, self.demo)
         return "zero goal"
 
 
@@ -149,6 +149,4 @@ def other_task_in_family(task: TaskSpec, tasks: list[TaskSpec], episode: int) ->
 def visual_prompt_frames(prompt: PromptSpec) -> tuple[np.ndarray, np.ndarray]:
     # the demo from the index the prompt bank built in this process (re-indexing the dataset per prompt would reopen
     # it and drop its decoded frames)
-    demo = demo_for(EpisodeRef(prompt.demo_path, prompt.demo, 0, "", "", "", prompt.keys))
-    frames = demo.frames("agent", [0, demo.length - 1])
-    return frames[0], frames[1]
+    return demo_for(EpisodeRef(prompt.demo_path, prompt.demo, 0, "", "", "", prompt.keys)).endpoints()

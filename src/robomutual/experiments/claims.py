@@ -292,21 +292,33 @@ def _tested(family: list[int], rows: list[dict]) -> int:
     return sum(not np.isnan(rows[i]["p"]) for i in family)
 
 
+# The families of claims, decided in this order by parallel gatekeeping (see check_claims): the paper's prompt-use
+# claims, its other claims, then projection's prompt-use claims and its other claims. Projection comes after the
+# paper's claims, so that adding projected cells to a grid leaves the paper's verdicts as they were.
+FAMILIES = ("prompt-use", "other", "projected prompt-use", "projection")
+
+
+def _family(claim: Claim, projected: bool) -> str:
+    return FAMILIES[2 * projected + (claim.group != "0")]
+
+
 def check_claims(results: list[dict] | dict) -> list[dict]:
-    """Every paper claim whose sides were measured, per suite, after multiplicity, with the family-wise error rate of
-    all verdicts together at ALPHA (parallel gatekeeping, Dmitrienko et al.): the "uses its prompt" claims (group
-    0) first, Holm-adjusted at ALPHA; then every other claim of the suite, Holm-adjusted among themselves at ALPHA
-    times the share of the first family that held (none held: nothing else is decided), where a claim a
-    prompt-ignoring policy could pass also needs its own "uses its prompt" claim to have held (the blind gate,
-    above). A verdict either way needs its adjusted p below its family's level (``adjustment`` names both). The
-    pooled ablation family (claims 3 a-c) is held to the second family's level: Dunnett's many-to-one p for its
-    "beats" claims, Holm for its "comparable" ones. ``results``: the cells' results, or ``collect`` of them."""
+    """Every claim whose sides were measured (the paper's, ``paper_claims``, and projection's, ``projection_claims``),
+    per suite, after multiplicity, with the family-wise error rate of all verdicts together at ALPHA (parallel
+    gatekeeping, Dmitrienko et al.): the families of FAMILIES in turn, each Holm-adjusted among its claims at a level
+    that starts at ALPHA and is passed on times the share of the family decided either way, its null hypothesis
+    rejected (none decided: nothing after it is decided); a claim a prompt-ignoring policy could pass also needs its own "uses its prompt" claim to have held
+    (the blind gate, above). A verdict either way needs its adjusted p below its family's level (``adjustment``
+    names both). The pooled ablation family (claims 3 a-c) is held to the paper's second family's level: Dunnett's
+    many-to-one p for its "beats" claims, Holm for its "comparable" ones. ``results``: the cells' results, or
+    ``collect`` of them."""
     episodes = _collected(results)
     out = []
     for suite in sorted({k[0] for k in episodes}):
         methods = {k[1] for k in episodes if k[0] == suite}
-        rows, used, used_sides = [], [], []
-        for claim in paper_claims(methods) + projection_claims():
+        rows, used, used_sides, family_of = [], [], [], []
+        candidates = [(c, False) for c in paper_claims(methods)] + [(c, True) for c in projection_claims()]
+        for claim, projected in candidates:
             conditions = [claim.a, claim.b] + ([claim.c] if claim.c is not None else [])
             sides = [episodes.get((suite, *c)) for c in conditions]
             if any(s is None for s in sides):
@@ -314,30 +326,31 @@ def check_claims(results: list[dict] | dict) -> list[dict]:
             rows.append({"suite": suite, **check_claim(claim, *sides)})
             used.append(claim)
             used_sides.append(sides)
-        first = [i for i, c in enumerate(used) if c.group == "0"]
-        rest = [i for i, c in enumerate(used) if c.group != "0"]
+            family_of.append(_family(claim, projected))
+        families = {name: [i for i, f in enumerate(family_of) if f == name] for name in FAMILIES}
         prompt_use: dict[tuple[str, str], dict] = {}
-        levels = {"prompt-use": ALPHA, "other": ALPHA}
-        for family, name in ((first, "prompt-use"), (rest, "other")):
-            if name == "other":  # what the first family passes on: ALPHA times the share of it that held
-                levels["other"] = ALPHA * sum(rows[i]["verdict"] == HOLDS for i in first) / len(first) if first \
-                    else ALPHA
+        levels, level = {}, ALPHA
+        for name in FAMILIES:
+            family = families[name]
+            levels[name] = level
             adjusted = holm([rows[i]["p"] for i in family])
             for i, p_adjusted in zip(family, adjusted, strict=True):
-                if name == "other":  # the gates first: their reason says more than the adjustment's
+                if not name.endswith("prompt-use"):  # the gates first: their reason says more than the adjustment's
                     claim = used[i]
                     rows[i] = _gate(claim, rows[i], prompt_use)
                     rows[i] = _gate_baseline(claim, rows[i], prompt_use,
                                              episodes.get((suite, claim.b[0], claim.b[1], "blind")), used_sides[i][0])
                 rows[i]["p_holm"] = p_adjusted
-                _adjust(rows[i], p_adjusted, f"Holm over the {_tested(family, rows)} {name} claims", levels[name])
-                if name == "prompt-use":
+                _adjust(rows[i], p_adjusted, f"Holm over the {_tested(family, rows)} {name} claims", level)
+                if name.endswith("prompt-use"):
                     prompt_use[(used[i].a[1], used[i].a[2])] = rows[i]
-        for row, claim, sides, conditions in zip(rows, used, used_sides,
-                                                 ([c.a, c.b] + ([c.c] if c.c else []) for c in used), strict=True):
+            if family:  # what the family passes on: its level times the share of it decided (a null rejected)
+                level *= sum(rows[i]["verdict"] in (HOLDS, FAILS) for i in family) / len(family)
+        for i, (row, claim, sides) in enumerate(zip(rows, used, used_sides, strict=True)):
+            conditions = [claim.a, claim.b] + ([claim.c] if claim.c else [])
             if row["_paired"] is not None:
-                family = first if claim.group == "0" else rest  # sized for Holm's first step in its family
-                alpha = levels["prompt-use" if claim.group == "0" else "other"] / max(1, _tested(family, rows))
+                family = families[family_of[i]]  # sized for Holm's first step in its family
+                alpha = levels[family_of[i]] / max(1, _tested(family, rows))
                 row["seed_differences"] = [float(d) for d in row["_paired"]["differences"]]
                 if claim.kind != "comparable":  # a TOST's power is about the margin, not about 0
                     row["mde"] = minimum_detectable_effect(claim, sides, alpha)

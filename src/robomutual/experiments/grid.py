@@ -62,6 +62,23 @@ def train_fields(train: str) -> dict[str, object]:
             return {"train_modality": "labelled", "text_fraction": fraction}
     raise InputError(f"train={train!r} is not one of {TRAIN_MODALITIES} or labelled:<fraction of the demos that "
                      "keep their instruction, 0-1> (e.g. labelled:0.1)")
+
+
+def labelled_fraction(train: str) -> float:
+    """The share of demos that keep their instruction in a cell's ``train``: visual 0, text 1, labelled:<f> f."""
+    fields = train_fields(train)
+    return {"visual": 0.0, "text": 1.0}.get(str(fields["train_modality"]), fields.get("text_fraction"))
+
+
+def _check_fractions(cells: list[Cell], where: str) -> None:
+    """Refuse two trains of one method that name the same labelled fraction (labelled:1 is the text policy,
+    labelled:0 the visual one, labelled:0.10 labelled:0.1): a sweep over the fraction could not tell them apart."""
+    named: dict[tuple[str, float], str] = {}
+    for cell in cells:
+        train = named.setdefault((cell.method, labelled_fraction(cell.train)), cell.train)
+        if train != cell.train:
+            raise InputError(f"{where}: method {cell.method!r} trains {train!r} and {cell.train!r}, the same share of "
+                             "labelled demos: keep one (train = \"text\" for all of them, \"visual\" for none)")
 # blind: the control without a prompt (the policy's learned null goal, or a zero goal without goal dropout)
 EVAL_MODALITIES = ("visual", "text", "paraphrase", "blind")
 # A prompt may carry a variant, evaluated with the cell's trained policy (no retraining): "<prompt>:wrong", the wrong
@@ -355,6 +372,7 @@ def parse_grid(data: dict, source: Path | None = None) -> Grid:
             raise InputError(f"{where}: cell {cell.id} is in two blocks with different episodes ({first.episodes} "
                              f"and {cell.episodes}; None: [eval] episodes): give it one count")
     unique = list(unique)
+    _check_fractions(unique, where)
     return Grid(str(data["name"]), unique, methods, suites, seeds, Path(data.get("data_root", "data")), data_spec,
                 encoder, policy, eval_spec, captions, source, launcher_from(data.get("launcher", {}), where))
 

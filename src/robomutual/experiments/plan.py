@@ -85,8 +85,15 @@ def cell_eval_config(grid: Grid, cell: Cell, **run: object) -> EvalConfig:
 
 
 def _check_cell(grid: Grid, cell: Cell) -> None:
-    cell_policy_config(grid, cell)
-    cell_eval_config(grid, cell, policy="<planned>")
+    policy = cell_policy_config(grid, cell)
+    config = cell_eval_config(grid, cell, policy="<planned>")
+    given = cell.suite in grid.data.datasets
+    if (config.prompt == "visual" and config.projection.mode != "none" and policy.train_modality != "visual"
+            and given and cell.suite not in grid.data.prompt_datasets):
+        # evaluation refuses it (policy.goal_bank would look the prompts up among the training goals): before training
+        raise InputError(f"cell {cell.id}: projected visual prompts of a policy trained on text come from "
+                         f"{cell.suite}'s training demos (no data.prompt_datasets.{cell.suite}), where projection "
+                         "would find each prompt's own instruction; give held-out prompt demos or drop the cell")
 
 
 def _gap_stats_marker(grid: Grid, suite: str, kind: str) -> str:
