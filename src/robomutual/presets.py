@@ -11,6 +11,7 @@ flags given for it on top of that default, where draccus alone would build the n
 
 from __future__ import annotations
 
+import copy
 import functools
 from collections.abc import Callable, Mapping
 from dataclasses import field, fields
@@ -28,6 +29,8 @@ def records_explicit_fields(cls: type) -> type:
     def __init__(self, *args, **kwargs) -> None:
         self._explicit = frozenset(names[:len(args)]) | frozenset(kwargs)
         generated(self, *args, **kwargs)
+        # the values as constructed (presets applied): what rebuild_presets tells later changes from
+        self._constructed = {name: copy.deepcopy(getattr(self, name)) for name in names}
 
     cls.__init__ = __init__
     return cls
@@ -67,12 +70,10 @@ def rebuild_presets(config: object) -> None:
         if not hasattr(value, "_explicit"):
             raise TypeError(f"{type(config).__name__}.{f.name}: {type(value).__name__} does not record its explicit "
                             "fields (@records_explicit_fields), so its flags cannot be told from its defaults")
-        given = {name: getattr(value, name) for name in explicit_fields(value)}
-        # and the fields set after construction (``config.policy.goal_dropout = 0.3``): those that differ from what
-        # the constructor alone gives for the explicit ones (its presets included)
-        baseline = type(value)(**given)
-        given |= {g.name: getattr(value, g.name) for g in fields(value)
-                  if g.name not in given and getattr(value, g.name) != getattr(baseline, g.name)}
+        # the fields its caller passed, and those changed since (``config.policy.goal_dropout = 0.3``)
+        constructed = value._constructed
+        given = {g.name: getattr(value, g.name) for g in fields(value)
+                 if g.name in explicit_fields(value) or getattr(value, g.name) != constructed[g.name]}
         setattr(config, f.name, factory(**given))
 
 

@@ -329,6 +329,32 @@ def test_pooling_a_family_uses_the_two_way_residual_of_its_arms():
     assert [r["pooled"]["verdict"] for r in rows] == [HOLDS, UNCLEAR, HOLDS]  # +9, +1.3, +28.3 against +-7.5
 
 
+def test_truncated_holm_is_holm_or_bonferroni_at_its_ends_and_keeps_a_gatekeeping_chain_at_5_percent():
+    from robomutual.experiments.claim_stats import gatekeeping_share, holm, truncated_holm
+
+    p = [0.01, 0.04, 0.03, float("nan"), 0.002]
+    n = 4
+    order = sorted(x for x in p if x == x)
+    expected_holm = np.maximum.accumulate([min(1, (n - i) * x) for i, x in enumerate(order)])
+    assert sorted(x for x in holm(p) if x == x) == pytest.approx(expected_holm)
+    assert sorted(x for x in truncated_holm(p, 0.0) if x == x) == pytest.approx(
+        np.maximum.accumulate([min(1, n * x) for x in order]))  # Bonferroni
+    assert np.isnan(truncated_holm(p, 0.5)[3])
+    # the chain of the claims' families: three false nulls (always rejected) and one true null, then a family of one
+    # true null tested at what the first passes on; the error rate is P(first's true null rejected) + P(not) x level
+    alpha, false = 0.05, [1e-12] * 3
+
+    def chain_error(gamma: float, share: float) -> float:
+        # the largest p of the true null the first family rejects (its critical value), found on the function itself
+        grid = np.linspace(0, alpha, 20001)
+        critical = max(t for t in grid if truncated_holm([*false, t], gamma)[3] < alpha)
+        return critical + (1 - critical) * alpha * share
+
+    assert chain_error(1.0, 3 / 4) > 0.08  # the old rule, plain Holm then 0.05 x 3/4 passed on: 0.086
+    assert chain_error(0.5, gatekeeping_share(3, 4, 0.5)) <= alpha + 1e-6  # truncated: 0.031 + 0.969 x 0.019
+    assert gatekeeping_share(4, 4, 0.5) == 1.0 and gatekeeping_share(0, 4, 0.5) == 0.0
+
+
 def test_dunnett_with_one_comparison_is_the_t_test_and_adjusts_between_raw_and_bonferroni():
     from robomutual.experiments.claim_stats import dunnett
 
@@ -342,8 +368,8 @@ def test_dunnett_with_one_comparison_is_the_t_test_and_adjusts_between_raw_and_b
 
 
 def test_a_verdict_needs_its_family_adjusted_p_below_5_percent_and_the_gate_reads_the_adjusted_verdict(tmp_path):
-    """Two prompt-use claims at p 0.026 each: each holds alone, neither after Holm (0.053), so the transfer claims
-    they gate (p 0.001 themselves) cannot be told either."""
+    """Two prompt-use claims at p 0.026 each: each holds alone, neither after the family's truncated Holm (0.052),
+    so the transfer claims they gate (p 0.001 themselves) cannot be told either."""
     rows = check_claims(_conditions(tmp_path, {("visual", "visual"): 0.59, ("visual", "text"): 0.59,
                                                ("visual", "blind"): 0.5}, n=100))
     prompt_use = [r for r in rows if r["group"] == "0"]
@@ -351,7 +377,8 @@ def test_a_verdict_needs_its_family_adjusted_p_below_5_percent_and_the_gate_read
     for row in prompt_use:
         assert row["p"] < 0.05 <= row["p_holm"]
         assert row["verdict"] == UNCLEAR and row["unadjusted_verdict"] == HOLDS
-        assert row["adjustment"] == "Holm over the 2 prompt-use claims at 0.05" and "p 0.05" in row["test"]
+        assert row["adjustment"] == "truncated Holm (gamma 0.5) over the 2 prompt-use claims at 0.05"
+        assert "p 0.05" in row["test"]
     transfer = next(r for r in rows if r["claim"].startswith("transfers: trained on visual"))
     assert transfer["p_holm"] < 0.05 and transfer["verdict"] == UNCLEAR and transfer["measured_verdict"] == HOLDS
     assert "does not show" in transfer["test"]
@@ -419,8 +446,8 @@ def test_a_baseline_claim_counts_only_above_the_baselines_blind_control(tmp_path
 
 @pytest.mark.parametrize("blind, verdict", [(0.55, UNCLEAR), (0.30, HOLDS)])
 def test_the_other_claims_are_held_to_what_the_prompt_use_family_passes_on(tmp_path, blind, verdict):
-    """Parallel gatekeeping: an ablation claim (not gated by the blind control itself) is decided at 0.05 times the
-    share of the prompt-use claims that held: none held (visual prompts ~ blind), nothing else is decided."""
+    """Parallel gatekeeping: an ablation claim (not gated by the blind control itself) is decided at the level the
+    prompt-use family passes on: none of it decided (visual prompts ~ blind), nothing else is decided."""
     rates = {("robomutual", "visual", "visual"): 0.6, ("robomutual", "visual", "text"): 0.6,
              ("robomutual", "visual", "blind"): blind, ("no_noise", "visual", "text"): 0.3}
     rows = {r["claim"]: r for r in check_claims(_method_cells(tmp_path, rates))}

@@ -71,9 +71,18 @@ def test_a_fraction_whose_text_prompts_do_not_beat_blind_cannot_pass():
     assert smallest_fraction(list(rows.values())) is None
 
 
-def test_smallest_fraction_needs_every_larger_fraction_to_hold():
+def test_smallest_fraction_needs_every_larger_fraction_to_hold_and_measured():
     rows = [{"fraction": 0.02, "verdict": HOLDS}, {"fraction": 0.1, "verdict": UNCLEAR}, {"fraction": 0.3, "verdict": HOLDS}]
     assert smallest_fraction(rows) == 0.3
+    # 30% planned but without text cells: 10% holding is not an answer "from 10%"
+    assert smallest_fraction([{"fraction": 0.1, "verdict": HOLDS}], [0.0, 0.1, 0.3, 1.0]) is None
+
+
+def test_one_seed_decides_nothing_and_the_answer_says_so(tmp_path):
+    episodes = {k: Episodes(v.seeds[:1], v.tasks, v.n[:1], v.successes[:1]) for k, v in _grid().items()}
+    lines, _ = section(episodes, condition_intervals(episodes), tmp_path)
+    answer = next(line for line in lines if line.startswith("**Answer.**"))
+    assert "Not answered yet: no fraction's text claim is decided" in answer and "fewer than 2 seeds" in answer
 
 
 def test_report_section_writes_the_figure_and_states_the_answer(tmp_path):
@@ -81,8 +90,9 @@ def test_report_section_writes_the_figure_and_states_the_answer(tmp_path):
     lines, figures = section(episodes, condition_intervals(episodes), tmp_path)
     assert (tmp_path / figures["s m labelled fraction"]).stat().st_size > 1000
     answer = next(line for line in lines if line.startswith("**Answer.**"))
-    assert "from 30% of the demos" in answer and "comparable (within 10 points) with the visual-only policy's at " \
-        "10%, 30%." in answer and "Measured: 0% (3 seeds), 10% (3 seeds), 30% (3 seeds), 100% (3 seeds)" in answer
+    assert "from 30% of the demos" in answer and "per fraction: 0% does not hold; 10% does not hold; 30% holds" in answer
+    assert "comparable (within 10 points) with the visual-only policy's at 10%, 30% (per fraction" in answer
+    assert "Seeds per fraction (0%, 10%, 30%, 100%): text 3/3/3/3; visual 3/3/3/3; blind 3/3/3/3." in lines
     assert sum(line.startswith("| ") and "%" in line.split("|")[1] for line in lines) == 4  # one row per fraction
 
 

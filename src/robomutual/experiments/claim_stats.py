@@ -154,9 +154,29 @@ def dunnett(rows: list[dict], df: int) -> None:
 
 def holm(p_values: list[float]) -> list[float]:
     """Holm's step-down adjustment (family-wise error): NaN p-values (claims without an interval) stay NaN."""
+    return truncated_holm(p_values, 1.0)
+
+
+def truncated_holm(p_values: list[float], gamma: float) -> list[float]:
+    """The truncated Holm adjustment (Dmitrienko, Tamhane and Wiens 2008) with truncation ``gamma`` in [0, 1]: the
+    i-th smallest of n p-values is held to level x (gamma / (n - i + 1) + (1 - gamma) / n), so its adjusted p is the
+    running maximum of p / that factor (gamma 1: Holm; gamma 0: Bonferroni). Below 1 it lets a gatekeeping family
+    pass on level x (1 - gamma) x rejected / n after a partial rejection (``gatekeeping_share``) with the family-wise
+    error still controlled, which plain Holm does not. NaN p-values stay NaN."""
+    if not 0.0 <= gamma <= 1.0:
+        raise ValueError(f"gamma={gamma} must be in [0, 1]")
     order = sorted((p, i) for i, p in enumerate(p_values) if not np.isnan(p))
+    n = len(order)
     adjusted, running = [float("nan")] * len(p_values), 0.0
     for rank, (p, i) in enumerate(order):
-        running = max(running, min(1.0, (len(order) - rank) * p))
+        running = max(running, min(1.0, p / (gamma / (n - rank) + (1 - gamma) / n)))
         adjusted[i] = running
     return adjusted
+
+
+def gatekeeping_share(rejected: int, tested: int, gamma: float) -> float:
+    """The share of its level a family adjusted by ``truncated_holm(gamma)`` passes on to the next: all of it when
+    every hypothesis was rejected, else (1 - gamma) x rejected / tested."""
+    if tested == 0 or rejected == tested:
+        return 1.0
+    return (1 - gamma) * rejected / tested

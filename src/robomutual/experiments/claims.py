@@ -52,8 +52,10 @@ from robomutual.experiments.claim_stats import (
     comparable_p,
     contrast_interval,
     difference_interval,
+    gatekeeping_share,
     holm,
     pool_family,
+    truncated_holm,
     verdict_of,
 )
 from robomutual.experiments.power import cheapest_design, minimum_detectable_effect
@@ -296,6 +298,9 @@ def _tested(family: list[int], rows: list[dict]) -> int:
 # claims, its other claims, then projection's prompt-use claims and its other claims. Projection comes after the
 # paper's claims, so that adding projected cells to a grid leaves the paper's verdicts as they were.
 FAMILIES = ("prompt-use", "other", "projected prompt-use", "projection")
+# Truncation of the Holm adjustment in every family but the last: what lets a family pass part of its level on
+# after a partial rejection with the family-wise error still at ALPHA (claim_stats.truncated_holm)
+GATEKEEPING_GAMMA = 0.5
 
 
 def _family(claim: Claim, projected: bool) -> str:
@@ -305,9 +310,10 @@ def _family(claim: Claim, projected: bool) -> str:
 def check_claims(results: list[dict] | dict) -> list[dict]:
     """Every claim whose sides were measured (the paper's, ``paper_claims``, and projection's, ``projection_claims``),
     per suite, after multiplicity, with the family-wise error rate of all verdicts together at ALPHA (parallel
-    gatekeeping, Dmitrienko et al.): the families of FAMILIES in turn, each Holm-adjusted among its claims at a level
-    that starts at ALPHA and is passed on times the share of the family decided either way, its null hypothesis
-    rejected (none decided: nothing after it is decided); a claim a prompt-ignoring policy could pass also needs its own "uses its prompt" claim to have held
+    gatekeeping, Dmitrienko et al.): the families of FAMILIES in turn, each adjusted among its claims by truncated
+    Holm (GATEKEEPING_GAMMA; the last family by plain Holm) at a level that starts at ALPHA and is passed on whole
+    when every claim of the family was decided either way (its null hypothesis rejected), else times
+    (1 - gamma) x the share decided (none decided: nothing after it is decided); a claim a prompt-ignoring policy could pass also needs its own "uses its prompt" claim to have held
     (the blind gate, above). A verdict either way needs its adjusted p below its family's level (``adjustment``
     names both). The pooled ablation family (claims 3 a-c) is held to the paper's second family's level: Dunnett's
     many-to-one p for its "beats" claims, Holm for its "comparable" ones. ``results``: the cells' results, or
@@ -328,12 +334,14 @@ def check_claims(results: list[dict] | dict) -> list[dict]:
             used_sides.append(sides)
             family_of.append(_family(claim, projected))
         families = {name: [i for i, f in enumerate(family_of) if f == name] for name in FAMILIES}
+        last = [name for name in FAMILIES if families[name]][-1:]  # plain Holm there: it passes nothing on
         prompt_use: dict[tuple[str, str], dict] = {}
         levels, level = {}, ALPHA
         for name in FAMILIES:
             family = families[name]
             levels[name] = level
-            adjusted = holm([rows[i]["p"] for i in family])
+            gamma = 1.0 if name in last else GATEKEEPING_GAMMA
+            adjusted = truncated_holm([rows[i]["p"] for i in family], gamma)
             for i, p_adjusted in zip(family, adjusted, strict=True):
                 if not name.endswith("prompt-use"):  # the gates first: their reason says more than the adjustment's
                     claim = used[i]
@@ -341,14 +349,18 @@ def check_claims(results: list[dict] | dict) -> list[dict]:
                     rows[i] = _gate_baseline(claim, rows[i], prompt_use,
                                              episodes.get((suite, claim.b[0], claim.b[1], "blind")), used_sides[i][0])
                 rows[i]["p_holm"] = p_adjusted
-                _adjust(rows[i], p_adjusted, f"Holm over the {_tested(family, rows)} {name} claims", level)
+                how = "Holm" if gamma == 1.0 else f"truncated Holm (gamma {gamma:g})"
+                _adjust(rows[i], p_adjusted, f"{how} over the {_tested(family, rows)} {name} claims", level)
                 if name.endswith("prompt-use"):
                     prompt_use[(used[i].a[1], used[i].a[2])] = rows[i]
-            if family:  # what the family passes on: its level times the share of it decided (a null rejected)
-                level *= sum(rows[i]["verdict"] in (HOLDS, FAILS) for i in family) / len(family)
+            if family:  # what the family passes on, from the share of it decided either way (a null rejected)
+                level *= gatekeeping_share(sum(rows[i]["verdict"] in (HOLDS, FAILS) for i in family), len(family),
+                                           gamma)
         for i, (row, claim, sides) in enumerate(zip(rows, used, used_sides, strict=True)):
             conditions = [claim.a, claim.b] + ([claim.c] if claim.c else [])
-            if row["_paired"] is not None:
+            if row["_paired"] is not None and levels[family_of[i]] == 0:
+                row["design"] = "no design: the families before this claim's decided nothing, so its level is 0"
+            elif row["_paired"] is not None:
                 family = families[family_of[i]]  # sized for Holm's first step in its family
                 alpha = levels[family_of[i]] / max(1, _tested(family, rows))
                 row["seed_differences"] = [float(d) for d in row["_paired"]["differences"]]

@@ -73,9 +73,9 @@ def labelled_fraction(train: str) -> float:
 def _check_fractions(cells: list[Cell], where: str) -> None:
     """Refuse two trains of one method that name the same labelled fraction (labelled:1 is the text policy,
     labelled:0 the visual one, labelled:0.10 labelled:0.1): a sweep over the fraction could not tell them apart."""
-    named: dict[tuple[str, float], str] = {}
+    named: dict[tuple[str, str, float], str] = {}
     for cell in cells:
-        train = named.setdefault((cell.method, labelled_fraction(cell.train)), cell.train)
+        train = named.setdefault((cell.suite, cell.method, labelled_fraction(cell.train)), cell.train)
         if train != cell.train:
             raise InputError(f"{where}: method {cell.method!r} trains {train!r} and {cell.train!r}, the same share of "
                              "labelled demos: keep one (train = \"text\" for all of them, \"visual\" for none)")

@@ -118,13 +118,15 @@ def visual_claims(episodes: dict, suite: str, method: str, trains: dict[float, s
     return rows
 
 
-def smallest_fraction(rows: list[dict]) -> float | None:
-    """The smallest fraction from which on the text claim holds at every larger fraction of ``rows`` (None: at none)."""
+def smallest_fraction(rows: list[dict], fractions: list[float] | None = None) -> float | None:
+    """The smallest fraction from which on the text claim holds at every larger one of ``fractions`` below 1 (default:
+    the rows' own), a fraction without a row breaking the run as one that does not hold (None: at none)."""
+    by_fraction = {r["fraction"]: r for r in rows}
     found = None
-    for row in sorted(rows, key=lambda r: -r["fraction"]):
-        if row["verdict"] != HOLDS:
+    for fraction in sorted((f for f in (fractions or by_fraction) if f < 1.0), reverse=True):
+        if fraction not in by_fraction or by_fraction[fraction]["verdict"] != HOLDS:
             break
-        found = row["fraction"]
+        found = fraction
     return found
 
 
@@ -175,31 +177,51 @@ def _claim_cells(row: dict | None) -> tuple[str, str]:
     return ci, f"{row['verdict']}{why}"
 
 
-def answer(texts: list[dict], visuals: list[dict], trains: dict[float, str], seeds: dict[float, int]) -> str:
-    """The plain answer to the sweep's two questions, saying what it rests on (and where it cannot answer yet)."""
-    measured = ", ".join(f"{pct(f)} ({seeds.get(f, 0)} seeds)" for f in trains)
-    if 1.0 not in trains:
-        text = "Not answered yet: the fully labelled policy (train = \"text\") has no finished cells."
+def _verdicts(rows: list[dict], fractions: list[float]) -> str:
+    """Each fraction's verdict (and why it cannot tell, where it cannot), or that it was not measured."""
+    by_fraction = {r["fraction"]: r for r in rows}
+
+    def one(f: float) -> str:
+        row = by_fraction.get(f)
+        if row is None:
+            return f"{pct(f)} not measured"
+        if row["verdict"] != UNCLEAR:
+            return f"{pct(f)} {row['verdict']}"
+        why = (f"{row['ungated_verdict']} but the blind gate: {row['prompt_use']}" if row.get("ungated_verdict")
+               else f"{row['unadjusted_verdict']} before Holm" if row.get("unadjusted_verdict") else row["test"])
+        return f"{pct(f)} cannot tell ({why})"
+
+    return "; ".join(one(f) for f in fractions)
+
+
+def answer(texts: list[dict], visuals: list[dict], trains: dict[float, str], has_text: set[float]) -> str:
+    """The plain answer to the sweep's two questions, saying what it rests on (and where it cannot answer yet).
+    ``has_text``: the fractions whose policies were evaluated with text prompts."""
+    partial = [f for f in trains if 0.0 <= f < 1.0]
+    if 1.0 not in has_text:
+        text = ("Not answered yet: the fully labelled policy (train = \"text\") has no text-prompt cells, the "
+                "reference of the question.")
     elif not texts:
-        text = "Not answered yet: no partially labelled policy has text cells beside the fully labelled one's."
+        text = "Not answered yet: no policy below 100% labelled has text-prompt cells beside the fully labelled one's."
+    elif all(r["verdict"] == UNCLEAR for r in texts):
+        text = (f"Not answered yet: no fraction's text claim is decided ({_verdicts(texts, partial)}).")
     else:
-        smallest = smallest_fraction(texts)
+        smallest = smallest_fraction(texts, partial)
         text = (f"Text prompts reach {TEXT_SHARE:g} x the fully labelled policy's text success from {pct(smallest)} of "
-                "the demos labelled on (the smallest measured fraction from which the claim holds at every larger "
-                "one)." if smallest is not None else
-                f"At no measured fraction below 100% does the test show text prompts reaching {TEXT_SHARE:g} x the "
-                "fully labelled policy's text success.")
-    partial = [v for v in visuals if v["fraction"] < 1.0]
-    if 0.0 not in trains or not partial:
+                "the demos labelled on (the smallest fraction from which the claim holds at every larger one "
+                f"measured; per fraction: {_verdicts(texts, partial)})." if smallest is not None else
+                f"At no fraction below 100% is it shown that text prompts reach {TEXT_SHARE:g} x the fully labelled "
+                f"policy's text success (per fraction: {_verdicts(texts, partial)}).")
+    within = [v for v in visuals if 0.0 < v["fraction"] < 1.0]
+    if 0.0 not in trains or not within:
         visual = "Whether visual prompts lose anything is not answered yet (no visual-only and partially labelled " \
                  "visual cells side by side)."
     else:
-        kept = [pct(v["fraction"]) for v in partial if v["verdict"] == HOLDS]
-        other = [f"{pct(v['fraction'])} ({v['verdict']})" for v in partial if v["verdict"] != HOLDS]
+        kept = [pct(v["fraction"]) for v in within if v["verdict"] == HOLDS]
         visual = (f"Visual prompts are comparable (within {COMPARABLE_MARGIN:g} points) with the visual-only policy's at "
-                  f"{', '.join(kept) or 'no partial fraction'}" + (f"; not shown at {', '.join(other)}" if other else "")
-                  + ".")
-    return f"**Answer.** {text} {visual} Measured: {measured}."
+                  f"{', '.join(kept) or 'no partially labelled fraction'} (per fraction: "
+                  f"{_verdicts(within, [f for f in partial if f > 0.0])}).")
+    return f"**Answer.** {text} {visual}"
 
 
 def section(episodes: dict, intervals: dict, root: Path) -> tuple[list[str], dict[str, str]]:
@@ -233,7 +255,11 @@ def section(episodes: dict, intervals: dict, root: Path) -> tuple[list[str], dic
             v_ci, v_verdict = _claim_cells(visual_of.get(fraction))
             lines.append(f"| {pct(fraction)} | {' | '.join(cells)} | {share} | {t_ci} | {t_verdict} | {v_ci} | "
                          f"{v_verdict} |")
-        seeds = {f: max((len(episodes[(suite, method, t, ev)].seeds) for ev in evals
-                         if (suite, method, t, ev) in episodes), default=0) for f, t in trains.items()}
-        lines += ["", answer(texts, visuals, trains, seeds), "", f"![{suite} {method} labelled fraction]({name})"]
+        seeds = {ev: "/".join(str(len(episodes[(suite, method, t, ev)].seeds)) if (suite, method, t, ev) in episodes
+                              else "-" for t in trains.values()) for ev in evals}
+        has_text = {f for f, t in trains.items() if (suite, method, t, "text") in episodes}
+        lines += ["", answer(texts, visuals, trains, has_text), "",
+                  "Seeds per fraction (" + ", ".join(pct(f) for f in trains) + "): "
+                  + "; ".join(f"{ev} {n}" for ev, n in seeds.items()) + ".",
+                  "", f"![{suite} {method} labelled fraction]({name})"]
     return lines, figures

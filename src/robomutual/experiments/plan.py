@@ -91,7 +91,7 @@ def _check_cell(grid: Grid, cell: Cell) -> None:
     if (config.prompt == "visual" and config.projection.mode != "none" and policy.train_modality != "visual"
             and given and cell.suite not in grid.data.prompt_datasets):
         # evaluation refuses it (policy.goal_bank would look the prompts up among the training goals): before training
-        raise InputError(f"cell {cell.id}: projected visual prompts of a policy trained on text come from "
+        raise InputError(f"cell {cell.id}: projected visual prompts of a policy trained on text (or partly) come from "
                          f"{cell.suite}'s training demos (no data.prompt_datasets.{cell.suite}), where projection "
                          "would find each prompt's own instruction; give held-out prompt demos or drop the cell")
 
