@@ -127,25 +127,35 @@ def test_prune_keeps_only_the_last_checkpoint(tmp_path):
     assert left == ["000003", "last"] and (tmp_path / "checkpoints" / "last" / "weights").read_text() == "3"
 
 
-def test_more_episodes_reevaluate_with_the_kept_policy(tmp_path, capsys, monkeypatch):
-    """A grid asked for more episodes per task re-evaluates its finished cells with their kept policies (training
-    again would fail here); asked for fewer, it is another grid and refused."""
+def _tiny_grid(tmp_path, only: str):
+    """The tiny grid file, its folder, and the command that runs the cells matching ``only``."""
     grid = tmp_path / "tiny.toml"
     grid.write_text(TINY_GRID.format(data=tmp_path / "data"))
     out = tmp_path / "grid"
-    run = ["experiment", str(grid), f"--output_dir={out}", "--progress=false", "--threads=1",
-           "--only=ambiguous/robomutual/train-visual/eval-text/seed-0"]
-    assert main(run) == 0
-    cell = out / "cells" / "ambiguous" / "robomutual" / "train-visual" / "eval-text" / "seed-0"
-    first = json.loads((cell / "result.json").read_text())
-    assert first["episodes_per_task"] == 1
-    grid.write_text(grid.read_text().replace("[eval]\nepisodes = 1", "[eval]\nepisodes = 2"))
+    return grid, out, ["experiment", str(grid), f"--output_dir={out}", "--progress=false", "--threads=1",
+                       f"--only={only}"]
+
+
+def _forbid_training(monkeypatch) -> None:
+    """From here on, a policy trained again (instead of kept) fails the test."""
     from robomutual.experiments import runner as runner_module
 
     def train_again(cfg):
         raise AssertionError("the policy was trained again instead of kept")
 
     monkeypatch.setattr(runner_module, "train", train_again)
+
+
+def test_more_episodes_reevaluate_with_the_kept_policy(tmp_path, capsys, monkeypatch):
+    """A grid asked for more episodes per task re-evaluates its finished cells with their kept policies (training
+    again would fail here); asked for fewer, it is another grid and refused."""
+    grid, out, run = _tiny_grid(tmp_path, "ambiguous/robomutual/train-visual/eval-text/seed-0")
+    assert main(run) == 0
+    cell = out / "cells" / "ambiguous" / "robomutual" / "train-visual" / "eval-text" / "seed-0"
+    first = json.loads((cell / "result.json").read_text())
+    assert first["episodes_per_task"] == 1
+    grid.write_text(grid.read_text().replace("[eval]\nepisodes = 1", "[eval]\nepisodes = 2"))
+    _forbid_training(monkeypatch)
     capsys.readouterr()
     assert main(run) == 0
     assert "evaluated again with 2 episodes per task (it has 1); its trained policy is kept" in capsys.readouterr().out
@@ -208,20 +218,11 @@ def test_the_stages_embed_on_the_device_the_runner_resolves(tiny_data, tmp_path,
 def test_added_eval_variants_run_with_the_kept_policy_and_reach_the_report(tmp_path, monkeypatch):
     """Cells added to a grid as projected prompts or a wrong control are evaluated with the finished cell's policy
     (no training: it would fail here), with the projection or control their name says, and reported beside it."""
-    grid = tmp_path / "tiny.toml"
-    grid.write_text(TINY_GRID.format(data=tmp_path / "data"))
-    out = tmp_path / "grid"
-    run = ["experiment", str(grid), f"--output_dir={out}", "--progress=false", "--threads=1",
-           "--only=ambiguous/robomutual/train-visual/*/seed-0"]
+    grid, out, run = _tiny_grid(tmp_path, "ambiguous/robomutual/train-visual/*/seed-0")
     assert main(run) == 0
     grid.write_text(grid.read_text() + '\n[[cells]]\ntrain = "visual"\neval = ["text:bank", "visual:wrong"]\n'
                     'method = "robomutual"\n')
-    from robomutual.experiments import runner as runner_module
-
-    def train_again(cfg):
-        raise AssertionError("the policy was trained again instead of kept")
-
-    monkeypatch.setattr(runner_module, "train", train_again)
+    _forbid_training(monkeypatch)
     assert main(run) == 0
     cells = out / "cells" / "ambiguous" / "robomutual" / "train-visual"
     saved = {ev: json.loads((cells / f"eval-{ev}" / "seed-0" / "eval" / "config.json").read_text())["config"]
