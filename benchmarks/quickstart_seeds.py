@@ -2,6 +2,8 @@
 
     for s in 0 1 2; do robomutual quickstart --seed=$s --output_dir=outputs/qs_seed$s --data_root=data_seed$s; done
     python benchmarks/quickstart_seeds.py outputs/qs_seed0 outputs/qs_seed1 outputs/qs_seed2
+    python benchmarks/quickstart_seeds.py results/quickstart_seeds/seed*.json    # the kept reports
+
 
 Each run is a whole replicate (its own demos, prompt demos, corpus, encoder, policy and evaluation episodes: the
 quickstart's ``--seed`` seeds them all; give each seed its own ``--data_root``, since demo files record their seed
@@ -9,6 +11,10 @@ and a folder of another seed's files is refused). Reads each run's ``report.json
 success per condition (100 episodes each per seed), the prompt's gain over the blind control, the kept fractions
 of the visual prompts' gain (as it is and projected), the wrong control as a ratio of visual success, and each
 stage's wall time. The range is the seeds' min and max, not an interval.
+
+A run folder vanishes with its machine; its report.json (a few kB) is what the table needs: ``--keep=<folder>``
+copies each run's into ``<folder>/seed<seed>.json`` (results/quickstart_seeds/ is kept in git), so seeds run in
+different sessions make one table, and the script reads those files as it reads run folders.
 """
 
 from __future__ import annotations
@@ -59,14 +65,27 @@ def per_task_table(reports: list[dict], conditions: tuple[str, ...] = ("visual",
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("runs", nargs="+", type=Path, help="quickstart run folders (each with report.json)")
+    p.add_argument("runs", nargs="+", type=Path,
+                   help="quickstart run folders (each with report.json), or kept report files (seed<s>.json)")
+    p.add_argument("--keep", type=Path, default=None,
+                   help="copy each run's report.json to <keep>/seed<seed>.json (e.g. results/quickstart_seeds)")
     args = p.parse_args()
     reports = []
     for run in args.runs:
-        path = run / "report.json"
+        path = run if run.suffix == ".json" else run / "report.json"
         if not path.is_file():
-            raise SystemExit(f"{path} does not exist: pass the folders of finished quickstart runs")
+            raise SystemExit(f"{path} does not exist: pass the folders of finished quickstart runs or their kept "
+                             "report files")
         reports.append(json.loads(path.read_text()))
+    seeds = [r.get("seed") for r in reports]  # recorded since 2026-12-24
+    if len({s for s in seeds if s is not None}) < sum(s is not None for s in seeds):
+        raise SystemExit(f"two of the runs have one seed ({seeds}): a table over seeds needs each once")
+    if args.keep is not None:
+        args.keep.mkdir(parents=True, exist_ok=True)
+        for report, seed in zip(reports, seeds, strict=True):
+            if seed is None:
+                raise SystemExit("a report records no seed (a quickstart from before 2026-12-24): it cannot be kept by its seed")
+            (args.keep / f"seed{seed}.json").write_text(json.dumps(report, indent=2) + "\n")
     print(f"{len(reports)} quickstart runs: {', '.join(str(r) for r in args.runs)}\n")
     print(seeds_table(reports))
     print(f"\nPer task, the mean over the {len(reports)} runs:\n")

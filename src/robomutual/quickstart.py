@@ -192,7 +192,7 @@ def quickstart(cfg: QuickstartConfig) -> Path:
     data = BenchmarkData.at(cfg.data_root, "ambiguous", size)
     demos_dir, prompts_dir, corpus_dir = data.demos, data.prompts, data.corpus
     # the machine's speed that day, beside the wall times (the same CPU runs slower when anything else runs)
-    report: dict[str, object] = {"seconds": {}, "machine": {**machine_description(),
+    report: dict[str, object] = {"seed": cfg.seed, "seconds": {}, "machine": {**machine_description(),
                                                             "fp32_matmul_gflops": round(matmul_gflops(), 1)}}
     seconds = report["seconds"]
 
