@@ -90,3 +90,24 @@ def test_the_circle_finder_finds_a_planted_circle_and_nothing_else(tmp_path):
 
 def test_no_import_circles_in_the_package():
     assert circles(import_graph()) == []
+
+
+def package_graph(graph: dict[str, set[str]]) -> dict[str, set[str]]:
+    """The stage packages (``robomutual.<package>``) and which others each imports; the top-level modules
+    (``cli``, ``quickstart`` above every stage; ``errors``, ``runtime`` below them) are left out."""
+    def package(module: str) -> str | None:
+        parts = module.split(".")
+        return parts[1] if len(parts) > 2 or (len(parts) == 2 and (SRC / "robomutual" / parts[1]).is_dir()) else None
+    out: dict[str, set[str]] = {}
+    for module, imported in graph.items():
+        if (ours := package(module)) is not None:
+            out.setdefault(ours, set()).update(p for p in map(package, imported) if p not in (None, ours))
+    return out
+
+
+def test_stage_packages_import_each_other_one_way():
+    # two packages reaching into each other (data <-> gap, once) make a circle of packages though no module
+    # circle exists: a reader cannot follow the stages down (docs/architecture.md's table is this graph)
+    packages = package_graph(import_graph())
+    assert {"data", "gap", "policy", "eval", "experiments"} <= set(packages)
+    assert circles(packages) == []

@@ -85,13 +85,13 @@ def test_digests_of_object_attributes_and_other_files_are_stable(tmp_path):
 
 
 def test_timing_sessions_merge_once_by_id(tmp_path):
-    from robomutual.experiments.archive import _merge_timing
+    from robomutual.experiments.timing import merge_timing
 
     source, target = tmp_path / "a.json", tmp_path / "b.json"
     old = {"cells": 3, "seconds": 10.0}  # a session recorded before sessions had ids
     target.write_text(json.dumps({"sessions": [old, {"id": "s2", "seconds": 5.0}]}))
     source.write_text(json.dumps({"sessions": [old, {"id": "s2", "seconds": 9.0}, {"id": "s3", "seconds": 1.0}]}))
-    _merge_timing(source, target)
+    merge_timing(source, target)
     assert json.loads(target.read_text())["sessions"] == [old, {"id": "s2", "seconds": 9.0},
                                                           {"id": "s3", "seconds": 1.0}]
 

@@ -36,6 +36,14 @@ def test_a_stub_server_loads_no_torch():
     assert done.returncode == 0, done.stderr
 
 
+def test_environment_and_demo_workers_load_no_torch():
+    # batched eval's environment processes and demo generation's workers import these alone: torch would cost
+    # each spawned worker seconds of CPU (and a replacement worker, every few demos, again)
+    done = _python("import sys\nimport robomutual.eval.env_process, robomutual.envs.demos\n"
+                   "assert 'torch' not in sys.modules, 'torch was imported'\n")
+    assert done.returncode == 0, done.stderr
+
+
 def test_eval_through_a_batching_server_with_several_workers_is_refused(tmp_path):
     pytest.importorskip("websockets", reason="the `serve` extra is not installed: pip install 'robomutual[serve]'")
     from robomutual.eval.run import EvalConfig, _server_metadata, evaluate

@@ -21,8 +21,8 @@ import torch
 from robomutual.data.demo import Demo
 from robomutual.encoders.identity import EncoderIdentity
 from robomutual.errors import InputError
-from robomutual.gap.checks import check_embeddings
 from robomutual.tagged_file import read_tagged, write_tagged
+from robomutual.tensor_checks import check_embeddings
 
 FORMAT_KEY = "robomutual.embeddings"
 FORMAT_VERSION = 1

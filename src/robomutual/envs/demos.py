@@ -25,6 +25,7 @@ from robomutual.envs.metaworld_env import AGENT_CAMERA, WRIST_CAMERA, MetaWorldT
 from robomutual.envs.rendering import check_image_size
 from robomutual.envs.tasks import SUITES, TaskSpec, get_task, suite_tasks
 from robomutual.errors import InputError
+from robomutual.pools import finish_pool
 
 # Corpus cameras: the policy's third-person view (corner4) in half of the episodes, else one of the others; never
 # the wrist view. The paper's corpus (Open-X, DROID, EPIC) is out of domain in its data, not necessarily in its
@@ -231,6 +232,9 @@ def run_jobs(jobs: list[TaskJob], workers: int, show_progress: bool = True) -> l
                 results.append(p.get())  # re-raises a worker's error here
                 pending.remove(p)
         while not progress.empty():
+            bar.update(progress.get())
+        finish_pool(pool)  # as in eval: workers that exit on their own leave no semaphores behind
+        while not progress.empty():  # what the workers flushed as they exited
             bar.update(progress.get())
     bar.close()
     order = {j.spec.key: i for i, j in enumerate(jobs)}

@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 
 from robomutual.eval.prompts import PromptSpec, visual_prompt_frames
+from robomutual.pools import finish_pool
 
 if TYPE_CHECKING:  # the policy's modules load torch: imported where a worker loads a policy
     from robomutual.prompt_projection import ProjectionConfig
@@ -346,24 +347,11 @@ def run_episodes(jobs: list[EpisodeJob], settings: WorkerSettings, workers: int,
             for result in pool.imap_unordered(run_episode, ordered, chunksize=1):
                 results.append(result)
                 bar.update(1)
-            # let the workers exit on their own rather than be terminated (what leaving the `with` does): their
-            # finalizers then close their server connections and release the semaphores they made (terminated,
-            # they left the resource tracker to warn of "leaked semaphore objects" after every evaluation); one
-            # that hangs while exiting is terminated after a grace period
-            pool.close()
-            _join(pool, grace_s=60.0)
+            # the workers exit on their own (their finalizers close their server connections and release their
+            # semaphores) rather than be terminated by leaving the `with`
+            finish_pool(pool, grace_s=60.0)
     bar.close()
     return sorted(results, key=lambda r: (r.task, r.episode))
-
-
-def _join(pool, grace_s: float) -> None:
-    """Wait up to ``grace_s`` for a closed pool's workers to exit (leaving the pool's `with` then terminates any
-    that is left)."""
-    import time
-
-    deadline = time.monotonic() + grace_s
-    for process in list(getattr(pool, "_pool", [])):  # the workers (multiprocessing keeps them in Pool._pool)
-        process.join(timeout=max(0.0, deadline - time.monotonic()))
 
 
 def write_video(frames: list[np.ndarray], path: Path, fps: int = 20) -> Path:

@@ -36,11 +36,20 @@ from safetensors import safe_open
 
 from robomutual.errors import InputError
 from robomutual.experiments.grid import load_grid
-from robomutual.experiments.layout import same_grid, write_json
+from robomutual.experiments.layout import (
+    CELL_FILES,
+    CELLS,
+    GRID_INFO,
+    GRID_SOURCE,
+    SHARED,
+    TIMING,
+    finished_cells,
+    read_result,
+    same_grid,
+)
+from robomutual.experiments.timing import merge_timing
 from robomutual.runs import RunConfig
 
-# what a finished cell is, relative to its folder: its outcome and its episodes (the claims' input)
-CELL_FILES = ("result.json", "eval/eval_info.json")
 DIGESTED_SUFFIXES = (".safetensors", ".hdf5")
 
 
@@ -211,11 +220,6 @@ def install_carried_stages(stages_dir: Path, shared: Path) -> list[str]:
     return sorted(missing)
 
 
-def finished_cells(root: Path) -> list[Path]:
-    """The cell folders of ``root`` (a grid folder or an archive) with a result.json."""
-    return sorted(p.parent for p in (root / "cells").rglob("result.json"))
-
-
 def environment(threads: int) -> dict[str, object]:
     """What else a cell's numbers depend on: the code and library versions, torch's threads (the order of float
     sums) and the CPU. Recorded per cell; an import lists the differences (digests decide what may be imported)."""
@@ -255,7 +259,7 @@ def _copy_cell(source: Path, target: Path) -> None:
 
 
 def _inputs(cell_dir: Path) -> dict | None:
-    return json.loads((cell_dir / "result.json").read_text()).get("inputs")
+    return read_result(cell_dir).get("inputs")
 
 
 def _conflicts(ours: dict[str, dict], theirs: dict[str, dict]) -> list[str]:
@@ -274,21 +278,6 @@ def _conflicts(ours: dict[str, dict], theirs: dict[str, dict]) -> list[str]:
             if out:
                 return out
     return out
-
-
-def _merge_timing(source: Path, target: Path) -> None:
-    """The grid sessions of ``source``'s timing.json join ``target``'s, each once: a session (by its id) archived
-    while it ran is replaced by its later record, which has more cells and seconds."""
-    if not source.is_file():
-        return
-    sessions = json.loads(target.read_text())["sessions"] if target.is_file() else []
-    for session in json.loads(source.read_text())["sessions"]:
-        same = [i for i, s in enumerate(sessions) if s == session or ("id" in session and s.get("id") == session["id"])]
-        if not same:
-            sessions.append(session)
-        elif session.get("seconds", 0) > sessions[same[0]].get("seconds", 0):
-            sessions[same[0]] = session
-    write_json(target, {"sessions": sessions})
 
 
 def _note_partial_groups(grid_file: Path, archived: set[str]) -> None:
@@ -315,14 +304,14 @@ def export_archive(root: str | Path, dest: str | Path) -> Path:
     cells = finished_cells(root)
     if not cells:
         raise InputError(f"{root} has no finished cells (no cells/**/result.json) to archive")
-    sources = sorted((root / "grid_source").glob("*")) if (root / "grid_source").is_dir() else []
+    sources = sorted((root / GRID_SOURCE).glob("*")) if (root / GRID_SOURCE).is_dir() else []
     if not sources:
-        raise InputError(f"{root} has no grid_source/: it is not a grid folder of `robomutual experiment`")
-    ids = {c.relative_to(root / "cells").as_posix(): c for c in cells}
-    kept = {c.relative_to(dest / "cells").as_posix(): c for c in finished_cells(dest)} if dest.is_dir() else {}
+        raise InputError(f"{root} has no {GRID_SOURCE}/: it is not a grid folder of `robomutual experiment`")
+    ids = {c.relative_to(root / CELLS).as_posix(): c for c in cells}
+    kept = {c.relative_to(dest / CELLS).as_posix(): c for c in finished_cells(dest)} if dest.is_dir() else {}
     kept = {k: v for k, v in kept.items() if k not in ids}
     if kept:
-        recorded = dest / "grid_source" / sources[0].name
+        recorded = dest / GRID_SOURCE / sources[0].name
         if not recorded.is_file() or not same_grid(recorded, sources[0]):
             raise InputError(f"{dest} holds cells of another grid than {root}: archive into another --to")
         conflicts = _conflicts({k: _inputs(v) or {} for k, v in kept.items()},
@@ -332,26 +321,26 @@ def export_archive(root: str | Path, dest: str | Path) -> Path:
                              "archive into another --to, or remove those cells from it")
     for cell in ids.values():
         _check_complete(cell)
-    stages = carried_stages(root / "shared")
-    if not kept and (dest / "shared").is_dir():
-        shutil.rmtree(dest / "shared")  # no cell of dest's stays: neither may its stages (they would mix with root's)
+    stages = carried_stages(root / SHARED)
+    if not kept and (dest / SHARED).is_dir():
+        shutil.rmtree(dest / SHARED)  # no cell of dest's stays: neither may its stages (they would mix with root's)
     if kept:  # the archive's cells keep their carried stages: the grid folder's must be the same ones
         differ = [m for m, files in stages.items()
-                  if (dest / "shared" / m).is_file() and _weights_differ(root / "shared", dest / "shared", files)]
+                  if (dest / SHARED / m).is_file() and _weights_differ(root / SHARED, dest / SHARED, files)]
         if differ:
             raise InputError(f"{dest} carries other shared stages than {root} ({', '.join(differ)}): archive into "
                              "another --to, or remove its cells")
     for cell_id, cell in ids.items():
-        _copy_cell(cell, dest / "cells" / cell_id)
-    shutil.copytree(root / "grid_source", dest / "grid_source", dirs_exist_ok=True)
-    if (root / "grid.json").is_file():
-        shutil.copyfile(root / "grid.json", dest / "grid.json")
-    _copy_stages(root / "shared", dest / "shared", stages)
+        _copy_cell(cell, dest / CELLS / cell_id)
+    shutil.copytree(root / GRID_SOURCE, dest / GRID_SOURCE, dirs_exist_ok=True)
+    if (root / GRID_INFO).is_file():
+        shutil.copyfile(root / GRID_INFO, dest / GRID_INFO)
+    _copy_stages(root / SHARED, dest / SHARED, stages)
     _note_partial_groups(sources[0], set(ids) | set(kept))
-    _merge_timing(root / "timing.json", dest / "timing.json")
+    merge_timing(root / TIMING, dest / TIMING)
     # what the shared stages recorded (caption accuracy, what the gap statistics were fitted on, seconds)
-    for marker in (root / "shared").rglob("*done.json") if (root / "shared").is_dir() else []:
-        target = dest / "shared_markers" / marker.relative_to(root / "shared")
+    for marker in (root / SHARED).rglob("*done.json") if (root / SHARED).is_dir() else []:
+        target = dest / "shared_markers" / marker.relative_to(root / SHARED)
         target.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(marker, target)
     write_report(dest)

@@ -3,7 +3,6 @@ this machine is shown to compute the same inputs (above the runner, whose stages
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from pathlib import Path
 
@@ -12,15 +11,23 @@ from robomutual.experiments.archive import (
     _check_complete,
     _copy_cell,
     _inputs,
-    _merge_timing,
     carried_stages,
     environment,
-    finished_cells,
     install_carried_stages,
 )
 from robomutual.experiments.grid import Cell
-from robomutual.experiments.layout import same_grid
+from robomutual.experiments.layout import (
+    CELLS,
+    GRID_SOURCE,
+    RESULT,
+    SHARED,
+    TIMING,
+    finished_cells,
+    read_result,
+    same_grid,
+)
 from robomutual.experiments.runner import GridRunner
+from robomutual.experiments.timing import merge_timing as merge_timing_files
 
 
 def _digest_differences(cell_id: str, recorded: dict, here: dict[str, str]) -> list[str]:
@@ -39,15 +46,15 @@ def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], g
     installs no stage where the data differs). ``merge_timing`` merges the archive's timing.json into the
     folder's (default: directly)."""
     archive, grid_file = Path(archive), Path(grid_file)
-    recorded_grid = archive / "grid_source" / grid_file.name
+    recorded_grid = archive / GRID_SOURCE / grid_file.name
     if not recorded_grid.is_file():
         raise InputError(f"{archive} is not an archive of {grid_file.name} (no grid_source/{grid_file.name} in it)")
     if not same_grid(recorded_grid, grid_file):
         raise InputError(f"{archive} holds results of another version of the grid (kept in {recorded_grid}) than "
                          f"{grid_file}; run without --import_results, or with the archive of this grid")
-    archived = {c.relative_to(archive / "cells").as_posix(): c for c in finished_cells(archive)}
+    archived = {c.relative_to(archive / CELLS).as_posix(): c for c in finished_cells(archive)}
     chosen = [c for c in cells if c.id in archived and not runner.finished(c)]
-    stages_dir = Path(stages) if stages is not None else archive / "shared"
+    stages_dir = Path(stages) if stages is not None else archive / SHARED
     carried = carried_stages(stages_dir)
     if stages is not None and not carried:
         raise InputError(f"--import_stages={stages} holds no finished shared stage (no *done.json with its files): "
@@ -64,7 +71,7 @@ def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], g
         _check_complete(archived[cell.id])
         recorded_inputs[cell.id] = _inputs(archived[cell.id])
         if recorded_inputs[cell.id] is None:
-            raise InputError(f"{archived[cell.id]}/result.json records no input digests (an archive from before "
+            raise InputError(f"{archived[cell.id] / RESULT} records no input digests (an archive from before "
                              "they existed): its cells cannot be checked against this machine's, so none is imported")
         # the data first (regenerated here where missing): where it differs, no stage of the archive is installed
         data = runner.data(cell.suite)
@@ -82,16 +89,16 @@ def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], g
         mismatches += _digest_differences(cell.id, recorded, runner.shared_input_digests(cell))
         policy = recorded.get("policy")
         siblings = runner.sibling_results(cell)
-        siblings += [archived[c.id] / "result.json" for c in chosen if c.training_id == cell.training_id]
+        siblings += [archived[c.id] / RESULT for c in chosen if c.training_id == cell.training_id]
         for sibling in siblings:
-            other = (json.loads(sibling.read_text()).get("inputs") or {}).get("policy")
+            other = (read_result(sibling.parent).get("inputs") or {}).get("policy")
             if other is not None and other != policy:
                 mismatches.append(f"{cell.id}: policy {policy[:12]} archived, {other[:12]} in {sibling.parent}")
-        if (runner.training_dir(cell) / "train.done.json").is_file():
+        if runner.trained(cell):
             trained = runner.digest(runner.training_dir(cell) / "train" / "checkpoints" / "last")
             if trained != policy:
                 mismatches.append(f"{cell.id}: policy {policy[:12]} archived, {trained[:12]} trained here")
-        theirs = json.loads((archived[cell.id] / "result.json").read_text()).get("environment") or {}
+        theirs = read_result(archived[cell.id]).get("environment") or {}
         notices |= {f"{k}: {theirs[k]} archived, {v} here" for k, v in here_environment.items()
                     if k in theirs and theirs[k] != v}  # what an older version did not record goes unsaid
     if mismatches:
@@ -110,8 +117,8 @@ def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], g
         _copy_cell(archived[cell.id], runner.cell_dir(cell))
     if chosen:  # through the running session's timing where there is one (its heartbeat writes the same file)
         if merge_timing is not None:
-            merge_timing(archive / "timing.json")
+            merge_timing(archive / TIMING)
         else:
-            _merge_timing(archive / "timing.json", runner.root / "timing.json")
+            merge_timing_files(archive / TIMING, runner.root / TIMING)
     print(f"[experiment] imported {len(chosen)} finished cells from {archive}", flush=True)
     return len(chosen)

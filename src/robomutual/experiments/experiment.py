@@ -21,14 +21,21 @@ from dataclasses import replace
 from pathlib import Path
 
 from robomutual.errors import InputError
-from robomutual.experiments.archive import finished_cells
 from robomutual.experiments.archive_import import import_archive
 from robomutual.experiments.config import ExperimentConfig
 from robomutual.experiments.grid import Grid, load_grid
 from robomutual.experiments.group_task import GroupTask, Jobs
 from robomutual.experiments.jobs import default_jobs
 from robomutual.experiments.launchers import LAUNCHERS, Launcher, LocalLauncher, import_ray, import_submitit
-from robomutual.experiments.layout import check_same_grid, grid_folder, write_json
+from robomutual.experiments.layout import (
+    GRID_INFO,
+    GRID_SOURCE,
+    TIMING,
+    check_same_grid,
+    finished_cells,
+    grid_folder,
+    write_json,
+)
 from robomutual.experiments.plan import plan_grid, select_cells
 from robomutual.experiments.ray_launcher import RayLauncher
 from robomutual.experiments.report import write_report
@@ -67,10 +74,10 @@ def run_experiment(cfg: ExperimentConfig) -> Path:
     threads = configure_threads(cfg.threads)
     root.mkdir(parents=True, exist_ok=True)
     check_same_grid(root, cfg.grid)
-    recorded = root / "grid_source" / Path(cfg.grid).name
+    recorded = root / GRID_SOURCE / Path(cfg.grid).name
     recorded.parent.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(cfg.grid, recorded)
-    write_json(root / "grid.json", {"name": grid.name, "source": str(cfg.grid), "cells": len(grid.cells),
+    write_json(root / GRID_INFO, {"name": grid.name, "source": str(cfg.grid), "cells": len(grid.cells),
                                      "methods": {k: m.to_dict() for k, m in grid.methods.items()}})
     launcher = make_launcher(cfg, grid, root)
     if launcher is not None:  # e.g. SLURM jobs of an earlier submission still queued: refused before any work
@@ -80,7 +87,7 @@ def run_experiment(cfg: ExperimentConfig) -> Path:
     runner = GridRunner(grid, root, threads, cfg.progress)
     launcher_info = launcher.info if launcher else (lambda: {"launcher": "local", "workers": 1})
     # the session's time counts from here, the import's regenerated shared stages included
-    with SessionTiming(root / "timing.json", len(cells), launcher_info) as timing:
+    with SessionTiming(root / TIMING, len(cells), launcher_info) as timing:
         if cfg.import_results:
             import_archive(runner, cfg.import_results, cells, cfg.grid, merge_timing=timing.merge,
                            stages=cfg.import_stages)
@@ -152,7 +159,7 @@ def make_launcher(cfg: ExperimentConfig, grid: Grid, root: Path, jobs: Jobs | No
         "slurm": stage_slurm.cpus_per_task or max(1, math.ceil(stage_cpus)),
     }[cfg.launcher]
     template = GroupTask(
-        grid_file=str(root / "grid_source" / Path(cfg.grid).name),
+        grid_file=str(root / GRID_SOURCE / Path(cfg.grid).name),
         source=str(cfg.grid),
         root=str(root),
         cwd=os.getcwd(),

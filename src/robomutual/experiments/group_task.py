@@ -11,11 +11,8 @@ from pathlib import Path
 
 from robomutual.errors import RobomutualError
 from robomutual.experiments.grid import Cell
-from robomutual.experiments.layout import write_json
+from robomutual.experiments.layout import CELLS, FAILURE_RECORD, RESULT, WORKER_RECORD, write_json
 from robomutual.experiments.timing import utc_stamp
-
-# where a group's worker records its failure (cells/<training id>/), for --status; removed when a worker starts it
-FAILURE_RECORD = "failed.json"
 
 
 class GridTaskError(RobomutualError):
@@ -47,7 +44,7 @@ class GroupTask:
 
 def failure_record(task: GroupTask, training_id: str) -> Path:
     """Where a group's failure is recorded: beside its policy, cells/<training id>/failed.json."""
-    return Path(task.cwd) / task.root / "cells" / training_id / FAILURE_RECORD
+    return Path(task.cwd) / task.root / CELLS / training_id / FAILURE_RECORD
 
 
 @dataclass
@@ -88,7 +85,7 @@ def lost_outcome(task: GroupTask, why: str, not_started: bool = False) -> GroupO
     """The outcome of a group whose worker is gone (killed, out of memory, a job SLURM cancelled), or that
     never started."""
     done = {
-        c.id for c in task.cells if (Path(task.cwd) / task.root / "cells" / c.id / "result.json").is_file()
+        c.id for c in task.cells if (Path(task.cwd) / task.root / CELLS / c.id / RESULT).is_file()
     }
     first = next((c.id for c in task.cells if c.id not in done), task.cells[0].id)
     return GroupOutcome(task.training_id, [c.id for c in task.cells], failed=first, error=why,
@@ -97,7 +94,7 @@ def lost_outcome(task: GroupTask, why: str, not_started: bool = False) -> GroupO
 
 def started_since(task: GroupTask, since: float) -> bool:
     """Whether a worker began the group after ``since`` (run_group writes worker.json first)."""
-    record = Path(task.cwd) / task.root / "cells" / task.training_id / "worker.json"
+    record = Path(task.cwd) / task.root / CELLS / task.training_id / WORKER_RECORD
     return record.is_file() and record.stat().st_mtime >= since
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 from robomutual.errors import InputError, RobomutualError
 from robomutual.experiments.grid import Cell, parse_grid, read_grid_file
 from robomutual.experiments.group_task import GroupOutcome, GroupTask, Jobs, record_failure, worker_info
-from robomutual.experiments.layout import write_json
+from robomutual.experiments.layout import WORKER_RECORD, write_json
 from robomutual.experiments.runner import GridRunner
 from robomutual.runtime import configure_threads
 
@@ -31,7 +31,7 @@ def run_group(task: GroupTask) -> GroupOutcome:
         grid = parse_grid(read_grid_file(task.grid_file), Path(task.source))
         runner = GridRunner(grid, Path(task.root), threads, show_progress=False)
         # which worker ran the group (a retry's replaces it), for finding its logs
-        write_json(runner.training_dir(cell) / "worker.json", outcome.worker)
+        write_json(runner.training_dir(cell) / WORKER_RECORD, outcome.worker)
         check_stages_seen(runner, list(task.cells))
         for cell in task.cells:
             outcome.results.append(runner.run_cell(cell))

@@ -24,6 +24,28 @@ from robomutual.experiments.config import ExperimentConfig
 from robomutual.experiments.grid import Cell, Grid, parse_grid, read_grid_file
 from robomutual.experiments.plan import cell_episodes
 
+# The names inside a grid folder (and an archive, which keeps the same layout): every module reads them from here.
+CELLS = "cells"
+SHARED = "shared"
+GRID_SOURCE = "grid_source"
+GRID_INFO = "grid.json"
+TIMING = "timing.json"
+RESULT = "result.json"  # a cell's outcome, written last: the marker that it finished
+EVAL_INFO = "eval/eval_info.json"  # its episodes (what the claims are computed from)
+CELL_FILES = (RESULT, EVAL_INFO)  # what a finished cell is
+TRAIN_DONE = "train.done.json"  # in a training folder: its policy is trained
+WORKER_RECORD = "worker.json"  # in a training folder: the worker that took the group (written first)
+FAILURE_RECORD = "failed.json"  # in a training folder: the cell that failed and why
+
+
+def finished_cells(root: Path) -> list[Path]:
+    """The cell folders of ``root`` (a grid folder or an archive) with an outcome."""
+    return sorted(p.parent for p in (root / CELLS).rglob(RESULT))
+
+
+def read_result(cell_dir: Path) -> dict:
+    return json.loads((cell_dir / RESULT).read_text())
+
 
 def write_json(path: Path, data: object) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -49,28 +71,32 @@ class GridLayout:
 
     def __init__(self, grid: Grid, root: Path) -> None:
         self.grid, self.root = grid, root
-        self.shared = root / "shared"
+        self.shared = root / SHARED
 
     def training_dir(self, cell: Cell) -> Path:
-        return self.root / "cells" / cell.training_id
+        return self.root / CELLS / cell.training_id
 
     def cell_dir(self, cell: Cell) -> Path:
-        return self.root / "cells" / cell.id
+        return self.root / CELLS / cell.id
+
+    def trained(self, cell: Cell) -> bool:
+        """Whether the cell's policy finished training."""
+        return (self.training_dir(cell) / TRAIN_DONE).is_file()
 
     def episodes_per_task(self, cell: Cell) -> int:
         return cell_episodes(self.grid, cell)
 
     def recorded_episodes(self, cell: Cell) -> int:
         """Episodes per task the cell's finished evaluation ran (its fewest over tasks)."""
-        result = json.loads((self.cell_dir(cell) / "result.json").read_text())
+        result = read_result(self.cell_dir(cell))
         if "episodes_per_task" in result:
             return int(result["episodes_per_task"])
-        info = json.loads((self.cell_dir(cell) / "eval" / "eval_info.json").read_text())  # cells from before the field
+        info = json.loads((self.cell_dir(cell) / EVAL_INFO).read_text())  # cells from before the field
         return min(Counter(episode["task"] for episode in info["per_episode"]).values())
 
     def finished(self, cell: Cell) -> bool:
         """Evaluated, with at least the episodes the grid asks of it now."""
-        marker = self.cell_dir(cell) / "result.json"
+        marker = self.cell_dir(cell) / RESULT
         return marker.is_file() and self.recorded_episodes(cell) >= self.episodes_per_task(cell)
 
 
@@ -103,7 +129,7 @@ def same_grid(recorded: Path, current: Path) -> bool:
 
 def check_same_grid(root: Path, grid_file: str) -> None:
     """Refuse a grid folder that holds results of another version of the grid file."""
-    recorded = root / "grid_source" / Path(grid_file).name
+    recorded = root / GRID_SOURCE / Path(grid_file).name
     if recorded.is_file() and not same_grid(recorded, Path(grid_file)):
         raise InputError(f"{root} holds results of a different version of {grid_file} (kept in {recorded}); "
                          "pass another --output_dir or remove that folder")

@@ -25,6 +25,15 @@ from robomutual.experiments.aggregate import Aggregate, aggregate
 from robomutual.experiments.claim_data import Episodes
 from robomutual.experiments.claims import check_claims, collect, condition_intervals
 from robomutual.experiments.grid import LABELLED_PREFIX
+from robomutual.experiments.layout import (
+    CELLS,
+    EVAL_INFO,
+    GRID_INFO,
+    GRID_SOURCE,
+    TIMING,
+    finished_cells,
+    read_result,
+)
 from robomutual.runs import RunConfig
 
 CONDITIONS = ("visual->text", "visual->visual", "visual->paraphrase", "visual->blind", "text->visual", "text->text",
@@ -48,14 +57,13 @@ class ReportConfig(RunConfig):
 
 
 def load_results(root: Path) -> list[dict]:
-    cells = root / "cells"
-    if not cells.is_dir():
-        raise InputError(f"{root} is not a grid folder of `robomutual experiment` (no cells/ in it)")
+    if not (root / CELLS).is_dir():
+        raise InputError(f"{root} is not a grid folder of `robomutual experiment` (no {CELLS}/ in it)")
     results = []
-    for path in sorted(cells.rglob("result.json")):
-        result = json.loads(path.read_text())
+    for cell_dir in finished_cells(root):
+        result = read_result(cell_dir)
         # where the cell's episodes are now, wherever the folder was run from or moved to
-        result["eval_info"] = str(path.parent / "eval" / "eval_info.json")
+        result["eval_info"] = str(cell_dir / EVAL_INFO)
         results.append(result)
     return results
 
@@ -167,12 +175,12 @@ def _fmt(a: Aggregate | None, interval: tuple | None) -> str:
 def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str], intervals: dict,
              claims: list[dict], episodes: dict[tuple[str, str, str, str], Episodes],
              sweep_lines: list[str] = ()) -> str:
-    sources = sorted((root / "grid_source").glob("*")) if (root / "grid_source").is_dir() else []
-    timing_path = root / "timing.json"
+    sources = sorted((root / GRID_SOURCE).glob("*")) if (root / GRID_SOURCE).is_dir() else []
+    timing_path = root / TIMING
     sessions = json.loads(timing_path.read_text())["sessions"] if timing_path.is_file() else []
     wall = sum(s["seconds"] for s in sessions)
     descriptions = {r["method"]: r["method_spec"]["description"] for r in results}
-    grid_info = json.loads((root / "grid.json").read_text()) if (root / "grid.json").is_file() else {}
+    grid_info = json.loads((root / GRID_INFO).read_text()) if (root / GRID_INFO).is_file() else {}
     total = grid_info.get("cells", "?")
     lines = [f"# Experiment `{grid_info.get('name', root.name)}`", "",
              f"{len(results)} of {total} cells finished; grid file: {', '.join(f'`{s.name}`' for s in sources) or 'unknown'}; "

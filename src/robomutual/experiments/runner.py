@@ -39,7 +39,15 @@ from robomutual.experiments.captions import (
     retrieval_captions,
 )
 from robomutual.experiments.grid import Cell, Grid
-from robomutual.experiments.layout import GridLayout, once, write_json
+from robomutual.experiments.layout import (
+    EVAL_INFO,
+    RESULT,
+    TRAIN_DONE,
+    GridLayout,
+    once,
+    read_result,
+    write_json,
+)
 from robomutual.experiments.plan import Stage, cell_eval_config, cell_policy_config, plan_grid
 from robomutual.gap.report import fit_stats
 from robomutual.gap.stats import GapStats
@@ -264,7 +272,7 @@ class GridRunner(GridLayout):
                               resume=resume, progress=self.show_progress, name=cell.training_id))
             return {"checkpoint": str(out / "checkpoints" / "last")}
 
-        once(self.training_dir(cell) / "train.done.json", work)
+        once(self.training_dir(cell) / TRAIN_DONE, work)
         prune_checkpoints(out / "checkpoints")
         return out / "checkpoints" / "last"
 
@@ -286,15 +294,15 @@ class GridRunner(GridLayout):
         return {name: self.digest(path) for name, path in paths.items()}
 
     def sibling_results(self, cell: Cell) -> list[Path]:
-        """result.json of the finished cells of the cell's training (itself included, if finished)."""
+        """The outcomes (result.json) of the finished cells of the cell's training (itself included, if finished)."""
         trainings = self.cell_dir(cell).parent.parent  # <suite>/<method>/train-<modality>, as Cell.id lays out
-        return sorted(trainings.glob(f"eval-*/seed-{cell.seed}/result.json"))
+        return sorted(trainings.glob(f"eval-*/seed-{cell.seed}/{RESULT}"))
 
     def check_policy_of_siblings(self, cell: Cell, policy_digest: str) -> None:
         """Refuse to evaluate a policy unlike the one its finished sibling cells (same training, another eval
         modality) were evaluated with: a policy retrained after an import must reproduce the archived one."""
         for result_path in self.sibling_results(cell):
-            recorded = json.loads(result_path.read_text()).get("inputs", {}).get("policy")
+            recorded = read_result(result_path.parent).get("inputs", {}).get("policy")
             if recorded is not None and recorded != policy_digest:
                 raise InputError(
                     f"the policy of {cell.training_id} here ({policy_digest[:12]}) is not the one "
@@ -311,11 +319,11 @@ class GridRunner(GridLayout):
 
     def run_cell(self, cell: Cell) -> dict:
         g = self.grid
-        marker = self.cell_dir(cell) / "result.json"
+        marker = self.cell_dir(cell) / RESULT
         if marker.is_file():
             if self.finished(cell):
-                return json.loads(marker.read_text())
-            kept = (self.training_dir(cell) / "train.done.json").is_file()
+                return read_result(self.cell_dir(cell))
+            kept = self.trained(cell)
             print(f"[experiment] {cell.id}: evaluated again with {self.episodes_per_task(cell)} episodes per task "
                   f"(it has {self.recorded_episodes(cell)}); " + ("its trained policy is kept" if kept else
                   "its policy is trained here first (an imported cell carries none: on another CPU model the "
@@ -323,17 +331,18 @@ class GridRunner(GridLayout):
             marker.unlink()
         start = time.perf_counter()
         checkpoint = self.trained_policy(cell)
-        train_seconds = json.loads((self.training_dir(cell) / "train.done.json").read_text())["seconds"]
+        train_seconds = json.loads((self.training_dir(cell) / TRAIN_DONE).read_text())["seconds"]
         data = self.data(cell.suite)
         inputs = {**self.shared_input_digests(cell), "policy": self.digest(checkpoint)}
         self.check_policy_of_siblings(cell, inputs["policy"])
-        eval_dir = self.cell_dir(cell) / "eval"
+        eval_info = self.cell_dir(cell) / EVAL_INFO
+        eval_dir = eval_info.parent
         if eval_dir.exists():  # a half-finished evaluation of a killed run: redo it whole
             shutil.rmtree(eval_dir)
         t = time.perf_counter()
         evaluate(cell_eval_config(g, cell, policy=str(checkpoint), prompt_dataset=str(data.prompts),
                                   videos_per_task=0, output_dir=eval_dir, threads=self.threads))
-        info = json.loads((eval_dir / "eval_info.json").read_text())
+        info = json.loads(eval_info.read_text())
         agg = info["aggregated"]
         protocol = "success_any" if g.eval.success == "any" else "success_last"
         per_task = {k: v[protocol]["pc_success"] for k, v in info["per_task"].items()}
@@ -346,7 +355,7 @@ class GridRunner(GridLayout):
                   "delete_k_used": self.deleted_dims(checkpoint),
                   "train_seconds": train_seconds, "eval_seconds": time.perf_counter() - t,
                   "cell_seconds": time.perf_counter() - start, "checkpoint": str(checkpoint),
-                  "eval_info": str(eval_dir / "eval_info.json"), "inputs": inputs,
+                  "eval_info": str(eval_info), "inputs": inputs,
                   "environment": environment(self.threads or 0),
                   "command": reproduce_command(g, cell)}
         write_json(marker, result)

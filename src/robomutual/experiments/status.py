@@ -19,8 +19,7 @@ from pathlib import Path
 
 from robomutual.errors import InputError
 from robomutual.experiments.grid import Cell, Grid
-from robomutual.experiments.group_task import FAILURE_RECORD
-from robomutual.experiments.layout import GridLayout
+from robomutual.experiments.layout import FAILURE_RECORD, RESULT, GridLayout
 from robomutual.experiments.plan import Plan
 from robomutual.experiments.slurm_jobs import queued_slurm_jobs, recorded_slurm_jobs
 
@@ -29,7 +28,7 @@ CELL_STATES = ("finished", "re-evaluate", "failed", "trained", "partial", "not s
 
 def cell_state(layout: GridLayout, cell: Cell) -> tuple[str, str]:
     """The cell's state (one of CELL_STATES) and a note on it, from its files alone."""
-    result = layout.cell_dir(cell) / "result.json"
+    result = layout.cell_dir(cell) / RESULT
     if result.is_file():
         if layout.finished(cell):
             return "finished", ""
@@ -41,7 +40,7 @@ def cell_state(layout: GridLayout, cell: Cell) -> tuple[str, str]:
         record = json.loads(failure.read_text())
         if record.get("cell") == cell.id:
             return "failed", f"{_last_line(record.get('error') or '')} (all of it in {failure})"
-    if (training / "train.done.json").is_file():
+    if layout.trained(cell):
         return "trained", "its policy is trained, the cell not evaluated"
     last = training / "train" / "checkpoints" / "last"
     if last.exists():

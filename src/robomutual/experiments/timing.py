@@ -16,7 +16,6 @@ import uuid
 from collections.abc import Callable
 from pathlib import Path
 
-from robomutual.experiments.archive import _merge_timing
 from robomutual.experiments.layout import write_json
 from robomutual.runtime import machine_description
 
@@ -58,7 +57,7 @@ class SessionTiming:
         """Merge another timing.json's sessions (an archive's) into the file, under the lock the heartbeat
         writes with: neither write loses the other's."""
         with self._lock:
-            _merge_timing(source, self.path)
+            merge_timing(source, self.path)
 
     def _beat(self) -> None:
         while not self._stop.wait(self.heartbeat_s):
@@ -85,6 +84,21 @@ class SessionTiming:
         except Exception as error:  # the session's own error is the one to see
             print(f"[experiment] warning: could not record the session's time in {self.path}: {error!r}",
                   flush=True)
+
+
+def merge_timing(source: Path, target: Path) -> None:
+    """The grid sessions of ``source``'s timing.json join ``target``'s, each once: a session (by its id) archived
+    while it ran is replaced by its later record, which has more cells and seconds."""
+    if not source.is_file():
+        return
+    sessions = json.loads(target.read_text())["sessions"] if target.is_file() else []
+    for session in json.loads(source.read_text())["sessions"]:
+        same = [i for i, s in enumerate(sessions) if s == session or ("id" in session and s.get("id") == session["id"])]
+        if not same:
+            sessions.append(session)
+        elif session.get("seconds", 0) > sessions[same[0]].get("seconds", 0):
+            sessions[same[0]] = session
+    write_json(target, {"sessions": sessions})
 
 
 def utc_stamp() -> str:

@@ -12,8 +12,8 @@ from collections.abc import Sequence
 import torch
 
 from robomutual.errors import InputError
-from robomutual.gap.checks import check_embeddings
 from robomutual.gap.ops import l2_normalize
+from robomutual.tensor_checks import check_embeddings
 
 
 def _labels(labels: torch.Tensor | None, n: int, name: str) -> torch.Tensor:

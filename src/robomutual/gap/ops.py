@@ -12,7 +12,8 @@ import torch
 import torch.nn.functional as F
 
 from robomutual.errors import InputError
-from robomutual.gap.checks import check_alpha, check_embeddings, check_std, check_vector
+from robomutual.gap.checks import check_alpha, check_std
+from robomutual.tensor_checks import check_embeddings, check_vector
 
 
 def l2_normalize(x: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:

@@ -18,9 +18,10 @@ from torch import nn
 
 from robomutual.encoders.identity import EncoderIdentity
 from robomutual.errors import InputError
-from robomutual.gap.checks import check_alpha, check_embeddings, check_std
+from robomutual.gap.checks import check_alpha, check_std
 from robomutual.gap.ops import cosine_noise, gaussian_noise, l2_normalize
 from robomutual.gap.stats import GapStats
+from robomutual.tensor_checks import check_embeddings
 
 Collapse = Literal["none", "centralize", "delete", "both"]
 Corrupt = Literal["none", "cosine", "gaussian"]

@@ -14,8 +14,8 @@ import torch
 
 from robomutual.encoders.identity import EncoderIdentity
 from robomutual.errors import IncompatibleError, InputError
-from robomutual.gap.checks import check_embeddings
 from robomutual.tagged_file import read_tagged, write_tagged
+from robomutual.tensor_checks import check_embeddings
 
 FORMAT_KEY = "robomutual.gap_stats"
 FORMAT_VERSION = 1

@@ -204,23 +204,25 @@ def cache_frozen_features(model: RoboMutualPolicy, data: ChunkDataset, fit_stand
             head.fit_standardization(feats)
 
 
-def build_policy(cfg: TrainConfig, data: ChunkDataset, encoder: MultimodalEncoder | None = None) -> RoboMutualPolicy:
-    """A fresh policy for ``data``; a frozen backbone copies ``encoder``'s tower (loaded from cfg.encoder_dir if None).
-    Run ``cache_frozen_features`` on a frozen-backbone policy before its first step."""
+def build_policy(cfg: TrainConfig, data: ChunkDataset, encoder: MultimodalEncoder | None = None,
+                 stats: GapStats | None = None) -> RoboMutualPolicy:
+    """A fresh policy for ``data`` whose reducer uses ``stats`` (``resolve_inputs`` loads cfg.gap_stats; without
+    either they are fitted on the training embeddings); a frozen backbone copies ``encoder``'s tower (configured by
+    ``configure_frozen_tower``). Run ``cache_frozen_features`` on a frozen-backbone policy before its first step."""
     emb = data.embeddings
-    if cfg.gap_stats:
-        stats = GapStats.load(cfg.gap_stats, expected_encoder=emb.encoder)
-    else:
+    if stats is None:
+        stats = gap_stats_of(cfg, emb)
+    if stats is None:
         stats = GapStats.fit(emb.visual, emb.text, encoder=emb.encoder)
     action_norm = MinMax.fit(data.actions, "action")
     state_norm = MinMax.fit(data.state, "state")
     pcfg = cfg.policy
     pcfg.action_dim, pcfg.state_dim = data.actions.shape[1], data.state.shape[1]
-    if pcfg.backbone == "frozen" and encoder is None:
-        encoder = MultimodalEncoder.load(cfg.encoder_dir) if cfg.encoder_dir else None
-        configure_frozen_tower(pcfg, encoder)
     model = RoboMutualPolicy(pcfg, GapReducer(pcfg.gap, stats), action_norm, state_norm)
     if model.tower is not None:
+        if encoder is None:
+            raise InputError("backbone='frozen' copies the encoder's visual tower: pass the encoder to build_policy "
+                             "(train loads it from --encoder_dir)")
         model.tower.load_backbone(encoder.visual_tower.backbone)
     return model
 
@@ -246,6 +248,12 @@ class RunInputs:
     embeddings: EmbeddingSet
     encoder: MultimodalEncoder | None
     resumed: Resumed | None
+    gap_stats: GapStats | None = None  # --gap_stats, loaded for a fresh policy (a resumed one keeps its reducer)
+
+
+def gap_stats_of(cfg: TrainConfig, embeddings: EmbeddingSet) -> GapStats | None:
+    """The statistics ``--gap_stats`` names, refused where another encoder made them than the embeddings'."""
+    return GapStats.load(cfg.gap_stats, expected_encoder=embeddings.encoder) if cfg.gap_stats else None
 
 
 def resume_from(cfg: TrainConfig, embeddings: EmbeddingSet) -> Resumed:
@@ -277,14 +285,15 @@ def resolve_inputs(cfg: TrainConfig) -> RunInputs:
     if cfg.encoder_dir:
         encoder = MultimodalEncoder.load(cfg.encoder_dir)
         embeddings.encoder.require_same(encoder.identity, f"the encoder in {cfg.encoder_dir}")
-    resumed = None
+    resumed, stats = None, None
     if cfg.resume:
         resumed = resume_from(cfg, embeddings)
         cfg.policy = resumed.model.cfg
     else:
         configure_frozen_tower(cfg.policy, encoder)
         configure_views(cfg.policy, cfg.keys)
-    return RunInputs(embeddings, encoder, resumed)
+        stats = gap_stats_of(cfg, embeddings)
+    return RunInputs(embeddings, encoder, resumed, stats)
 
 
 def training_model(cfg: TrainConfig, inputs: RunInputs, data: ChunkDataset, device: torch.device,
@@ -294,7 +303,7 @@ def training_model(cfg: TrainConfig, inputs: RunInputs, data: ChunkDataset, devi
     resumed = inputs.resumed
     served = None
     if resumed is None:
-        model = build_policy(cfg, data, inputs.encoder)
+        model = build_policy(cfg, data, inputs.encoder, inputs.gap_stats)
     else:
         model = resumed.model
         if resumed.state.get("raw_model") is not None:
