@@ -15,6 +15,7 @@ import robomutual
 SCRIPT = textwrap.dedent("""
     import multiprocessing as mp
     import sys
+    import time
 
     from robomutual.pools import finish_pool
 
@@ -31,6 +32,10 @@ SCRIPT = textwrap.dedent("""
             assert sorted(pool.imap_unordered(square, range(4))) == [0, 1, 4, 9]
             if sys.argv[1] == "finish":
                 finish_pool(pool, grace_s=30.0)
+            else:  # workers still busy when the `with` terminates them (idle ones may win the race and exit cleanly)
+                for _ in range(2):
+                    pool.apply_async(time.sleep, (60,))
+                time.sleep(1.0)
 """)
 
 
@@ -48,6 +53,6 @@ def test_finished_pool_leaves_no_semaphores(tmp_path):
     assert "leaked semaphore" not in _stderr(tmp_path, "finish")
 
 
-def test_terminated_pool_warns_so_the_check_above_can_fail(tmp_path):
-    # the control: leaving the `with` alone terminates the workers, and the tracker warns
+def test_terminated_workers_warn_so_the_check_above_can_fail(tmp_path):
+    # the control: workers terminated before they exit leave their semaphores, and the tracker warns
     assert "leaked semaphore" in _stderr(tmp_path, "terminate")

@@ -39,6 +39,7 @@ from robomutual.experiments.grid import load_grid
 from robomutual.experiments.layout import (
     CELL_FILES,
     CELLS,
+    DATA_MARKERS,
     GRID_INFO,
     GRID_SOURCE,
     SHARED,
@@ -150,7 +151,6 @@ def content_digest(path: str | Path) -> str:
 
 
 # the shared stages an archive does not carry: the data, regenerated where it is imported
-DATA_MARKERS = ("data.done.json", "corpus.done.json")
 # what an encoder stage keeps beside its weights (encoder/): how it was pretrained and its loss history
 ENCODER_RECORDS = ("config.json", "history.jsonl")
 

@@ -238,6 +238,11 @@ class Grid:
     launcher: LauncherSpec = field(default_factory=LauncherSpec)
 
 
+def cell_episodes(grid: Grid, cell: Cell) -> int:
+    """Evaluation episodes per task of a cell: its block's count, else the grid's [eval] episodes."""
+    return int(cell.episodes or grid.eval.episodes)
+
+
 def _as_list(value: object, key: str, where: str) -> list:
     values = value if isinstance(value, list) else [value]
     if not values:

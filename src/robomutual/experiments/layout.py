@@ -21,8 +21,7 @@ from pathlib import Path
 
 from robomutual.errors import InputError
 from robomutual.experiments.config import ExperimentConfig
-from robomutual.experiments.grid import Cell, Grid, parse_grid, read_grid_file
-from robomutual.experiments.plan import cell_episodes
+from robomutual.experiments.grid import Cell, Grid, cell_episodes, parse_grid, read_grid_file
 
 # The names inside a grid folder (and an archive, which keeps the same layout): every module reads them from here.
 CELLS = "cells"
@@ -36,6 +35,47 @@ CELL_FILES = (RESULT, EVAL_INFO)  # what a finished cell is
 TRAIN_DONE = "train.done.json"  # in a training folder: its policy is trained
 WORKER_RECORD = "worker.json"  # in a training folder: the worker that took the group (written first)
 FAILURE_RECORD = "failed.json"  # in a training folder: the cell that failed and why
+
+
+# The shared stages' files and markers, relative to the grid folder (the plan names them, the runner computes them).
+DATA_DONE = "data.done.json"  # a suite's generated demos and prompt demos (they live under data_root)
+CORPUS_MARKER = f"{SHARED}/corpus.done.json"  # the generated encoder corpus
+CORPUS_GENERATION = f"{SHARED}/generation_corpus.json"  # what the corpus's generation recorded
+DATA_MARKERS = (DATA_DONE, Path(CORPUS_MARKER).name)  # the data stages' marker names (an archive carries no data)
+
+
+def data_marker(suite: str) -> str:
+    return f"{SHARED}/{suite}/{DATA_DONE}"
+
+
+def encoder_folder(kind: str) -> str:
+    """The ``kind`` encoder's stage: its pretraining run, ``encoder/`` in it, and its marker ``done.json``."""
+    return f"{SHARED}/encoders/{kind}"
+
+
+def encoder_marker(kind: str) -> str:
+    return f"{encoder_folder(kind)}/done.json"
+
+
+def embeddings_file(suite: str, kind: str) -> str:
+    return f"{SHARED}/{suite}/embeddings_{kind}.safetensors"
+
+
+def gap_stats_on_suite(grid: Grid, kind: str) -> bool:
+    """Whether ``kind`` policies' gap statistics are fitted on a suite's embeddings (synthetic captions, or a given
+    encoder without a corpus) rather than once per encoder on its pretraining corpus (GridRunner.gap_stats)."""
+    return kind == "captioned" or (grid.encoder.pretrained and not grid.data.corpus)
+
+
+def gap_stats_file(grid: Grid, suite: str, kind: str) -> str:
+    if gap_stats_on_suite(grid, kind):
+        return f"{SHARED}/{suite}/gap_stats_{kind}.safetensors"
+    return f"{encoder_folder(kind)}/gap_stats_corpus.safetensors"
+
+
+def marker_of(stage_file: str | Path) -> str:
+    """A file stage's marker: ``<name>.done.json`` beside ``<name>.safetensors``."""
+    return str(Path(stage_file).with_suffix(".done.json"))
 
 
 def finished_cells(root: Path) -> list[Path]:

@@ -17,7 +17,8 @@ from pathlib import Path
 
 from robomutual.errors import InputError
 from robomutual.eval.run import EvalConfig
-from robomutual.experiments.grid import Cell, Grid, eval_fields, train_fields
+from robomutual.experiments import layout
+from robomutual.experiments.grid import Cell, Grid, cell_episodes, eval_fields, train_fields
 from robomutual.policy.configuration import PolicyConfig
 from robomutual.prompt_projection import ProjectionConfig
 
@@ -59,11 +60,6 @@ def _check_captioner(grid: Grid, suite: str) -> None:
         caption_vocabulary(suite)  # refuses a suite whose tasks the offline captioner cannot name
 
 
-def cell_episodes(grid: Grid, cell: Cell) -> int:
-    """Evaluation episodes per task of a cell: its block's count, else the grid's [eval] episodes."""
-    return int(cell.episodes or grid.eval.episodes)
-
-
 def cell_policy_config(grid: Grid, cell: Cell) -> PolicyConfig:
     """The policy a cell's training group trains: the grid's [policy] with the cell's modality and method's gap."""
     policy = grid.policy.policy_config()
@@ -96,14 +92,6 @@ def _check_cell(grid: Grid, cell: Cell) -> None:
                          "would find each prompt's own instruction; give held-out prompt demos or drop the cell")
 
 
-def _gap_stats_marker(grid: Grid, suite: str, kind: str) -> str:
-    """Where the runner's gap statistics of ``kind`` policies are marked (GridRunner.gap_stats): fitted on the
-    suite's captioned or cached embeddings, or once per encoder on its corpus."""
-    if kind == "captioned" or (grid.encoder.pretrained and not grid.data.corpus):
-        return f"shared/{suite}/gap_stats_{kind}.done.json"
-    return f"shared/encoders/{kind}/gap_stats_corpus.done.json"
-
-
 def plan_grid(grid: Grid, cells: list[Cell] | None = None) -> Plan:
     """The plan of ``cells`` (default: all of the grid's); raises ``InputError`` naming the first one that cannot run.
     Its stages are exactly the shared stages GridRunner computes for these cells, each with its marker."""
@@ -119,16 +107,16 @@ def plan_grid(grid: Grid, cells: list[Cell] | None = None) -> Plan:
             for path in {grid.data.datasets[suite], grid.data.prompt_datasets.get(suite, grid.data.datasets[suite])}:
                 plan.inputs[path] = Path(path).exists()
         else:
-            plan.add_stage(f"data: {suite} demos and prompt demos (generated)", f"shared/{suite}/data.done.json")
+            plan.add_stage(f"data: {suite} demos and prompt demos (generated)", layout.data_marker(suite))
     # a pretrained encoder reads its corpus, and so do gap statistics fitted on a corpus the grid names
     needs_corpus = not grid.encoder.pretrained or bool(grid.data.corpus)
     if needs_corpus:
         if grid.data.corpus:
             plan.inputs[grid.data.corpus] = Path(grid.data.corpus).exists()
         else:
-            plan.add_stage("data: the encoder corpus (generated)", "shared/corpus.done.json")
+            plan.add_stage("data: the encoder corpus (generated)", layout.CORPUS_MARKER)
     for kind in encoders:
-        marker = f"shared/encoders/{kind}/done.json"
+        marker = layout.encoder_marker(kind)
         if grid.encoder.pretrained:
             checkpoint = grid.encoder.given_config(kind).clip_checkpoint
             if checkpoint:
@@ -143,14 +131,15 @@ def plan_grid(grid: Grid, cells: list[Cell] | None = None) -> Plan:
         suite_encoders = sorted({"broad" if m.captions else m.encoder for m in suite_methods})
         suite_kinds = sorted({"captioned" if m.captions else m.encoder for m in suite_methods})
         for kind in suite_encoders:
-            plan.add_stage(f"embeddings: {suite} with the {kind} encoder", f"shared/{suite}/embeddings_{kind}.done.json")
+            plan.add_stage(f"embeddings: {suite} with the {kind} encoder",
+                           layout.marker_of(layout.embeddings_file(suite, kind)))
         if "captioned" in suite_kinds:
             _check_captioner(grid, suite)
             plan.add_stage(f"captions: {suite} ({grid.captions.captioner} captioner)",
-                           f"shared/{suite}/embeddings_captioned.done.json")
+                           layout.marker_of(layout.embeddings_file(suite, "captioned")))
         for kind in suite_kinds:
-            marker = _gap_stats_marker(grid, suite, kind)
-            where = f"{suite}'s embeddings" if marker.startswith(f"shared/{suite}/") else f"the {kind} encoder's corpus"
+            marker = layout.marker_of(layout.gap_stats_file(grid, suite, kind))
+            where = f"{suite}'s embeddings" if layout.gap_stats_on_suite(grid, kind) else f"the {kind} encoder's corpus"
             plan.add_stage(f"gap statistics: {kind} policies, fitted on {where}", marker)
     for cell in cells:
         try:

@@ -40,10 +40,19 @@ from robomutual.experiments.captions import (
 )
 from robomutual.experiments.grid import Cell, Grid
 from robomutual.experiments.layout import (
+    CORPUS_GENERATION,
+    CORPUS_MARKER,
     EVAL_INFO,
     RESULT,
     TRAIN_DONE,
     GridLayout,
+    data_marker,
+    embeddings_file,
+    encoder_folder,
+    encoder_marker,
+    gap_stats_file,
+    gap_stats_on_suite,
+    marker_of,
     once,
     read_result,
     write_json,
@@ -93,7 +102,7 @@ class GridRunner(GridLayout):
             return BenchmarkData(demos, Path(g.data.prompt_datasets.get(suite, demos)), self.corpus_path())
         generated = BenchmarkData.at(g.data_root, suite, g.data.image_size)
         data = BenchmarkData(generated.demos, generated.prompts, self.corpus_path())
-        once(self.shared / suite / "data.done.json", lambda: prepare_suite(
+        once(self.root / data_marker(suite), lambda: prepare_suite(
             data, suite, g.data.num_demos, g.data.prompt_demos, g.data.image_size, 0, g.data.workers,
             self.shared / suite, tasks=g.data.tasks))
         return data
@@ -111,8 +120,8 @@ class GridRunner(GridLayout):
         corpus = self.corpus_path()
         if g.data.corpus:
             return corpus
-        once(self.shared / "corpus.done.json", lambda: generate_corpus(
-            corpus, g.data.corpus_demos, 0, g.data.image_size, g.data.workers, self.shared / "generation_corpus.json",
+        once(self.root / CORPUS_MARKER, lambda: generate_corpus(
+            corpus, g.data.corpus_demos, 0, g.data.image_size, g.data.workers, self.root / CORPUS_GENERATION,
             tasks=g.data.corpus_tasks))
         return corpus
 
@@ -131,7 +140,7 @@ class GridRunner(GridLayout):
 
     def encoder_dir(self, kind: str) -> Path:
         g = self.grid
-        out = self.shared / "encoders" / kind
+        out = self.root / encoder_folder(kind)
         datasets = [] if g.encoder.pretrained else [str(f) for f in self.encoder_corpus(kind)]
 
         def work() -> dict:
@@ -146,7 +155,7 @@ class GridRunner(GridLayout):
                                     save_every=max(1, int(p["steps"]) // 4), **p))
             return {"encoder": str(out / "encoder"), "datasets": datasets}
 
-        once(out / "done.json", work)
+        once(self.root / encoder_marker(kind), work)
         return out / "encoder"
 
     def gap_stats(self, suite: str, kind: str) -> Path:
@@ -156,9 +165,9 @@ class GridRunner(GridLayout):
         instruction), and a given pretrained encoder (encoder.steps = 0) without a data.corpus uses the suite's
         embedding cache (training texts only), as there is no corpus it was trained on here."""
         g = self.grid
-        if kind == "captioned" or (g.encoder.pretrained and not g.data.corpus):
+        path = self.root / gap_stats_file(g, suite, kind)
+        if gap_stats_on_suite(g, kind):
             source = self.embeddings(suite, kind)
-            path = self.shared / suite / f"gap_stats_{kind}.safetensors"
 
             def work() -> dict:
                 emb = EmbeddingSet.load(source)
@@ -166,9 +175,8 @@ class GridRunner(GridLayout):
                 return {"gap_stats": str(path), "fitted_on": [str(source)], "visual_goals": emb.visual.shape[0],
                         "texts": emb.text.shape[0]}
 
-            once(path.with_suffix(".done.json"), work)
+            once(Path(marker_of(path)), work)
             return path
-        path = self.shared / "encoders" / kind / "gap_stats_corpus.safetensors"
         encoder_dir = self.encoder_dir(kind)
 
         def fit_on_corpus() -> dict:
@@ -180,11 +188,11 @@ class GridRunner(GridLayout):
             return {"gap_stats": str(path), "fitted_on": [str(f) for f in corpus],
                     "visual_goals": sum(e.visual.shape[0] for e in sets), "texts": sum(e.text.shape[0] for e in sets)}
 
-        once(path.with_suffix(".done.json"), fit_on_corpus)
+        once(Path(marker_of(path)), fit_on_corpus)
         return path
 
     def embeddings(self, suite: str, kind: str) -> Path:
-        path = self.shared / suite / f"embeddings_{kind}.safetensors"
+        path = self.root / embeddings_file(suite, kind)
         if kind == "captioned":
             return self._captions(suite, path)
         demos = self.data(suite).demos
@@ -194,7 +202,7 @@ class GridRunner(GridLayout):
             embed_dataset(self._encoder(encoder_dir), demos).save(path)
             return {"embeddings": str(path)}
 
-        once(path.with_suffix(".done.json"), work)
+        once(Path(marker_of(path)), work)
         return path
 
     def _captions(self, suite: str, path: Path) -> Path:
@@ -220,7 +228,7 @@ class GridRunner(GridLayout):
                     "captions": per_demo, "vocabulary": vocabulary,
                     "captions_equal_to_a_suite_instruction": true_hits}
 
-        once(path.with_suffix(".done.json"), work)
+        once(Path(marker_of(path)), work)
         return path
 
     def _vlm_captions(self, suite: str) -> list[str]:
