@@ -21,8 +21,70 @@ from pathlib import Path
 
 from robomutual.errors import InputError
 from robomutual.experiments.config import ExperimentConfig
-from robomutual.experiments.grid import Cell, Grid, parse_grid, read_grid_file
-from robomutual.experiments.plan import cell_episodes
+from robomutual.experiments.grid import Cell, Grid, cell_episodes, parse_grid, read_grid_file
+
+# The names inside a grid folder (and an archive, which keeps the same layout): every module reads them from here.
+CELLS = "cells"
+SHARED = "shared"
+GRID_SOURCE = "grid_source"
+GRID_INFO = "grid.json"
+TIMING = "timing.json"
+RESULT = "result.json"  # a cell's outcome, written last: the marker that it finished
+EVAL_INFO = "eval/eval_info.json"  # its episodes (what the claims are computed from)
+CELL_FILES = (RESULT, EVAL_INFO)  # what a finished cell is
+TRAIN_DONE = "train.done.json"  # in a training folder: its policy is trained
+WORKER_RECORD = "worker.json"  # in a training folder: the worker that took the group (written first)
+FAILURE_RECORD = "failed.json"  # in a training folder: the cell that failed and why
+
+
+# The shared stages' files and markers, relative to the grid folder (the plan names them, the runner computes them).
+DATA_DONE = "data.done.json"  # a suite's generated demos and prompt demos (they live under data_root)
+CORPUS_MARKER = f"{SHARED}/corpus.done.json"  # the generated encoder corpus
+CORPUS_GENERATION = f"{SHARED}/generation_corpus.json"  # what the corpus's generation recorded
+DATA_MARKERS = (DATA_DONE, Path(CORPUS_MARKER).name)  # the data stages' marker names (an archive carries no data)
+
+
+def data_marker(suite: str) -> str:
+    return f"{SHARED}/{suite}/{DATA_DONE}"
+
+
+def encoder_folder(kind: str) -> str:
+    """The ``kind`` encoder's stage: its pretraining run, ``encoder/`` in it, and its marker ``done.json``."""
+    return f"{SHARED}/encoders/{kind}"
+
+
+def encoder_marker(kind: str) -> str:
+    return f"{encoder_folder(kind)}/done.json"
+
+
+def embeddings_file(suite: str, kind: str) -> str:
+    return f"{SHARED}/{suite}/embeddings_{kind}.safetensors"
+
+
+def gap_stats_on_suite(grid: Grid, kind: str) -> bool:
+    """Whether ``kind`` policies' gap statistics are fitted on a suite's embeddings (synthetic captions, or a given
+    encoder without a corpus) rather than once per encoder on its pretraining corpus (GridRunner.gap_stats)."""
+    return kind == "captioned" or (grid.encoder.pretrained and not grid.data.corpus)
+
+
+def gap_stats_file(grid: Grid, suite: str, kind: str) -> str:
+    if gap_stats_on_suite(grid, kind):
+        return f"{SHARED}/{suite}/gap_stats_{kind}.safetensors"
+    return f"{encoder_folder(kind)}/gap_stats_corpus.safetensors"
+
+
+def marker_of(stage_file: str | Path) -> str:
+    """A file stage's marker: ``<name>.done.json`` beside ``<name>.safetensors``."""
+    return str(Path(stage_file).with_suffix(".done.json"))
+
+
+def finished_cells(root: Path) -> list[Path]:
+    """The cell folders of ``root`` (a grid folder or an archive) with an outcome."""
+    return sorted(p.parent for p in (root / CELLS).rglob(RESULT))
+
+
+def read_result(cell_dir: Path) -> dict:
+    return json.loads((cell_dir / RESULT).read_text())
 
 
 def write_json(path: Path, data: object) -> None:
@@ -49,28 +111,32 @@ class GridLayout:
 
     def __init__(self, grid: Grid, root: Path) -> None:
         self.grid, self.root = grid, root
-        self.shared = root / "shared"
+        self.shared = root / SHARED
 
     def training_dir(self, cell: Cell) -> Path:
-        return self.root / "cells" / cell.training_id
+        return self.root / CELLS / cell.training_id
 
     def cell_dir(self, cell: Cell) -> Path:
-        return self.root / "cells" / cell.id
+        return self.root / CELLS / cell.id
+
+    def trained(self, cell: Cell) -> bool:
+        """Whether the cell's policy finished training."""
+        return (self.training_dir(cell) / TRAIN_DONE).is_file()
 
     def episodes_per_task(self, cell: Cell) -> int:
         return cell_episodes(self.grid, cell)
 
     def recorded_episodes(self, cell: Cell) -> int:
         """Episodes per task the cell's finished evaluation ran (its fewest over tasks)."""
-        result = json.loads((self.cell_dir(cell) / "result.json").read_text())
+        result = read_result(self.cell_dir(cell))
         if "episodes_per_task" in result:
             return int(result["episodes_per_task"])
-        info = json.loads((self.cell_dir(cell) / "eval" / "eval_info.json").read_text())  # cells from before the field
+        info = json.loads((self.cell_dir(cell) / EVAL_INFO).read_text())  # cells from before the field
         return min(Counter(episode["task"] for episode in info["per_episode"]).values())
 
     def finished(self, cell: Cell) -> bool:
         """Evaluated, with at least the episodes the grid asks of it now."""
-        marker = self.cell_dir(cell) / "result.json"
+        marker = self.cell_dir(cell) / RESULT
         return marker.is_file() and self.recorded_episodes(cell) >= self.episodes_per_task(cell)
 
 
@@ -103,7 +169,7 @@ def same_grid(recorded: Path, current: Path) -> bool:
 
 def check_same_grid(root: Path, grid_file: str) -> None:
     """Refuse a grid folder that holds results of another version of the grid file."""
-    recorded = root / "grid_source" / Path(grid_file).name
+    recorded = root / GRID_SOURCE / Path(grid_file).name
     if recorded.is_file() and not same_grid(recorded, Path(grid_file)):
         raise InputError(f"{root} holds results of a different version of {grid_file} (kept in {recorded}); "
                          "pass another --output_dir or remove that folder")

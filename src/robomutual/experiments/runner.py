@@ -39,7 +39,24 @@ from robomutual.experiments.captions import (
     retrieval_captions,
 )
 from robomutual.experiments.grid import Cell, Grid
-from robomutual.experiments.layout import GridLayout, once, write_json
+from robomutual.experiments.layout import (
+    CORPUS_GENERATION,
+    CORPUS_MARKER,
+    EVAL_INFO,
+    RESULT,
+    TRAIN_DONE,
+    GridLayout,
+    data_marker,
+    embeddings_file,
+    encoder_folder,
+    encoder_marker,
+    gap_stats_file,
+    gap_stats_on_suite,
+    marker_of,
+    once,
+    read_result,
+    write_json,
+)
 from robomutual.experiments.plan import Stage, cell_eval_config, cell_policy_config, plan_grid
 from robomutual.gap.report import fit_stats
 from robomutual.gap.stats import GapStats
@@ -85,7 +102,7 @@ class GridRunner(GridLayout):
             return BenchmarkData(demos, Path(g.data.prompt_datasets.get(suite, demos)), self.corpus_path())
         generated = BenchmarkData.at(g.data_root, suite, g.data.image_size)
         data = BenchmarkData(generated.demos, generated.prompts, self.corpus_path())
-        once(self.shared / suite / "data.done.json", lambda: prepare_suite(
+        once(self.root / data_marker(suite), lambda: prepare_suite(
             data, suite, g.data.num_demos, g.data.prompt_demos, g.data.image_size, 0, g.data.workers,
             self.shared / suite, tasks=g.data.tasks))
         return data
@@ -103,8 +120,8 @@ class GridRunner(GridLayout):
         corpus = self.corpus_path()
         if g.data.corpus:
             return corpus
-        once(self.shared / "corpus.done.json", lambda: generate_corpus(
-            corpus, g.data.corpus_demos, 0, g.data.image_size, g.data.workers, self.shared / "generation_corpus.json",
+        once(self.root / CORPUS_MARKER, lambda: generate_corpus(
+            corpus, g.data.corpus_demos, 0, g.data.image_size, g.data.workers, self.root / CORPUS_GENERATION,
             tasks=g.data.corpus_tasks))
         return corpus
 
@@ -123,7 +140,7 @@ class GridRunner(GridLayout):
 
     def encoder_dir(self, kind: str) -> Path:
         g = self.grid
-        out = self.shared / "encoders" / kind
+        out = self.root / encoder_folder(kind)
         datasets = [] if g.encoder.pretrained else [str(f) for f in self.encoder_corpus(kind)]
 
         def work() -> dict:
@@ -138,7 +155,7 @@ class GridRunner(GridLayout):
                                     save_every=max(1, int(p["steps"]) // 4), **p))
             return {"encoder": str(out / "encoder"), "datasets": datasets}
 
-        once(out / "done.json", work)
+        once(self.root / encoder_marker(kind), work)
         return out / "encoder"
 
     def gap_stats(self, suite: str, kind: str) -> Path:
@@ -148,9 +165,9 @@ class GridRunner(GridLayout):
         instruction), and a given pretrained encoder (encoder.steps = 0) without a data.corpus uses the suite's
         embedding cache (training texts only), as there is no corpus it was trained on here."""
         g = self.grid
-        if kind == "captioned" or (g.encoder.pretrained and not g.data.corpus):
+        path = self.root / gap_stats_file(g, suite, kind)
+        if gap_stats_on_suite(g, kind):
             source = self.embeddings(suite, kind)
-            path = self.shared / suite / f"gap_stats_{kind}.safetensors"
 
             def work() -> dict:
                 emb = EmbeddingSet.load(source)
@@ -158,9 +175,8 @@ class GridRunner(GridLayout):
                 return {"gap_stats": str(path), "fitted_on": [str(source)], "visual_goals": emb.visual.shape[0],
                         "texts": emb.text.shape[0]}
 
-            once(path.with_suffix(".done.json"), work)
+            once(Path(marker_of(path)), work)
             return path
-        path = self.shared / "encoders" / kind / "gap_stats_corpus.safetensors"
         encoder_dir = self.encoder_dir(kind)
 
         def fit_on_corpus() -> dict:
@@ -172,11 +188,11 @@ class GridRunner(GridLayout):
             return {"gap_stats": str(path), "fitted_on": [str(f) for f in corpus],
                     "visual_goals": sum(e.visual.shape[0] for e in sets), "texts": sum(e.text.shape[0] for e in sets)}
 
-        once(path.with_suffix(".done.json"), fit_on_corpus)
+        once(Path(marker_of(path)), fit_on_corpus)
         return path
 
     def embeddings(self, suite: str, kind: str) -> Path:
-        path = self.shared / suite / f"embeddings_{kind}.safetensors"
+        path = self.root / embeddings_file(suite, kind)
         if kind == "captioned":
             return self._captions(suite, path)
         demos = self.data(suite).demos
@@ -186,7 +202,7 @@ class GridRunner(GridLayout):
             embed_dataset(self._encoder(encoder_dir), demos).save(path)
             return {"embeddings": str(path)}
 
-        once(path.with_suffix(".done.json"), work)
+        once(Path(marker_of(path)), work)
         return path
 
     def _captions(self, suite: str, path: Path) -> Path:
@@ -212,7 +228,7 @@ class GridRunner(GridLayout):
                     "captions": per_demo, "vocabulary": vocabulary,
                     "captions_equal_to_a_suite_instruction": true_hits}
 
-        once(path.with_suffix(".done.json"), work)
+        once(Path(marker_of(path)), work)
         return path
 
     def _vlm_captions(self, suite: str) -> list[str]:
@@ -264,7 +280,7 @@ class GridRunner(GridLayout):
                               resume=resume, progress=self.show_progress, name=cell.training_id))
             return {"checkpoint": str(out / "checkpoints" / "last")}
 
-        once(self.training_dir(cell) / "train.done.json", work)
+        once(self.training_dir(cell) / TRAIN_DONE, work)
         prune_checkpoints(out / "checkpoints")
         return out / "checkpoints" / "last"
 
@@ -286,15 +302,15 @@ class GridRunner(GridLayout):
         return {name: self.digest(path) for name, path in paths.items()}
 
     def sibling_results(self, cell: Cell) -> list[Path]:
-        """result.json of the finished cells of the cell's training (itself included, if finished)."""
+        """The outcomes (result.json) of the finished cells of the cell's training (itself included, if finished)."""
         trainings = self.cell_dir(cell).parent.parent  # <suite>/<method>/train-<modality>, as Cell.id lays out
-        return sorted(trainings.glob(f"eval-*/seed-{cell.seed}/result.json"))
+        return sorted(trainings.glob(f"eval-*/seed-{cell.seed}/{RESULT}"))
 
     def check_policy_of_siblings(self, cell: Cell, policy_digest: str) -> None:
         """Refuse to evaluate a policy unlike the one its finished sibling cells (same training, another eval
         modality) were evaluated with: a policy retrained after an import must reproduce the archived one."""
         for result_path in self.sibling_results(cell):
-            recorded = json.loads(result_path.read_text()).get("inputs", {}).get("policy")
+            recorded = read_result(result_path.parent).get("inputs", {}).get("policy")
             if recorded is not None and recorded != policy_digest:
                 raise InputError(
                     f"the policy of {cell.training_id} here ({policy_digest[:12]}) is not the one "
@@ -311,11 +327,11 @@ class GridRunner(GridLayout):
 
     def run_cell(self, cell: Cell) -> dict:
         g = self.grid
-        marker = self.cell_dir(cell) / "result.json"
+        marker = self.cell_dir(cell) / RESULT
         if marker.is_file():
             if self.finished(cell):
-                return json.loads(marker.read_text())
-            kept = (self.training_dir(cell) / "train.done.json").is_file()
+                return read_result(self.cell_dir(cell))
+            kept = self.trained(cell)
             print(f"[experiment] {cell.id}: evaluated again with {self.episodes_per_task(cell)} episodes per task "
                   f"(it has {self.recorded_episodes(cell)}); " + ("its trained policy is kept" if kept else
                   "its policy is trained here first (an imported cell carries none: on another CPU model the "
@@ -323,17 +339,18 @@ class GridRunner(GridLayout):
             marker.unlink()
         start = time.perf_counter()
         checkpoint = self.trained_policy(cell)
-        train_seconds = json.loads((self.training_dir(cell) / "train.done.json").read_text())["seconds"]
+        train_seconds = json.loads((self.training_dir(cell) / TRAIN_DONE).read_text())["seconds"]
         data = self.data(cell.suite)
         inputs = {**self.shared_input_digests(cell), "policy": self.digest(checkpoint)}
         self.check_policy_of_siblings(cell, inputs["policy"])
-        eval_dir = self.cell_dir(cell) / "eval"
+        eval_info = self.cell_dir(cell) / EVAL_INFO
+        eval_dir = eval_info.parent
         if eval_dir.exists():  # a half-finished evaluation of a killed run: redo it whole
             shutil.rmtree(eval_dir)
         t = time.perf_counter()
         evaluate(cell_eval_config(g, cell, policy=str(checkpoint), prompt_dataset=str(data.prompts),
                                   videos_per_task=0, output_dir=eval_dir, threads=self.threads))
-        info = json.loads((eval_dir / "eval_info.json").read_text())
+        info = json.loads(eval_info.read_text())
         agg = info["aggregated"]
         protocol = "success_any" if g.eval.success == "any" else "success_last"
         per_task = {k: v[protocol]["pc_success"] for k, v in info["per_task"].items()}
@@ -346,7 +363,7 @@ class GridRunner(GridLayout):
                   "delete_k_used": self.deleted_dims(checkpoint),
                   "train_seconds": train_seconds, "eval_seconds": time.perf_counter() - t,
                   "cell_seconds": time.perf_counter() - start, "checkpoint": str(checkpoint),
-                  "eval_info": str(eval_dir / "eval_info.json"), "inputs": inputs,
+                  "eval_info": str(eval_info), "inputs": inputs,
                   "environment": environment(self.threads or 0),
                   "command": reproduce_command(g, cell)}
         write_json(marker, result)
