@@ -75,7 +75,7 @@ def gap_stats_file(grid: Grid, suite: str, kind: str) -> str:
 
 def marker_of(stage_file: str | Path) -> str:
     """A file stage's marker: ``<name>.done.json`` beside ``<name>.safetensors``."""
-    return str(Path(stage_file).with_suffix(".done.json"))
+    return Path(stage_file).with_suffix(".done.json").as_posix()
 
 
 def finished_cells(root: Path) -> list[Path]:
