@@ -231,10 +231,8 @@ def run_jobs(jobs: list[TaskJob], workers: int, show_progress: bool = True) -> l
             for p in done:
                 results.append(p.get())  # re-raises a worker's error here
                 pending.remove(p)
-        while not progress.empty():
-            bar.update(progress.get())
         finish_pool(pool)  # as in eval: workers that exit on their own leave no semaphores behind
-        while not progress.empty():  # what the workers flushed as they exited
+        while not progress.empty():  # what is left, the workers' last updates included (they have exited)
             bar.update(progress.get())
     bar.close()
     order = {j.spec.key: i for i, j in enumerate(jobs)}
