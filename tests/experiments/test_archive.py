@@ -345,3 +345,92 @@ def test_stages_kept_apart_from_the_cells_import_with_import_stages(tmp_path, ca
     assert "holds no finished shared stage" in capsys.readouterr().err
     assert main([*run, f"--output_dir={tmp_path / 'g5'}", f"--import_stages={elsewhere}"]) == 1
     assert "needs --import_results" in capsys.readouterr().err
+
+
+def test_a_grid_imports_the_common_cells_and_policies_of_another_grids_folder(tmp_path, capsys, monkeypatch):
+    """Another grid (its own name and cells, the same settings) imports from a grid folder of the first the cells
+    both name, the shared stages and the trained policy, so that policy's cells the first lacks are evaluated with
+    it: nothing is pretrained or trained here, and the new cells record the imported policy's digest. A grid of
+    other settings is refused, and so is a source policy that is not the one its cells were evaluated with."""
+    from robomutual.experiments import runner as runner_module
+
+    data = tmp_path / "data"
+    tiny = tmp_path / "tiny.toml"
+    tiny.write_text(TINY_GRID.format(data=data))
+    first = tmp_path / "grid"
+    run = ["--progress=false", "--threads=1"]
+    assert main(["experiment", str(tiny), *run, f"--output_dir={first}",
+                 "--only=ambiguous/robomutual/train-visual/eval-text/seed-0"]) == 0
+    settings = TINY_GRID.format(data=data).split("[[cells]]")[0]
+    other = tmp_path / "other.toml"  # seed 0 only; the first grid's eval-text cell, and two it does not have
+    other.write_text(settings.replace('name = "tiny"', 'name = "other"').replace("seeds = [0, 1]", "seeds = [0]")
+                     + '[[cells]]\ntrain = "visual"\neval = ["text", "visual", "blind"]\nmethod = "robomutual"\n')
+
+    def not_here(cfg):
+        raise AssertionError("computed here instead of imported from the other grid's folder")
+
+    second = tmp_path / "other_grid"
+    capsys.readouterr()
+    with monkeypatch.context() as patch:
+        patch.setattr(runner_module, "pretrain", not_here)
+        patch.setattr(runner_module, "train", not_here)
+        assert main(["experiment", str(other), *run, f"--output_dir={second}", f"--import_results={first}",
+                     "--import_only"]) == 0
+        log = capsys.readouterr().out
+        assert "holds results of another grid (tiny.toml) with this grid's settings" in log
+        assert "imported 1 trained policies" in log and "imported 1 finished cells" in log
+        cells = "cells/ambiguous/robomutual/train-visual"
+        kept = second / cells / "seed-0/train/checkpoints/last"
+        meta = json.loads((kept / "config.json").read_text())  # this folder's stages, not the source's
+        assert meta["encoder_dir"] == str(second / "shared/encoders/broad/encoder") and \
+            meta["embeddings"] == str(second / "shared/ambiguous/embeddings_broad.safetensors")
+        # the source gone: the policy's other cells are evaluated from what this folder holds
+        shutil.move(first, tmp_path / "moved")
+        assert main(["experiment", str(other), *run, f"--output_dir={second}"]) == 0
+    first = tmp_path / "moved"
+    source = json.loads((first / cells / "eval-text/seed-0/result.json").read_text())
+    assert (second / cells / "eval-text/seed-0/result.json").read_text() == \
+        (first / cells / "eval-text/seed-0/result.json").read_text()
+    for modality in ("visual", "blind"):  # evaluated here, with the imported policy and the installed stages
+        result = json.loads((second / cells / f"eval-{modality}/seed-0/result.json").read_text())
+        assert result["inputs"] == source["inputs"] and "other.toml" in result["command"]
+    marker = json.loads((second / cells / "seed-0/train.done.json").read_text())
+    assert marker["imported_from"] == str(tmp_path / "grid" / cells / "seed-0")
+    assert marker["checkpoint"] == str(kept)
+    assert content_digest(kept) == source["inputs"]["policy"]
+    assert not list(second.rglob("*.tmp"))
+    sessions = json.loads((second / "timing.json").read_text())["sessions"]
+    assert len(sessions) == 2 and sessions[-1]["cells_finished"] == 2  # its own: the other grid's is not merged
+
+    # a copy killed after its folder was whole but before its marker: the next import only writes the marker
+    killed = tmp_path / "killed"
+    shutil.copytree(second / cells / "seed-0/train", killed / cells / "seed-0/train", symlinks=True)
+    assert main(["experiment", str(other), *run, f"--output_dir={killed}", f"--import_results={first}",
+                 "--import_only"]) == 0
+    assert "imported 1 trained policies" in capsys.readouterr().out
+    assert json.loads((killed / cells / "seed-0/train.done.json").read_text())["checkpoint"] == \
+        str(killed / cells / "seed-0/train/checkpoints/last")
+
+    # other settings (the policy trains 3 steps, not 2): other experiments, refused before anything is copied
+    longer = tmp_path / "longer.toml"
+    longer.write_text(other.read_text().replace('name = "other"', 'name = "longer"').replace("steps = 2\n",
+                                                                                         "steps = 3\n"))
+    assert main(["experiment", str(longer), *run, f"--output_dir={tmp_path / 'g3'}", f"--import_results={first}",
+                 "--import_only"]) == 1
+    assert "are not those of" in capsys.readouterr().err and not (tmp_path / "g3" / "cells").exists()
+
+    # a source whose kept policy is not the one its cells were evaluated with: nothing is imported
+    tampered = tmp_path / "tampered"
+    shutil.copytree(first, tampered, symlinks=True)
+    weights = tampered / cells / "seed-0/train/checkpoints/last/model.safetensors"
+    tensors = load_file(str(weights))
+    key = sorted(tensors)[0]
+    tensors[key] = tensors[key] + 1.0
+    with safe_open(str(weights), "pt") as f:
+        metadata = f.metadata()
+    save_file(tensors, str(weights), metadata=metadata)
+    assert main(["experiment", str(other), *run, f"--output_dir={tmp_path / 'g4'}", f"--import_results={tampered}",
+                 "--import_only"]) == 1
+    err = capsys.readouterr().err
+    assert "archived, " in err and str(tampered / cells / "seed-0/train/checkpoints/last") in err
+    assert not (tmp_path / "g4" / "cells").exists() or not _results(tmp_path / "g4")

@@ -84,8 +84,8 @@ def test_local_pool_computes_shared_stages_once_and_matches_one_worker(tmp_path,
     computed: list[Path] = []  # the markers whose work ran in this (the calling) process
     real_once = runner_module.once
 
-    def spy(marker, work):
-        return real_once(marker, lambda: (computed.append(marker), work())[1])
+    def spy(marker, work):  # once takes the marker as str or Path
+        return real_once(marker, lambda: (computed.append(Path(marker)), work())[1])
 
     monkeypatch.setattr(runner_module, "once", spy)
     at_dispatch: dict[Path, tuple[int, int]] = {}
@@ -409,7 +409,8 @@ def test_the_stage_job_computes_exactly_the_planned_stages_of_the_selected_cells
     grid = load_grid(grid_file)
     computed: list[Path] = []
 
-    def stub_once(marker: Path, work) -> dict:  # once's contract, without the work
+    def stub_once(marker: str | Path, work) -> dict:  # once's contract, without the work
+        marker = Path(marker)
         if not marker.is_file():
             computed.append(marker)
             _write_json(marker, {})
@@ -456,7 +457,8 @@ def test_the_stage_job_fails_when_a_planned_stage_was_not_computed(tmp_path, mon
     root = tmp_path / "out"
     _recorded(root, grid_file)
 
-    def once_missing_embeddings(marker: Path, work) -> dict:
+    def once_missing_embeddings(marker: str | Path, work) -> dict:
+        marker = Path(marker)
         if "embeddings" not in marker.name:
             _write_json(marker, {})
         return {}

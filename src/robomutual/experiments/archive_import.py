@@ -1,8 +1,12 @@
 """``robomutual experiment --import_results=<archive>``: an archive's finished cells copied into a grid folder, once
-this machine is shown to compute the same inputs (above the runner, whose stages regenerate them)."""
+this machine is shown to compute the same inputs (above the runner, whose stages regenerate them). The source may
+also be another grid folder, and of another grid with the same settings; a grid folder brings its trained policies
+too."""
 
 from __future__ import annotations
 
+import json
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 
@@ -22,9 +26,11 @@ from robomutual.experiments.layout import (
     RESULT,
     SHARED,
     TIMING,
+    TRAIN_DONE,
     finished_cells,
     read_result,
     same_grid,
+    write_json,
 )
 from robomutual.experiments.runner import GridRunner
 from robomutual.experiments.timing import merge_timing as merge_timing_files
@@ -36,22 +42,79 @@ def _digest_differences(cell_id: str, recorded: dict, here: dict[str, str]) -> l
             for name, digest in here.items() if recorded.get(name) != digest]
 
 
+def _check_archived_grid(archive: Path, grid_file: Path) -> bool:
+    """Refuse an archive (or grid folder) unless it holds results of ``grid_file``'s grid, or only of another grid
+    with the same settings but for its name, cells, seeds, launcher and episodes (whose common cells are the same
+    experiment: said, then imported like the grid's own). Whether it is another grid's."""
+    recorded = archive / GRID_SOURCE / grid_file.name
+    if recorded.is_file():
+        if not same_grid(recorded, grid_file):
+            raise InputError(f"{archive} holds results of another version of the grid (kept in {recorded}) than "
+                             f"{grid_file}; run without --import_results, or with the archive of this grid")
+        return False
+    others = sorted(p for p in (archive / GRID_SOURCE).glob("*") if p.suffix in (".toml", ".yaml", ".yml"))
+    if not others:
+        raise InputError(f"{archive} is not an archive or grid folder (no {GRID_SOURCE}/ grid file in it)")
+    unlike = [p.name for p in others if not same_grid(p, grid_file, any_name=True)]
+    if unlike:  # a folder two grids wrote into holds some cells of each: all must be this grid's experiments
+        raise InputError(f"{archive} holds results of {', '.join(unlike)}, whose data, encoder, policy, methods or "
+                         f"evaluation settings are not those of {grid_file} (or which asked a cell both grids name "
+                         "with more episodes than this grid does): its cells are other experiments than this "
+                         "grid's; run without --import_results")
+    print(f"[experiment] note: {archive} holds results of another grid ({', '.join(p.name for p in others)}) with "
+          "this grid's settings (only the name, cells, seeds, launcher or episodes differ): the cells both grids "
+          "name are imported", flush=True)
+    return True
+
+
+def _carried_policy(source: Path, cell: Cell) -> Path | None:
+    """The cell's trained policy in ``source`` where it holds one: a grid folder does, an archive never does."""
+    training = source / CELLS / cell.training_id
+    last = training / "train" / "checkpoints" / "last"
+    return last if (training / TRAIN_DONE).is_file() and last.is_dir() else None
+
+
+def _copy_policy(source: Path, target: Path, paths: dict[str, str]) -> None:
+    """Copy a finished training folder's ``train/`` (its kept checkpoint, config and loss history) into ``target``,
+    through a tmp folder renamed when whole, then its marker, which names the copy's checkpoint and the source: a copy
+    killed midway leaves no policy that looks trained (a ``train/`` already whole here, from a copy killed before its
+    marker, only gets the marker). The checkpoint's config gets this folder's ``paths`` (encoder, embeddings,
+    dataset), which evaluation's checks read; the policy's digest holds its weights, not its config."""
+    if not (target / "train").exists():
+        tmp = target / "train.import.tmp"
+        if tmp.exists():  # a killed copy's remains
+            shutil.rmtree(tmp)
+        target.mkdir(parents=True, exist_ok=True)
+        shutil.copytree(source / "train", tmp, symlinks=True)  # checkpoints/last: a link to the kept step's folder
+        config = tmp / "checkpoints" / "last" / "config.json"
+        meta = json.loads(config.read_text())
+        config.write_text(json.dumps({**meta, **{k: v for k, v in paths.items() if k in meta}}, indent=2) + "\n")
+        tmp.rename(target / "train")
+    marker = json.loads((source / TRAIN_DONE).read_text())
+    write_json(target / TRAIN_DONE, {**marker, "checkpoint": str(target / "train" / "checkpoints" / "last"),
+                                     "imported_from": str(source)})
+
+
+def _not_begun_or_same(runner: GridRunner, cell: Cell, policy: str) -> bool:
+    """Whether this folder has not begun the cell's training, or holds its whole copy of ``policy`` unmarked."""
+    train = runner.training_dir(cell) / "train"
+    return not train.exists() or ((train / "checkpoints" / "last").is_dir()
+                                  and runner.digest(train / "checkpoints" / "last") == policy)
+
+
 def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], grid_file: str | Path,
                    merge_timing: Callable[[Path], None] | None = None, stages: str | Path | None = None) -> int:
     """Copy into ``runner``'s grid folder the archived cells among ``cells`` that it has not finished, after
     checking that the archive holds this grid and that the data regenerated here has the archived digests, then
     installing the archive's carried stages where the folder lacks them, checking that every imported cell's shared
     inputs have the digests this machine has, and that its policy is the one its siblings here (finished cells, a
-    trained policy) have. Returns how many cells were imported; imports nothing where anything differs (and
-    installs no stage where the data differs). ``merge_timing`` merges the archive's timing.json into the
-    folder's (default: directly)."""
+    trained policy) have. Where ``archive`` is a grid folder holding an imported cell's trained policy with the
+    digest the cell records, and this folder has not begun that training, the policy is copied too, so the
+    training's other cells are evaluated without retraining. Returns how many cells were imported; imports nothing
+    where anything differs (and installs no stage where the data differs). ``merge_timing`` merges the archive's
+    timing.json into the folder's (default: directly)."""
     archive, grid_file = Path(archive), Path(grid_file)
-    recorded_grid = archive / GRID_SOURCE / grid_file.name
-    if not recorded_grid.is_file():
-        raise InputError(f"{archive} is not an archive of {grid_file.name} (no grid_source/{grid_file.name} in it)")
-    if not same_grid(recorded_grid, grid_file):
-        raise InputError(f"{archive} holds results of another version of the grid (kept in {recorded_grid}) than "
-                         f"{grid_file}; run without --import_results, or with the archive of this grid")
+    another_grid = _check_archived_grid(archive, grid_file)
     archived = {c.relative_to(archive / CELLS).as_posix(): c for c in finished_cells(archive)}
     chosen = [c for c in cells if c.id in archived and not runner.finished(c)]
     stages_dir = Path(stages) if stages is not None else archive / SHARED
@@ -67,6 +130,7 @@ def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], g
               "refused. To resume elsewhere, bring the `shared/` folder `robomutual archive` wrote and pass "
               "--import_stages=<it>", flush=True)
     mismatches, notices, recorded_inputs = [], set(), {}
+    policies: dict[str, tuple[Cell, Path]] = {}  # training id -> a cell of it, the source's trained policy folder
     for cell in chosen:
         _check_complete(archived[cell.id])
         recorded_inputs[cell.id] = _inputs(archived[cell.id])
@@ -88,16 +152,25 @@ def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], g
         runner.trained_policy(cell, shared_only=True)  # the shared stages, regenerated here where missing
         mismatches += _digest_differences(cell.id, recorded, runner.shared_input_digests(cell))
         policy = recorded.get("policy")
-        siblings = runner.sibling_results(cell)
-        siblings += [archived[c.id] / RESULT for c in chosen if c.training_id == cell.training_id]
+        if policy is None:
+            mismatches.append(f"{cell.id}: records no policy digest (an archive from before they existed)")
+            continue
+        siblings = runner.sibling_cells(cell)
+        siblings += [archived[c.id] for c in chosen if c.training_id == cell.training_id]
         for sibling in siblings:
-            other = (read_result(sibling.parent).get("inputs") or {}).get("policy")
+            other = (read_result(sibling).get("inputs") or {}).get("policy")
             if other is not None and other != policy:
-                mismatches.append(f"{cell.id}: policy {policy[:12]} archived, {other[:12]} in {sibling.parent}")
+                mismatches.append(f"{cell.id}: policy {policy[:12]} archived, {other[:12]} in {sibling}")
         if runner.trained(cell):
             trained = runner.digest(runner.training_dir(cell) / "train" / "checkpoints" / "last")
             if trained != policy:
                 mismatches.append(f"{cell.id}: policy {policy[:12]} archived, {trained[:12]} trained here")
+        elif (carried_policy := _carried_policy(archive, cell)) is not None:
+            if runner.digest(carried_policy) != policy:
+                mismatches.append(f"{cell.id}: policy {policy[:12]} archived, "
+                                  f"{runner.digest(carried_policy)[:12]} in {carried_policy}")
+            elif _not_begun_or_same(runner, cell, policy):  # else a training begun here resumes
+                policies[cell.training_id] = cell, carried_policy.parents[2]
         theirs = read_result(archived[cell.id]).get("environment") or {}
         notices |= {f"{k}: {theirs[k]} archived, {v} here" for k, v in here_environment.items()
                     if k in theirs and theirs[k] != v}  # what an older version did not record goes unsaid
@@ -113,9 +186,19 @@ def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], g
     for note in sorted(notices):
         print(f"[experiment] note: the imported cells ran with other code, settings or CPU ({note}); their inputs' "
               "digests are the same", flush=True)
+    for cell, source in policies.values():
+        _copy_policy(source, runner.training_dir(cell), {
+            "encoder_dir": str(runner.policy_encoder_dir(cell)),
+            "embeddings": str(runner.embeddings(cell.suite, runner.embedding_kind(cell))),
+            "dataset": str(runner.data(cell.suite).demos)})
+    if policies:
+        print(f"[experiment] imported {len(policies)} trained policies (their cells' other evaluations need no "
+              f"training here): {', '.join(sorted(policies))}", flush=True)
     for cell in chosen:
         _copy_cell(archived[cell.id], runner.cell_dir(cell))
-    if chosen:  # through the running session's timing where there is one (its heartbeat writes the same file)
+    # through the running session's timing where there is one (its heartbeat writes the same file); another grid's
+    # sessions also ran cells this grid does not have, so its report's wall time would not be this grid's
+    if chosen and not another_grid:
         if merge_timing is not None:
             merge_timing(archive / TIMING)
         else:

@@ -30,7 +30,9 @@ class ExperimentConfig(RunConfig):
     # GPUs one training group needs on Ray or SLURM (fractions share a GPU on Ray); default: the grid's [launcher] table
     num_gpus: float | None = None
     # An archive of this grid's finished cells (`robomutual archive`, e.g. from another machine): copied in first,
-    # where this machine regenerates the same inputs (content digests), so the grid resumes from them
+    # where this machine regenerates the same inputs (content digests), so the grid resumes from them. Also a grid
+    # folder, whose trained policies come too, and one of another grid with the same settings but for its name,
+    # cells, seeds, launcher and episodes: the cells both grids name are imported
     import_results: str | None = None
     # With --import_results: the archive's shared stages (the `shared/` folder `robomutual archive` wrote beside the
     # cells: encoder weights, gap statistics, embedding caches), when they are not inside the archive (a git clone

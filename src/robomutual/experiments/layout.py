@@ -95,8 +95,9 @@ def write_json(path: Path, data: object) -> None:
     tmp.replace(path)  # atomic: a killed run never leaves a half-written marker
 
 
-def once(marker: Path, work: Callable[[], dict]) -> dict:
+def once(marker: str | Path, work: Callable[[], dict]) -> dict:
     """Run ``work`` unless ``marker`` says it finished; the marker holds what it returned plus its seconds."""
+    marker = Path(marker)
     if marker.is_file():
         return json.loads(marker.read_text())
     start = time.perf_counter()
@@ -144,11 +145,13 @@ def grid_folder(cfg: ExperimentConfig, grid: Grid) -> Path:
     return Path(cfg.output_dir) if cfg.output_dir is not None else Path(cfg.output_root) / "experiment" / grid.name
 
 
-def same_grid(recorded: Path, current: Path) -> bool:
+def same_grid(recorded: Path, current: Path, *, any_name: bool = False) -> bool:
     """Whether a grid file holds the grid a folder was run with: the same text, or the same settings but for the
     [launcher] table (where cells run changes none of their results), its cells (blocks and seeds may be added or
     removed) and its episodes, as long as no cell in both is evaluated with fewer episodes than before (a cell asked
-    for more is evaluated again with its kept policy: more episodes need no retraining)."""
+    for more is evaluated again with its kept policy: more episodes need no retraining). With ``any_name``, also a
+    grid of another name: a cell's results follow from its id and the grid's settings alone, so two grids with the
+    same settings compute their common cells alike (what ``--import_results`` from another grid relies on)."""
     if recorded.read_text() == current.read_text():
         return True
     try:
@@ -161,7 +164,7 @@ def same_grid(recorded: Path, current: Path) -> bool:
     if any(new_cells[k] < v for k, v in old_cells.items() if k in new_cells):
         return False
     for data in (old, new):
-        for key in ("launcher", "cells", "seeds"):
+        for key in ("launcher", "cells", "seeds") + (("name",) if any_name else ()):
             data.pop(key, None)
         data.get("eval", {}).pop("episodes", None)
     return old == new

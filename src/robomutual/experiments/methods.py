@@ -29,6 +29,16 @@ class Method:
         if self.encoder not in ENCODERS:
             raise InputError(f"method {self.name!r}: encoder={self.encoder!r} is not one of {ENCODERS}")
 
+    @property
+    def encoder_kind(self) -> str:
+        """The encoder its policy embeds prompts with (synthetic captions are embedded by the broad encoder)."""
+        return "broad" if self.captions else self.encoder
+
+    @property
+    def embedding_kind(self) -> str:
+        """The embedding cache (and gap statistics) its policy trains on: its encoder's, or the captions'."""
+        return "captioned" if self.captions else self.encoder
+
     def to_dict(self) -> dict:
         return {**asdict(self), "gap": asdict(self.gap)}
 

@@ -101,7 +101,7 @@ def plan_grid(grid: Grid, cells: list[Cell] | None = None) -> Plan:
     plan = Plan()
     used_suites = sorted({c.suite for c in cells}, key=grid.suites.index)
     methods = {c.method: grid.methods[c.method] for c in cells}
-    encoders = sorted({"broad" if m.captions else m.encoder for m in methods.values()})
+    encoders = sorted({m.encoder_kind for m in methods.values()})
     for suite in used_suites:
         if suite in grid.data.datasets:
             for path in {grid.data.datasets[suite], grid.data.prompt_datasets.get(suite, grid.data.datasets[suite])}:
@@ -128,8 +128,8 @@ def plan_grid(grid: Grid, cells: list[Cell] | None = None) -> Plan:
     for suite in used_suites:
         # a suite's stages serve only the methods of its own cells (a selection need not be every suite x method)
         suite_methods = [grid.methods[c.method] for c in cells if c.suite == suite]
-        suite_encoders = sorted({"broad" if m.captions else m.encoder for m in suite_methods})
-        suite_kinds = sorted({"captioned" if m.captions else m.encoder for m in suite_methods})
+        suite_encoders = sorted({m.encoder_kind for m in suite_methods})
+        suite_kinds = sorted({m.embedding_kind for m in suite_methods})
         for kind in suite_encoders:
             plan.add_stage(f"embeddings: {suite} with the {kind} encoder",
                            layout.marker_of(layout.embeddings_file(suite, kind)))

@@ -175,7 +175,7 @@ class GridRunner(GridLayout):
                 return {"gap_stats": str(path), "fitted_on": [str(source)], "visual_goals": emb.visual.shape[0],
                         "texts": emb.text.shape[0]}
 
-            once(Path(marker_of(path)), work)
+            once(marker_of(path), work)
             return path
         encoder_dir = self.encoder_dir(kind)
 
@@ -188,7 +188,7 @@ class GridRunner(GridLayout):
             return {"gap_stats": str(path), "fitted_on": [str(f) for f in corpus],
                     "visual_goals": sum(e.visual.shape[0] for e in sets), "texts": sum(e.text.shape[0] for e in sets)}
 
-        once(Path(marker_of(path)), fit_on_corpus)
+        once(marker_of(path), fit_on_corpus)
         return path
 
     def embeddings(self, suite: str, kind: str) -> Path:
@@ -202,7 +202,7 @@ class GridRunner(GridLayout):
             embed_dataset(self._encoder(encoder_dir), demos).save(path)
             return {"embeddings": str(path)}
 
-        once(Path(marker_of(path)), work)
+        once(marker_of(path), work)
         return path
 
     def _captions(self, suite: str, path: Path) -> Path:
@@ -228,7 +228,7 @@ class GridRunner(GridLayout):
                     "captions": per_demo, "vocabulary": vocabulary,
                     "captions_equal_to_a_suite_instruction": true_hits}
 
-        once(Path(marker_of(path)), work)
+        once(marker_of(path), work)
         return path
 
     def _vlm_captions(self, suite: str) -> list[str]:
@@ -254,14 +254,22 @@ class GridRunner(GridLayout):
         compute_shared_stages computes)."""
         return [s for s in plan_grid(self.grid, cells).stages if not (self.root / s.marker).is_file()]
 
+    def policy_encoder_dir(self, cell: Cell) -> Path:
+        """The encoder the cell's policy embeds prompts with (synthetic captions: the broad encoder's)."""
+        return self.encoder_dir(self.grid.methods[cell.method].encoder_kind)
+
+    def embedding_kind(self, cell: Cell) -> str:
+        """The embedding cache (and statistics) the cell's policy trains on: its encoder's, or the captions'."""
+        return self.grid.methods[cell.method].embedding_kind
+
     def trained_policy(self, cell: Cell, shared_only: bool = False) -> Path | None:
         """The cell's trained policy (trained now unless its marker says it is done); with ``shared_only``,
         only the shared stages it needs, computed or found (what a launcher computes before dispatching)."""
-        g, method = self.grid, self.grid.methods[cell.method]
+        g = self.grid
         out = self.training_dir(cell) / "train"
-        kind = "captioned" if method.captions else method.encoder
+        kind = self.embedding_kind(cell)
         embeddings = self.embeddings(cell.suite, kind)
-        encoder_dir = self.encoder_dir(method.encoder if not method.captions else "broad")
+        encoder_dir = self.policy_encoder_dir(cell)
         gap_stats = self.gap_stats(cell.suite, kind)
         dataset = self.data(cell.suite).demos
         if shared_only:
@@ -293,28 +301,27 @@ class GridRunner(GridLayout):
 
     def shared_input_digests(self, cell: Cell) -> dict[str, str]:
         """Digests of the shared stages a cell is computed from (what an imported cell must have been, too)."""
-        method = self.grid.methods[cell.method]
-        kind = "captioned" if method.captions else method.encoder
+        kind = self.embedding_kind(cell)
         data = self.data(cell.suite)
         paths = {"demos": data.demos, "prompt_demos": data.prompts,
-                 "encoder": self.encoder_dir(method.encoder if not method.captions else "broad"),
+                 "encoder": self.policy_encoder_dir(cell),
                  "embeddings": self.embeddings(cell.suite, kind), "gap_stats": self.gap_stats(cell.suite, kind)}
         return {name: self.digest(path) for name, path in paths.items()}
 
-    def sibling_results(self, cell: Cell) -> list[Path]:
-        """The outcomes (result.json) of the finished cells of the cell's training (itself included, if finished)."""
+    def sibling_cells(self, cell: Cell) -> list[Path]:
+        """The folders of the finished cells of the cell's training (itself included, if finished)."""
         trainings = self.cell_dir(cell).parent.parent  # <suite>/<method>/train-<modality>, as Cell.id lays out
-        return sorted(trainings.glob(f"eval-*/seed-{cell.seed}/{RESULT}"))
+        return sorted(p.parent for p in trainings.glob(f"eval-*/seed-{cell.seed}/{RESULT}"))
 
     def check_policy_of_siblings(self, cell: Cell, policy_digest: str) -> None:
         """Refuse to evaluate a policy unlike the one its finished sibling cells (same training, another eval
         modality) were evaluated with: a policy retrained after an import must reproduce the archived one."""
-        for result_path in self.sibling_results(cell):
-            recorded = read_result(result_path.parent).get("inputs", {}).get("policy")
+        for sibling in self.sibling_cells(cell):
+            recorded = read_result(sibling).get("inputs", {}).get("policy")
             if recorded is not None and recorded != policy_digest:
                 raise InputError(
                     f"the policy of {cell.training_id} here ({policy_digest[:12]}) is not the one "
-                    f"{result_path.parent} was evaluated with ({recorded[:12]}): this machine's training does not "
+                    f"{sibling} was evaluated with ({recorded[:12]}): this machine's training does not "
                     "reproduce the imported cells' (another machine or library version). Run the grid into another "
                     "--output_dir without --import_results, or remove this training's cells to redo them here")
 
@@ -348,8 +355,11 @@ class GridRunner(GridLayout):
         if eval_dir.exists():  # a half-finished evaluation of a killed run: redo it whole
             shutil.rmtree(eval_dir)
         t = time.perf_counter()
+        # the encoder of this grid folder, not the path the checkpoint recorded (an imported policy's names the
+        # folder it was trained in; the policy refuses an encoder of another identity)
         evaluate(cell_eval_config(g, cell, policy=str(checkpoint), prompt_dataset=str(data.prompts),
-                                  videos_per_task=0, output_dir=eval_dir, threads=self.threads))
+                                  encoder_dir=str(self.policy_encoder_dir(cell)), videos_per_task=0, output_dir=eval_dir,
+                                  threads=self.threads))
         info = json.loads(eval_info.read_text())
         agg = info["aggregated"]
         protocol = "success_any" if g.eval.success == "any" else "success_last"
