@@ -47,6 +47,9 @@ $(VENV)/.installed-quickstart: pyproject.toml | $(PY)
 quickstart: system-deps venv-quickstart
 	$(VENV)/bin/robomutual quickstart $(ARGS)
 
+# The suite runs on every core: each test pins torch to one thread (tests/conftest.py), so one worker per core
+# took a 2-core machine's suite from about 28 to 16.5 min (README, Development). `--dist loadfile` keeps a file's module fixtures on one worker (built once).
+PYTEST_ARGS ?= -n auto --dist loadfile
 test: system-deps venv
 	$(PY) -m pytest $(PYTEST_ARGS)
 
