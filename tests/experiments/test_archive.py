@@ -410,6 +410,18 @@ def test_a_grid_imports_the_common_cells_and_policies_of_another_grids_folder(tm
     assert "imported 1 trained policies" in capsys.readouterr().out
     assert json.loads((killed / cells / "seed-0/train.done.json").read_text())["checkpoint"] == \
         str(killed / cells / "seed-0/train/checkpoints/last")
+    # and its config, copied from the second folder, now names the killed folder's stages
+    assert json.loads((killed / cells / "seed-0/train/checkpoints/last/config.json").read_text())["encoder_dir"] \
+        == str(killed / "shared/encoders/broad/encoder")
+
+    # a training begun here (its folder, no marker) resumes: the source's policy is not copied, as is said
+    begun = tmp_path / "begun"
+    (begun / cells / "seed-0/train").mkdir(parents=True)
+    assert main(["experiment", str(other), *run, f"--output_dir={begun}", f"--import_results={first}",
+                 "--import_only"]) == 0
+    assert "policies of ambiguous/robomutual/train-visual/seed-0 are not copied" in capsys.readouterr().out
+    assert not (begun / cells / "seed-0/train.done.json").exists()
+    assert not any((begun / cells / "seed-0/train").iterdir())
 
     # other settings (the policy trains 3 steps, not 2): other experiments, refused before anything is copied
     longer = tmp_path / "longer.toml"
@@ -418,6 +430,17 @@ def test_a_grid_imports_the_common_cells_and_policies_of_another_grids_folder(tm
     assert main(["experiment", str(longer), *run, f"--output_dir={tmp_path / 'g3'}", f"--import_results={first}",
                  "--import_only"]) == 1
     assert "are not those of" in capsys.readouterr().err and not (tmp_path / "g3" / "cells").exists()
+    # a folder of this very grid that another grid of other settings also wrote into: refused all the same
+    mixed = tmp_path / "mixed"
+    shutil.copytree(first, mixed, symlinks=True)
+    shutil.copyfile(longer, mixed / "grid_source" / "longer.toml")
+    assert main(["experiment", str(tiny), *run, f"--output_dir={tmp_path / 'g5'}", f"--import_results={mixed}",
+                 "--import_only"]) == 1
+    assert "holds results of longer.toml" in capsys.readouterr().err and not (tmp_path / "g5" / "cells").exists()
+    # and a grid of other settings is refused a folder another grid ran in (its cells of the same id differ)
+    assert main(["experiment", str(longer), *run, f"--output_dir={first}"]) == 1
+    assert "or a grid with other settings" in capsys.readouterr().err
+    assert not (first / "grid_source" / "longer.toml").exists()
 
     # a source whose kept policy is not the one its cells were evaluated with: nothing is imported
     tampered = tmp_path / "tampered"

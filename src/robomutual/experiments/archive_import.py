@@ -29,7 +29,8 @@ from robomutual.experiments.layout import (
     TRAIN_DONE,
     finished_cells,
     read_result,
-    same_grid,
+    recorded_grid_files,
+    unlike_grids,
     write_json,
 )
 from robomutual.experiments.runner import GridRunner
@@ -43,28 +44,24 @@ def _digest_differences(cell_id: str, recorded: dict, here: dict[str, str]) -> l
 
 
 def _check_archived_grid(archive: Path, grid_file: Path) -> bool:
-    """Refuse an archive (or grid folder) unless it holds results of ``grid_file``'s grid, or only of another grid
-    with the same settings but for its name, cells, seeds, launcher and episodes (whose common cells are the same
-    experiment: said, then imported like the grid's own). Whether it is another grid's."""
-    recorded = archive / GRID_SOURCE / grid_file.name
-    if recorded.is_file():
-        if not same_grid(recorded, grid_file):
-            raise InputError(f"{archive} holds results of another version of the grid (kept in {recorded}) than "
-                             f"{grid_file}; run without --import_results, or with the archive of this grid")
-        return False
-    others = sorted(p for p in (archive / GRID_SOURCE).glob("*") if p.suffix in (".toml", ".yaml", ".yml"))
-    if not others:
+    """Refuse an archive (or grid folder) unless every grid file it was run with is ``grid_file``'s grid or another
+    grid with the same settings but for its name, cells, seeds, launcher and episodes (whose common cells are the
+    same experiment: said, then imported like the grid's own). Whether it holds another grid's results."""
+    recorded = recorded_grid_files(archive)
+    if not recorded:
         raise InputError(f"{archive} is not an archive or grid folder (no {GRID_SOURCE}/ grid file in it)")
-    unlike = [p.name for p in others if not same_grid(p, grid_file, any_name=True)]
-    if unlike:  # a folder two grids wrote into holds some cells of each: all must be this grid's experiments
-        raise InputError(f"{archive} holds results of {', '.join(unlike)}, whose data, encoder, policy, methods or "
-                         f"evaluation settings are not those of {grid_file} (or which asked a cell both grids name "
-                         "with more episodes than this grid does): its cells are other experiments than this "
-                         "grid's; run without --import_results")
-    print(f"[experiment] note: {archive} holds results of another grid ({', '.join(p.name for p in others)}) with "
-          "this grid's settings (only the name, cells, seeds, launcher or episodes differ): the cells both grids "
-          "name are imported", flush=True)
-    return True
+    # a folder two grids wrote into holds some cells of each: every one must be this grid's experiment
+    if unlike := unlike_grids(archive, grid_file):
+        raise InputError(f"{archive} holds results of {', '.join(unlike)}: another version of the grid in "
+                         f"{grid_file}, or a grid whose data, encoder, policy, methods or evaluation settings are not "
+                         "those of this grid (or which asked a cell both grids name with more episodes than this grid does): "
+                         "its cells are other experiments than this grid's; run without --import_results")
+    others = [p.name for p in recorded if p.name != grid_file.name]
+    if others:
+        print(f"[experiment] note: {archive} holds results of another grid ({', '.join(others)}) with this grid's "
+              "settings (only the name, cells, seeds, launcher or episodes differ): the cells both grids name are "
+              "imported", flush=True)
+    return bool(others)
 
 
 def _carried_policy(source: Path, cell: Cell) -> Path | None:
@@ -74,22 +71,32 @@ def _carried_policy(source: Path, cell: Cell) -> Path | None:
     return last if (training / TRAIN_DONE).is_file() and last.is_dir() else None
 
 
-def _copy_policy(source: Path, target: Path, paths: dict[str, str]) -> None:
+def _copy_policy(source: Path, target: Path, paths: dict[str, str], policy: str,
+                 digest: Callable[[Path], str]) -> None:
     """Copy a finished training folder's ``train/`` (its kept checkpoint, config and loss history) into ``target``,
-    through a tmp folder renamed when whole, then its marker, which names the copy's checkpoint and the source: a copy
-    killed midway leaves no policy that looks trained (a ``train/`` already whole here, from a copy killed before its
-    marker, only gets the marker). The checkpoint's config gets this folder's ``paths`` (encoder, embeddings,
-    dataset), which evaluation's checks read; the policy's digest holds its weights, not its config."""
+    through a tmp folder renamed when whole and its digest is ``policy``, then its marker, which names the copy's
+    checkpoint and the source: a copy killed midway leaves no policy that looks trained (a ``train/`` already whole
+    here, from a copy killed before its marker, only gets the marker). The checkpoint's config gets this folder's
+    ``paths`` (encoder, embeddings, dataset), which evaluation's checks read; the policy's digest holds its weights,
+    not its config."""
+    def with_paths(train: Path) -> None:
+        config = train / "checkpoints" / "last" / "config.json"
+        meta = json.loads(config.read_text())
+        config.write_text(json.dumps({**meta, **{k: v for k, v in paths.items() if k in meta}}, indent=2) + "\n")
+
     if not (target / "train").exists():
         tmp = target / "train.import.tmp"
         if tmp.exists():  # a killed copy's remains
             shutil.rmtree(tmp)
         target.mkdir(parents=True, exist_ok=True)
         shutil.copytree(source / "train", tmp, symlinks=True)  # checkpoints/last: a link to the kept step's folder
-        config = tmp / "checkpoints" / "last" / "config.json"
-        meta = json.loads(config.read_text())
-        config.write_text(json.dumps({**meta, **{k: v for k, v in paths.items() if k in meta}}, indent=2) + "\n")
+        if (copied := digest(tmp / "checkpoints" / "last")) != policy:  # e.g. a link out of the folder, or changed
+            shutil.rmtree(tmp)
+            raise InputError(f"the copy of {source / 'train'} has policy digest {copied[:12]}, not the {policy[:12]} "
+                             "its cells record (its checkpoints/last links out of its folder, or it changed while "
+                             "copied): nothing was imported for it")
         tmp.rename(target / "train")
+    with_paths(target / "train")  # also a whole copy from a killed import, which still names the source's paths
     marker = json.loads((source / TRAIN_DONE).read_text())
     write_json(target / TRAIN_DONE, {**marker, "checkpoint": str(target / "train" / "checkpoints" / "last"),
                                      "imported_from": str(source)})
@@ -130,6 +137,7 @@ def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], g
               "refused. To resume elsewhere, bring the `shared/` folder `robomutual archive` wrote and pass "
               "--import_stages=<it>", flush=True)
     mismatches, notices, recorded_inputs = [], set(), {}
+    notices_policy: set[str] = set()  # trainings begun here, whose source policy is not copied
     policies: dict[str, tuple[Cell, Path]] = {}  # training id -> a cell of it, the source's trained policy folder
     for cell in chosen:
         _check_complete(archived[cell.id])
@@ -169,8 +177,10 @@ def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], g
             if runner.digest(carried_policy) != policy:
                 mismatches.append(f"{cell.id}: policy {policy[:12]} archived, "
                                   f"{runner.digest(carried_policy)[:12]} in {carried_policy}")
-            elif _not_begun_or_same(runner, cell, policy):  # else a training begun here resumes
+            elif _not_begun_or_same(runner, cell, policy):
                 policies[cell.training_id] = cell, carried_policy.parents[2]
+            else:  # a training begun here resumes, and must reproduce the policy its imported cells record
+                notices_policy.add(cell.training_id)
         theirs = read_result(archived[cell.id]).get("environment") or {}
         notices |= {f"{k}: {theirs[k]} archived, {v} here" for k, v in here_environment.items()
                     if k in theirs and theirs[k] != v}  # what an older version did not record goes unsaid
@@ -183,6 +193,10 @@ def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], g
                          "another --output_dir without --import_results to start it afresh here (the archive "
                          "carries the encoders, statistics and embeddings; the data and the policies of cells it "
                          "lacks are computed here, and other CPUs may compute them otherwise)")
+    if notices_policy:
+        print(f"[experiment] note: the source's trained policies of {', '.join(sorted(notices_policy))} are not "
+              "copied: this folder has begun those trainings, which resume here (their policies must be the imported "
+              "cells' ones)", flush=True)
     for note in sorted(notices):
         print(f"[experiment] note: the imported cells ran with other code, settings or CPU ({note}); their inputs' "
               "digests are the same", flush=True)
@@ -190,7 +204,7 @@ def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], g
         _copy_policy(source, runner.training_dir(cell), {
             "encoder_dir": str(runner.policy_encoder_dir(cell)),
             "embeddings": str(runner.embeddings(cell.suite, runner.embedding_kind(cell))),
-            "dataset": str(runner.data(cell.suite).demos)})
+            "dataset": str(runner.data(cell.suite).demos)}, recorded_inputs[cell.id]["policy"], runner.digest)
     if policies:
         print(f"[experiment] imported {len(policies)} trained policies (their cells' other evaluations need no "
               f"training here): {', '.join(sorted(policies))}", flush=True)

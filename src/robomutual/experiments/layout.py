@@ -170,9 +170,24 @@ def same_grid(recorded: Path, current: Path, *, any_name: bool = False) -> bool:
     return old == new
 
 
+def recorded_grid_files(root: Path) -> list[Path]:
+    """The grid files a grid folder (or archive) was run with, kept in its ``grid_source/``."""
+    return sorted(p for p in (root / GRID_SOURCE).glob("*") if p.suffix in (".toml", ".yaml", ".yml"))
+
+
+def unlike_grids(root: Path, grid_file: str | Path) -> list[str]:
+    """The grid files kept in ``root`` whose results are other experiments than ``grid_file``'s: its own file of
+    another version, or another grid's whose settings differ (one of the same settings computes common cells
+    alike: ``same_grid(..., any_name=True)``)."""
+    grid_file = Path(grid_file)
+    return [p.name for p in recorded_grid_files(root)
+            if not same_grid(p, grid_file, any_name=p.name != grid_file.name)]
+
+
 def check_same_grid(root: Path, grid_file: str) -> None:
-    """Refuse a grid folder that holds results of another version of the grid file."""
-    recorded = root / GRID_SOURCE / Path(grid_file).name
-    if recorded.is_file() and not same_grid(recorded, Path(grid_file)):
-        raise InputError(f"{root} holds results of a different version of {grid_file} (kept in {recorded}); "
-                         "pass another --output_dir or remove that folder")
+    """Refuse a grid folder that holds results of another version of the grid file, or of another grid with other
+    settings (whose cells of the same id are other experiments: ``--output_dir`` of another grid's folder)."""
+    if unlike := unlike_grids(root, grid_file):
+        raise InputError(f"{root} holds results of {', '.join(unlike)} (kept in {root / GRID_SOURCE}), a "
+                         f"different version of {grid_file} or a grid with other settings; pass another "
+                         "--output_dir or remove that folder")
