@@ -103,7 +103,10 @@ def test_archive_then_resume_on_a_fresh_machine(tmp_path, capsys, monkeypatch):
     run = ["experiment", str(grid), "--progress=false", "--threads=1"]
     assert main([*run, f"--output_dir={first}", "--only=ambiguous/robomutual/train-visual/eval-text/*"]) == 0
     capsys.readouterr()
+    (archive / "grid_source").mkdir(parents=True)  # an earlier archive's grid file, none of whose cells stay
+    (archive / "grid_source" / "stale.toml").write_text('name = "stale"\n')
     assert main(["archive", str(first), f"--to={archive}"]) == 0
+    assert not (archive / "grid_source" / "stale.toml").exists()
     # each of the 2 policies has 1 of its 2 cells (eval-text, not eval-visual) archived: said, as elsewhere it
     # would have to be retrained bit for bit
     assert "2 policies have only some of their cells archived" in capsys.readouterr().out
@@ -457,3 +460,15 @@ def test_a_grid_imports_the_common_cells_and_policies_of_another_grids_folder(tm
     err = capsys.readouterr().err
     assert "archived, " in err and str(tampered / cells / "seed-0/train/checkpoints/last") in err
     assert not (tmp_path / "g4" / "cells").exists() or not _results(tmp_path / "g4")
+
+    # a source whose checkpoints/last is an absolute link: its copy would still be the source's files
+    linked = tmp_path / "linked"
+    shutil.copytree(first, linked, symlinks=True)
+    last = linked / cells / "seed-0/train/checkpoints/last"
+    step = last.resolve()
+    last.unlink()
+    last.symlink_to(step)
+    assert main(["experiment", str(other), *run, f"--output_dir={tmp_path / 'g6'}", f"--import_results={linked}",
+                 "--import_only"]) == 1
+    assert "links out of its folder" in capsys.readouterr().err
+    assert not (tmp_path / "g6" / cells / "seed-0/train").exists()

@@ -46,7 +46,8 @@ from robomutual.experiments.layout import (
     TIMING,
     finished_cells,
     read_result,
-    same_grid,
+    recorded_grid_files,
+    unlike_grids,
 )
 from robomutual.experiments.timing import merge_timing
 from robomutual.runs import RunConfig
@@ -312,7 +313,8 @@ def export_archive(root: str | Path, dest: str | Path) -> Path:
     kept = {k: v for k, v in kept.items() if k not in ids}
     if kept:
         recorded = dest / GRID_SOURCE / sources[0].name
-        if not recorded.is_file() or not same_grid(recorded, sources[0]):
+        # every grid file either folder was run with must be the same experiment (a folder may hold several)
+        if not recorded.is_file() or any(unlike_grids(dest, grid) for grid in recorded_grid_files(root)):
             raise InputError(f"{dest} holds cells of another grid than {root}: archive into another --to")
         conflicts = _conflicts({k: _inputs(v) or {} for k, v in kept.items()},
                                {k: _inputs(v) or {} for k, v in ids.items()})
@@ -322,8 +324,9 @@ def export_archive(root: str | Path, dest: str | Path) -> Path:
     for cell in ids.values():
         _check_complete(cell)
     stages = carried_stages(root / SHARED)
-    if not kept and (dest / SHARED).is_dir():
-        shutil.rmtree(dest / SHARED)  # no cell of dest's stays: neither may its stages (they would mix with root's)
+    for stale in (SHARED, GRID_SOURCE) if not kept else ():
+        if (dest / stale).is_dir():  # no cell of dest's stays: neither may its stages or grid files (they would mix)
+            shutil.rmtree(dest / stale)
     if kept:  # the archive's cells keep their carried stages: the grid folder's must be the same ones
         differ = [m for m, files in stages.items()
                   if (dest / SHARED / m).is_file() and _weights_differ(root / SHARED, dest / SHARED, files)]

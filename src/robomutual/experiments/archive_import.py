@@ -90,11 +90,14 @@ def _copy_policy(source: Path, target: Path, paths: dict[str, str], policy: str,
             shutil.rmtree(tmp)
         target.mkdir(parents=True, exist_ok=True)
         shutil.copytree(source / "train", tmp, symlinks=True)  # checkpoints/last: a link to the kept step's folder
-        if (copied := digest(tmp / "checkpoints" / "last")) != policy:  # e.g. a link out of the folder, or changed
+        last = tmp / "checkpoints" / "last"
+        outside = not last.resolve().is_relative_to(tmp.resolve())  # an absolute link: still the source's files
+        if outside or (copied := digest(last)) != policy:  # or the source changed while it was copied
             shutil.rmtree(tmp)
-            raise InputError(f"the copy of {source / 'train'} has policy digest {copied[:12]}, not the {policy[:12]} "
-                             "its cells record (its checkpoints/last links out of its folder, or it changed while "
-                             "copied): nothing was imported for it")
+            why = ("its checkpoints/last links out of its folder" if outside
+                   else f"the copy has policy digest {copied[:12]}, not the {policy[:12]} its cells record")
+            raise InputError(f"the copy of {source / 'train'} is not a policy of its own ({why}): nothing was "
+                             "imported for it")
         tmp.rename(target / "train")
     with_paths(target / "train")  # also a whole copy from a killed import, which still names the source's paths
     marker = json.loads((source / TRAIN_DONE).read_text())
