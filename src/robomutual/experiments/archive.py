@@ -305,7 +305,7 @@ def export_archive(root: str | Path, dest: str | Path) -> Path:
     cells = finished_cells(root)
     if not cells:
         raise InputError(f"{root} has no finished cells (no cells/**/result.json) to archive")
-    sources = sorted((root / GRID_SOURCE).glob("*")) if (root / GRID_SOURCE).is_dir() else []
+    sources = recorded_grid_files(root)
     if not sources:
         raise InputError(f"{root} has no {GRID_SOURCE}/: it is not a grid folder of `robomutual experiment`")
     ids = {c.relative_to(root / CELLS).as_posix(): c for c in cells}
@@ -314,7 +314,7 @@ def export_archive(root: str | Path, dest: str | Path) -> Path:
     if kept:
         recorded = dest / GRID_SOURCE / sources[0].name
         # every grid file either folder was run with must be the same experiment (a folder may hold several)
-        if not recorded.is_file() or any(unlike_grids(dest, grid) for grid in recorded_grid_files(root)):
+        if not recorded.is_file() or any(unlike_grids(dest, grid) for grid in sources):
             raise InputError(f"{dest} holds cells of another grid than {root}: archive into another --to")
         conflicts = _conflicts({k: _inputs(v) or {} for k, v in kept.items()},
                                {k: _inputs(v) or {} for k, v in ids.items()})

@@ -177,9 +177,8 @@ def import_archive(runner: GridRunner, archive: str | Path, cells: list[Cell], g
             if trained != policy:
                 mismatches.append(f"{cell.id}: policy {policy[:12]} archived, {trained[:12]} trained here")
         elif (carried_policy := _carried_policy(archive, cell)) is not None:
-            if runner.digest(carried_policy) != policy:
-                mismatches.append(f"{cell.id}: policy {policy[:12]} archived, "
-                                  f"{runner.digest(carried_policy)[:12]} in {carried_policy}")
+            if (carried := runner.digest(carried_policy)) != policy:
+                mismatches.append(f"{cell.id}: policy {policy[:12]} archived, {carried[:12]} in {carried_policy}")
             elif _not_begun_or_same(runner, cell, policy):
                 policies[cell.training_id] = cell, carried_policy.parents[2]
             else:  # a training begun here resumes, and must reproduce the policy its imported cells record
