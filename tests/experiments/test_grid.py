@@ -282,3 +282,17 @@ def test_a_suite_plans_only_the_stages_of_its_own_selected_cells(tmp_path):
     assert {"shared/encoders/broad/done.json", "shared/encoders/narrow/done.json"} <= markers
     everything = {s.marker for s in plan_grid(grid).stages}
     assert "shared/mt10/embeddings_broad.done.json" in everything - markers
+
+
+def test_only_selects_a_training_group_by_the_id_plan_and_import_only_print(tmp_path):
+    """``--import_only`` tells the user to run the groups it lists with ``--only``: a group id must select exactly
+    that training's evaluation cells, and a name that matches nothing names both id forms."""
+    from robomutual.experiments.plan import select_cells
+
+    grid = parse_grid(tomllib.loads(TINY_GRID.format(data=tmp_path / "data")))
+    group = grid.cells[0].training_id
+    chosen = select_cells(grid.cells, group)
+    assert chosen and {c.id for c in chosen} == {c.id for c in grid.cells if c.training_id == group}
+    assert len({c.training_id for c in grid.cells}) > 1 and len(chosen) < len(grid.cells)
+    with pytest.raises(InputError, match="training groups like"):
+        select_cells(grid.cells, "nowhere/*")

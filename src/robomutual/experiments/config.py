@@ -15,7 +15,8 @@ class ExperimentConfig(RunConfig):
     # The grid file (TOML or YAML); also accepted as the first positional argument.
     grid: str | None = None
     # Run only the cells whose id matches one of these comma-separated shell-style patterns
-    # (ids: suite/method/train-x/eval-y/seed-n).
+    # (ids: suite/method/train-x/eval-y/seed-n; a training group's id, suite/method/train-x/seed-n,
+    # selects all of its cells).
     only: str | None = None
     # Show progress bars.
     progress: bool = True

@@ -151,11 +151,17 @@ def plan_grid(grid: Grid, cells: list[Cell] | None = None) -> Plan:
 
 
 def select_cells(cells: list[Cell], only: str | None) -> list[Cell]:
-    """The cells whose id matches one of ``only``'s comma-separated shell-style patterns (all without it)."""
+    """The cells whose id, or training group's id, matches one of ``only``'s comma-separated shell-style patterns.
+
+    All cells without ``only``. A training group's id (``suite/kind/train-x/seed-n``, as ``--plan`` and
+    ``--import_only`` list them) selects every evaluation cell of that training.
+    """
     if not only:
         return cells
     patterns = [p.strip() for p in only.split(",") if p.strip()]
-    chosen = [c for c in cells if any(fnmatch.fnmatchcase(c.id, p) for p in patterns)]
+    chosen = [c for c in cells
+              if any(fnmatch.fnmatchcase(c.id, p) or fnmatch.fnmatchcase(c.training_id, p) for p in patterns)]
     if not chosen:
-        raise InputError(f"no cell id matches {patterns}; ids look like {cells[0].id!r}")
+        raise InputError(f"no cell id or training group matches {patterns}; cell ids look like {cells[0].id!r}, "
+                         f"training groups like {cells[0].training_id!r}")
     return chosen
