@@ -94,3 +94,16 @@ def test_a_session_records_the_machine_it_ran_on_and_the_report_names_it(tmp_pat
                                                "seconds": 600.0}])
     assert rows[-2].startswith("| 2026-12-01 10:00:00 | 4 of 4 | 10.0 | not recorded |")
     assert machine["cpu"] in rows[-1] and f"{machine['cores']} cores" in rows[-1]
+
+
+def test_the_report_counts_each_policy_once_whatever_path_its_cells_recorded():
+    """An imported cell records its source folder's checkpoint path, a cell evaluated here this folder's: the two are
+    one policy (one training group), so its training is counted once."""
+    from robomutual.experiments.report import training_seconds
+
+    cell = {"suite": "ambiguous", "method": "robomutual", "train": "visual", "seed": 0, "train_seconds": 300.0}
+    results = [{**cell, "eval": "visual", "checkpoint": "outputs/experiment/partial_labels/cells/a/train/checkpoints/last"},
+               {**cell, "eval": "text:bank", "checkpoint": "outputs/experiment/main_comparison/cells/a/train/checkpoints/last"},
+               {**cell, "seed": 1, "eval": "visual", "checkpoint": "x", "train_seconds": 200.0}]
+    trainings = training_seconds(results)
+    assert len(trainings) == 2 and sum(trainings.values()) == 500.0

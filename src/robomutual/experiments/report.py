@@ -264,11 +264,17 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
         lines.append(f"| {r['id']} | {r['pc_success']:.1f} | {n_episodes} | {r.get('delete_k_used', '')} | "
                      f"{r['train_seconds']:.0f} | {r['eval_seconds']:.0f} | "
                      f"{(r.get('environment') or {}).get('cpu', 'not recorded')} | `{r['command']}` |")
-    trainings = {r["checkpoint"]: r["train_seconds"] for r in results}
+    trainings = training_seconds(results)
     lines += ["", f"Compute in these cells: {sum(trainings.values()) / 60:.1f} min of training ({len(trainings)} "
               f"policies), {sum(r['eval_seconds'] for r in results) / 60:.1f} min of evaluation."]
     lines += _sessions_table(sessions)
     return "\n".join(lines) + "\n"
+
+
+def training_seconds(results: list[dict]) -> dict[tuple, float]:
+    """Each policy's training time, once per policy: keyed by its training group (suite, method, train, seed), not
+    by its checkpoint path, which differs between the cells of one policy imported from another grid's folder."""
+    return {(r["suite"], r["method"], r["train"], r["seed"]): r["train_seconds"] for r in results}
 
 
 def _pooled(claim: dict) -> str:
