@@ -296,3 +296,6 @@ def test_only_selects_a_training_group_by_the_id_plan_and_import_only_print(tmp_
     assert len({c.training_id for c in grid.cells}) > 1 and len(chosen) < len(grid.cells)
     with pytest.raises(InputError, match="training groups like"):
         select_cells(grid.cells, "nowhere/*")
+    # a pattern that matches cell ids selects those cells only, not the trainings whose ids it also matches
+    visual_seed0 = select_cells(grid.cells, "*visual/seed-0")
+    assert visual_seed0 and {c.eval for c in visual_seed0} == {"visual"} and {c.seed for c in visual_seed0} == {0}

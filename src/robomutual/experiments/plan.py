@@ -151,16 +151,21 @@ def plan_grid(grid: Grid, cells: list[Cell] | None = None) -> Plan:
 
 
 def select_cells(cells: list[Cell], only: str | None) -> list[Cell]:
-    """The cells whose id, or training group's id, matches one of ``only``'s comma-separated shell-style patterns.
+    """The cells that ``only``'s comma-separated shell-style patterns select (all cells without ``only``).
 
-    All cells without ``only``. A training group's id (``suite/kind/train-x/seed-n``, as ``--plan`` and
-    ``--import_only`` list them) selects every evaluation cell of that training.
+    A pattern selects the cells whose id it matches; one that matches no cell id is tried against the training
+    groups' ids (``suite/method/train-x/seed-n``, as ``--plan`` and ``--import_only`` list them) and selects every
+    evaluation cell of the groups it matches. Cell ids come first so that a pattern aimed at cells (``*visual/seed-0``)
+    keeps selecting only those cells, never whole trainings.
     """
     if not only:
         return cells
     patterns = [p.strip() for p in only.split(",") if p.strip()]
-    chosen = [c for c in cells
-              if any(fnmatch.fnmatchcase(c.id, p) or fnmatch.fnmatchcase(c.training_id, p) for p in patterns)]
+    chosen_ids: set[str] = set()
+    for pattern in patterns:
+        by_cell = {c.id for c in cells if fnmatch.fnmatchcase(c.id, pattern)}
+        chosen_ids |= by_cell or {c.id for c in cells if fnmatch.fnmatchcase(c.training_id, pattern)}
+    chosen = [c for c in cells if c.id in chosen_ids]
     if not chosen:
         raise InputError(f"no cell id or training group matches {patterns}; cell ids look like {cells[0].id!r}, "
                          f"training groups like {cells[0].training_id!r}")
