@@ -32,7 +32,10 @@ from robomutual.experiments.claim_data import (
     shared_seeds,
 )
 
-TRAIN_EPISODES = 800  # one policy's training, in evaluation episodes of the built-in suite (about 1,100 s / 1.4 s)
+# one policy's training, in evaluation episodes of the built-in suite: about 1,100 s / 1.4 s with the epsilon head
+# (REFERENCE section 11), and 500-950 with the quickstart's regression head (the main comparison's fourth pass,
+# 2026-12-25, AVX-512 EPYC: 272-324 s a policy, 0.34-0.53 s an episode)
+TRAIN_EPISODES = 800
 SEEDS = range(2, 11)
 EPISODES_PER_TASK = (10, 20, 30, 50, 100)
 TARGET_POWER = 0.8
