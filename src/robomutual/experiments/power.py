@@ -33,8 +33,9 @@ from robomutual.experiments.claim_data import (
 )
 
 # one policy's training, in evaluation episodes of the built-in suite: about 1,100 s / 1.4 s with the epsilon head
-# (REFERENCE section 11), and 500-950 with the quickstart's regression head (the main comparison's fourth pass,
-# 2026-12-25, AVX-512 EPYC: 272-324 s a policy, 0.34-0.53 s an episode)
+# (REFERENCE section 11), and 585-720 with the quickstart's regression head (the main comparison's fourth pass,
+# 2026-12-25, AVX-512 EPYC: 272-324 s a policy, feature caching included, over its own cells' mean 0.42-0.47 s
+# an episode; 0.34-0.53 s over all of them)
 TRAIN_EPISODES = 800
 SEEDS = range(2, 11)
 EPISODES_PER_TASK = (10, 20, 30, 50, 100)
