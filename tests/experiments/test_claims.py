@@ -379,6 +379,8 @@ def test_a_verdict_needs_its_family_adjusted_p_below_5_percent_and_the_gate_read
         assert row["verdict"] == UNCLEAR and row["unadjusted_verdict"] == HOLDS
         assert row["adjustment"] == "truncated Holm (gamma 0.5) over the 2 prompt-use claims at 0.05"
         assert "p 0.05" in row["test"]
+        # adding seeds is sized at the claim's own Holm step: 0.05 x p / adjusted p, here 0.025 (the two p tie)
+        assert "alpha 0.025" in row["extension"] and row["extension"].startswith("+")
     transfer = next(r for r in rows if r["claim"].startswith("transfers: trained on visual"))
     assert transfer["p_holm"] < 0.05 and transfer["verdict"] == UNCLEAR and transfer["measured_verdict"] == HOLDS
     assert "does not show" in transfer["test"]

@@ -77,3 +77,44 @@ def test_the_minimum_detectable_effect_is_detected_at_80_percent():
     assert power(mde, seed_spread(sides, weights), binomial, 3) == pytest.approx(TARGET_POWER, abs=1e-6)
     assert minimum_detectable_effect(claim, _sides(0.6, 0.5, n=100)) < mde  # more episodes detect less
     assert _binomial_variance(sides, weights, 10) > _binomial_variance(sides, weights, 100)
+
+
+def test_adding_seeds_counts_the_grids_own_seeds_at_their_noise():
+    """``extension_power``: with nothing added it is the grid's own design's power; with seeds added at more
+    episodes, a t-test over seeds of unequal noise (simulated) rejects about as often as it predicts; and
+    ``cheapest_extension`` is the fewest added seeds reaching 80% at its episodes, its cost the added seeds'."""
+    from robomutual.experiments.power import (
+        TRAIN_EPISODES,
+        _binomial_variance,
+        _grid_binomial_variance,
+        cheapest_extension,
+        extension_power,
+    )
+
+    claim = Claim("2", "a beats b", ("a", "v", "t"), ("b", "v", "t"))
+    sides, weights = _sides(0.6, 0.5, seeds=3, n=10), np.array([1.0, -1.0])
+    sigma2 = seed_spread(sides, weights)
+    assert extension_power(sides, weights, 6.0, 0, 50, 0.05) == pytest.approx(
+        power(6.0, sigma2, _grid_binomial_variance(sides, weights), 3))
+
+    kept = sum(w ** 2 * e.seed_variances() for w, e in zip(weights, sides, strict=True))
+    added, n, effect, alpha = 4, 50, 6.0, 0.02
+    variances = np.concatenate([kept, np.full(added, _binomial_variance(sides, weights, n))]) + sigma2
+    rng = np.random.default_rng(1)
+    d = rng.normal(effect, np.sqrt(variances), (40000, variances.size))
+    t_stat = d.mean(1) / (d.std(1, ddof=1) / np.sqrt(variances.size))
+    rejected = float((np.abs(t_stat) > student_t.ppf(1 - alpha / 2, variances.size - 1)).mean())
+    # near, not exact: a t-test over seeds of unequal noise rejects a little more often than t(S - 1) predicts here
+    # (0.52 predicted, 0.56 simulated); counting every seed at the added seeds' noise would predict far more
+    assert extension_power(sides, weights, effect, added, n, alpha) == pytest.approx(rejected, abs=0.06)
+    assert power(effect, sigma2, _binomial_variance(sides, weights, n), variances.size, alpha) > rejected + 0.1
+
+    ext = cheapest_extension(claim, sides, 6.0, policies=2, alpha=alpha)
+    assert ext is not None and ext.power >= 0.8 and ext.seeds == 3 + ext.added_seeds
+    assert extension_power(sides, weights, 6.0, ext.added_seeds - 1, ext.episodes_per_task, alpha) < 0.8
+    assert ext.cost == ext.added_seeds * (2 * TRAIN_EPISODES + 2 * ext.episodes_per_task * 10)
+    assert f"+{ext.added_seeds} seeds x {ext.episodes_per_task} episodes per task" in ext.describe()
+    assert cheapest_extension(claim, sides, 0.0, policies=2) is None  # nothing to decide
+    # the kept seeds' noise stays in the test: the same added seeds give less power after noisier kept seeds
+    noisy = _sides(0.6, 0.5, seeds=3, n=4)
+    assert extension_power(noisy, weights, 6.0, 4, 50, alpha) < extension_power(sides, weights, 6.0, 4, 50, alpha)

@@ -58,7 +58,7 @@ from robomutual.experiments.claim_stats import (
     truncated_holm,
     verdict_of,
 )
-from robomutual.experiments.power import cheapest_design, minimum_detectable_effect
+from robomutual.experiments.power import cheapest_design, cheapest_extension, minimum_detectable_effect
 
 
 def _cross(method: str, other: str, text: str) -> list[Claim]:
@@ -367,9 +367,16 @@ def check_claims(results: list[dict] | dict) -> list[dict]:
                 if claim.kind != "comparable":  # a TOST's power is about the margin, not about 0
                     row["mde"] = minimum_detectable_effect(claim, sides, alpha)
                 if row["verdict"] == UNCLEAR:
-                    design = cheapest_design(claim, sides, row["statistic"], len({c[:2] for c in conditions}), alpha)
+                    policies = len({c[:2] for c in conditions})
+                    design = cheapest_design(claim, sides, row["statistic"], policies, alpha)
                     row["design"] = design.describe() if design is not None else \
                         "more than 10 seeds x 100 episodes per task"
+                    # adding to the grid's seeds, sized at the level the claim's own Holm step asks with the other
+                    # claims' p as they are (its family's level x p / adjusted p; never below the first step's)
+                    step = levels[family_of[i]] * min(1.0, row["p"] / row["p_holm"]) if row["p_holm"] > 0 else alpha
+                    extension = cheapest_extension(claim, sides, row["statistic"], policies, max(alpha, step))
+                    row["extension"] = extension.describe() if extension is not None else \
+                        "more than 10 added seeds x 100 episodes per task"
             elif row["verdict"] == UNCLEAR:
                 row["design"] = "no design: fewer than 2 seeds shared by every side (run the same seeds for all arms)"
         # the ablations (claim 3 a-c: Robo-MUTUAL visual -> text against each variant) as one family

@@ -11,7 +11,8 @@ effect delta with power P(noncentral t(S - 1, |delta| / se) > t_(1 - alpha / 2))
 delta is its distance to the margin and the test is the claim's TOST (two one-sided tests at alpha, a 90%
 interval at alpha 0.05): the nearer margin's one-sided test, P(noncentral t > t_(1 - alpha)). alpha is the level
 the claim's verdict is held to after multiplicity: ``check_claims`` passes 0.05 / (the claims in its family), the
-first step of Holm's procedure (a design that decides there decides at every later step). Training one policy costs about ``TRAIN_EPISODES`` evaluation episodes here (REFERENCE section 11), so the
+first step of Holm's procedure (a design that decides there decides at every later step). ``cheapest_extension``
+instead adds seeds to those the grid has, which stay in the test at their own episodes' noise. Training one policy costs about ``TRAIN_EPISODES`` evaluation episodes here (REFERENCE section 11), so the
 cheapest design is the one with the fewest episode-equivalents.
 """
 
@@ -118,6 +119,64 @@ def cheapest_design(claim: Claim, sides: list[Episodes], statistic: float, polic
                 cost = s * (policies * TRAIN_EPISODES + len(sides) * n * tasks)
                 if best is None or cost < best.cost:
                     best = Design(s, n, pw, cost, alpha)
+                break
+    return best
+
+
+@dataclass(frozen=True)
+class Extension:
+    """Seeds to add to those a grid already shares, all at one count of episodes per task."""
+
+    added_seeds: int
+    episodes_per_task: int
+    seeds: int  # in all: the grid's shared seeds plus the added ones
+    power: float
+    cost: int  # episode-equivalents of the added seeds alone
+    alpha: float
+
+    def describe(self) -> str:
+        return (f"+{self.added_seeds} seeds x {self.episodes_per_task} episodes per task, {self.seeds} in all (power "
+                f"{self.power:.2f} at alpha {self.alpha:.2g}, ~{self.cost:,} episode-equivalents)")
+
+
+def extension_power(sides: list[Episodes], weights: np.ndarray, effect: float, added: int, n: int, alpha: float,
+                    one_sided: bool = False) -> float:
+    """Power of the claim's t-test over its shared seeds as they are plus ``added`` seeds at ``n`` episodes per task.
+
+    The seeds enter the t-test with equal weight whatever their episodes, so the mean difference's variance is the
+    mean of the seeds' variances over their count: the grid's seeds at their own binomial variance, the added ones at
+    ``n``'s, each plus the seeds' spread. A t-test on seeds of unequal variance is near, not exactly, t with S - 1
+    degrees of freedom: in simulations of the main comparison's designs it rejected 0.00-0.05 more often than
+    predicted, once 0.004 less (tests/experiments/test_power.py checks one), before the binomial floor of the claims'
+    test takes some of that back. ``sides`` paired."""
+    kept = sum(w ** 2 * e.seed_variances() for w, e in zip(weights, sides, strict=True))
+    binomial = np.concatenate([kept, np.full(added, _binomial_variance(sides, weights, n))]).mean()
+    return power(effect, seed_spread(sides, weights), float(binomial), len(kept) + added, alpha, one_sided)
+
+
+def cheapest_extension(claim: Claim, sides: list[Episodes], statistic: float, policies: int,
+                       alpha: float = 0.05) -> Extension | None:
+    """The cheapest seeds to add to the grid's (k new seeds at n episodes per task, the grid's kept as they are)
+    reaching 80% power for an effect of ``statistic``'s size, up to 10 added seeds (None: not within them, a
+    statistic on the boundary, or sides sharing fewer than 2 seeds). Unlike ``cheapest_design`` it counts what the
+    grid has: seeds at few episodes per task stay in the t-test at their noise, which more episodes for the new seeds
+    cannot average away."""
+    paired = _paired(sides)
+    if paired is None:
+        return None
+    weights = np.asarray(claim.weights(), dtype=float)
+    effect = abs(COMPARABLE_MARGIN - abs(statistic)) if claim.kind == "comparable" else abs(statistic)
+    if effect == 0:
+        return None
+    tasks = paired[0].n.shape[1]
+    best: Extension | None = None
+    for n in EPISODES_PER_TASK:
+        for k in range(1, 11):
+            pw = extension_power(paired, weights, effect, k, n, alpha, one_sided=claim.kind == "comparable")
+            if pw >= TARGET_POWER:
+                cost = k * (policies * TRAIN_EPISODES + len(paired) * n * tasks)
+                if best is None or cost < best.cost:
+                    best = Extension(k, n, len(paired[0].seeds) + k, pw, cost, alpha)
                 break
     return best
 

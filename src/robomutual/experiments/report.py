@@ -246,10 +246,13 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
                       "an effect of its observed size with 80% power (a t-test over seeds at the level its family's Holm "
                       "adjustment first asks, its level / the tested claims in it; for comparable, the TOST's one-sided "
                       "tests at that level; the seeds' own spread estimated from this grid; one policy's training counted as 800 episodes; `robomutual.experiments.power`). "
-                      "An estimate from the grid's own noise: a claim whose effect is really smaller needs more.", "",
-                      "| suite | claim | statistic | design |", "|---|---|---|---|"]
-            lines += [f"| {c['suite']} | {c['group']}. {c['claim']} | {c['statistic']:+.1f} | {c['design']} |"
-                      for c in undecided]
+                      "An estimate from the grid's own noise: a claim whose effect is really smaller needs more. "
+                      "\"Added to this grid's seeds\": the cheapest new seeds (at one count of episodes per task) that "
+                      "reach 80% power together with the seeds the claim shares now, kept at their episodes, at the "
+                      "level the claim's own Holm step asks with the other claims' p as they are.", "",
+                      "| suite | claim | statistic | design | added to this grid's seeds |", "|---|---|---|---|---|"]
+            lines += [f"| {c['suite']} | {c['group']}. {c['claim']} | {c['statistic']:+.1f} | {c['design']} | "
+                      f"{c.get('extension', '')} |" for c in undecided]
     else:
         lines.append("No claim of the paper has both of its sides in this grid.")
     lines += list(sweep_lines)  # a labelled-fraction sweep's table and answer (label_sweep), where the grid has one
