@@ -355,6 +355,25 @@ def test_truncated_holm_is_holm_or_bonferroni_at_its_ends_and_keeps_a_gatekeepin
     assert gatekeeping_share(4, 4, 0.5) == 1.0 and gatekeeping_share(0, 4, 0.5) == 0.0
 
 
+@pytest.mark.parametrize("others, gamma", [([0.03], 1.0), ([0.02, 0.03], 1.0), ([0.8], 0.5),
+                                            ([0.3, 0.6, 0.001], 0.5), ([0.001, 0.002, 0.004], 0.5),
+                                            ([0.001, float("nan")], 1.0)])
+def test_the_level_a_claim_must_reach_is_set_by_the_claims_before_it(others, gamma):
+    """``truncated_holm_threshold`` against the step-down rule written out: the claim ranks behind the m others
+    rejected in sequence (the i-th smallest below level x (gamma / (n - i) + (1 - gamma) / n)), and must pass step
+    m + 1, level x (gamma / (n - m) + (1 - gamma) / n). An unrejected claim before it holds it back."""
+    from robomutual.experiments.claim_stats import truncated_holm_threshold
+
+    level = 0.05
+    ranked = sorted(p for p in others if not np.isnan(p))
+    n = len(ranked) + 1
+    m = 0
+    while m < len(ranked) and ranked[m] < level * (gamma / (n - m) + (1 - gamma) / n):
+        m += 1
+    expected = level * (gamma / (n - m) + (1 - gamma) / n)
+    assert truncated_holm_threshold(others, gamma, level) == pytest.approx(expected, rel=1e-9)
+
+
 def test_dunnett_with_one_comparison_is_the_t_test_and_adjusts_between_raw_and_bonferroni():
     from robomutual.experiments.claim_stats import dunnett
 

@@ -97,17 +97,22 @@ def test_adding_seeds_counts_the_grids_own_seeds_at_their_noise():
     assert extension_power(sides, weights, 6.0, 0, 50, 0.05) == pytest.approx(
         power(6.0, sigma2, _grid_binomial_variance(sides, weights), 3))
 
-    kept = sum(w ** 2 * e.seed_variances() for w, e in zip(weights, sides, strict=True))
-    added, n, effect, alpha = 4, 50, 6.0, 0.02
-    variances = np.concatenate([kept, np.full(added, _binomial_variance(sides, weights, n))]) + sigma2
+    # seeds that differ beyond their episodes' noise (a's seeds at 50, 70 and 90%), so the seeds' spread counts too
+    spread = [Episodes([0, 1, 2], [f"t{i}" for i in range(10)], np.full((3, 10), 10.0),
+                       np.repeat(np.array([[5.0], [7.0], [9.0]]), 10, axis=1)), sides[1]]
+    sigma2 = seed_spread(spread, weights)
+    assert sigma2 > 100
+    kept = sum(w ** 2 * e.seed_variances() for w, e in zip(weights, spread, strict=True))
+    added, n, effect, alpha = 6, 50, 20.0, 0.02
+    variances = np.concatenate([kept, np.full(added, _binomial_variance(spread, weights, n))]) + sigma2
     rng = np.random.default_rng(1)
     d = rng.normal(effect, np.sqrt(variances), (40000, variances.size))
     t_stat = d.mean(1) / (d.std(1, ddof=1) / np.sqrt(variances.size))
     rejected = float((np.abs(t_stat) > student_t.ppf(1 - alpha / 2, variances.size - 1)).mean())
-    # near, not exact: a t-test over seeds of unequal noise rejects a little more often than t(S - 1) predicts here
-    # (0.52 predicted, 0.56 simulated); counting every seed at the added seeds' noise would predict far more
-    assert extension_power(sides, weights, effect, added, n, alpha) == pytest.approx(rejected, abs=0.06)
-    assert power(effect, sigma2, _binomial_variance(sides, weights, n), variances.size, alpha) > rejected + 0.1
+    # near, not exact: a t-test over seeds of unequal noise may reject a little more often than t(S - 1) predicts;
+    # leaving out the seeds' spread would predict far more (the kept seeds' own noise: the last assert)
+    assert extension_power(spread, weights, effect, added, n, alpha) == pytest.approx(rejected, abs=0.06)
+    assert power(effect, 0.0, float(variances.mean() - sigma2), variances.size, alpha) > rejected + 0.1
 
     ext = cheapest_extension(claim, sides, 6.0, policies=2, alpha=alpha)
     assert ext is not None and ext.power >= 0.8 and ext.seeds == 3 + ext.added_seeds

@@ -174,6 +174,23 @@ def truncated_holm(p_values: list[float], gamma: float) -> list[float]:
     return adjusted
 
 
+def truncated_holm_threshold(others: list[float], gamma: float, level: float) -> float:
+    """The largest p a further claim could have and still be rejected at ``level`` by ``truncated_holm(gamma)``
+    beside the family's ``others`` as they are: the level its own test must reach. It is the claim's step once the
+    others it would rank behind are rejected; an unrejected claim ranked before it holds it back (the running maximum),
+    so it must rank before that one. NaN p-values are left out, as ``truncated_holm`` leaves them."""
+    def rejected(p: float) -> bool:
+        return truncated_holm([*others, p], gamma)[-1] < level
+
+    if not rejected(0.0):
+        return 0.0
+    low, high = 0.0, level  # rejected(low), and nothing at or above the family's level is rejected
+    for _ in range(60):
+        middle = (low + high) / 2
+        low, high = (middle, high) if rejected(middle) else (low, middle)
+    return low
+
+
 def gatekeeping_share(rejected: int, tested: int, gamma: float) -> float:
     """The share of its level a family adjusted by ``truncated_holm(gamma)`` passes on to the next: all of it when
     every hypothesis was rejected, else (1 - gamma) x rejected / tested."""

@@ -56,6 +56,7 @@ from robomutual.experiments.claim_stats import (
     holm,
     pool_family,
     truncated_holm,
+    truncated_holm_threshold,
     verdict_of,
 )
 from robomutual.experiments.power import cheapest_design, cheapest_extension, minimum_detectable_effect
@@ -371,10 +372,12 @@ def check_claims(results: list[dict] | dict) -> list[dict]:
                     design = cheapest_design(claim, sides, row["statistic"], policies, alpha)
                     row["design"] = design.describe() if design is not None else \
                         "more than 10 seeds x 100 episodes per task"
-                    # adding to the grid's seeds, sized at the level the claim's own Holm step asks with the other
-                    # claims' p as they are (its family's level x p / adjusted p; never below the first step's)
-                    step = levels[family_of[i]] * min(1.0, row["p"] / row["p_holm"]) if row["p_holm"] > 0 else alpha
-                    extension = cheapest_extension(claim, sides, row["statistic"], policies, max(alpha, step))
+                    # adding to the grid's seeds, sized at the level the claim's own p must reach for its family's
+                    # adjustment to reject it, the other claims' p as they are
+                    gamma = 1.0 if family_of[i] in last else GATEKEEPING_GAMMA
+                    step = truncated_holm_threshold([rows[j]["p"] for j in family if j != i], gamma,
+                                                    levels[family_of[i]])
+                    extension = cheapest_extension(claim, sides, row["statistic"], policies, step)
                     row["extension"] = extension.describe() if extension is not None else \
                         "more than 10 added seeds x 100 episodes per task"
             elif row["verdict"] == UNCLEAR:

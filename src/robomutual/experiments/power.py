@@ -12,7 +12,8 @@ delta is its distance to the margin and the test is the claim's TOST (two one-si
 interval at alpha 0.05): the nearer margin's one-sided test, P(noncentral t > t_(1 - alpha)). alpha is the level
 the claim's verdict is held to after multiplicity: ``check_claims`` passes 0.05 / (the claims in its family), the
 first step of Holm's procedure (a design that decides there decides at every later step). ``cheapest_extension``
-instead adds seeds to those the grid has, which stay in the test at their own episodes' noise. Training one policy costs about ``TRAIN_EPISODES`` evaluation episodes here (REFERENCE section 11), so the
+instead adds seeds to those the grid has, which stay in the test at their own episodes' noise, and is sized at the
+level the claim's own p must reach, the other claims' p as they are (``claim_stats.truncated_holm_threshold``). Training one policy costs about ``TRAIN_EPISODES`` evaluation episodes here (REFERENCE section 11), so the
 cheapest design is the one with the fewest episode-equivalents.
 """
 
@@ -146,9 +147,10 @@ def extension_power(sides: list[Episodes], weights: np.ndarray, effect: float, a
     The seeds enter the t-test with equal weight whatever their episodes, so the mean difference's variance is the
     mean of the seeds' variances over their count: the grid's seeds at their own binomial variance, the added ones at
     ``n``'s, each plus the seeds' spread. A t-test on seeds of unequal variance is near, not exactly, t with S - 1
-    degrees of freedom: in simulations of the main comparison's designs it rejected 0.00-0.05 more often than
-    predicted, once 0.004 less (tests/experiments/test_power.py checks one), before the binomial floor of the claims'
-    test takes some of that back. ``sides`` paired."""
+    degrees of freedom: in simulations of 7 mixed designs like the main comparison's (3 seeds at 10 episodes per
+    task, 0-10 added at 50-100) it rejected 0.00-0.05 more often than predicted, once 0.004 less
+    (tests/experiments/test_power.py checks one), before the binomial floor of the claims' test takes some of that
+    back. ``sides`` paired."""
     kept = sum(w ** 2 * e.seed_variances() for w, e in zip(weights, sides, strict=True))
     binomial = np.concatenate([kept, np.full(added, _binomial_variance(sides, weights, n))]).mean()
     return power(effect, seed_spread(sides, weights), float(binomial), len(kept) + added, alpha, one_sided)

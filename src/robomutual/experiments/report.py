@@ -249,7 +249,8 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
                       "An estimate from the grid's own noise: a claim whose effect is really smaller needs more. "
                       "\"Added to this grid's seeds\": the cheapest new seeds (at one count of episodes per task) that "
                       "reach 80% power together with the seeds the claim shares now, kept at their episodes, at the "
-                      "level the claim's own Holm step asks with the other claims' p as they are.", "",
+                      "level the claim's own p must reach for its family's adjustment to reject it, the other claims' "
+                      "p as they are.", "",
                       "| suite | claim | statistic | design | added to this grid's seeds |", "|---|---|---|---|---|"]
             lines += [f"| {c['suite']} | {c['group']}. {c['claim']} | {c['statistic']:+.1f} | {c['design']} | "
                       f"{c.get('extension', '')} |" for c in undecided]
