@@ -72,6 +72,25 @@ def test_visual_prompts_are_held_out_demos_of_the_task(prompt_dataset, tmp_path)
     assert para[0].prompt.text != para[1].prompt.text
 
 
+def test_raising_episodes_keeps_each_earlier_episodes_prompt(prompt_dataset, tmp_path):
+    """Episode i of a task is prompted with the same demo at 3 episodes per task as at 12, and for a task evaluated
+    alone as beside another: a cell whose episodes are raised re-runs its first episodes as they were."""
+    policy = tmp_path / "policy"
+    policy.mkdir()
+    (policy / "config.json").write_text("{}")
+
+    def prompts(episodes: int, tasks: list[str]) -> dict[tuple[str, int], str]:
+        jobs = make_jobs(EvalConfig(policy=str(policy), tasks=tasks, prompt="visual",
+                                    prompt_dataset=str(prompt_dataset), episodes=episodes))
+        return {(j.task, j.episode): f"{j.prompt.demo_path}:{j.prompt.demo}" for j in jobs}
+
+    few, many = prompts(3, TASKS), prompts(12, TASKS)
+    assert all(many[key] == demo for key, demo in few.items())
+    assert len(set(many.values())) > 1  # the draw still varies over episodes
+    alone = prompts(3, TASKS[1:])
+    assert all(few[key] == demo for key, demo in alone.items())
+
+
 def test_prompt_errors():
     with pytest.raises(InputError, match="--prompt_dataset"):
         make_jobs(EvalConfig(policy="-", tasks=TASKS, prompt="visual"))

@@ -157,11 +157,14 @@ def make_jobs(cfg: EvalConfig, server_meta: dict | None = None) -> list[EpisodeJ
     custom = load_custom_texts(cfg.instructions) if cfg.instructions else None
     keys = prompt_keys(cfg, server_meta) if cfg.prompt == "visual" and cfg.control != "blind" else DataKeys()
     bank = PromptBank(tasks, cfg.prompt, cfg.prompt_dataset, custom, keys) if cfg.control != "blind" else None
-    rng = np.random.default_rng(cfg.seed)
     jobs = []
     for spec in tasks:
         for ep in range(cfg.episodes):
             seed = eval_seed(cfg.seed, spec.key, ep)
+            # each episode's own stream, so that episode i of a task gets the same prompt whatever the number of
+            # episodes or tasks (a draw shared across episodes shifted every later task's prompts when a cell's
+            # episodes were raised, and its re-run episodes then differed from the first run's)
+            rng = np.random.default_rng(episode_seed(cfg.seed, f"prompt:{spec.key}", ep))
             if cfg.control == "blind":
                 prompt = PromptSpec("blind")
             else:
