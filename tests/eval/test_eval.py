@@ -86,7 +86,8 @@ def test_raising_episodes_keeps_each_earlier_episodes_prompt(prompt_dataset, tmp
 
     few, many = prompts(3, TASKS), prompts(12, TASKS)
     assert all(many[key] == demo for key, demo in few.items())
-    assert len(set(many.values())) > 1  # the draw still varies over episodes
+    for task in TASKS:  # the draw still varies over a task's episodes
+        assert len({demo for (t, _), demo in many.items() if t == task}) > 1
     alone = prompts(3, TASKS[1:])
     assert all(few[key] == demo for key, demo in alone.items())
 
