@@ -224,6 +224,8 @@ def test_a_cross_modal_claim_is_gated_by_the_cross_modal_control(tmp_path):
     transfer = by_claim["transfers: trained on visual goals, text prompts reach 0.8 x visual prompts"]
     assert transfer["measured_verdict"] == HOLDS and transfer["verdict"] == UNCLEAR
     assert "text prompts of policies trained on visual" in transfer["test"]
+    # its own test decided it: what would decide it is its gate's evidence, not more of its own
+    assert transfer["p_holm"] < 0.05 and "waits on its gate" in transfer["design"] and "extension" not in transfer
 
 
 def test_projected_prompts_are_claimed_beside_the_prompt_as_it_is_and_gated_by_their_own_blind_control(tmp_path):

@@ -361,6 +361,10 @@ def check_claims(results: list[dict] | dict) -> list[dict]:
             conditions = [claim.a, claim.b] + ([claim.c] if claim.c else [])
             if row["_paired"] is not None and levels[family_of[i]] == 0:
                 row["design"] = "no design: the families before this claim's decided nothing, so its level is 0"
+            elif row["_paired"] is not None and "measured_verdict" in row and row["p_holm"] < levels[family_of[i]]:
+                # decided by its own test after adjustment: more seeds for it change nothing, its gate decides
+                row["design"] = ("no design of its own: its adjusted p is below its family's level, and it waits on "
+                                 "its gate (the test column says which)")
             elif row["_paired"] is not None:
                 family = families[family_of[i]]  # sized for Holm's first step in its family
                 alpha = levels[family_of[i]] / max(1, _tested(family, rows))
