@@ -72,9 +72,19 @@ def _paired(sides: list[Episodes]) -> list[Episodes] | None:
     return list(shared_episodes(*sides)) if len(shared_seeds(*sides)) >= 2 else None
 
 
+def _seed_binomial_variances(sides: list[Episodes], weights: np.ndarray) -> np.ndarray:
+    """Each seed's binomial variance of the weighted statistic at the grid's own episodes."""
+    return sum(w ** 2 * e.seed_variances() for w, e in zip(weights, sides, strict=True))
+
+
 def _grid_binomial_variance(sides: list[Episodes], weights: np.ndarray) -> float:
     """The mean over seeds of the weighted statistic's binomial variance at the grid's own episodes."""
-    return float(sum(w ** 2 * e.seed_variances() for w, e in zip(weights, sides, strict=True)).mean())
+    return float(_seed_binomial_variances(sides, weights).mean())
+
+
+def _effect_to_decide(claim: Claim, statistic: float) -> float:
+    """The distance to the verdict's boundary, either way: 0 for a claim, the margin for "comparable" (TOST)."""
+    return abs(COMPARABLE_MARGIN - abs(statistic)) if claim.kind == "comparable" else abs(statistic)
 
 
 def seed_spread(sides: list[Episodes], weights: np.ndarray) -> float:
@@ -106,8 +116,7 @@ def cheapest_design(claim: Claim, sides: list[Episodes], statistic: float, polic
         return None
     sides = paired
     weights = np.asarray(claim.weights(), dtype=float)
-    # the distance to the verdict's boundary, either way: 0 for a claim, the margin for "comparable" (TOST)
-    effect = abs(COMPARABLE_MARGIN - abs(statistic)) if claim.kind == "comparable" else abs(statistic)
+    effect = _effect_to_decide(claim, statistic)
     if effect == 0:
         return None
     sigma2, tasks = seed_spread(sides, weights), sides[0].n.shape[1]
@@ -151,7 +160,7 @@ def extension_power(sides: list[Episodes], weights: np.ndarray, effect: float, a
     task, 0-10 added at 50-100) it rejected 0.00-0.05 more often than predicted, once 0.004 less
     (tests/experiments/test_power.py checks one), before the binomial floor of the claims' test takes some of that
     back. ``sides`` paired."""
-    kept = sum(w ** 2 * e.seed_variances() for w, e in zip(weights, sides, strict=True))
+    kept = _seed_binomial_variances(sides, weights)
     binomial = np.concatenate([kept, np.full(added, _binomial_variance(sides, weights, n))]).mean()
     return power(effect, seed_spread(sides, weights), float(binomial), len(kept) + added, alpha, one_sided)
 
@@ -167,7 +176,7 @@ def cheapest_extension(claim: Claim, sides: list[Episodes], statistic: float, po
     if paired is None:
         return None
     weights = np.asarray(claim.weights(), dtype=float)
-    effect = abs(COMPARABLE_MARGIN - abs(statistic)) if claim.kind == "comparable" else abs(statistic)
+    effect = _effect_to_decide(claim, statistic)
     if effect == 0:
         return None
     tasks = paired[0].n.shape[1]
