@@ -115,11 +115,51 @@ def test_adding_seeds_counts_the_grids_own_seeds_at_their_noise():
     assert power(effect, 0.0, float(variances.mean() - sigma2), variances.size, alpha) > rejected + 0.1
 
     ext = cheapest_extension(claim, sides, 6.0, policies=2, alpha=alpha)
-    assert ext is not None and ext.power >= 0.8 and ext.seeds == 3 + ext.added_seeds
-    assert extension_power(sides, weights, 6.0, ext.added_seeds - 1, ext.episodes_per_task, alpha) < 0.8
-    assert ext.cost == ext.added_seeds * (2 * TRAIN_EPISODES + 2 * ext.episodes_per_task * 10)
+    assert ext is not None and ext.power >= 0.8 and ext.seeds == 3 + ext.added_seeds and ext.added_seeds > 0
+    r = ext.reevaluated_to
+    assert extension_power(sides, weights, 6.0, ext.added_seeds - 1, ext.episodes_per_task, alpha, reevaluate=r) < 0.8
+    extra = 3 * 2 * 10 * max(0, r - 10)  # the kept 3 seeds x 2 sides x 10 tasks, from their 10 episodes each
+    assert ext.cost == extra + ext.added_seeds * (2 * TRAIN_EPISODES + 2 * ext.episodes_per_task * 10)
     assert f"+{ext.added_seeds} seeds x {ext.episodes_per_task} episodes per task" in ext.describe()
+    # nothing is cheaper: every (re-evaluation, added seeds, episodes) that reaches 80%, searched exhaustively
+    for again in (0, 20, 30, 50, 100):
+        cost_again = 3 * 2 * 10 * max(0, again - 10)
+        for n in (10, 20, 30, 50, 100):
+            for k in range(0 if again else 1, 11):
+                if extension_power(sides, weights, 6.0, k, n, alpha, reevaluate=again) >= 0.8:
+                    assert cost_again + k * (2 * TRAIN_EPISODES + 2 * n * 10) >= ext.cost
     assert cheapest_extension(claim, sides, 0.0, policies=2) is None  # nothing to decide
     # the kept seeds' noise stays in the test: the same added seeds give less power after noisier kept seeds
     noisy = _sides(0.6, 0.5, seeds=3, n=4)
     assert extension_power(noisy, weights, 6.0, 4, 50, alpha) < extension_power(sides, weights, 6.0, 4, 50, alpha)
+
+
+def test_reevaluating_the_kept_policies_can_decide_without_training():
+    """Many seeds at few episodes per task, no spread between them: their own noise is what hides the effect, so
+    re-evaluating their kept policies at more episodes decides it for evaluation episodes alone, cheaper than any new
+    seed. Its power is the t-test's with each seed's binomial variance at the
+    raised episodes, written out here from the rates."""
+    from robomutual.experiments.power import TRAIN_EPISODES, cheapest_extension, extension_power
+
+    claim = Claim("2", "a beats b", ("a", "v", "t"), ("b", "v", "t"))
+    sides, weights = _sides(0.75, 0.5, seeds=8, n=4), np.array([1.0, -1.0])
+    assert extension_power(sides, weights, 8.0, 0, 4, 0.01) < 0.8  # as they are, too noisy
+
+    r = 20
+    p = [(rate * r + 1) / (r + 2) for rate in (0.75, 0.5)]  # each task's rate at r episodes, as seed_variances has it
+    per_seed = sum(1e4 * 10 * q * (1 - q) / r / 10 ** 2 for q in p)  # both sides, weight +-1, 10 tasks
+    assert extension_power(sides, weights, 8.0, 0, r, 0.01, reevaluate=r) == pytest.approx(
+        power(8.0, 0.0, per_seed, 8, 0.01))
+
+    ext = cheapest_extension(claim, sides, 8.0, policies=2, alpha=0.01)
+    assert ext is not None and ext.added_seeds == 0 and ext.seeds == 8 and ext.power >= 0.8
+    assert ext.cost == 8 * 2 * 10 * (ext.reevaluated_to - 4)
+    new_seeds = [k * (2 * TRAIN_EPISODES + 2 * n * 10) for n in (10, 20, 30, 50, 100) for k in range(1, 11)
+                 if extension_power(sides, weights, 8.0, k, n, 0.01) >= 0.8]  # training new policies instead
+    assert new_seeds and min(new_seeds) > ext.cost
+    lower = [x for x in (10, 20, 30, 50, 100) if x < ext.reevaluated_to]
+    assert all(extension_power(sides, weights, 8.0, 0, x, 0.01, reevaluate=x) < 0.8 for x in lower)
+    assert ext.describe().startswith(f"the kept seeds' policies re-evaluated at {ext.reevaluated_to} episodes")
+    # a side that already ran more episodes than the pairs share runs only what it lacks
+    more = [Episodes(e.seeds, e.tasks, e.n * 5, e.successes * 5) if i == 0 else e for i, e in enumerate(sides)]
+    assert cheapest_extension(claim, more, 8.0, policies=2, alpha=0.01).cost < ext.cost

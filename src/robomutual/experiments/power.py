@@ -13,8 +13,11 @@ interval at alpha 0.05): the nearer margin's one-sided test, P(noncentral t > t_
 the claim's verdict is held to after multiplicity: ``check_claims`` passes 0.05 / (the claims in its family), the
 first step of Holm's procedure (a design that decides there decides at every later step). ``cheapest_extension``
 instead adds seeds to those the grid has, which stay in the test at their own episodes' noise, and is sized at the
-level the claim's own p must reach, the other claims' p as they are (``claim_stats.truncated_holm_threshold``). Training one policy costs about ``TRAIN_EPISODES`` evaluation episodes here (REFERENCE section 11), so the
-cheapest design is the one with the fewest episode-equivalents.
+level the claim's own p must reach, the other claims' p as they are (``claim_stats.truncated_holm_threshold``). It
+may also re-evaluate the kept seeds' policies at more episodes per task (a grid keeps its policies, and raising a
+cell's episodes keeps its first ones), which shrinks their noise for evaluation episodes alone. Training one policy
+costs about ``TRAIN_EPISODES`` evaluation episodes here (REFERENCE section 11), so the cheapest design is the one with
+the fewest episode-equivalents.
 """
 
 from __future__ import annotations
@@ -135,43 +138,69 @@ def cheapest_design(claim: Claim, sides: list[Episodes], statistic: float, polic
 
 @dataclass(frozen=True)
 class Extension:
-    """Seeds to add to those a grid already shares, all at one count of episodes per task."""
+    """Seeds to add to those a grid already shares, all at one count of episodes per task, and / or the kept seeds'
+    policies re-evaluated at more episodes per task."""
 
     added_seeds: int
-    episodes_per_task: int
+    episodes_per_task: int  # of the added seeds (with none added, the kept seeds' re-evaluation)
     seeds: int  # in all: the grid's shared seeds plus the added ones
     power: float
-    cost: int  # episode-equivalents of the added seeds alone
+    cost: int  # episode-equivalents of the added seeds and the kept seeds' extra episodes
     alpha: float
+    reevaluated_to: int = 0  # the kept seeds' episodes per task after re-evaluation (0: kept as they are)
 
     def describe(self) -> str:
-        return (f"+{self.added_seeds} seeds x {self.episodes_per_task} episodes per task, {self.seeds} in all (power "
-                f"{self.power:.2f} at alpha {self.alpha:.2g}, ~{self.cost:,} episode-equivalents)")
+        tail = f"power {self.power:.2f} at alpha {self.alpha:.2g}, ~{self.cost:,} episode-equivalents"
+        again = f"the kept seeds' policies re-evaluated at {self.reevaluated_to} episodes per task"
+        if self.added_seeds == 0:
+            return f"{again}, {self.seeds} seeds, none added ({tail})"
+        added = f"+{self.added_seeds} seed{'s' if self.added_seeds > 1 else ''} x {self.episodes_per_task} episodes per task"
+        return f"{added}{' and ' + again if self.reevaluated_to else ''}, {self.seeds} in all ({tail})"
+
+
+def _reevaluated(e: Episodes, n: int) -> Episodes:
+    """The side with each (seed, task) raised to at least ``n`` episodes, at its success rate as it is."""
+    raised = np.maximum(e.n, n)
+    return Episodes(e.seeds, e.tasks, raised, e.successes * raised / e.n)
+
+
+def _reevaluation_episodes(sides: list[Episodes], paired: list[Episodes], n: int) -> int:
+    """The episodes re-evaluating the paired seeds and tasks at ``n`` per task adds, counted on each side's own
+    cells: a side that ran more episodes than the pairs share runs only what it lacks."""
+    seeds, tasks = paired[0].seeds, paired[0].tasks
+    total = 0.0
+    for e in sides:
+        rows = np.ix_([e.seeds.index(s) for s in seeds], [e.tasks.index(t) for t in tasks])
+        total += np.maximum(0.0, n - e.n[rows]).sum()
+    return int(total)
 
 
 def extension_power(sides: list[Episodes], weights: np.ndarray, effect: float, added: int, n: int, alpha: float,
-                    one_sided: bool = False) -> float:
-    """Power of the claim's t-test over its shared seeds as they are plus ``added`` seeds at ``n`` episodes per task.
+                    one_sided: bool = False, reevaluate: int = 0) -> float:
+    """Power of the claim's t-test over its shared seeds as they are (or re-evaluated at ``reevaluate`` episodes per
+    task) plus ``added`` seeds at ``n`` episodes per task.
 
     The seeds enter the t-test with equal weight whatever their episodes, so the mean difference's variance is the
     mean of the seeds' variances over their count: the grid's seeds at their own binomial variance, the added ones at
-    ``n``'s, each plus the seeds' spread. A t-test on seeds of unequal variance is near, not exactly, t with S - 1
-    degrees of freedom: in simulations of 7 mixed designs like the main comparison's (3 seeds at 10 episodes per
-    task, 0-10 added at 50-100) it rejected 0.00-0.05 more often than predicted, once 0.004 less
-    (tests/experiments/test_power.py checks one), before the binomial floor of the claims' test takes some of that
-    back. ``sides`` paired."""
-    kept = _seed_binomial_variances(sides, weights)
+    ``n``'s, each plus the seeds' spread (estimated from the grid's episodes as they are). A t-test on seeds of
+    unequal variance is near, not exactly, t with S - 1 degrees of freedom: in simulations of 7 mixed designs like
+    the main comparison's (3 seeds at 10 episodes per task, 0-10 added at 50-100) it rejected 0.00-0.05 more often
+    than predicted, once 0.004 less (tests/experiments/test_power.py checks one), before the binomial floor of the
+    claims' test takes some of that back. ``sides`` paired."""
+    kept_sides = [_reevaluated(e, reevaluate) for e in sides] if reevaluate else sides
+    kept = _seed_binomial_variances(kept_sides, weights)
     binomial = np.concatenate([kept, np.full(added, _binomial_variance(sides, weights, n))]).mean()
     return power(effect, seed_spread(sides, weights), float(binomial), len(kept) + added, alpha, one_sided)
 
 
 def cheapest_extension(claim: Claim, sides: list[Episodes], statistic: float, policies: int,
                        alpha: float = 0.05) -> Extension | None:
-    """The cheapest seeds to add to the grid's (k new seeds at n episodes per task, the grid's kept as they are)
-    reaching 80% power for an effect of ``statistic``'s size, up to 10 added seeds (None: not within them, a
-    statistic on the boundary, or sides sharing fewer than 2 seeds). Unlike ``cheapest_design`` it counts what the
-    grid has: seeds at few episodes per task stay in the t-test at their noise, which more episodes for the new seeds
-    cannot average away."""
+    """The cheapest way to reach 80% power for an effect of ``statistic``'s size from the grid's seeds: k new seeds
+    at n episodes per task (up to 10), the kept seeds as they are or their policies re-evaluated at r episodes per
+    task, or the re-evaluation alone (None: nothing within those, a statistic on the boundary, or sides sharing fewer
+    than 2 seeds). Unlike ``cheapest_design`` it counts what the grid has: seeds at few episodes per task stay in the
+    t-test at their noise, which more episodes for the new seeds cannot average away, but which re-evaluating their
+    kept policies can."""
     paired = _paired(sides)
     if paired is None:
         return None
@@ -179,16 +208,23 @@ def cheapest_extension(claim: Claim, sides: list[Episodes], statistic: float, po
     effect = _effect_to_decide(claim, statistic)
     if effect == 0:
         return None
-    tasks = paired[0].n.shape[1]
+    tasks, kept_seeds, one_sided = paired[0].n.shape[1], len(paired[0].seeds), claim.kind == "comparable"
+    fewest = min(float(e.n.min()) for e in paired)
     best: Extension | None = None
-    for n in EPISODES_PER_TASK:
-        for k in range(1, 11):
-            pw = extension_power(paired, weights, effect, k, n, alpha, one_sided=claim.kind == "comparable")
-            if pw >= TARGET_POWER:
-                cost = k * (policies * TRAIN_EPISODES + len(paired) * n * tasks)
-                if best is None or cost < best.cost:
-                    best = Extension(k, n, len(paired[0].seeds) + k, pw, cost, alpha)
-                break
+    for r in (0, *(x for x in EPISODES_PER_TASK if x > fewest)):  # 0: the kept seeds as they are
+        extra = _reevaluation_episodes(sides, paired, r) if r else 0
+        if r:
+            pw = extension_power(paired, weights, effect, 0, r, alpha, one_sided, reevaluate=r)
+            if pw >= TARGET_POWER and (best is None or extra < best.cost):
+                best = Extension(0, r, kept_seeds, pw, extra, alpha, r)
+        for n in EPISODES_PER_TASK:
+            for k in range(1, 11):
+                pw = extension_power(paired, weights, effect, k, n, alpha, one_sided, reevaluate=r)
+                if pw >= TARGET_POWER:
+                    cost = extra + k * (policies * TRAIN_EPISODES + len(paired) * n * tasks)
+                    if best is None or cost < best.cost:
+                        best = Extension(k, n, kept_seeds + k, pw, cost, alpha, r)
+                    break
     return best
 
 

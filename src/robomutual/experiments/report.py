@@ -248,7 +248,8 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
                       "tests at that level; the seeds' own spread estimated from this grid; one policy's training counted as 800 episodes; `robomutual.experiments.power`). "
                       "An estimate from the grid's own noise: a claim whose effect is really smaller needs more. "
                       "\"Added to this grid's seeds\": the cheapest new seeds (at one count of episodes per task) that "
-                      "reach 80% power together with the seeds the claim shares now, kept at their episodes, at the "
+                      "reach 80% power together with the seeds the claim shares now, kept at their episodes or their kept "
+                      "policies re-evaluated at more episodes per task where that is cheaper (or that alone), at the "
                       "level the claim's own p must reach for its family's adjustment to reject it, the other claims' "
                       "p as they are.", "",
                       "| suite | claim | statistic | design | added to this grid's seeds |", "|---|---|---|---|---|"]
