@@ -82,7 +82,8 @@ def test_the_minimum_detectable_effect_is_detected_at_80_percent():
 def test_adding_seeds_counts_the_grids_own_seeds_at_their_noise():
     """``extension_power``: with nothing added it is the grid's own design's power; with seeds added at more
     episodes, a t-test over seeds of unequal noise (simulated) rejects about as often as it predicts; and
-    ``cheapest_extension`` is the fewest added seeds reaching 80% at its episodes, its cost the added seeds'."""
+    ``cheapest_extension`` is the fewest added seeds reaching 80% at its episodes (with the kept seeds as they are or
+    re-evaluated), its cost theirs and the re-evaluation's, and nothing is cheaper."""
     from robomutual.experiments.power import (
         TRAIN_EPISODES,
         _binomial_variance,
@@ -118,12 +119,12 @@ def test_adding_seeds_counts_the_grids_own_seeds_at_their_noise():
     assert ext is not None and ext.power >= 0.8 and ext.seeds == 3 + ext.added_seeds and ext.added_seeds > 0
     r = ext.reevaluated_to
     assert extension_power(sides, weights, 6.0, ext.added_seeds - 1, ext.episodes_per_task, alpha, reevaluate=r) < 0.8
-    extra = 3 * 2 * 10 * max(0, r - 10)  # the kept 3 seeds x 2 sides x 10 tasks, from their 10 episodes each
+    extra = 3 * 2 * 10 * r if r > 10 else 0  # the kept 3 seeds x 2 sides run all 10 tasks again at r
     assert ext.cost == extra + ext.added_seeds * (2 * TRAIN_EPISODES + 2 * ext.episodes_per_task * 10)
     assert f"+{ext.added_seeds} seeds x {ext.episodes_per_task} episodes per task" in ext.describe()
     # nothing is cheaper: every (re-evaluation, added seeds, episodes) that reaches 80%, searched exhaustively
     for again in (0, 20, 30, 50, 100):
-        cost_again = 3 * 2 * 10 * max(0, again - 10)
+        cost_again = 3 * 2 * 10 * again
         for n in (10, 20, 30, 50, 100):
             for k in range(0 if again else 1, 11):
                 if extension_power(sides, weights, 6.0, k, n, alpha, reevaluate=again) >= 0.8:
@@ -134,32 +135,59 @@ def test_adding_seeds_counts_the_grids_own_seeds_at_their_noise():
     assert extension_power(noisy, weights, 6.0, 4, 50, alpha) < extension_power(sides, weights, 6.0, 4, 50, alpha)
 
 
+def _episode_sides(rates: tuple[float, float], episodes: tuple[int, int], seeds: int = 8,
+                   tasks: int = 10) -> list[Episodes]:
+    """Sides with each episode's outcome by its initial state (0, 1, ...): the first ``episodes[i]`` of side i,
+    success where ``index % 4 < 4 * rate`` (so any first 4k episodes have the side's rate)."""
+    out = []
+    for rate, m in zip(rates, episodes, strict=True):
+        names = [f"t{i}" for i in range(tasks)]
+        outcomes = [{t: {e: e % 4 < 4 * rate for e in range(m)} for t in names} for _ in range(seeds)]
+        n = np.full((seeds, tasks), float(m))
+        out.append(Episodes(list(range(seeds)), names, n, n * rate, outcomes))
+    return out
+
+
 def test_reevaluating_the_kept_policies_can_decide_without_training():
     """Many seeds at few episodes per task, no spread between them: their own noise is what hides the effect, so
     re-evaluating their kept policies at more episodes decides it for evaluation episodes alone, cheaper than any new
-    seed. Its power is the t-test's with each seed's binomial variance at the
-    raised episodes, written out here from the rates."""
+    seed. Its power is the t-test's with each seed's binomial variance at the raised episodes (each task's rate from
+    its episodes as they are) plus the seeds' spread as the grid shows it, written out here."""
     from robomutual.experiments.power import TRAIN_EPISODES, cheapest_extension, extension_power
 
     claim = Claim("2", "a beats b", ("a", "v", "t"), ("b", "v", "t"))
     sides, weights = _sides(0.75, 0.5, seeds=8, n=4), np.array([1.0, -1.0])
     assert extension_power(sides, weights, 8.0, 0, 4, 0.01) < 0.8  # as they are, too noisy
 
+    def per_seed(rates: list[float], m: int, r: int) -> float:  # both sides (weight +-1), 10 tasks, at r episodes
+        return sum(1e4 * 10 * q * (1 - q) / r / 10 ** 2 for q in [(x * m + 1) / (m + 2) for x in rates])
+
     r = 20
-    p = [(rate * r + 1) / (r + 2) for rate in (0.75, 0.5)]  # each task's rate at r episodes, as seed_variances has it
-    per_seed = sum(1e4 * 10 * q * (1 - q) / r / 10 ** 2 for q in p)  # both sides, weight +-1, 10 tasks
     assert extension_power(sides, weights, 8.0, 0, r, 0.01, reevaluate=r) == pytest.approx(
-        power(8.0, 0.0, per_seed, 8, 0.01))
+        power(8.0, 0.0, per_seed([0.75, 0.5], 4, r), 8, 0.01))
+    # seeds that differ: the spread is the grid's as it is (its values' variance beyond their 4 episodes' noise)
+    a = np.repeat(np.array([[1.0], [2.0], [3.0], [4.0]] * 2), 10, axis=1)  # a's seeds at 25, 50, 75, 100%
+    spread = [Episodes(list(range(8)), sides[0].tasks, np.full((8, 10), 4.0), a), sides[1]]
+    values = 100 * a.mean(1) / 4 - 50
+    variances = [per_seed([x, 0.5], 4, 4) for x in a[:, 0] / 4]
+    sigma2 = values.var(ddof=1) - np.mean(variances)
+    assert sigma2 > 0 and seed_spread(spread, weights) == pytest.approx(sigma2)
+    assert extension_power(spread, weights, 8.0, 0, r, 0.01, reevaluate=r) == pytest.approx(
+        power(8.0, sigma2, np.mean([per_seed([x, 0.5], 4, r) for x in a[:, 0] / 4]), 8, 0.01))
 
     ext = cheapest_extension(claim, sides, 8.0, policies=2, alpha=0.01)
     assert ext is not None and ext.added_seeds == 0 and ext.seeds == 8 and ext.power >= 0.8
-    assert ext.cost == 8 * 2 * 10 * (ext.reevaluated_to - 4)
+    assert ext.cost == 8 * 2 * 10 * ext.reevaluated_to  # every cell runs all its tasks again
     new_seeds = [k * (2 * TRAIN_EPISODES + 2 * n * 10) for n in (10, 20, 30, 50, 100) for k in range(1, 11)
                  if extension_power(sides, weights, 8.0, k, n, 0.01) >= 0.8]  # training new policies instead
     assert new_seeds and min(new_seeds) > ext.cost
     lower = [x for x in (10, 20, 30, 50, 100) if x < ext.reevaluated_to]
     assert all(extension_power(sides, weights, 8.0, 0, x, 0.01, reevaluate=x) < 0.8 for x in lower)
     assert ext.describe().startswith(f"the kept seeds' policies re-evaluated at {ext.reevaluated_to} episodes")
-    # a side that already ran more episodes than the pairs share runs only what it lacks
-    more = [Episodes(e.seeds, e.tasks, e.n * 5, e.successes * 5) if i == 0 else e for i, e in enumerate(sides)]
-    assert cheapest_extension(claim, more, 8.0, policies=2, alpha=0.01).cost < ext.cost
+    # a side that ran 20 episodes per task pairs on 4 with one that ran 4: re-evaluating at 20 or fewer reruns the
+    # second side's cells alone
+    uneven = _episode_sides((0.75, 0.5), (20, 4))
+    assert [e.n.max() for e in uneven] == [20, 4]
+    again = cheapest_extension(claim, uneven, 8.0, policies=2, alpha=0.01)
+    assert again.added_seeds == 0 and again.reevaluated_to == ext.reevaluated_to <= 20
+    assert again.cost == 8 * 10 * again.reevaluated_to

@@ -383,7 +383,7 @@ def check_claims(results: list[dict] | dict) -> list[dict]:
                                                     levels[family_of[i]])
                     extension = cheapest_extension(claim, sides, row["statistic"], policies, step)
                     row["extension"] = extension.describe() if extension is not None else \
-                        "more than 10 added seeds x 100 episodes per task"
+                        "not within 10 added seeds x 100 episodes per task, the kept seeds re-evaluated or not"
             elif row["verdict"] == UNCLEAR:
                 row["design"] = "no design: fewer than 2 seeds shared by every side (run the same seeds for all arms)"
         # the ablations (claim 3 a-c: Robo-MUTUAL visual -> text against each variant) as one family

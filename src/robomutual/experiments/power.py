@@ -14,8 +14,10 @@ the claim's verdict is held to after multiplicity: ``check_claims`` passes 0.05 
 first step of Holm's procedure (a design that decides there decides at every later step). ``cheapest_extension``
 instead adds seeds to those the grid has, which stay in the test at their own episodes' noise, and is sized at the
 level the claim's own p must reach, the other claims' p as they are (``claim_stats.truncated_holm_threshold``). It
-may also re-evaluate the kept seeds' policies at more episodes per task (a grid keeps its policies, and raising a
-cell's episodes keeps its first ones), which shrinks their noise for evaluation episodes alone. Training one policy
+may also re-evaluate the kept seeds' policies at more episodes per task, which shrinks their noise for evaluation
+episodes alone where the grid folder still has the policies (a grid keeps them; an archive does not, and a seed
+imported from one trains again). A cell raised to more episodes runs all of them again: its first ones repeat
+exactly, since each episode's initial state and prompt depend on its seed, task and index alone. Training one policy
 costs about ``TRAIN_EPISODES`` evaluation episodes here (REFERENCE section 11), so the cheapest design is the one with
 the fewest episode-equivalents.
 """
@@ -145,7 +147,7 @@ class Extension:
     episodes_per_task: int  # of the added seeds (with none added, the kept seeds' re-evaluation)
     seeds: int  # in all: the grid's shared seeds plus the added ones
     power: float
-    cost: int  # episode-equivalents of the added seeds and the kept seeds' extra episodes
+    cost: int  # episode-equivalents of the added seeds and of the kept seeds' re-evaluations
     alpha: float
     reevaluated_to: int = 0  # the kept seeds' episodes per task after re-evaluation (0: kept as they are)
 
@@ -158,21 +160,27 @@ class Extension:
         return f"{added}{' and ' + again if self.reevaluated_to else ''}, {self.seeds} in all ({tail})"
 
 
-def _reevaluated(e: Episodes, n: int) -> Episodes:
-    """The side with each (seed, task) raised to at least ``n`` episodes, at its success rate as it is."""
-    raised = np.maximum(e.n, n)
-    return Episodes(e.seeds, e.tasks, raised, e.successes * raised / e.n)
+def _reevaluated_variances(sides: list[Episodes], weights: np.ndarray, n: int) -> np.ndarray:
+    """Each seed's binomial variance of the weighted statistic with every (seed, task) raised to at least ``n``
+    episodes, each task's rate the (k + 1) / (m + 2) of its ``m`` episodes as they are (a task at 0 or 100% keeps
+    the noise its few episodes give it, not the smaller one they would give at ``n``)."""
+    total = 0.0
+    for w, e in zip(weights, sides, strict=True):
+        p = (e.successes + 1) / (e.n + 2)
+        total = total + w ** 2 * 1e4 * (p * (1 - p) / np.maximum(e.n, n)).sum(axis=1) / p.shape[1] ** 2
+    return np.asarray(total)
 
 
 def _reevaluation_episodes(sides: list[Episodes], paired: list[Episodes], n: int) -> int:
-    """The episodes re-evaluating the paired seeds and tasks at ``n`` per task adds, counted on each side's own
-    cells: a side that ran more episodes than the pairs share runs only what it lacks."""
-    seeds, tasks = paired[0].seeds, paired[0].tasks
-    total = 0.0
+    """The episodes re-evaluating the paired seeds at ``n`` per task costs, counted on each side's own cells: a cell
+    with fewer than ``n`` episodes of some task runs all of its tasks again at ``n`` (the grid reruns a raised cell
+    whole), a cell with ``n`` or more of each runs nothing."""
+    total = 0
     for e in sides:
-        rows = np.ix_([e.seeds.index(s) for s in seeds], [e.tasks.index(t) for t in tasks])
-        total += np.maximum(0.0, n - e.n[rows]).sum()
-    return int(total)
+        for s in paired[0].seeds:
+            row = e.n[e.seeds.index(s)]
+            total += n * row.size if row.min() < n else 0
+    return total
 
 
 def extension_power(sides: list[Episodes], weights: np.ndarray, effect: float, added: int, n: int, alpha: float,
@@ -187,8 +195,7 @@ def extension_power(sides: list[Episodes], weights: np.ndarray, effect: float, a
     the main comparison's (3 seeds at 10 episodes per task, 0-10 added at 50-100) it rejected 0.00-0.05 more often
     than predicted, once 0.004 less (tests/experiments/test_power.py checks one), before the binomial floor of the
     claims' test takes some of that back. ``sides`` paired."""
-    kept_sides = [_reevaluated(e, reevaluate) for e in sides] if reevaluate else sides
-    kept = _seed_binomial_variances(kept_sides, weights)
+    kept = _reevaluated_variances(sides, weights, reevaluate) if reevaluate else _seed_binomial_variances(sides, weights)
     binomial = np.concatenate([kept, np.full(added, _binomial_variance(sides, weights, n))]).mean()
     return power(effect, seed_spread(sides, weights), float(binomial), len(kept) + added, alpha, one_sided)
 

@@ -249,7 +249,8 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
                       "An estimate from the grid's own noise: a claim whose effect is really smaller needs more. "
                       "\"Added to this grid's seeds\": the cheapest new seeds (at one count of episodes per task) that "
                       "reach 80% power together with the seeds the claim shares now, kept at their episodes or their kept "
-                      "policies re-evaluated at more episodes per task where that is cheaper (or that alone), at the "
+                      "policies re-evaluated at more episodes per task where that is cheaper (or that alone; a "
+                      "re-evaluated cell runs all its episodes again, and needs its policy in the grid folder), at the "
                       "level the claim's own p must reach for its family's adjustment to reject it, the other claims' "
                       "p as they are.", "",
                       "| suite | claim | statistic | design | added to this grid's seeds |", "|---|---|---|---|---|"]
