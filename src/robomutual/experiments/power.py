@@ -194,7 +194,9 @@ def extension_power(sides: list[Episodes], weights: np.ndarray, effect: float, a
     unequal variance is near, not exactly, t with S - 1 degrees of freedom: in simulations of 7 mixed designs like
     the main comparison's (3 seeds at 10 episodes per task, 0-10 added at 50-100) it rejected 0.00-0.05 more often
     than predicted, once 0.004 less (tests/experiments/test_power.py checks one), before the binomial floor of the
-    claims' test takes some of that back. ``sides`` paired."""
+    claims' test takes some of that back. The opposite mix, quiet re-evaluated seeds and noisier added ones, rejected
+    up to 0.02 less often than predicted where one to three noisy seeds joined ten quiet ones, and more often where
+    they were a larger share (4 designs simulated, 2026-12-25). ``sides`` paired."""
     kept = _reevaluated_variances(sides, weights, reevaluate) if reevaluate else _seed_binomial_variances(sides, weights)
     binomial = np.concatenate([kept, np.full(added, _binomial_variance(sides, weights, n))]).mean()
     return power(effect, seed_spread(sides, weights), float(binomial), len(kept) + added, alpha, one_sided)
