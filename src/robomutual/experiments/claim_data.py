@@ -68,11 +68,12 @@ class Episodes:
         """Each seed's success % (mean over tasks of per-task rates)."""
         return 100 * self.rate.mean(axis=1)
 
-    def seed_variances(self) -> np.ndarray:
+    def seed_variances(self, at_least: int = 0) -> np.ndarray:
         """The binomial variance of each seed's success % that its episodes alone give; a task's rate enters as
-        (k + 1) / (n + 2) (a task at 0 or 100% has binomial noise too)."""
+        (k + 1) / (n + 2) (a task at 0 or 100% has binomial noise too). ``at_least``: as if each (seed, task) with
+        fewer episodes were re-evaluated at that many, its rate as it is."""
         p = (self.successes + 1) / (self.n + 2)
-        return 1e4 * (p * (1 - p) / self.n).sum(axis=1) / p.shape[1] ** 2
+        return 1e4 * (p * (1 - p) / np.maximum(self.n, at_least)).sum(axis=1) / p.shape[1] ** 2
 
 
 def shared_seeds(*sides: Episodes) -> list[int]:

@@ -77,9 +77,11 @@ def _paired(sides: list[Episodes]) -> list[Episodes] | None:
     return list(shared_episodes(*sides)) if len(shared_seeds(*sides)) >= 2 else None
 
 
-def _seed_binomial_variances(sides: list[Episodes], weights: np.ndarray) -> np.ndarray:
-    """Each seed's binomial variance of the weighted statistic at the grid's own episodes."""
-    return sum(w ** 2 * e.seed_variances() for w, e in zip(weights, sides, strict=True))
+def _seed_binomial_variances(sides: list[Episodes], weights: np.ndarray, at_least: int = 0) -> np.ndarray:
+    """Each seed's binomial variance of the weighted statistic at the grid's own episodes (or, with ``at_least``,
+    each (seed, task) re-evaluated at that many where it has fewer, each task's rate the (k + 1) / (m + 2) of its
+    ``m`` episodes as they are: a task at 0 or 100% keeps the noise its few episodes give it)."""
+    return sum(w ** 2 * e.seed_variances(at_least) for w, e in zip(weights, sides, strict=True))
 
 
 def _grid_binomial_variance(sides: list[Episodes], weights: np.ndarray) -> float:
@@ -160,17 +162,6 @@ class Extension:
         return f"{added}{' and ' + again if self.reevaluated_to else ''}, {self.seeds} in all ({tail})"
 
 
-def _reevaluated_variances(sides: list[Episodes], weights: np.ndarray, n: int) -> np.ndarray:
-    """Each seed's binomial variance of the weighted statistic with every (seed, task) raised to at least ``n``
-    episodes, each task's rate the (k + 1) / (m + 2) of its ``m`` episodes as they are (a task at 0 or 100% keeps
-    the noise its few episodes give it, not the smaller one they would give at ``n``)."""
-    total = 0.0
-    for w, e in zip(weights, sides, strict=True):
-        p = (e.successes + 1) / (e.n + 2)
-        total = total + w ** 2 * 1e4 * (p * (1 - p) / np.maximum(e.n, n)).sum(axis=1) / p.shape[1] ** 2
-    return np.asarray(total)
-
-
 def _reevaluation_episodes(sides: list[Episodes], paired: list[Episodes], n: int) -> int:
     """The episodes re-evaluating the paired seeds at ``n`` per task costs, counted on each side's own cells: a cell
     with fewer than ``n`` episodes of some task runs all of its tasks again at ``n`` (the grid reruns a raised cell
@@ -197,7 +188,7 @@ def extension_power(sides: list[Episodes], weights: np.ndarray, effect: float, a
     claims' test takes some of that back. The opposite mix, quiet re-evaluated seeds and noisier added ones, rejected
     up to 0.02 less often than predicted where one to three noisy seeds joined ten quiet ones, and more often where
     they were a larger share (4 designs simulated, 2026-12-25). ``sides`` paired."""
-    kept = _reevaluated_variances(sides, weights, reevaluate) if reevaluate else _seed_binomial_variances(sides, weights)
+    kept = _seed_binomial_variances(sides, weights, reevaluate)
     binomial = np.concatenate([kept, np.full(added, _binomial_variance(sides, weights, n))]).mean()
     return power(effect, seed_spread(sides, weights), float(binomial), len(kept) + added, alpha, one_sided)
 
