@@ -95,3 +95,16 @@ def test_every_measured_number_in_the_readmes_tables_has_its_command():
             if not (command.search("\n".join(prose)) or command.search(line) or linked.search(line)):
                 missing.append(line[:100])
     assert missing == [], "README table rows with numbers but no command before their table, in the row, or a link"
+
+
+def test_no_changelog_entry_is_listed_twice():
+    """Each entry (a bullet with its continuation lines) of CHANGELOG.md appears once: a merge or a copy that
+    repeats one fails here."""
+    entries: list[str] = []
+    for line in (ROOT / "CHANGELOG.md").read_text().splitlines():
+        if line.startswith("- "):
+            entries.append(line)
+        elif line.startswith("  ") and entries:
+            entries[-1] += "\n" + line
+    repeated = sorted({entry.splitlines()[0][:80] for entry in entries if entries.count(entry) > 1})
+    assert repeated == [], f"CHANGELOG.md lists these entries more than once: {repeated}"
