@@ -23,8 +23,17 @@ import argparse
 import json
 from pathlib import Path
 
+from robomutual.quickstart import CONDITIONS as QUICKSTART_CONDITIONS
+
 CONDITIONS = ("visual", "text", "text, projected", "paraphrase", "paraphrase, projected", "wrong (visual)", "blind")
 KEPT = ("kept_text", "kept_text, projected", "kept_paraphrase", "kept_paraphrase, projected")
+
+
+def _label(condition: str) -> str:
+    """The condition as the table names it: a projected one with its projection mode, so no projected number is
+    quoted without it (the quickstart's conditions say which mode each uses)."""
+    mode = QUICKSTART_CONDITIONS[condition][3]
+    return condition if mode == "none" else f"{condition} (`{mode}`)"
 
 
 def _cell(values: list[float], digits: int = 1) -> str:
@@ -38,7 +47,7 @@ def seeds_table(reports: list[dict]) -> str:
     for condition in CONDITIONS:
         values = [r["eval"][condition]["mean_pc_success"] for r in reports if condition in r["eval"]]
         if len(values) == len(reports):
-            rows.append(f"| {condition} (%) | {_cell(values)} |")
+            rows.append(f"| {_label(condition)} (%) | {_cell(values)} |")
     wrong = [r["eval"]["wrong (visual)"]["mean_pc_success"] / r["eval"]["visual"]["mean_pc_success"]
              for r in reports if r["eval"]["visual"]["mean_pc_success"] > 0]
     if len(wrong) == len(reports):
@@ -47,7 +56,7 @@ def seeds_table(reports: list[dict]) -> str:
     for key in KEPT:
         values = [r["prompt_gain"][key][0] for r in reports if r["prompt_gain"].get(key)]
         if len(values) == len(reports):
-            rows.append(f"| {key.replace('_', ' ')} (of visual - blind) | {_cell(values, 2)} |")
+            rows.append(f"| kept {_label(key.removeprefix('kept_'))} (of visual - blind) | {_cell(values, 2)} |")
     for stage in ("data", "pretrain", "train", "eval", "total"):
         rows.append(f"| {stage} (min) | {_cell([r['seconds'][stage] / 60 for r in reports])} |")
     return "\n".join(rows)
