@@ -275,13 +275,16 @@ def test_p_values_agree_with_the_intervals_and_holm_adjusts_them():
     from robomutual.experiments.claim_stats import holm
 
     rng = np.random.default_rng(0)
-    seeds_decided = floor_decided = 0
-    for _ in range(40):
+    seeds_decided = floor_decided = significant = 0
+    for draw in range(40):
+        # every other draw has a real effect, so that both sides of p = 0.05 are checked many times
+        shift = 0.3 if draw % 2 else 0.0
         a = _episodes(rng.uniform(0.2, 0.8, (3, 4)), n=20)
-        b = _episodes(rng.uniform(0.2, 0.8, (3, 4)), n=20)
+        b = _episodes(np.clip(rng.uniform(0.2, 0.8, (3, 4)) - shift, 0.0, 1.0), n=20)
         result = check_claim(GREATER, a, b)
         lo, hi = result["ci95"]
         assert (result["p"] < 0.05) == (lo > 0 or hi < 0), result
+        significant += result["p"] < 0.05
         # the p-value against independent formulas: scipy's paired t-test on the per-seed values where the seeds'
         # interval is the wider one, else the z-test of the episodes' binomial standard error
         d = a.seed_values() - b.seed_values()
@@ -295,6 +298,7 @@ def test_p_values_agree_with_the_intervals_and_holm_adjusts_them():
             floor_decided += 1
             assert result["p"] == pytest.approx(2 * norm.sf(abs(d.mean()) / se_episodes), rel=1e-9)
     assert seeds_decided and floor_decided  # both branches were checked
+    assert 5 <= significant <= 35, significant  # and both verdicts, many times each
     adjusted = holm([0.01, 0.04, 0.03, float("nan")])
     assert adjusted[:3] == pytest.approx([0.03, 0.06, 0.06]) and np.isnan(adjusted[3])
     # against the definition: the k-th smallest p times (m - k + 1), made monotone, capped at 1
