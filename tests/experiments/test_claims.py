@@ -491,3 +491,22 @@ def test_a_comparable_claim_can_conclude_not_comparable_after_adjustment(tmp_pat
     rows = {r["claim"]: r for r in check_claims(_method_cells(tmp_path, rates))}
     comparable = rows["(a) centralize and delete are comparable"]
     assert comparable["verdict"] == FAILS and comparable["p"] < 1e-3 and comparable["p_holm"] < 0.05
+
+
+def test_an_extension_re_evaluates_only_policies_the_folder_keeps(tmp_path):
+    """Eight seeds at 4 episodes: re-evaluating their policies at more episodes is the cheapest extension where the
+    folder holds all of them (every side's, every shared seed's); with one missing, or in an archive, only new seeds
+    are offered."""
+    seeds = tuple(range(8))
+    results = _conditions(tmp_path, {("visual", "visual"): 0.75, ("visual", "text"): 0.75, ("visual", "blind"): 0.5},
+                          seeds=seeds, n=4)
+    every = {("ambiguous", "robomutual", "visual", s) for s in seeds}
+
+    def extension(kept):
+        rows = check_claims(results, kept)
+        return next(r for r in rows if r["claim"].startswith("uses its prompt: trained on visual"))["extension"]
+
+    assert extension(None) == extension(every)
+    assert "re-evaluated" in extension(every)
+    for kept in (set(), every - {("ambiguous", "robomutual", "visual", 3)}):
+        assert "re-evaluated" not in extension(kept) and extension(kept).startswith("+")

@@ -191,3 +191,27 @@ def test_reevaluating_the_kept_policies_can_decide_without_training():
     again = cheapest_extension(claim, uneven, 8.0, policies=2, alpha=0.01)
     assert again.added_seeds == 0 and again.reevaluated_to == ext.reevaluated_to <= 20
     assert again.cost == 8 * 10 * again.reevaluated_to
+    # without the kept policies (an archive) re-evaluation is not offered: the cheapest new seeds, as counted above
+    archived = cheapest_extension(claim, sides, 8.0, policies=2, alpha=0.01, reevaluable=False)
+    assert archived is not None and archived.reevaluated_to == 0 and archived.cost == min(new_seeds)
+    assert "re-evaluated" not in archived.describe()
+
+
+def test_kept_policies_are_the_trained_ones_a_folder_holds(tmp_path):
+    """A training folder counts when it has both its marker and its checkpoint; an archive's cells have neither."""
+    from robomutual.experiments.layout import CELLS, POLICY_CHECKPOINT, TRAIN_DONE, kept_policies
+
+    def training(method: str, seed: int, marker: bool, checkpoint: bool) -> None:
+        folder = tmp_path / CELLS / "ambiguous" / method / "train-visual" / f"seed-{seed}"
+        (folder / "eval-text").mkdir(parents=True)
+        if marker:
+            (folder / TRAIN_DONE).write_text("{}")
+        if checkpoint:
+            (folder / POLICY_CHECKPOINT).mkdir(parents=True)
+
+    training("robomutual", 0, marker=True, checkpoint=True)
+    training("robomutual", 1, marker=True, checkpoint=False)  # its checkpoint deleted
+    training("narrow", 0, marker=False, checkpoint=True)  # training stopped before it finished
+    training("narrow", 12, marker=True, checkpoint=True)
+    assert kept_policies(tmp_path) == {("ambiguous", "robomutual", "visual", 0), ("ambiguous", "narrow", "visual", 12)}
+    assert kept_policies(tmp_path / "elsewhere") == set()

@@ -30,6 +30,7 @@ from robomutual.experiments.layout import (
     finished_cells,
     read_result,
     recorded_grid_files,
+    trained_policy,
     unlike_grids,
     write_json,
 )
@@ -66,9 +67,7 @@ def _check_archived_grid(archive: Path, grid_file: Path) -> bool:
 
 def _carried_policy(source: Path, cell: Cell) -> Path | None:
     """The cell's trained policy in ``source`` where it holds one: a grid folder does, an archive never does."""
-    training = source / CELLS / cell.training_id
-    last = training / "train" / "checkpoints" / "last"
-    return last if (training / TRAIN_DONE).is_file() and last.is_dir() else None
+    return trained_policy(source / CELLS / cell.training_id)
 
 
 def _copy_policy(source: Path, target: Path, paths: dict[str, str], policy: str,

@@ -308,7 +308,8 @@ def _family(claim: Claim, projected: bool) -> str:
     return FAMILIES[2 * projected + (claim.group != "0")]
 
 
-def check_claims(results: list[dict] | dict) -> list[dict]:
+def check_claims(results: list[dict] | dict,
+                 kept_policies: set[tuple[str, str, str, int]] | None = None) -> list[dict]:
     """Every claim whose sides were measured (the paper's, ``paper_claims``, and projection's, ``projection_claims``),
     per suite, after multiplicity, with the family-wise error rate of all verdicts together at ALPHA (parallel
     gatekeeping, Dmitrienko et al.): the families of FAMILIES in turn, each adjusted among its claims by truncated
@@ -318,7 +319,9 @@ def check_claims(results: list[dict] | dict) -> list[dict]:
     (the blind gate, above). A verdict either way needs its adjusted p below its family's level (``adjustment``
     names both). The pooled ablation family (claims 3 a-c) is held to the paper's second family's level: Dunnett's
     many-to-one p for its "beats" claims, Holm for its "comparable" ones. ``results``: the cells' results, or
-    ``collect`` of them."""
+    ``collect`` of them. ``kept_policies``: the (suite, method, train, seed) policies at hand
+    (``layout.kept_policies``); an undecided claim's extension re-evaluates its shared seeds only where every side's
+    policy of every one of them is kept (None: all are)."""
     episodes = _collected(results)
     out = []
     for suite in sorted({k[0] for k in episodes}):
@@ -381,9 +384,14 @@ def check_claims(results: list[dict] | dict) -> list[dict]:
                     gamma = 1.0 if family_of[i] in last else GATEKEEPING_GAMMA
                     step = truncated_holm_threshold([rows[j]["p"] for j in family if j != i], gamma,
                                                     levels[family_of[i]])
-                    extension = cheapest_extension(claim, sides, row["statistic"], policies, step)
+                    shared = set.intersection(*(set(e.seeds) for e in sides))
+                    reevaluable = kept_policies is None or all(
+                        (suite, c[0], c[1], seed) in kept_policies for c in conditions for seed in shared)
+                    extension = cheapest_extension(claim, sides, row["statistic"], policies, step, reevaluable)
                     row["extension"] = extension.describe() if extension is not None else \
-                        "not within 10 added seeds x 100 episodes per task, the kept seeds re-evaluated or not"
+                        "not within 10 added seeds x 100 episodes per task, the kept seeds re-evaluated or not" \
+                        if reevaluable else ("not within 10 added seeds x 100 episodes per task (the kept seeds' "
+                                             "policies are not in this folder to re-evaluate)")
             elif row["verdict"] == UNCLEAR:
                 row["design"] = "no design: fewer than 2 seeds shared by every side (run the same seeds for all arms)"
         # the ablations (claim 3 a-c: Robo-MUTUAL visual -> text against each variant) as one family

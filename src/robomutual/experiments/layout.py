@@ -33,6 +33,7 @@ RESULT = "result.json"  # a cell's outcome, written last: the marker that it fin
 EVAL_INFO = "eval/eval_info.json"  # its episodes (what the claims are computed from)
 CELL_FILES = (RESULT, EVAL_INFO)  # what a finished cell is
 TRAIN_DONE = "train.done.json"  # in a training folder: its policy is trained
+POLICY_CHECKPOINT = "train/checkpoints/last"  # in a training folder: the trained policy
 WORKER_RECORD = "worker.json"  # in a training folder: the worker that took the group (written first)
 FAILURE_RECORD = "failed.json"  # in a training folder: the cell that failed and why
 
@@ -81,6 +82,24 @@ def marker_of(stage_file: str | Path) -> str:
 def finished_cells(root: Path) -> list[Path]:
     """The cell folders of ``root`` (a grid folder or an archive) with an outcome."""
     return sorted(p.parent for p in (root / CELLS).rglob(RESULT))
+
+
+def trained_policy(training: Path) -> Path | None:
+    """A training folder's policy checkpoint where the folder holds it trained (its marker and the checkpoint): a
+    grid folder does, an archive never does."""
+    checkpoint = training / POLICY_CHECKPOINT
+    return checkpoint if (training / TRAIN_DONE).is_file() and checkpoint.is_dir() else None
+
+
+def kept_policies(root: Path) -> set[tuple[str, str, str, int]]:
+    """(suite, method, train, seed) of every policy ``root`` holds trained: what more episodes per task can
+    re-evaluate without training again. An archive keeps none."""
+    kept = set()
+    for marker in (root / CELLS).glob(f"*/*/train-*/seed-*/{TRAIN_DONE}"):
+        if trained_policy(marker.parent) is not None:
+            suite, method, train, seed = marker.parent.relative_to(root / CELLS).parts
+            kept.add((suite, method, train.removeprefix("train-"), int(seed.removeprefix("seed-"))))
+    return kept
 
 
 def read_result(cell_dir: Path) -> dict:

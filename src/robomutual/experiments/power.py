@@ -194,13 +194,14 @@ def extension_power(sides: list[Episodes], weights: np.ndarray, effect: float, a
 
 
 def cheapest_extension(claim: Claim, sides: list[Episodes], statistic: float, policies: int,
-                       alpha: float = 0.05) -> Extension | None:
+                       alpha: float = 0.05, reevaluable: bool = True) -> Extension | None:
     """The cheapest way to reach 80% power for an effect of ``statistic``'s size from the grid's seeds: k new seeds
     at n episodes per task (up to 10), the kept seeds as they are or their policies re-evaluated at r episodes per
     task, or the re-evaluation alone (None: nothing within those, a statistic on the boundary, or sides sharing fewer
     than 2 seeds). Unlike ``cheapest_design`` it counts what the grid has: seeds at few episodes per task stay in the
     t-test at their noise, which more episodes for the new seeds cannot average away, but which re-evaluating their
-    kept policies can."""
+    kept policies can. ``reevaluable``: whether the kept seeds' policies are at hand (an archive keeps none; training
+    them again makes other policies, so only new seeds are considered then)."""
     paired = _paired(sides)
     if paired is None:
         return None
@@ -211,7 +212,8 @@ def cheapest_extension(claim: Claim, sides: list[Episodes], statistic: float, po
     tasks, kept_seeds, one_sided = paired[0].n.shape[1], len(paired[0].seeds), claim.kind == "comparable"
     fewest = min(float(e.n.min()) for e in paired)
     best: Extension | None = None
-    for r in (0, *(x for x in EPISODES_PER_TASK if x > fewest)):  # 0: the kept seeds as they are
+    raised = [x for x in EPISODES_PER_TASK if x > fewest] if reevaluable else []
+    for r in (0, *raised):  # 0: the kept seeds as they are
         extra = _reevaluation_episodes(sides, paired, r) if r else 0
         if r:
             pw = extension_power(paired, weights, effect, 0, r, alpha, one_sided, reevaluate=r)

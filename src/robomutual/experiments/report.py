@@ -32,6 +32,7 @@ from robomutual.experiments.layout import (
     GRID_SOURCE,
     TIMING,
     finished_cells,
+    kept_policies,
     read_result,
 )
 from robomutual.runs import RunConfig
@@ -250,7 +251,8 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
                       "\"Added to this grid's seeds\": the cheapest new seeds (at one count of episodes per task) that "
                       "reach 80% power together with the seeds the claim shares now, kept at their episodes or their kept "
                       "policies re-evaluated at more episodes per task where that is cheaper (or that alone; a "
-                      "re-evaluated cell runs all its episodes again, and needs its policy in the grid folder), at the "
+                      "re-evaluated cell runs all its episodes again, and needs its policy in the grid folder: a folder "
+                      "without them, an archive, is offered new seeds only), at the "
                       "level the claim's own p must reach for its family's adjustment to reject it, the other claims' "
                       "p as they are.", "",
                       "| suite | claim | statistic | design | added to this grid's seeds |", "|---|---|---|---|---|"]
@@ -353,7 +355,7 @@ def write_report(root: str | Path) -> Path:
     aggs = aggregate(results)
     episodes = collect(results)  # every cell's eval_info.json, read once
     intervals = condition_intervals(episodes)
-    claims = check_claims(episodes)
+    claims = check_claims(episodes, kept_policies(root))  # an archive keeps no policy to re-evaluate
     figures = write_figures(aggs, root, intervals)
     sweep_lines, _ = label_sweep.section(episodes, intervals, root)
     (root / "results.json").write_text(json.dumps({
