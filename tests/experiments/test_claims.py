@@ -510,3 +510,30 @@ def test_an_extension_re_evaluates_only_policies_the_folder_keeps(tmp_path):
     assert "re-evaluated" in extension(every)
     for kept in (set(), every - {("ambiguous", "robomutual", "visual", 3)}):
         assert "re-evaluated" not in extension(kept) and extension(kept).startswith("+")
+
+
+def test_an_extension_needs_both_methods_policies_and_says_when_none_is_found(tmp_path):
+    """Against a baseline, side b's policies count too: one of its seeds missing rules re-evaluation out. A claim
+    that no extension can decide says so, naming the missing policies where they are why."""
+    seeds = tuple(range(8))
+    rates = {("robomutual", "visual", "visual"): 1.0, ("robomutual", "visual", "text"): 1.0,
+             ("robomutual", "visual", "blind"): 0.25, ("no_collapse", "visual", "text"): 0.75,
+             ("no_collapse", "visual", "blind"): 0.25}
+    results = _method_cells(tmp_path, rates, seeds=seeds, n=4)
+    ours = {("ambiguous", "robomutual", "visual", s) for s in seeds}
+    theirs = {("ambiguous", "no_collapse", "visual", s) for s in seeds}
+
+    def extension(kept, cells=results, start="beats raw embeddings (no collapse), trained on visual goals"):
+        return next(r for r in check_claims(cells, kept) if r["claim"].startswith(start))["extension"]
+
+    assert "re-evaluated" in extension(ours | theirs)
+    assert "re-evaluated" not in extension(ours | theirs - {("ambiguous", "no_collapse", "visual", 5)})
+    # an effect far below what 10 added seeds x 100 episodes can show: none found, the reason named
+    (tmp_path / "tiny").mkdir()
+    tiny = _conditions(tmp_path / "tiny", {("visual", "visual"): 0.51, ("visual", "text"): 0.51,
+                                            ("visual", "blind"): 0.5}, n=200)
+    start = "uses its prompt: trained on visual"
+    assert extension(set(), tiny, start) == ("not within 10 added seeds x 100 episodes per task (not every kept "
+                                              "seed's policy is in this folder to re-evaluate)")
+    assert extension(None, tiny, start) == ("not within 10 added seeds x 100 episodes per task, the kept seeds "
+                                             "re-evaluated or not")

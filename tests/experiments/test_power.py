@@ -199,11 +199,14 @@ def test_reevaluating_the_kept_policies_can_decide_without_training():
 
 def test_kept_policies_are_the_trained_ones_a_folder_holds(tmp_path):
     """A training folder counts when it has both its marker and its checkpoint; an archive's cells have neither."""
+    from robomutual.experiments.grid import Cell
     from robomutual.experiments.layout import CELLS, POLICY_CHECKPOINT, TRAIN_DONE, kept_policies
 
     def training(method: str, seed: int, marker: bool, checkpoint: bool) -> None:
-        folder = tmp_path / CELLS / "ambiguous" / method / "train-visual" / f"seed-{seed}"
-        (folder / "eval-text").mkdir(parents=True)
+        cell = Cell("ambiguous", "visual", "text", method, seed)  # the runner's layout: cells/<id> beside the policy's
+        folder = tmp_path / CELLS / cell.training_id
+        (tmp_path / CELLS / cell.id).mkdir(parents=True)
+        folder.mkdir(parents=True, exist_ok=True)
         if marker:
             (folder / TRAIN_DONE).write_text("{}")
         if checkpoint:

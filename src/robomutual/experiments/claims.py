@@ -390,8 +390,8 @@ def check_claims(results: list[dict] | dict,
                     extension = cheapest_extension(claim, sides, row["statistic"], policies, step, reevaluable)
                     row["extension"] = extension.describe() if extension is not None else \
                         "not within 10 added seeds x 100 episodes per task, the kept seeds re-evaluated or not" \
-                        if reevaluable else ("not within 10 added seeds x 100 episodes per task (the kept seeds' "
-                                             "policies are not in this folder to re-evaluate)")
+                        if reevaluable else ("not within 10 added seeds x 100 episodes per task (not every kept "
+                                             "seed's policy is in this folder to re-evaluate)")
             elif row["verdict"] == UNCLEAR:
                 row["design"] = "no design: fewer than 2 seeds shared by every side (run the same seeds for all arms)"
         # the ablations (claim 3 a-c: Robo-MUTUAL visual -> text against each variant) as one family

@@ -251,8 +251,9 @@ def markdown(root: Path, results: list[dict], aggs: dict, figures: dict[str, str
                       "\"Added to this grid's seeds\": the cheapest new seeds (at one count of episodes per task) that "
                       "reach 80% power together with the seeds the claim shares now, kept at their episodes or their kept "
                       "policies re-evaluated at more episodes per task where that is cheaper (or that alone; a "
-                      "re-evaluated cell runs all its episodes again, and needs its policy in the grid folder: a folder "
-                      "without them, an archive, is offered new seeds only), at the "
+                      "re-evaluated cell runs all its episodes again, and needs the policies in the folder the report "
+                      "reads: where any side's policy of a shared seed is missing, as in an archive, only new seeds are "
+                      "offered), at the "
                       "level the claim's own p must reach for its family's adjustment to reject it, the other claims' "
                       "p as they are.", "",
                       "| suite | claim | statistic | design | added to this grid's seeds |", "|---|---|---|---|---|"]
