@@ -43,6 +43,7 @@ from robomutual.experiments.claim_data import (  # noqa: F401 (Condition, COMPAR
     Claim,
     Condition,
     Episodes,
+    shared_seeds,
 )
 from robomutual.experiments.claim_stats import (
     FAILS,
@@ -384,14 +385,18 @@ def check_claims(results: list[dict] | dict,
                     gamma = 1.0 if family_of[i] in last else GATEKEEPING_GAMMA
                     step = truncated_holm_threshold([rows[j]["p"] for j in family if j != i], gamma,
                                                     levels[family_of[i]])
-                    shared = set.intersection(*(set(e.seeds) for e in sides))
+                    shared = shared_seeds(*sides)
                     reevaluable = kept_policies is None or all(
                         (suite, c[0], c[1], seed) in kept_policies for c in conditions for seed in shared)
                     extension = cheapest_extension(claim, sides, row["statistic"], policies, step, reevaluable)
-                    row["extension"] = extension.describe() if extension is not None else \
-                        "not within 10 added seeds x 100 episodes per task, the kept seeds re-evaluated or not" \
-                        if reevaluable else ("not within 10 added seeds x 100 episodes per task (not every kept "
-                                             "seed's policy is in this folder to re-evaluate)")
+                    if extension is not None:
+                        row["extension"] = extension.describe()
+                    elif reevaluable:
+                        row["extension"] = ("not within 10 added seeds x 100 episodes per task, the kept seeds "
+                                            "re-evaluated or not")
+                    else:
+                        row["extension"] = ("not within 10 added seeds x 100 episodes per task (not every kept "
+                                            "seed's policy is in this folder to re-evaluate)")
             elif row["verdict"] == UNCLEAR:
                 row["design"] = "no design: fewer than 2 seeds shared by every side (run the same seeds for all arms)"
         # the ablations (claim 3 a-c: Robo-MUTUAL visual -> text against each variant) as one family

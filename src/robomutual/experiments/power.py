@@ -16,8 +16,9 @@ instead adds seeds to those the grid has, which stay in the test at their own ep
 level the claim's own p must reach, the other claims' p as they are (``claim_stats.truncated_holm_threshold``). It
 may also re-evaluate the kept seeds' policies at more episodes per task, which shrinks their noise for evaluation
 episodes alone where the folder still has the policies (a grid keeps them; an archive does not, and a seed
-imported from one trains again): the caller says which with ``reevaluable``. A cell raised to more episodes runs all of them again: its first ones repeat
-exactly, since each episode's initial state and prompt depend on its seed, task and index alone. Training one policy
+imported from one trains again): the caller says which with ``reevaluable``. A cell raised to more episodes runs
+all of them again: its first ones repeat exactly, since each episode's initial state and prompt depend on its seed,
+task and index alone. Training one policy
 costs about ``TRAIN_EPISODES`` evaluation episodes here (REFERENCE section 11), so the cheapest design is the one with
 the fewest episode-equivalents.
 """
